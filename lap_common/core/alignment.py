@@ -1,0 +1,122 @@
+"""Dynamic Time Warping alignment of a correction run D2 onto L1's time base.
+
+D2 may be much longer than L1 (the robot slows down in impedance mode) and
+sampled at another rate. A full DTW of 20 000 x 40 000 samples costs seconds
+and gigabytes; a Sakoe-Chiba band around the diagonal does not help because
+the slow-down moves the path far off the diagonal. So the alignment is
+multiscale (like FastDTW, but every level is an exact, banded DTW computed by
+dtaidistance's C implementation, ``use_c=True``):
+
+1. both series are block-averaged by a factor (8) until short (<= 500
+   samples) and aligned there with an unconstrained DTW;
+2. going back up one level at a time, the query is pre-warped onto the
+   reference's time base by the coarser map, so the remaining warp is close
+   to the diagonal, and a DTW in a narrow band (factor + 4 samples) refines it.
+
+The result is a monotone map from each reference sample to a fractional
+index of the query, and the query resampled onto the reference's grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from dtaidistance import dtw_ndim
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Series at most this long are aligned with an unconstrained DTW.
+BASE_LENGTH = 500
+#: Decimation factor between levels.
+FACTOR = 8
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Query (D2) mapped onto the reference's (L1's) samples.
+
+    query_index : (n,) fractional index into the query for each reference sample,
+        non-decreasing.
+    aligned : (n, d) the query's positions at those indices.
+    """
+
+    query_index: FloatArray
+    aligned: FloatArray
+
+
+def _block_mean(y: FloatArray, q: int) -> FloatArray:
+    n = (y.shape[0] // q) * q
+    head: FloatArray = y[:n].reshape(-1, q, y.shape[1]).mean(axis=1)
+    if n == y.shape[0]:
+        return head
+    return np.vstack([head, y[n:].mean(axis=0, keepdims=True)])
+
+
+def _dtw_map(ref: FloatArray, query: FloatArray, window: int | None) -> FloatArray:
+    """Mean matched query index for every reference index (exact DTW in C)."""
+    path: FloatArray = np.asarray(
+        dtw_ndim.warping_path(
+            np.ascontiguousarray(ref), np.ascontiguousarray(query), window=window, use_c=True
+        ),
+        dtype=np.float64,
+    )
+    i = path[:, 0].astype(np.intp)
+    count = np.bincount(i, minlength=ref.shape[0])
+    out: FloatArray = np.bincount(i, weights=path[:, 1], minlength=ref.shape[0]) / count
+    return out
+
+
+def resample_at(y: FloatArray, index: FloatArray) -> FloatArray:
+    """Linear interpolation of ``y`` (m, d) at fractional indices ``index`` (n,) → (n, d)."""
+    idx = np.clip(index, 0.0, y.shape[0] - 1.0)
+    lo = np.minimum(idx.astype(np.intp), y.shape[0] - 2)
+    frac = (idx - lo)[:, None]
+    out: FloatArray = y[lo] * (1.0 - frac) + y[lo + 1] * frac
+    return out
+
+
+def warp_index(ref: FloatArray, query: FloatArray) -> FloatArray:
+    """Multiscale DTW: fractional query index for each reference sample, (n,)."""
+    n, m = ref.shape[0], query.shape[0]
+    if max(n, m) <= BASE_LENGTH or min(n, m) < 4 * FACTOR:
+        coarse = _dtw_map(ref, query, None)
+    else:
+        ref_c, query_c = _block_mean(ref, FACTOR), _block_mean(query, FACTOR)
+        coarse_map = warp_index(ref_c, query_c)
+        # Block b holds samples [b q, b q + q): its centre is b q + (q - 1) / 2.
+        centre = (FACTOR - 1) / 2.0
+        ref_pos = np.arange(ref_c.shape[0]) * FACTOR + centre
+        first = np.interp(np.arange(n), ref_pos, coarse_map * FACTOR + centre)
+        first = np.maximum.accumulate(np.clip(first, 0.0, m - 1.0))
+        prewarped = resample_at(query, first)
+        residual = _dtw_map(ref, prewarped, FACTOR + 4)
+        coarse = np.interp(residual, np.arange(n), first)
+    out: FloatArray = np.maximum.accumulate(np.clip(coarse, 0.0, m - 1.0))
+    return out
+
+
+def align(ref: FloatArray, query: FloatArray) -> Alignment:
+    """Align ``query`` (m, d) to ``ref`` (n, d); see the module docstring."""
+    if ref.ndim != 2 or query.ndim != 2 or ref.shape[1] != query.shape[1]:
+        raise ValueError(
+            f"cannot align series of shapes {ref.shape} and {query.shape}: "
+            "both must be (samples, dims) with the same dims"
+        )
+    index = warp_index(ref, query)
+    return Alignment(index, resample_at(query, index))
+
+
+def retime_linear(alignment: Alignment, query: FloatArray, i0: int, i1: int) -> Alignment:
+    """Replace the map on reference samples [i0, i1] by a straight line between its ends.
+
+    Inside a correction the robot advanced along L1 at a constant reduced
+    speed, so D2's clock maps linearly onto L1's there; DTW, matching a
+    *different* shape, would instead slide along the path to pull D2 toward
+    L1 and shrink the very correction that should be learned.
+    """
+    index = alignment.query_index.copy()
+    if i1 > i0:
+        index[i0 : i1 + 1] = np.linspace(index[i0], index[i1], i1 - i0 + 1)
+    return Alignment(index, resample_at(query, index))

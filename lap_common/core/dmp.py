@@ -1,0 +1,352 @@
+r"""Cartesian position Dynamical Movement Primitives, learned from one demonstration.
+
+Formulation
+-----------
+Normalised time ``u = t / tau`` runs from 0 to 1 over the movement (``tau`` is
+its duration); ``'`` is ``d/du``. The canonical system ``tau xdot = -alpha_x x``
+gives the phase ``x = exp(-alpha_x u)``. The transformation system is the
+paper's spring-damper, pulled toward a *moving* attractor ``p`` instead of the
+fixed goal (Kulvicius et al., 2012, the paper's ref. [11]):
+
+.. math::
+
+    \tau^2 \ddot y = \alpha_z(\beta_z(p - y) - \tau(\dot y - \dot p)) + \tau^2\ddot p + f(x),
+    \qquad p(u) = y_0 + (g - y_0)\,\beta(u),
+
+with ``beta`` the minimum-jerk ramp ``10u^3 - 15u^4 + 6u^5``. In the deviation
+``e = y - p`` this is the linear, time-invariant system
+
+.. math::
+
+    e'' + \alpha_z e' + \alpha_z\beta_z e = f, \qquad e(0) = e'(0) = 0.
+
+Why this form:
+
+* no division by ``g - y0``: closed curves (start = goal, like the eight)
+  learn like any other;
+* a new goal moves the attractor along a minimum-jerk ramp, so the rollout
+  reaches the new goal exactly at ``tau`` with zero velocity and acceleration
+  and no jump at the start; the shape (``e``) is kept;
+* temporal scaling is exact: ``tau`` only rescales time;
+* the rollout is the exact solution of a linear ODE for a piecewise-linear
+  forcing input, computed with a first-order-hold discretisation and a
+  recursive filter (``scipy.signal.lfilter``, C), not a loop of Euler steps.
+
+The forcing term vanishes beyond ``u = 1`` (phase below ``exp(-alpha_x)``),
+which is the role of the paper's gating term: the system then rests at the
+goal.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import scipy.signal
+from numpy.typing import NDArray
+
+from lap_common.core.approximators import BSplineLS, FittedFunction, FunctionApproximator, Target
+from lap_common.core.trajectory import Trajectory, resample_uniform
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DMPParams:
+    """Gains of the DMP (dimensionless, in normalised time).
+
+    alpha_z : spring-damper gain, > 0 (default 25, as in most DMP work)
+    beta_z : stiffness ratio, > 0 (default alpha_z / 4: critically damped)
+    alpha_x : canonical-system decay, > 0 (phase at the end exp(-alpha_x))
+    """
+
+    alpha_z: float = 25.0
+    beta_z: float = 6.25
+    alpha_x: float = 4.0
+
+    def __post_init__(self) -> None:
+        for name in ("alpha_z", "beta_z", "alpha_x"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"DMPParams.{name} must be a finite number > 0, got {value!r}")
+
+    @property
+    def stiffness(self) -> float:
+        return self.alpha_z * self.beta_z
+
+
+def phase(u: FloatArray, params: DMPParams) -> FloatArray:
+    """Canonical-system phase ``x = exp(-alpha_x u)``, shape like ``u``."""
+    out: FloatArray = np.exp(-params.alpha_x * u)
+    return out
+
+
+def min_jerk(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Minimum-jerk ramp ``beta(u)`` and its first two derivatives; constant outside [0, 1]."""
+    s = np.clip(u, 0.0, 1.0)
+    inside = (u > 0.0) & (u < 1.0)
+    b = s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
+    b1 = np.where(inside, 30.0 * s * s * (1.0 - s) ** 2, 0.0)
+    b2 = np.where(inside, 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s), 0.0)
+    return b, b1, b2
+
+
+def attractor(
+    u: FloatArray, y0: FloatArray, goal: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Moving attractor ``p(u)`` and ``p'``, ``p''`` (d/du), each of shape (n, d)."""
+    b, b1, b2 = min_jerk(u)
+    amp = goal - y0
+    return y0 + b[:, None] * amp, b1[:, None] * amp, b2[:, None] * amp
+
+
+def dmp_operator(e: FloatArray, e1: FloatArray, e2: FloatArray, params: DMPParams) -> FloatArray:
+    """Forcing term that makes ``e`` a solution: ``e'' + alpha_z e' + alpha_z beta_z e``."""
+    out: FloatArray = e2 + params.alpha_z * e1 + params.stiffness * e
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _filters(
+    du: float, alpha_z: float, stiffness: float
+) -> tuple[tuple[FloatArray, FloatArray], tuple[FloatArray, FloatArray]]:
+    """Exact discrete filters (numerators for outputs e and e', denominator).
+
+    Returns (zoh, foh): zero-order hold is exact for a constant input, first-
+    order hold for a piecewise-linear one.
+    """
+    a = np.array([[0.0, 1.0], [-stiffness, -alpha_z]])
+    b = np.array([[0.0], [1.0]])
+    c = np.eye(2)
+    d = np.zeros((2, 1))
+    out = []
+    for method in ("zoh", "foh"):
+        ad, bd, cd, dd, _ = scipy.signal.cont2discrete((a, b, c, d), du, method=method)
+        num, den = scipy.signal.ss2tf(ad, bd, cd, dd)
+        out.append((np.asarray(num, dtype=np.float64), np.asarray(den, dtype=np.float64)))
+    return out[0], out[1]
+
+
+def integrate(f: FloatArray, du: float, params: DMPParams) -> tuple[FloatArray, FloatArray]:
+    """Solve ``e'' + alpha_z e' + alpha_z beta_z e = f`` from rest on a uniform grid.
+
+    Parameters
+    ----------
+    f : array, shape (n, d)
+        Forcing term at ``u_k = k du``, taken as piecewise linear in between.
+    du : float
+        Grid step in normalised time.
+
+    Returns
+    -------
+    e, e1 : arrays, shape (n, d)
+        The exact solution and its derivative d/du at the grid points.
+    """
+    (num_z, den_z), (num_f, den_f) = _filters(float(du), params.alpha_z, params.stiffness)
+    f0 = f[:1]
+    step = np.broadcast_to(f0, f.shape)
+    rest = f - f0  # starts at zero, so lfilter's implicit zero history is exact
+    e = scipy.signal.lfilter(num_z[0], den_z, step, axis=0)
+    e += scipy.signal.lfilter(num_f[0], den_f, rest, axis=0)
+    e1 = scipy.signal.lfilter(num_z[1], den_z, step, axis=0)
+    e1 += scipy.signal.lfilter(num_f[1], den_f, rest, axis=0)
+    return np.asarray(e), np.asarray(e1)
+
+
+def forcing_target(
+    u: FloatArray,
+    y: FloatArray,
+    y0: FloatArray,
+    goal: FloatArray,
+    params: DMPParams,
+    *,
+    window: int = 0,
+) -> FloatArray:
+    """Forcing term that reproduces ``y`` (shape (n, d)) sampled at uniform ``u``.
+
+    Derivatives are taken with a cubic Savitzky-Golay filter over ``window``
+    samples (odd; 0 picks about 1 % of the samples, at least 7): the classic
+    recipe for an LWR fit, which needs the twice-differentiated trajectory.
+    """
+    n = y.shape[0]
+    du = float(u[1] - u[0])
+    if window <= 0:
+        window = max(7, n // 100)
+    window = min(window | 1, n - 1 if n % 2 == 0 else n)
+    p, _p1, _p2 = attractor(u, y0, goal)
+    e = y - p
+    e1 = scipy.signal.savgol_filter(e, window, 3, deriv=1, delta=du, axis=0, mode="interp")
+    e2 = scipy.signal.savgol_filter(e, window, 3, deriv=2, delta=du, axis=0, mode="interp")
+    return dmp_operator(e, e1, e2, params)
+
+
+# ------------------------------------------------------------ forcing term
+
+
+class SegmentEdit(Protocol):
+    """An adaptation applied to the forcing term on ``[u_start, u_end]``."""
+
+    @property
+    def u_start(self) -> float: ...
+    @property
+    def u_end(self) -> float: ...
+
+    def apply(self, u: FloatArray, f: FloatArray, params: DMPParams) -> FloatArray:
+        """Return the edited forcing term (shape (n, d)) given the previous one ``f``."""
+        ...
+
+
+@dataclass(frozen=True)
+class ForcingTerm:
+    """A learned forcing term: a fitted base function and the edits of adaptations."""
+
+    base: FittedFunction
+    target: Target
+    n_basis: int
+    edits: tuple[SegmentEdit, ...] = ()
+
+    def __call__(self, u: FloatArray, params: DMPParams) -> FloatArray:
+        """Forcing term at ``u`` (shape (n,)) → (n, d); zero beyond ``u = 1``."""
+        u = np.asarray(u, dtype=np.float64)
+        if self.target == "position":
+            f = dmp_operator(self.base(u), self.base(u, 1), self.base(u, 2), params)
+        else:
+            f = self.base(u)
+        for edit in self.edits:
+            f = edit.apply(u, f, params)
+        f[(u < 0.0) | (u > 1.0)] = 0.0
+        return f
+
+    def with_edit(self, edit: SegmentEdit) -> ForcingTerm:
+        return ForcingTerm(self.base, self.target, self.n_basis, (*self.edits, edit))
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A DMP rollout on a uniform time grid.
+
+    t : (n,) s; u : (n,) normalised time; x : (n,) phase;
+    y : (n, d) m; yd : (n, d) m/s; ydd : (n, d) m/s²; f : (n, d) forcing term.
+    """
+
+    t: FloatArray
+    u: FloatArray
+    x: FloatArray
+    y: FloatArray
+    yd: FloatArray
+    ydd: FloatArray
+    f: FloatArray
+
+    def as_trajectory(self) -> Trajectory:
+        return Trajectory(self.t, self.y)
+
+
+@dataclass(frozen=True)
+class DMP:
+    """A learned movement primitive.
+
+    y0, goal : (d,) m; duration_s : tau, s; dt_s : sampling interval of the
+    demonstration, the default rollout step, s.
+    """
+
+    y0: FloatArray
+    goal: FloatArray
+    duration_s: float
+    dt_s: float
+    forcing: ForcingTerm
+    params: DMPParams = field(default_factory=DMPParams)
+
+    @property
+    def dims(self) -> int:
+        return int(self.y0.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        """Samples of the default rollout (the demonstration's count)."""
+        return round(self.duration_s / self.dt_s) + 1
+
+    def forcing_term(self, u: FloatArray) -> FloatArray:
+        """Forcing term over normalised time ``u`` (phase ``exp(-alpha_x u)``), (n, d)."""
+        return self.forcing(u, self.params)
+
+    def with_edit(self, edit: SegmentEdit) -> DMP:
+        """The same primitive with one more adaptation of its forcing term."""
+        return DMP(
+            self.y0,
+            self.goal,
+            self.duration_s,
+            self.dt_s,
+            self.forcing.with_edit(edit),
+            self.params,
+        )
+
+    def rollout(
+        self,
+        *,
+        duration_s: float | None = None,
+        dt_s: float | None = None,
+        goal: FloatArray | None = None,
+        n: int | None = None,
+    ) -> Rollout:
+        """Integrate the DMP exactly on a uniform grid.
+
+        duration_s : execution time (default: the demonstration's); a shorter
+            one runs faster (temporal scaling), the path is unchanged.
+        dt_s / n : grid step or sample count (default: the demonstration's step).
+        goal : (d,) new goal, m (default: the demonstration's).
+        """
+        tau = self.duration_s if duration_s is None else float(duration_s)
+        if not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"duration_s must be a finite number > 0, got {duration_s!r}")
+        if n is None:
+            step = self.dt_s if dt_s is None else float(dt_s)
+            if not (np.isfinite(step) and 0 < step <= tau):
+                raise ValueError(f"dt_s must be in (0, duration_s], got {dt_s!r}")
+            n = round(tau / step) + 1
+        if n < 2:
+            raise ValueError(f"a rollout needs at least 2 samples, got n={n}")
+        g = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
+        if g.shape != self.goal.shape or not np.isfinite(g).all():
+            raise ValueError(f"goal must be {self.dims} finite numbers, got {goal!r}")
+        t = np.linspace(0.0, tau, n)
+        u = t / tau
+        f = self.forcing_term(u)
+        e, e1 = integrate(f, float(u[1]), self.params)
+        p, p1, p2 = attractor(u, self.y0, g)
+        e2 = f - self.params.alpha_z * e1 - self.params.stiffness * e
+        return Rollout(
+            t=t,
+            u=u,
+            x=phase(u, self.params),
+            y=p + e,
+            yd=(p1 + e1) / tau,
+            ydd=(p2 + e2) / tau**2,
+            f=f,
+        )
+
+
+def learn(
+    demo: Trajectory,
+    approximator: FunctionApproximator | None = None,
+    params: DMPParams | None = None,
+) -> DMP:
+    """Learn a DMP from one demonstration (any rate, any length; resampled to uniform).
+
+    ``approximator`` defaults to :class:`BSplineLS` with 100 basis functions.
+    """
+    approx: FunctionApproximator = approximator or BSplineLS()
+    params = params or DMPParams()
+    demo = resample_uniform(demo)
+    tau = demo.duration_s
+    u = demo.t / tau
+    y0, goal = demo.y[0].copy(), demo.y[-1].copy()
+    if approx.target == "position":
+        p, _, _ = attractor(u, y0, goal)
+        base = approx.fit(u, demo.y - p, alpha_x=params.alpha_x, clamp=True)
+    else:
+        f = forcing_target(u, demo.y, y0, goal, params)
+        base = approx.fit(u, f, alpha_x=params.alpha_x)
+    forcing = ForcingTerm(base, approx.target, approx.n_basis)
+    return DMP(y0, goal, tau, tau / (demo.n - 1), forcing, params)

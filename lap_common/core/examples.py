@@ -1,0 +1,179 @@
+"""Generated trajectories: the paper's eight-figure experiment, and random test curves.
+
+The eight is a lemniscate of Gerono drawn on a horizontal plate: the upper
+loop (y > 0) first, then the lower loop, starting and ending at rest at the
+crossing point. The paper's D1 is deliberately wrong, its lower half too
+big; the operator's correction D2 shrinks the middle of the lower loop back
+while the robot runs at reduced speed in impedance mode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lap_common.core.dmp import min_jerk
+from lap_common.core.trajectory import Trajectory
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class EightSpec:
+    """Geometry and timing of the eight, SI units.
+
+    centre_m : centre of the figure on the plate (x, y, z), m
+    width_m : width of the upper loop, m; height_m : height of the upper loop, m
+    duration_s : time to draw it once, s; rate_hz : sampling rate, Hz
+    lower_scale : size of the lower loop relative to the upper (1.5: the wrong eight)
+    """
+
+    centre_m: tuple[float, float, float] = (0.55, 0.0, 0.10)
+    width_m: float = 0.16
+    height_m: float = 0.10
+    duration_s: float = 20.0
+    rate_hz: float = 1000.0
+    lower_scale: float = 1.5
+
+
+def _smooth_bump(s: FloatArray, rise: float) -> FloatArray:
+    """0 outside [0, 1], 1 on [rise, 1 - rise], minimum-jerk flanks."""
+    up, _, _ = min_jerk(s / rise)
+    down, _, _ = min_jerk((1.0 - s) / rise)
+    out: FloatArray = np.minimum(up, down)
+    return out
+
+
+def eight_path(theta: FloatArray, spec: EightSpec, lower_scale: FloatArray | float) -> FloatArray:
+    """Points of the eight at curve parameter ``theta`` in [0, 2 pi], shape (n, 3), m.
+
+    The lower loop (theta in (pi, 2 pi)) is scaled by ``lower_scale``
+    (scalar or per-sample), blended in smoothly around the crossing at
+    theta = pi so that the path has no kink; the pen presses slightly harder
+    in the loops (z varies by 0.5 mm), as in the paper's setup.
+    """
+    cx, cy, cz = spec.centre_m
+    blend, _, _ = min_jerk((theta - np.pi + 0.3) / 0.6)
+    scale = 1.0 + (np.asarray(lower_scale) - 1.0) * blend
+    x = cx + spec.width_m * np.sin(theta) * np.cos(theta) * scale
+    y = cy + spec.height_m * np.sin(theta) * scale
+    z = cz - 0.0005 * np.sin(theta) ** 2
+    return np.column_stack([x, y, z])
+
+
+def eight_demo(spec: EightSpec | None = None) -> Trajectory:
+    """D1: the wrong eight (lower loop ``spec.lower_scale`` too big), rest to rest."""
+    spec = spec or EightSpec()
+    n = round(spec.duration_s * spec.rate_hz) + 1
+    t = np.linspace(0.0, spec.duration_s, n)
+    b, _, _ = min_jerk(t / spec.duration_s)
+    return Trajectory(t, eight_path(2 * np.pi * b, spec, spec.lower_scale))
+
+
+@dataclass(frozen=True)
+class CorrectionSpec:
+    """How the operator corrects the eight.
+
+    theta_start, theta_end : part of the curve corrected (radians of the curve
+        parameter; the default is the middle of the lower loop)
+    slowdown : the robot's speed in impedance mode relative to normal (0.5: half)
+    noise_m : standard deviation of the position sensor noise, m
+    rate_hz : sampling rate of the recording, Hz
+    target_scale : the lower loop's size the operator wants
+    seed : noise seed
+    """
+
+    theta_start: float = 1.15 * np.pi
+    theta_end: float = 1.85 * np.pi
+    slowdown: float = 0.5
+    noise_m: float = 0.0002
+    rate_hz: float = 1000.0
+    target_scale: float = 1.0
+    seed: int = 0
+
+
+def eight_correction(
+    spec: EightSpec | None = None, corr: CorrectionSpec | None = None
+) -> tuple[Trajectory, Trajectory]:
+    """D2, the recorded correction run, and the operator's intended path on D1's timing.
+
+    The robot runs D1's timing, except that between ``theta_start`` and
+    ``theta_end`` it is in impedance mode and advances ``slowdown`` times as
+    fast while the operator shrinks the lower loop to ``target_scale`` (with
+    smooth onset and release). Returns ``(d2, intended)``: D2 sampled at
+    ``corr.rate_hz`` with sensor noise and the ``impedance`` flag, and the
+    noise-free corrected path on D1's time grid (the ground truth of an
+    alignment).
+    """
+    spec = spec or EightSpec()
+    corr = corr or CorrectionSpec()
+    if not 0 < corr.slowdown <= 1:
+        raise ValueError(f"slowdown must be in (0, 1], got {corr.slowdown}")
+    T = spec.duration_s
+
+    # Curve parameter as a function of D1's time, and its inverse.
+    t_fine = np.linspace(0.0, T, 200_001)
+    theta_fine = 2 * np.pi * min_jerk(t_fine / T)[0]
+    t0, t1 = np.interp([corr.theta_start, corr.theta_end], theta_fine, t_fine)
+
+    def scale_at(theta: FloatArray) -> FloatArray:
+        s = (theta - corr.theta_start) / (corr.theta_end - corr.theta_start)
+        w = _smooth_bump(s, 0.25)
+        out: FloatArray = spec.lower_scale + (corr.target_scale - spec.lower_scale) * w
+        return out
+
+    # D2's clock runs slower inside the segment: D1-time tau(t2).
+    seg = (t1 - t0) / corr.slowdown
+    T2 = T + seg - (t1 - t0)
+    n2 = round(T2 * corr.rate_hz) + 1
+    t2 = np.linspace(0.0, T2, n2)
+    tau = np.where(
+        t2 < t0,
+        t2,
+        np.where(t2 < t0 + seg, t0 + (t2 - t0) * corr.slowdown, t2 - seg + (t1 - t0)),
+    )
+    theta2 = np.interp(tau, t_fine, theta_fine)
+    rng = np.random.default_rng(corr.seed)
+    y2 = eight_path(theta2, spec, scale_at(theta2)) + rng.normal(0.0, corr.noise_m, (n2, 3))
+    imp = (t2 >= t0) & (t2 < t0 + seg)
+    d2 = Trajectory(t2, y2, imp)
+
+    n1 = round(T * spec.rate_hz) + 1
+    t_1 = np.linspace(0.0, T, n1)
+    theta1 = 2 * np.pi * min_jerk(t_1 / T)[0]
+    intended = Trajectory(t_1, eight_path(theta1, spec, scale_at(theta1)))
+    return d2, intended
+
+
+def random_rest_to_rest(
+    rng: np.random.Generator,
+    *,
+    duration_s: float,
+    rate_hz: float,
+    dims: int = 3,
+    n_waves: int = 4,
+    amplitude_m: float = 0.1,
+    closed: bool = False,
+) -> Trajectory:
+    """A random smooth trajectory that starts and ends at rest (for property tests).
+
+    A minimum-jerk point-to-point motion plus sine waves whose envelope
+    ``sin(pi s)**3`` vanishes with its first two derivatives at both ends.
+    ``closed`` makes the goal equal to the start.
+    """
+    n = round(duration_s * rate_hz) + 1
+    t = np.linspace(0.0, duration_s, n)
+    s = t / duration_s
+    y0 = rng.uniform(-0.2, 0.2, dims) + np.array([0.5, 0.0, 0.3])[:dims]
+    goal = y0 if closed else y0 + rng.uniform(-amplitude_m, amplitude_m, dims)
+    b, _, _ = min_jerk(s)
+    y = y0 + b[:, None] * (goal - y0)
+    env = np.sin(np.pi * s) ** 3
+    for _ in range(n_waves):
+        freq = rng.integers(1, 5)
+        amp = rng.uniform(-amplitude_m, amplitude_m, dims) / n_waves
+        ph = rng.uniform(0, 2 * np.pi)
+        y = y + env[:, None] * np.sin(2 * np.pi * freq * s + ph)[:, None] * amp
+    return Trajectory(t, y)
