@@ -55,7 +55,8 @@ def register(sub: SubParsers) -> None:
         "--transition",
         type=float,
         metavar="S",
-        help="smooth splice: taper at each end of the segment, s (default 10%% of the segment)",
+        help="smooth splice: taper at each end of the segment, s (default 3%% of the segment, "
+        "longer if the correction is still large at a cut)",
     )
     p.add_argument(
         "--threshold",

@@ -13,7 +13,8 @@ Segment, in order of precedence
    ``threshold_m`` (default 1.5 mm, about five times the DTW residual of a
    position-mode run with 0.2 mm sensor noise), after a 25 ms moving
    average, widened to where the deviation falls below a quarter of the
-   threshold so the cut lands where the correction begins.
+   threshold and padded by 0.25 s (or 10 % of its length) so that the
+   segment holds the whole onset and release of the correction.
 
 Inside the segment D2's clock is mapped linearly onto L(n)'s (see
 :func:`.alignment.retime_linear`): a correction changes *where* the path
@@ -34,8 +35,10 @@ change of the forcing term ``Delta f = delta'' + alpha_z delta' + alpha_z beta_z
 delta``. The correction ``D2 - L(n)`` on the windowed segment is fitted with
 a penalised B-spline (the window gives the fit context at the cuts, as in
 the paper), contracted to the segment and multiplied by a C² taper
-(minimum-jerk flanks over ``transition`` at each end, default 10 % of the
-segment). ``delta`` and its first two derivatives vanish at the cuts, hence
+(minimum-jerk flanks over ``transition`` at each end, default 3 % of the
+segment, longer if the correction is still large at a cut, so that the
+taper adds at most about 1 m/s²). ``delta`` and its first two derivatives
+vanish at the cuts, hence
 ``Delta f`` is continuous and zero outside the segment, and the rollout of
 L(n+1) equals L(n) outside the segment, is continuous in position, velocity
 and acceleration at the cuts, and follows D2 inside. Timing is L(n)'s.
@@ -53,7 +56,15 @@ from numpy.typing import NDArray
 
 from lap_common.core.alignment import Alignment, align, retime_linear
 from lap_common.core.approximators import LWR, BSplineLS, LWRFunction, SplineFunction
-from lap_common.core.dmp import DMP, DMPParams, Rollout, dmp_operator, forcing_target, min_jerk
+from lap_common.core.dmp import (
+    DMP,
+    DMPParams,
+    ForcingParts,
+    Rollout,
+    dmp_operator,
+    forcing_target,
+    min_jerk,
+)
 from lap_common.core.metrics import deviation_mm, jumps_at, mse_mm2
 from lap_common.core.trajectory import Trajectory
 
@@ -65,8 +76,10 @@ SPLICES: tuple[Splice, ...] = ("smooth", "hard")
 DEFAULT_WINDOW = 20
 #: Default deviation that marks a correction when neither region nor flags are given, m.
 DEFAULT_THRESHOLD_M = 0.0015
-#: Default taper at each end of a smooth splice, as a fraction of the segment.
-DEFAULT_TRANSITION_FRACTION = 0.1
+#: Shortest default taper at each end of a smooth splice, as a fraction of the segment.
+DEFAULT_TRANSITION_FRACTION = 0.03
+#: The default taper is lengthened so that it adds at most about this acceleration, m/s².
+TAPER_ACCEL_M_S2 = 1.0
 #: Fewest samples of L(n) a segment may cover.
 MIN_SEGMENT_SAMPLES = 10
 
@@ -84,6 +97,9 @@ class Segment:
     t_start: float
     t_end: float
     source: Literal["region", "impedance", "auto"]
+    #: (i0, i1, j0, j1): L(n)'s samples i0..i1 are mapped linearly onto D2's
+    #: (fractional) samples j0..j1, where the robot ran slowed and corrected
+    retime: tuple[int, int, float, float]
 
 
 # ------------------------------------------------------------------ edits
@@ -97,12 +113,12 @@ class HardReplacement:
     u_end: float
     forcing: LWRFunction
 
-    def apply(self, u: FloatArray, f: FloatArray, params: DMPParams) -> FloatArray:
+    def apply(self, u: FloatArray, parts: ForcingParts, params: DMPParams) -> None:
         inside = (u >= self.u_start) & (u <= self.u_end)
-        out = f.copy()
         if inside.any():
-            out[inside] = self.forcing(u[inside])
-        return out
+            e0, e1, e2 = (a[inside] for a in parts.known)
+            parts.residual[inside] = self.forcing(u[inside]) - dmp_operator(e0, e1, e2, params)
+            parts.has_residual = True
 
 
 def taper(
@@ -135,13 +151,11 @@ class SmoothCorrection:
         s, s1, s2 = s[:, None], s1[:, None], s2[:, None]
         return s * e, s1 * e + s * e1, s2 * e + 2.0 * s1 * e1 + s * e2
 
-    def apply(self, u: FloatArray, f: FloatArray, params: DMPParams) -> FloatArray:
+    def apply(self, u: FloatArray, parts: ForcingParts, params: DMPParams) -> None:
         inside = (u > self.u_start) & (u < self.u_end)
-        out = f.copy()
         if inside.any():
-            d0, d1, d2 = self.delta(u[inside])
-            out[inside] += dmp_operator(d0, d1, d2, params)
-        return out
+            for known, d in zip(parts.known, self.delta(u[inside]), strict=True):
+                known[inside] += d
 
 
 # ---------------------------------------------------------------- segment
@@ -192,21 +206,62 @@ def find_segment(
         after = np.flatnonzero(quiet[above[-1] :])
         i0 = int(before[-1]) if before.size else 0
         i1 = int(above[-1] + after[0]) if after.size else len(t) - 1
-        return _segment(t, i0, i1, "auto")
-    i0 = int(np.searchsorted(index, j0, side="left"))
-    i1 = int(np.searchsorted(index, j1, side="right")) - 1
-    return _segment(t, min(i0, len(t) - 1), max(i1, 0), source)
+        # D2 is retimed linearly where it departs from L(n); the segment is
+        # padded into quiet territory so that it holds the whole onset and
+        # release, and there DTW's map is exact and kept.
+        retime = (i0, i1, float(index[i0]), float(index[i1]))
+        pad = max(round(AUTO_PAD_S / float(t[1] - t[0])), (i1 - i0) // 10)
+        i0, i1 = max(0, i0 - pad), min(len(t) - 1, i1 + pad)
+        return _segment(t, i0, i1, "auto", retime)
+    # Map the cuts through the clock offsets measured just outside the segment,
+    # where D2 follows L(n) and DTW is exact; inside and near the segment the
+    # shapes differ and DTW slides along the path.
+    t_query = np.interp(index, np.arange(d2.n), d2.t)
+    before = _clock_offset(t, t_query, d2.t[j0] - OFFSET_WINDOW_S, d2.t[j0] - OFFSET_GUARD_S)
+    after = _clock_offset(t, t_query, d2.t[j1] + OFFSET_GUARD_S, d2.t[j1] + OFFSET_WINDOW_S)
+    if before is None:
+        before = 0.0 if j0 == 0 else float(t[int(np.searchsorted(index, j0))] - d2.t[j0])
+    if after is None:
+        after = (
+            float(t[-1] - d2.t[-1])
+            if j1 == d2.n - 1
+            else float(t[min(int(np.searchsorted(index, j1, side="right")), len(t) - 1)] - d2.t[j1])
+        )
+    dt = float(t[1] - t[0])
+    i0 = int(np.clip(round((d2.t[j0] + before) / dt), 0, len(t) - 1))
+    i1 = int(np.clip(round((d2.t[j1] + after) / dt), 0, len(t) - 1))
+    return _segment(t, i0, i1, source, (i0, i1, float(j0), float(j1)))
+
+
+#: An automatic segment is padded by this at both ends (or 10 % of it, if more), s.
+AUTO_PAD_S = 0.25
+#: Clock offsets between D2 and L(n) are measured this far outside a cut, s ...
+OFFSET_WINDOW_S = 0.3
+#: ... but not closer than this, s.
+OFFSET_GUARD_S = 0.05
+
+
+def _clock_offset(t: FloatArray, t_query: FloatArray, lo_s: float, hi_s: float) -> float | None:
+    """Median of (L(n) time - D2 time) over the samples whose D2 time is in [lo_s, hi_s]."""
+    sel = (t_query >= lo_s) & (t_query <= hi_s)
+    if sel.sum() < 3:
+        return None
+    return float(np.median(t[sel] - t_query[sel]))
 
 
 def _segment(
-    t: FloatArray, i0: int, i1: int, source: Literal["region", "impedance", "auto"]
+    t: FloatArray,
+    i0: int,
+    i1: int,
+    source: Literal["region", "impedance", "auto"],
+    retime: tuple[int, int, float, float],
 ) -> Segment:
     if i1 - i0 + 1 < MIN_SEGMENT_SAMPLES:
         raise AdaptationError(
             f"the corrected segment ({source}) covers {max(i1 - i0 + 1, 0)} samples of the "
             f"learned trajectory; at least {MIN_SEGMENT_SAMPLES} are needed"
         )
-    return Segment(i0, i1, float(t[i0]), float(t[i1]), source)
+    return Segment(i0, i1, float(t[i0]), float(t[i1]), source, retime)
 
 
 def window_samples(window: int | float, dt_s: float) -> int:
@@ -251,7 +306,11 @@ def splice_smooth(
         u, d2_aligned[a : b + 1] - roll.y[a : b + 1], span=(float(u[0]), float(u[-1]))
     )
     if transition_s is None:
-        ramp = DEFAULT_TRANSITION_FRACTION * (u1 - u0)
+        # Short where the correction has faded at the cuts; longer where the
+        # operator still pushed, so the taper adds at most TAPER_ACCEL_M_S2.
+        at_cuts = float(np.abs(shape(np.array([u0, u1]))).max())
+        ramp_acc = np.sqrt(10.0 * at_cuts / (TAPER_ACCEL_M_S2 * ln.duration_s**2))
+        ramp = min(max(DEFAULT_TRANSITION_FRACTION * (u1 - u0), ramp_acc), (u1 - u0) / 2)
     else:
         if not (np.isfinite(transition_s) and transition_s > 0):
             raise AdaptationError(f"transition must be > 0 s, got {transition_s!r}")
@@ -326,7 +385,7 @@ def adapt(
     win = window_samples(window, ln.dt_s)
     al = align(roll.y, d2.y)
     seg = find_segment(roll.t, roll.y, d2, al, region=region, threshold_m=threshold_m)
-    al = retime_linear(al, d2.y, seg.i0, seg.i1)
+    al = retime_linear(al, d2.y, *seg.retime)
     t_aligned = time.perf_counter()
     if splice == "smooth":
         after = splice_smooth(ln, roll, al.aligned, seg, win, transition_s)

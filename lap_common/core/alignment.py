@@ -54,6 +54,14 @@ def _block_mean(y: FloatArray, q: int) -> FloatArray:
     return np.vstack([head, y[n:].mean(axis=0, keepdims=True)])
 
 
+def _block_centres(n: int, q: int) -> FloatArray:
+    """Centres (fractional sample index) of the blocks of :func:`_block_mean`."""
+    starts = np.arange(0, n, q, dtype=np.float64)
+    ends = np.minimum(starts + q, n)
+    out: FloatArray = (starts + ends - 1.0) / 2.0
+    return out
+
+
 def _dtw_map(ref: FloatArray, query: FloatArray, window: int | None) -> FloatArray:
     """Mean matched query index for every reference index (exact DTW in C)."""
     path: FloatArray = np.asarray(
@@ -64,7 +72,24 @@ def _dtw_map(ref: FloatArray, query: FloatArray, window: int | None) -> FloatArr
     )
     i = path[:, 0].astype(np.intp)
     count = np.bincount(i, minlength=ref.shape[0])
-    out: FloatArray = np.bincount(i, weights=path[:, 1], minlength=ref.shape[0]) / count
+    mean = np.bincount(i, weights=path[:, 1], minlength=ref.shape[0]) / count
+    return _unstair(mean)
+
+
+def _unstair(index: FloatArray) -> FloatArray:
+    """Sub-sample map from a staircase one.
+
+    Where the reference is sampled more densely than the query, DTW matches
+    runs of reference samples to one query sample; interpolating linearly
+    between the centres of the runs restores the sub-sample timing.
+    """
+    change = np.flatnonzero(np.diff(index)) + 1
+    if change.size == 0:
+        return index
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [index.size]])
+    centres = (starts + ends - 1) / 2.0
+    out: FloatArray = np.interp(np.arange(index.size), centres, index[starts])
     return out
 
 
@@ -85,10 +110,11 @@ def warp_index(ref: FloatArray, query: FloatArray) -> FloatArray:
     else:
         ref_c, query_c = _block_mean(ref, FACTOR), _block_mean(query, FACTOR)
         coarse_map = warp_index(ref_c, query_c)
-        # Block b holds samples [b q, b q + q): its centre is b q + (q - 1) / 2.
-        centre = (FACTOR - 1) / 2.0
-        ref_pos = np.arange(ref_c.shape[0]) * FACTOR + centre
-        first = np.interp(np.arange(n), ref_pos, coarse_map * FACTOR + centre)
+        # Map block centres to block centres; DTW pins the first and last samples.
+        ref_pos = np.concatenate([[0.0], _block_centres(n, FACTOR), [n - 1.0]])
+        q_centres = _block_centres(m, FACTOR)
+        q_pos = np.interp(coarse_map, np.arange(q_centres.size), q_centres)
+        first = np.interp(np.arange(n), ref_pos, np.concatenate([[0.0], q_pos, [m - 1.0]]))
         first = np.maximum.accumulate(np.clip(first, 0.0, m - 1.0))
         prewarped = resample_at(query, first)
         residual = _dtw_map(ref, prewarped, FACTOR + 4)
@@ -108,8 +134,17 @@ def align(ref: FloatArray, query: FloatArray) -> Alignment:
     return Alignment(index, resample_at(query, index))
 
 
-def retime_linear(alignment: Alignment, query: FloatArray, i0: int, i1: int) -> Alignment:
-    """Replace the map on reference samples [i0, i1] by a straight line between its ends.
+def retime_linear(
+    alignment: Alignment,
+    query: FloatArray,
+    i0: int,
+    i1: int,
+    j0: float | None = None,
+    j1: float | None = None,
+) -> Alignment:
+    """Map reference samples [i0, i1] linearly onto query indices [j0, j1].
+
+    ``j0``/``j1`` default to the map's own values at ``i0``/``i1``.
 
     Inside a correction the robot advanced along L1 at a constant reduced
     speed, so D2's clock maps linearly onto L1's there; DTW, matching a
@@ -117,6 +152,11 @@ def retime_linear(alignment: Alignment, query: FloatArray, i0: int, i1: int) -> 
     L1 and shrink the very correction that should be learned.
     """
     index = alignment.query_index.copy()
+    lo = index[i0] if j0 is None else j0
+    hi = index[i1] if j1 is None else j1
     if i1 > i0:
-        index[i0 : i1 + 1] = np.linspace(index[i0], index[i1], i1 - i0 + 1)
+        index[i0 : i1 + 1] = np.linspace(lo, hi, i1 - i0 + 1)
+        # keep the map monotone where DTW had slid past the new cuts
+        index[:i0] = np.minimum(index[:i0], lo)
+        index[i1 + 1 :] = np.maximum(index[i1 + 1 :], hi)
     return Alignment(index, resample_at(query, index))

@@ -28,9 +28,14 @@ Why this form:
   reaches the new goal exactly at ``tau`` with zero velocity and acceleration
   and no jump at the start; the shape (``e``) is kept;
 * temporal scaling is exact: ``tau`` only rescales time;
-* the rollout is the exact solution of a linear ODE for a piecewise-linear
-  forcing input, computed with a first-order-hold discretisation and a
-  recursive filter (``scipy.signal.lfilter``, C), not a loop of Euler steps.
+* the rollout is exact, never a loop of Euler steps. The system is linear,
+  so the forcing term is split: a part written as ``L[e]`` for a known
+  smooth displacement ``e`` that starts and ends at rest (a position-space
+  B-spline fit, the smooth splice's corrections) has exactly ``e`` as its
+  response; the rest (an LWR forcing term, the hard splice) is integrated
+  exactly for a piecewise-linear input with a first-order-hold
+  discretisation and a recursive filter (``scipy.signal.lfilter``, C) on at
+  least ``MIN_INTEGRATION_STEPS`` steps.
 
 The forcing term vanishes beyond ``u = 1`` (phase below ``exp(-alpha_x)``),
 which is the role of the paper's gating term: the system then rests at the
@@ -51,6 +56,9 @@ from lap_common.core.approximators import BSplineLS, FittedFunction, FunctionApp
 from lap_common.core.trajectory import Trajectory, resample_uniform
 
 FloatArray = NDArray[np.float64]
+
+#: A rollout integrates on at least this many steps over the movement.
+MIN_INTEGRATION_STEPS = 4000
 
 
 @dataclass(frozen=True)
@@ -185,6 +193,27 @@ def forcing_target(
 # ------------------------------------------------------------ forcing term
 
 
+@dataclass
+class ForcingParts:
+    """A forcing term split by how its response is known, on a grid ``u`` (n,).
+
+    ``known`` = (e, e', e''), each (n, d): a displacement whose forcing term
+    ``dmp_operator(e, e', e'')`` is part of the total and which, starting and
+    ending at rest, *is* the exact response to that part. ``residual`` (n, d):
+    the rest of the forcing term, whose response must be integrated.
+    """
+
+    known: tuple[FloatArray, FloatArray, FloatArray]
+    residual: FloatArray
+    has_residual: bool
+
+    def known_forcing(self, params: DMPParams) -> FloatArray:
+        return dmp_operator(*self.known, params)
+
+    def total(self, params: DMPParams) -> FloatArray:
+        return self.known_forcing(params) + self.residual
+
+
 class SegmentEdit(Protocol):
     """An adaptation applied to the forcing term on ``[u_start, u_end]``."""
 
@@ -193,31 +222,45 @@ class SegmentEdit(Protocol):
     @property
     def u_end(self) -> float: ...
 
-    def apply(self, u: FloatArray, f: FloatArray, params: DMPParams) -> FloatArray:
-        """Return the edited forcing term (shape (n, d)) given the previous one ``f``."""
+    def apply(self, u: FloatArray, parts: ForcingParts, params: DMPParams) -> None:
+        """Edit ``parts`` (evaluated at ``u``, shape (n,)) in place."""
         ...
 
 
 @dataclass(frozen=True)
 class ForcingTerm:
-    """A learned forcing term: a fitted base function and the edits of adaptations."""
+    """A learned forcing term: a fitted base function and the edits of adaptations.
+
+    A position-target base ``e`` contributes ``dmp_operator(e, e', e'')`` with
+    known response ``e``; a forcing-target base (LWR) is a residual.
+    """
 
     base: FittedFunction
     target: Target
     n_basis: int
     edits: tuple[SegmentEdit, ...] = ()
 
-    def __call__(self, u: FloatArray, params: DMPParams) -> FloatArray:
-        """Forcing term at ``u`` (shape (n,)) → (n, d); zero beyond ``u = 1``."""
+    def parts(self, u: FloatArray, params: DMPParams) -> ForcingParts:
+        """The forcing term at ``u`` (shape (n,)), split; zero beyond ``u = 1``."""
         u = np.asarray(u, dtype=np.float64)
         if self.target == "position":
-            f = dmp_operator(self.base(u), self.base(u, 1), self.base(u, 2), params)
+            known = (self.base(u), self.base(u, 1), self.base(u, 2))
+            parts = ForcingParts(known, np.zeros_like(known[0]), False)
         else:
-            f = self.base(u)
+            residual = self.base(u)
+            zero = np.zeros_like(residual)
+            parts = ForcingParts((zero, zero.copy(), zero.copy()), residual, True)
         for edit in self.edits:
-            f = edit.apply(u, f, params)
-        f[(u < 0.0) | (u > 1.0)] = 0.0
-        return f
+            edit.apply(u, parts, params)
+        after = (u < 0.0) | (u > 1.0)
+        if after.any():
+            for a in (*parts.known, parts.residual):
+                a[after] = 0.0
+        return parts
+
+    def __call__(self, u: FloatArray, params: DMPParams) -> FloatArray:
+        """Forcing term at ``u`` (shape (n,)) → (n, d); zero beyond ``u = 1``."""
+        return self.parts(u, params).total(params)
 
     def with_edit(self, edit: SegmentEdit) -> ForcingTerm:
         return ForcingTerm(self.base, self.target, self.n_basis, (*self.edits, edit))
@@ -312,8 +355,22 @@ class DMP:
             raise ValueError(f"goal must be {self.dims} finite numbers, got {goal!r}")
         t = np.linspace(0.0, tau, n)
         u = t / tau
-        f = self.forcing_term(u)
-        e, e1 = integrate(f, float(u[1]), self.params)
+        parts = self.forcing.parts(u, self.params)
+        e, e1, _ = (a.copy() for a in parts.known)
+        f = parts.total(self.params)
+        if parts.has_residual:
+            # Exact for a piecewise-linear input; on a coarse output grid
+            # integrate on a finer one so that this holds to numerical
+            # precision for a smooth input, and keep every k-th sample.
+            k = -(-MIN_INTEGRATION_STEPS // (n - 1))
+            if k > 1:
+                u_fine = np.linspace(0.0, u[-1], (n - 1) * k + 1)
+                r = self.forcing.parts(u_fine, self.params).residual
+                r_e, r_e1 = (a[::k] for a in integrate(r, float(u_fine[1]), self.params))
+            else:
+                r_e, r_e1 = integrate(parts.residual, float(u[1]), self.params)
+            e += r_e
+            e1 += r_e1
         p, p1, p2 = attractor(u, self.y0, g)
         e2 = f - self.params.alpha_z * e1 - self.params.stiffness * e
         return Rollout(

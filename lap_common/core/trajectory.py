@@ -112,17 +112,17 @@ def validate(t: FloatArray, y: FloatArray, impedance: BoolArray | None = None) -
     bad_t = ~np.isfinite(t)
     if bad_t.any():
         row = int(np.argmax(bad_t))
-        raise TrajectoryError(f"time is {t[row]!r}, not a finite number", row=row + 1)
+        raise TrajectoryError(f"time is {float(t[row])}, not a finite number", row=row + 1)
     bad_y = ~np.isfinite(y)
     if bad_y.any():
         row, col = (int(v) for v in np.argwhere(bad_y)[0])
         name = AXES[col] if col < len(AXES) else f"column {col + 1}"
-        raise TrajectoryError(f"{name} is {y[row, col]!r}, not a finite number", row=row + 1)
+        raise TrajectoryError(f"{name} is {float(y[row, col])}, not a finite number", row=row + 1)
     dt = np.diff(t)
     if (dt <= 0).any():
         row = int(np.argmax(dt <= 0)) + 1
         raise TrajectoryError(
-            f"time {t[row]!r} s does not increase (previous sample {t[row - 1]!r} s)",
+            f"time {float(t[row]):g} s does not increase (previous sample {float(t[row - 1]):g} s)",
             row=row + 1,
         )
     if impedance is not None and impedance.shape != t.shape:

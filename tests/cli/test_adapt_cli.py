@@ -1,0 +1,182 @@
+"""`lap adapt` and `lap example` as a user runs them: real processes, real files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lap_common.core.trajectory import read_trajectory
+
+
+def lap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "lap_common.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("example")
+    proc = lap("example", "--out", str(out), "--duration", "10", "--d2-rate", "500")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_adapt_json_is_one_object_with_the_papers_tables(example: Path, tmp_path: Path) -> None:
+    out = tmp_path / "L2.csv"
+    proc = lap(
+        "adapt",
+        "--demo",
+        str(example / "D1.csv"),
+        "--correction",
+        str(example / "D2.csv"),
+        "--out",
+        str(out),
+        "--json",
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)  # exactly one JSON document
+    assert report["splice"] == "smooth"
+    seg = report["segment"]
+    assert 0 < seg["t_start"] < seg["t_end"] < 10.0
+    for which in ("L1_vs_D2", "L2_vs_D2"):
+        for part in ("full", "segment"):
+            assert len(report["mse_mm2"][which][part]) == 3
+    assert max(report["mse_mm2"]["L2_vs_D2"]["segment"]) < 0.5
+    assert min(report["mse_mm2"]["L1_vs_D2"]["segment"][:2]) > 50
+    assert report["outside_rms_mm"] < 0.5
+    assert report["outside_max_mm"] >= report["outside_rms_mm"]
+    assert set(report["timings_ms"]) == {"learn", "align", "relearn"}
+    # L2 is written on L1's (= D1's) time grid
+    d1, l2 = read_trajectory(example / "D1.csv"), read_trajectory(out)
+    np.testing.assert_allclose(l2.t, d1.t, atol=1e-9)
+    assert l2.dims == 3
+
+
+def test_adapt_table_and_hard_splice(example: Path) -> None:
+    args = ["--demo", str(example / "D1.csv"), "--correction", str(example / "D2.csv")]
+    smooth = lap("adapt", *args, "--json")
+    hard = lap("adapt", *args, "--splice", "hard", "--window", "0.02s", "--json")
+    assert hard.returncode == 0, hard.stderr
+    s, h = json.loads(smooth.stdout), json.loads(hard.stdout)
+    assert h["splice"] == "hard"
+    assert h["segment"]["window_samples"] == 20
+    assert h["outside_rms_mm"] > 10 * max(s["outside_rms_mm"], 1e-3)
+    table = lap("adapt", *args, "--region", "6,8")
+    assert table.returncode == 0, table.stderr
+    assert "Table 1" in table.stdout
+    assert "Table 2" in table.stdout
+    assert "L2 vs D2" in table.stdout
+    assert "(region)" in table.stdout
+
+
+def _write(path: Path, text: str | bytes) -> Path:
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    else:
+        path.write_text(text)
+    return path
+
+
+def _good_rows(n: int = 30) -> list[str]:
+    return [f"{i * 0.01:.2f},{0.5 + 0.001 * i},{0.0},{0.1}" for i in range(n)]
+
+
+BAD_FILES: list[tuple[str, str | bytes, str]] = [
+    (
+        "missing_t.csv",
+        "x,y,z\n" + "\n".join(r.split(",", 1)[1] for r in _good_rows()),
+        "missing column 't'",
+    ),
+    ("missing_z.csv", "t,x,y,q\n" + "\n".join(_good_rows()), "missing column 'z'"),
+    (
+        "non_numeric.csv",
+        "t,x,y,z\n" + "\n".join([*_good_rows(5), "0.05,abc,0,0.1", *_good_rows(30)[6:]]),
+        "row 6: x is 'abc', not a number",
+    ),
+    (
+        "nan.csv",
+        "t,x,y,z\n" + "\n".join([*_good_rows(3), "0.03,0.5,nan,0.1", *_good_rows(30)[4:]]),
+        "row 4: y is 'nan', not a finite number",
+    ),
+    (
+        "time_back.csv",
+        "t,x,y,z\n" + "\n".join([*_good_rows(10), "0.05,0.5,0,0.1", *_good_rows(30)[11:]]),
+        "row 11: time 0.05 s does not increase",
+    ),
+    (
+        "short.csv",
+        "t,x,y,z\n" + "\n".join(_good_rows(5)),
+        "5 samples; the method needs at least 20",
+    ),
+    ("empty.csv", "", "file is empty"),
+    ("binary.csv", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" * 20, "binary file"),
+    ("ragged.csv", "t,x,y,z\n" + "\n".join([*_good_rows(7), "0.07,0.5,0"]), "row 8: 3 values"),
+    (
+        "bad_flag.csv",
+        "t,x,y,z,impedance\n" + "\n".join(r + ",2" for r in _good_rows()),
+        "impedance is '2', expected 0 or 1",
+    ),
+]
+
+
+@pytest.mark.parametrize(("name", "content", "message"), BAD_FILES, ids=[b[0] for b in BAD_FILES])
+@pytest.mark.parametrize("role", ["--demo", "--correction"])
+def test_bad_input_files_get_one_line_naming_file_row_and_problem(
+    example: Path, tmp_path: Path, name: str, content: str | bytes, message: str, role: str
+) -> None:
+    bad = _write(tmp_path / name, content)
+    files = {"--demo": str(example / "D1.csv"), "--correction": str(example / "D2.csv")}
+    files[role] = str(bad)
+    proc = lap("adapt", "--demo", files["--demo"], "--correction", files["--correction"])
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(bad) in lines[0]
+    assert message in lines[0]
+    assert proc.stdout == ""
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--demo", "/nonexistent/D1.csv"], "/nonexistent/D1.csv: file does not exist"),
+        (["--region", "5"], "--region '5': expected two numbers"),
+        (["--region", "8,6"], "T0 must be less than T1"),
+        (["--window", "ten"], "--window 'ten'"),
+        (["--kernels", "3"], "--kernels 3"),
+    ],
+)
+def test_bad_arguments_are_named(example: Path, extra: list[str], message: str) -> None:
+    args = {"--demo": str(example / "D1.csv"), "--correction": str(example / "D2.csv")}
+    flat: list[str] = []
+    for key, value in args.items():
+        if key not in extra:
+            flat += [key, value]
+    proc = lap("adapt", *flat, *extra)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    assert message in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_dimensions_that_differ_are_named(example: Path, tmp_path: Path) -> None:
+    d2 = read_trajectory(example / "D2.csv")
+    two = tmp_path / "D2_xy.csv"
+    rows = [f"{t},{x},{y}" for t, (x, y, _) in zip(d2.t, d2.y, strict=True)]
+    two.write_text("t,x,y\n" + "\n".join(rows))
+    proc = lap("adapt", "--demo", str(example / "D1.csv"), "--correction", str(two))
+    assert proc.returncode != 0
+    assert "2 position columns" in proc.stderr
+    assert str(two) in proc.stderr
