@@ -13,8 +13,10 @@ dtaidistance's C implementation, ``use_c=True``):
    reference's time base by the coarser map, so the remaining warp is close
    to the diagonal, and a DTW in a narrow band (factor + 4 samples) refines it.
 
-The result is a monotone map from each reference sample to a fractional
-index of the query, and the query resampled onto the reference's grid.
+Finally each reference point is projected onto the query's polyline next to
+its match, which turns DTW's whole-sample matches into sub-sample ones. The
+result is a monotone map from each reference sample to a fractional index of
+the query, and the query resampled onto the reference's grid.
 """
 
 from __future__ import annotations
@@ -123,6 +125,32 @@ def warp_index(ref: FloatArray, query: FloatArray) -> FloatArray:
     return out
 
 
+def refine(ref: FloatArray, query: FloatArray, index: FloatArray) -> FloatArray:
+    """Sub-sample map: project each reference point onto the query's polyline near its match.
+
+    DTW matches whole samples, so the matched time is off by up to half a
+    query sample; projecting onto the two query segments around the match
+    (the nearer one wins) recovers the fraction. Returns a non-decreasing map.
+    """
+    m = query.shape[0]
+    j = np.clip(np.round(index).astype(np.intp), 1, m - 2)
+    best = index.copy()
+    best_dist = np.full(index.shape, np.inf)
+    for lo in (j - 1, j):
+        a, b = query[lo], query[lo + 1]
+        seg = b - a
+        length2 = np.einsum("ij,ij->i", seg, seg)
+        frac = np.einsum("ij,ij->i", ref - a, seg) / np.where(length2 > 0, length2, 1.0)
+        frac = np.clip(frac, 0.0, 1.0)
+        dist = np.einsum("ij,ij->i", ref - a - frac[:, None] * seg, ref - a - frac[:, None] * seg)
+        better = dist < best_dist
+        best[better] = lo[better] + frac[better]
+        best_dist[better] = dist[better]
+    best[0], best[-1] = index[0], index[-1]  # DTW pins the ends
+    out: FloatArray = np.maximum.accumulate(np.clip(best, 0.0, m - 1.0))
+    return out
+
+
 def align(ref: FloatArray, query: FloatArray) -> Alignment:
     """Align ``query`` (m, d) to ``ref`` (n, d); see the module docstring."""
     if ref.ndim != 2 or query.ndim != 2 or ref.shape[1] != query.shape[1]:
@@ -130,7 +158,7 @@ def align(ref: FloatArray, query: FloatArray) -> Alignment:
             f"cannot align series of shapes {ref.shape} and {query.shape}: "
             "both must be (samples, dims) with the same dims"
         )
-    index = warp_index(ref, query)
+    index = refine(ref, query, warp_index(ref, query))
     return Alignment(index, resample_at(query, index))
 
 

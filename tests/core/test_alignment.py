@@ -46,7 +46,7 @@ def test_alignment_recovers_a_known_time_warp(
     spacing = max(np.linalg.norm(np.diff(a, axis=0), axis=1).max() for a in (ref, query))
     err = np.linalg.norm(result.aligned - ref, axis=1)
     assert err.max() < 1.5 * spacing
-    assert np.sqrt(np.mean(err**2)) < 0.25 * spacing
+    assert np.sqrt(np.mean(err**2)) < 0.1 * spacing  # sub-sample where the shapes agree
 
 
 def test_alignment_of_a_slowed_correction_run_at_another_rate() -> None:
