@@ -125,6 +125,10 @@ def bench_dtw(rate_hz: float, slow_peers: bool) -> dict[str, Any]:
 
     out["lap_ms"] = _median_ms(lambda: align(ref, query), 5)
     out["lap_rmse_mm"] = _rmse_mm(align(ref, query).aligned, intended.y)
+    # what adaptation uses: DTW, then the flagged segment retimed linearly
+    l1 = dmp.learn(eight_demo(spec))
+    result = adapt(l1, d2)
+    out["lap_retimed_rmse_mm"] = _rmse_mm(result.alignment.aligned, intended.y)
 
     from dtaidistance import dtw_ndim
     from fastdtw import fastdtw
@@ -242,7 +246,10 @@ def run(quick: bool = False) -> dict[str, Any]:
             "DMP.imitate + open_loop (rk4-cython), pydmps DMPs_discrete.imitate_path + rollout",
             "dtw: lap's multiscale banded DTW (dtaidistance C at every level) vs dtaidistance "
             "warping_path with use_c=True and with its default (pure Python), and fastdtw "
-            "(radius 1); *_rmse_mm is the aligned D2 against the true corrected path",
+            "(radius 1); *_rmse_mm is the aligned D2 against the true corrected path: raw DTW "
+            "shrinks the correction (it slides along the path to match the old shape); "
+            "lap_retimed_rmse_mm is the alignment adaptation uses, with the flagged segment "
+            "mapped linearly",
             "adapt latency: align + re-learn + rollout of L2, correction recorded at half speed",
             "times are medians after one warm-up call",
         ],
@@ -269,6 +276,10 @@ def format_table(r: dict[str, Any]) -> str:
         "DTW alignment of the correction run onto L1 (eight, 20 s)",
         f"{'method':22}{'100 Hz: ms':>12}{'RMSE mm':>10}{'1 kHz: ms':>12}{'RMSE mm':>10}",
     ]
+    lines.append(
+        f"{'lap + segment retiming':22}{'':>12}{w100['lap_retimed_rmse_mm']:10.3f}"
+        f"{'':>12}{w['lap_retimed_rmse_mm']:10.3f}"
+    )
     for name in ("lap", "dtaidistance_c", "dtaidistance_default", "fastdtw"):
 
         def cell(case: dict[str, Any], name: str = name) -> str:

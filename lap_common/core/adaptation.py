@@ -117,8 +117,9 @@ class HardReplacement:
         inside = (u >= self.u_start) & (u <= self.u_end)
         if inside.any():
             e0, e1, e2 = (a[inside] for a in parts.known)
+            if parts.residual is None:
+                parts.residual = np.zeros_like(parts.known[0])
             parts.residual[inside] = self.forcing(u[inside]) - dmp_operator(e0, e1, e2, params)
-            parts.has_residual = True
 
 
 def taper(
@@ -147,7 +148,7 @@ class SmoothCorrection:
     def delta(self, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Path change and its derivatives d/du, each (n, d); zero outside the segment."""
         s, s1, s2 = taper(u, self.u_start, self.u_end, self.ramp)
-        e, e1, e2 = self.shape(u), self.shape(u, 1), self.shape(u, 2)
+        e, e1, e2 = self.shape.derivatives(u, 3)
         s, s1, s2 = s[:, None], s1[:, None], s2[:, None]
         return s * e, s1 * e + s * e1, s2 * e + 2.0 * s1 * e1 + s * e2
 
@@ -202,10 +203,10 @@ def find_segment(
                 "an impedance column"
             )
         quiet = dist < threshold_m / 4
-        before = np.flatnonzero(quiet[: above[0]])
-        after = np.flatnonzero(quiet[above[-1] :])
-        i0 = int(before[-1]) if before.size else 0
-        i1 = int(above[-1] + after[0]) if after.size else len(t) - 1
+        quiet_before = np.flatnonzero(quiet[: above[0]])
+        quiet_after = np.flatnonzero(quiet[above[-1] :])
+        i0 = int(quiet_before[-1]) if quiet_before.size else 0
+        i1 = int(above[-1] + quiet_after[0]) if quiet_after.size else len(t) - 1
         # D2 is retimed linearly where it departs from L(n); the segment is
         # padded into quiet territory so that it holds the whole onset and
         # release, and there DTW's map is exact and kept.

@@ -47,6 +47,7 @@ Shipped approximators
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
@@ -65,6 +66,10 @@ class FittedFunction(Protocol):
 
     def __call__(self, u: FloatArray, nu: int = 0) -> FloatArray:
         """Evaluate the ``nu``-th derivative w.r.t. ``u`` at ``u`` (shape (n,)) → (n, d)."""
+        ...
+
+    def derivatives(self, u: FloatArray, orders: int = 3) -> list[FloatArray]:
+        """The value and derivatives up to ``orders - 1`` together, each (n, d)."""
         ...
 
 
@@ -104,12 +109,15 @@ class LWRFunction:
     alpha_x: float
 
     def __call__(self, u: FloatArray, nu: int = 0) -> FloatArray:
-        if nu != 0:
+        return self.derivatives(u, nu + 1)[nu]
+
+    def derivatives(self, u: FloatArray, orders: int = 1) -> list[FloatArray]:
+        if orders != 1:
             raise ValueError("an LWR forcing term has no analytic derivatives; use BSplineLS")
         x = np.exp(-self.alpha_x * np.asarray(u, dtype=np.float64))
         psi = _gaussians(x, self.centres, self.widths)
         out: FloatArray = x[:, None] * (psi @ self.weights) / psi.sum(axis=1)[:, None]
-        return out
+        return [out]
 
 
 def _gaussians(x: FloatArray, centres: FloatArray, widths: FloatArray) -> FloatArray:
@@ -164,27 +172,113 @@ class LWR:
 # ------------------------------------------------------------ B-spline LS
 
 
-@dataclass(frozen=True)
 class SplineFunction:
-    """A B-spline in ``u``, zero outside its knot span."""
+    """A B-spline in ``u``, zero outside its knot span.
 
-    spline: BSpline
+    Stored as the Taylor coefficients of each polynomial piece at its left
+    break, so that a value and its derivatives are one gather and a Horner
+    scheme, evaluated together (the rollout needs e, e' and e'').
+    """
+
+    def __init__(self, spline: BSpline) -> None:
+        self.spline = spline
+        k = spline.k
+        self.breaks: FloatArray = np.unique(spline.t[k : spline.t.size - k])
+        left = self.breaks[:-1]
+        # taylor[m] = spline^(m)(left) / m!, shape (k + 1, d, pieces): the
+        # gather below takes scalars along the last, contiguous axis
+        self.taylor: FloatArray = np.ascontiguousarray(
+            np.stack([np.asarray(spline(left, nu=m)).T / math.factorial(m) for m in range(k + 1)])
+        )
+        # scaled[nu][m - nu] = taylor[m] * m! / (m - nu)!: Horner coefficients of the
+        # nu-th derivative, precomputed for nu = 0, 1, 2
+        self.scaled: list[FloatArray] = [
+            np.stack(
+                [
+                    self.taylor[m] * (math.factorial(m) / math.factorial(m - nu))
+                    for m in range(nu, k + 1)
+                ]
+            )
+            for nu in range(min(3, k + 1))
+        ]
 
     @property
     def lo(self) -> float:
-        return float(self.spline.t[self.spline.k])
+        return float(self.breaks[0])
 
     @property
     def hi(self) -> float:
-        return float(self.spline.t[-self.spline.k - 1])
+        return float(self.breaks[-1])
+
+    def derivatives(self, u: FloatArray, orders: int = 3) -> list[FloatArray]:
+        """Value and derivatives up to ``orders - 1`` at ``u`` (n,), each (n, d)."""
+        u = np.asarray(u, dtype=np.float64)
+        if orders > len(self.scaled):
+            raise ValueError(f"derivatives up to order {len(self.scaled) - 1} only")
+        piece = np.clip(np.searchsorted(self.breaks, u, side="right") - 1, 0, self.breaks.size - 2)
+        s = u - self.breaks[piece]
+        outside = (u < self.lo) | (u > self.hi)
+        out = []
+        for nu in range(orders):
+            coef = np.take(self.scaled[nu], piece, axis=2)  # (terms, d, n)
+            acc = coef[-1].copy()
+            for m in range(coef.shape[0] - 2, -1, -1):
+                acc *= s
+                acc += coef[m]
+            if outside.any():
+                acc[:, outside] = 0.0
+            out.append(np.ascontiguousarray(acc.T))
+        return out
 
     def __call__(self, u: FloatArray, nu: int = 0) -> FloatArray:
-        u = np.asarray(u, dtype=np.float64)
-        inside = (u >= self.lo) & (u <= self.hi)
-        out = np.zeros((u.shape[0], self.spline.c.shape[1]))
-        if inside.any():
-            out[inside] = self.spline(u[inside], nu=nu)
-        return out
+        return self.derivatives(u, nu + 1)[nu]
+
+
+def _basis(u: FloatArray, knots: FloatArray, k: int) -> tuple[NDArray[np.intp], FloatArray]:
+    """Non-zero B-spline basis values at ``u`` (n,): first index (n,) and values (k + 1, n).
+
+    Cox-de Boor recursion, vectorised over the samples (Piegl & Tiller, A2.2).
+    """
+    span = np.clip(np.searchsorted(knots, u, side="right") - 1, k, knots.size - k - 2)
+    vals = [np.ones_like(u)]
+    left = [np.empty(0)] + [u - knots[span + 1 - j] for j in range(1, k + 1)]
+    right = [np.empty(0)] + [knots[span + j] - u for j in range(1, k + 1)]
+    for j in range(1, k + 1):
+        saved = np.zeros_like(u)
+        for r in range(j):
+            temp = vals[r] / (right[r + 1] + left[j - r])
+            vals[r] = saved + right[r + 1] * temp
+            saved = left[j - r] * temp
+        vals.append(saved)
+    return span - k, np.stack(vals)
+
+
+def _normal_equations(
+    first: NDArray[np.intp], vals: FloatArray, values: FloatArray, n_basis: int
+) -> tuple[FloatArray, FloatArray]:
+    """B^T B (n_basis, n_basis) and B^T values (n_basis, d) from the banded basis.
+
+    Samples are summed per knot span first (``np.add.reduceat`` over runs of
+    equal ``first``), then the few per-span sums are placed into the band.
+    """
+    k1 = vals.shape[0]
+    if np.any(np.diff(first) < 0):  # e.g. stacked demonstrations
+        order = np.argsort(first, kind="stable")
+        first, vals, values = first[order], vals[:, order], values[order]
+    starts = np.flatnonzero(np.concatenate([[True], np.diff(first) != 0]))
+    spans = first[starts]
+    normal = np.zeros((n_basis, n_basis))
+    product = np.empty(vals.shape[1])
+    for rr in range(k1):
+        for cc in range(rr, k1):
+            np.multiply(vals[rr], vals[cc], out=product)
+            normal[spans + rr, spans + cc] += np.add.reduceat(product, starts)
+    normal = normal + np.triu(normal, 1).T
+    rhs_sums = np.add.reduceat(vals[:, :, None] * values[None], starts, axis=1)  # (k1, spans, d)
+    rhs = np.zeros((n_basis, values.shape[1]))
+    for rr in range(k1):
+        rhs[spans + rr] += rhs_sums[rr]
+    return normal, rhs
 
 
 @dataclass(frozen=True)
@@ -229,9 +323,8 @@ class BSplineLS:
         lo, hi = span if span is not None else (0.0, 1.0) if clamp else (u.min(), u.max())
         n_inner = self.n_basis - k + 1
         knots = np.concatenate([np.full(k, lo), np.linspace(lo, hi, n_inner), np.full(k, hi)])
-        design = BSpline.design_matrix(np.clip(u, lo, hi), knots, k)
-        normal = (design.T @ design).toarray()
-        rhs = np.asarray(design.T @ values)
+        first, vals = _basis(np.clip(u, lo, hi), knots, k)
+        normal, rhs = _normal_equations(first, vals, values, self.n_basis)
         free = np.arange(self.n_basis)
         if clamp:  # zero value and slope at both ends: first/last two coefficients are 0
             free = free[2:-2]

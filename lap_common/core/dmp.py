@@ -204,14 +204,16 @@ class ForcingParts:
     """
 
     known: tuple[FloatArray, FloatArray, FloatArray]
-    residual: FloatArray
-    has_residual: bool
+    residual: FloatArray | None = None
 
     def known_forcing(self, params: DMPParams) -> FloatArray:
         return dmp_operator(*self.known, params)
 
     def total(self, params: DMPParams) -> FloatArray:
-        return self.known_forcing(params) + self.residual
+        f = self.known_forcing(params)
+        if self.residual is not None:
+            f += self.residual
+        return f
 
 
 class SegmentEdit(Protocol):
@@ -244,18 +246,19 @@ class ForcingTerm:
         """The forcing term at ``u`` (shape (n,)), split; zero beyond ``u = 1``."""
         u = np.asarray(u, dtype=np.float64)
         if self.target == "position":
-            known = (self.base(u), self.base(u, 1), self.base(u, 2))
-            parts = ForcingParts(known, np.zeros_like(known[0]), False)
+            e, e1, e2 = self.base.derivatives(u, 3)
+            parts = ForcingParts((e, e1, e2))
         else:
             residual = self.base(u)
             zero = np.zeros_like(residual)
-            parts = ForcingParts((zero, zero.copy(), zero.copy()), residual, True)
+            parts = ForcingParts((zero, zero.copy(), zero.copy()), residual)
         for edit in self.edits:
             edit.apply(u, parts, params)
         after = (u < 0.0) | (u > 1.0)
         if after.any():
             for a in (*parts.known, parts.residual):
-                a[after] = 0.0
+                if a is not None:
+                    a[after] = 0.0
         return parts
 
     def __call__(self, u: FloatArray, params: DMPParams) -> FloatArray:
@@ -356,9 +359,9 @@ class DMP:
         t = np.linspace(0.0, tau, n)
         u = t / tau
         parts = self.forcing.parts(u, self.params)
-        e, e1, _ = (a.copy() for a in parts.known)
+        e, e1, e2 = parts.known
         f = parts.total(self.params)
-        if parts.has_residual:
+        if parts.residual is not None:
             # Exact for a piecewise-linear input; on a coarse output grid
             # integrate on a finer one so that this holds to numerical
             # precision for a smooth input, and keep every k-th sample.
@@ -366,13 +369,14 @@ class DMP:
             if k > 1:
                 u_fine = np.linspace(0.0, u[-1], (n - 1) * k + 1)
                 r = self.forcing.parts(u_fine, self.params).residual
+                assert r is not None
                 r_e, r_e1 = (a[::k] for a in integrate(r, float(u_fine[1]), self.params))
             else:
                 r_e, r_e1 = integrate(parts.residual, float(u[1]), self.params)
-            e += r_e
-            e1 += r_e1
+            e = e + r_e
+            e1 = e1 + r_e1
+            e2 = f - self.params.alpha_z * e1 - self.params.stiffness * e
         p, p1, p2 = attractor(u, self.y0, g)
-        e2 = f - self.params.alpha_z * e1 - self.params.stiffness * e
         return Rollout(
             t=t,
             u=u,
