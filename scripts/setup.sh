@@ -13,7 +13,12 @@ fi
 stamp=.venv/.lap-installed
 want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-    .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e ".[dev,bench]"
+    echo "setup: installing LAP and its pinned dependencies into .venv (log: .venv/install.log)"
+    if ! { .venv/bin/python -m pip install --upgrade pip \
+        && .venv/bin/python -m pip install -e ".[dev,bench]"; } > .venv/install.log 2>&1; then
+        tail -n 30 .venv/install.log >&2
+        echo "setup: pip install failed; the full log is .venv/install.log" >&2
+        exit 1
+    fi
     echo "$want" > "$stamp"
 fi

@@ -8,4 +8,5 @@ bash scripts/setup.sh
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 .venv/bin/mypy
+.venv/bin/lap schemas --check
 .venv/bin/python -m pytest "$@"
