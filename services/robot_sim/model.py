@@ -1,0 +1,180 @@
+"""The KUKA LBR iiwa 14 R820 with a spring-loaded marker above an acrylic plate, as MJCF.
+
+Written by the project from the public datasheet figures (DESIGN.md): link
+offsets 0.36 / 0.42 / 0.40 / 0.126 m (base→A2, A2→A4, A4→A6, A6→flange), the
+joint ranges, maximum speeds and torques. Masses (about 22 kg moving, 30 kg
+with the base) and inertias are plausible, not KUKA's: inertias follow from
+capsule geoms of the given masses. Axes: A1 z, A2 y, A3 z, A4 -y, A5 z, A6 y,
+A7 z; at q = 0 the arm points straight up.
+
+The tool: a holder fixed to the flange carries the marker on a slide joint
+along the tool axis with a spring (the paper's 3-D-printed holder with a
+spring). ``tcp`` is the marker's nominal tip with the spring at rest — the
+point trajectories are written for; ``pen_tip`` is where the marker really
+is. Pressing the TCP below the plate surface compresses the spring, which
+sets the drawing force.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEG = np.pi / 180.0
+
+#: Joint ranges, rad (datasheet: ±170, ±120, ±170, ±120, ±170, ±120, ±175 °).
+JOINT_RANGE = np.array([170, 120, 170, 120, 170, 120, 175], dtype=float) * DEG
+#: Maximum joint speeds, rad/s (datasheet: 85, 85, 100, 75, 130, 135, 135 °/s).
+JOINT_SPEED = np.array([85, 85, 100, 75, 130, 135, 135], dtype=float) * DEG
+#: Maximum joint torques, N·m (datasheet).
+JOINT_TORQUE = np.array([320, 320, 176, 176, 110, 40, 40], dtype=float)
+#: Joint axes in their link frames.
+AXES = np.array(
+    [[0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1]], dtype=float
+)
+#: Height of each joint above the previous one along the straight arm, m. A2 is
+#: 0.36 above the base, A4 0.42 above A2, A6 0.40 above A4, the flange 0.126
+#: above A6 (datasheet); A1, A3, A5, A7 sit between (their place does not change
+#: the kinematics, their axes being collinear with the links).
+JOINT_OFFSETS = np.array([0.1575, 0.2025, 0.2045, 0.2155, 0.1845, 0.2155, 0.081])
+FLANGE_OFFSET = 0.045  # A7 → flange, m (0.081 + 0.045 = 0.126)
+#: Link masses, kg (the base, 5 kg, is fixed).
+LINK_MASS = np.array([4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3])
+LINK_RADIUS = np.array([0.07, 0.07, 0.06, 0.06, 0.05, 0.05, 0.04])
+#: Reflected rotor inertia at each joint, kg·m² (keeps 1 kHz control stable).
+ARMATURE = np.array([0.4, 0.4, 0.2, 0.2, 0.1, 0.05, 0.05])
+#: Joint viscous friction, N·m·s/rad.
+DAMPING = np.array([0.5, 0.5, 0.3, 0.3, 0.2, 0.1, 0.1])
+
+
+@dataclass(frozen=True)
+class PenSpec:
+    """The spring-loaded marker.
+
+    holder_length_m : flange → TCP (nominal marker tip), m
+    stiffness_n_m : spring, N/m; travel_m : how far the marker can retract, m
+    damping_n_s_m : of the slide, N·s/m; mass_kg : of the marker
+    """
+
+    holder_length_m: float = 0.12
+    stiffness_n_m: float = 800.0
+    travel_m: float = 0.012
+    damping_n_s_m: float = 15.0
+    mass_kg: float = 0.1
+
+
+@dataclass(frozen=True)
+class PlateSpec:
+    """The acrylic plate: a box whose top surface is at ``surface_m``.
+
+    centre_m : (x, y) of its centre, m; surface_m : height of the top, m;
+    size_m : (x, y) edge lengths, m; thickness_m, friction (sliding).
+    """
+
+    centre_m: tuple[float, float] = (0.55, 0.0)
+    surface_m: float = 0.102
+    size_m: tuple[float, float] = (0.5, 0.6)
+    thickness_m: float = 0.008
+    friction: float = 0.15
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    pen: PenSpec = field(default_factory=PenSpec)
+    plate: PlateSpec = field(default_factory=PlateSpec)
+    timestep_s: float = 0.001
+
+
+def _f(v: float | np.floating) -> str:
+    return f"{float(v):.6g}"
+
+
+def mjcf(spec: ModelSpec | None = None) -> str:
+    """The MJCF document of the robot, the marker and the plate."""
+    spec = spec or ModelSpec()
+    pen, plate = spec.pen, spec.plate
+    bodies = []
+    indent = "    "
+    for i in range(7):
+        length = JOINT_OFFSETS[i + 1] if i < 6 else FLANGE_OFFSET
+        axis = " ".join(_f(a) for a in AXES[i])
+        bodies.append(
+            f'{indent * (i + 2)}<body name="link{i + 1}" pos="0 0 {_f(JOINT_OFFSETS[i])}">\n'
+            f'{indent * (i + 3)}<joint name="a{i + 1}" axis="{axis}" '
+            f'range="{_f(-JOINT_RANGE[i])} {_f(JOINT_RANGE[i])}" armature="{_f(ARMATURE[i])}" '
+            f'damping="{_f(DAMPING[i])}"/>\n'
+            f'{indent * (i + 3)}<geom class="link" fromto="0 0 0 0 0 {_f(length)}" '
+            f'size="{_f(LINK_RADIUS[i])}" mass="{_f(LINK_MASS[i])}"/>'
+        )
+    tool = f"""
+{indent * 9}<site name="flange" pos="0 0 {_f(FLANGE_OFFSET)}"/>
+{indent * 9}<body name="tool" pos="0 0 {_f(FLANGE_OFFSET)}">
+{indent * 10}<geom class="link" type="cylinder" fromto="0 0 0 0 0 {_f(pen.holder_length_m - 0.03)}" size="0.025" mass="0.3"/>
+{indent * 10}<site name="tcp" pos="0 0 {_f(pen.holder_length_m)}"/>
+{indent * 10}<body name="pen" pos="0 0 {_f(pen.holder_length_m)}">
+{indent * 11}<joint name="pen" type="slide" axis="0 0 1" range="{_f(-pen.travel_m)} 0.002" stiffness="{_f(pen.stiffness_n_m)}" springref="0" damping="{_f(pen.damping_n_s_m)}" limited="true"/>
+{indent * 11}<geom name="pen_body" class="link" fromto="0 0 -0.06 0 0 -0.012" size="0.006" contype="0" mass="{_f(pen.mass_kg)}"/>
+{indent * 11}<geom name="pen_tip" type="sphere" size="0.003" pos="0 0 -0.003" mass="0.001" contype="1" conaffinity="1" condim="3" friction="{_f(plate.friction)} 0.005 0.0001" solref="-5000 -100"/>
+{indent * 11}<site name="pen_tip" pos="0 0 0"/>
+{indent * 10}</body>
+{indent * 9}</body>"""
+    closing = "\n".join(f"{indent * (i + 2)}</body>" for i in reversed(range(7)))
+    actuators = "\n".join(
+        f'    <motor name="a{i + 1}" joint="a{i + 1}" ctrllimited="true" '
+        f'ctrlrange="{_f(-JOINT_TORQUE[i])} {_f(JOINT_TORQUE[i])}"/>'
+        for i in range(7)
+    )
+    px, py = plate.centre_m
+    sx, sy = plate.size_m
+    return f"""<mujoco model="lap_iiwa14">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{_f(spec.timestep_s)}" integrator="implicitfast" cone="elliptic" gravity="0 0 -9.81"/>
+  <default>
+    <default class="link">
+      <geom type="capsule" contype="2" conaffinity="0" rgba="1 0.5 0.1 1"/>
+    </default>
+  </default>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.001" contype="1" conaffinity="3" rgba="0.3 0.3 0.3 1"/>
+    <geom name="base" type="cylinder" fromto="0 0 0 0 0 0.1575" size="0.09" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
+    <body name="plate" pos="{_f(px)} {_f(py)} {_f(plate.surface_m - plate.thickness_m / 2)}">
+      <geom name="plate" type="box" size="{_f(sx / 2)} {_f(sy / 2)} {_f(plate.thickness_m / 2)}" contype="1" conaffinity="3" friction="{_f(plate.friction)} 0.005 0.0001" rgba="0.8 0.9 1 0.5"/>
+    </body>
+    <body name="robot">
+{chr(10).join(bodies)}{tool}
+{closing}
+    </body>
+  </worldbody>
+  <actuator>
+{actuators}
+  </actuator>
+</mujoco>
+"""
+
+
+def forward_kinematics(q: np.ndarray, holder_length_m: float = PenSpec().holder_length_m) -> np.ndarray:
+    """TCP pose from the datasheet chain alone (no MuJoCo): 4x4 homogeneous matrix.
+
+    ``q`` (7,) rad. An independent check of the MJCF's kinematics.
+    """
+    T = np.eye(4)
+    for i in range(7):
+        T = T @ _translate(JOINT_OFFSETS[i]) @ _rotate(AXES[i], float(q[i]))
+    return T @ _translate(FLANGE_OFFSET + holder_length_m)
+
+
+def _translate(z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[2, 3] = z
+    return T
+
+
+def _rotate(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues' rotation about a unit axis."""
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    return T
