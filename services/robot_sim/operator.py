@@ -21,8 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lap_common.core.dmp import min_jerk
-
 Target = Callable[[float], np.ndarray | None]
 
 
@@ -89,9 +87,7 @@ class SimulatedOperator:
     def envelope(self, t: float) -> float:
         """0 before the start, rising to 1 over ``onset_s``, falling to 0 at the end."""
         c = self.config
-        up, _, _ = min_jerk(np.array([(t - self.t_start) / c.onset_s]))
-        down, _, _ = min_jerk(np.array([(self.t_end - t) / c.onset_s]))
-        return float(min(up[0], down[0]))
+        return min(_ramp((t - self.t_start) / c.onset_s), _ramp((self.t_end - t) / c.onset_s))
 
     def tremor(self, t: float) -> np.ndarray:
         c = self.config
@@ -132,13 +128,22 @@ class SimulatedOperator:
         norm = np.linalg.norm(force)
         if norm > c.max_force_n:
             force *= c.max_force_n / norm
-        # keep the marker pointing down: rotate tool_z toward -z
-        tilt = np.cross(tool_z, np.array([0.0, 0.0, -1.0]))
+        # keep the marker pointing down: rotate tool_z toward -z (tool_z x -e_z)
+        tilt = np.array([-tool_z[1], tool_z[0], 0.0])
         torque = env * (c.rot_stiffness_nm_rad * tilt - c.rot_damping_nms_rad * omega)
         tnorm = np.linalg.norm(torque)
         if tnorm > c.max_torque_nm:
             torque *= c.max_torque_nm / tnorm
         return force, torque
+
+
+def _ramp(s: float) -> float:
+    """Minimum-jerk ramp of a scalar: 0 below 0, 1 above 1."""
+    if s <= 0.0:
+        return 0.0
+    if s >= 1.0:
+        return 1.0
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 def path_target(t: np.ndarray, y: np.ndarray, t0: float = 0.0) -> Target:

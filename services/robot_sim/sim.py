@@ -145,6 +145,33 @@ class Reference:
         return pos, slope * self.rate
 
 
+@dataclass(frozen=True)
+class Recording:
+    """TCP samples: t (n,) s from the first sample, y (n, 3) m, impedance (n,) bool."""
+
+    t: np.ndarray
+    y: np.ndarray
+    impedance: np.ndarray
+
+
+@dataclass(frozen=True)
+class Finished:
+    """An execution that ended: ``status`` completed or stopped, and what the robot did."""
+
+    execution_id: str
+    status: str
+    executed: Recording
+
+
+def _to_recording(samples: list[tuple[float, np.ndarray, bool]]) -> Recording:
+    if not samples:
+        return Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool))
+    t = np.array([s[0] for s in samples])
+    return Recording(
+        t - t[0], np.array([s[1] for s in samples]), np.array([s[2] for s in samples], dtype=bool)
+    )
+
+
 class Simulator:
     """MuJoCo iiwa 14 with marker and plate, stepped at the model's timestep (1 kHz)."""
 
@@ -159,6 +186,7 @@ class Simulator:
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.spec))
         self.data = mujoco.MjData(self.model)
         self.kin = mujoco.MjData(self.model)  # kinematics of the commanded joints
+        self._check_data = mujoco.MjData(self.model)  # for validating trajectories
         self.dt = float(self.model.opt.timestep)
         site = mujoco.mjtObj.mjOBJ_SITE
         self.tcp_site = mujoco.mj_name2id(self.model, site, "tcp")
@@ -184,6 +212,12 @@ class Simulator:
         self.wrench_sources: list[WrenchSource] = []
         self.last_tau = np.zeros(7)
         self.last_wrench: Wrench = (np.zeros(3), np.zeros(3))
+        #: record every this many steps (2: 500 Hz)
+        self.record_every = 2
+        self._steps = 0
+        self._recording: list[tuple[float, np.ndarray, bool]] | None = None
+        self._executed: list[tuple[float, np.ndarray, bool]] = []
+        self.finished: list[Finished] = []
         self.reset(start_tcp)
 
     # ------------------------------------------------------------ set-up
@@ -206,30 +240,38 @@ class Simulator:
         self._blend_from = None
 
     def inverse_kinematics(
-        self, target: np.ndarray, seed: np.ndarray, iterations: int = 300
+        self,
+        target: np.ndarray,
+        seed: np.ndarray,
+        iterations: int = 300,
+        data: mujoco.MjData | None = None,
     ) -> np.ndarray:
         """Joint angles (7,) putting the TCP at ``target`` with the tool down (damped LS)."""
         q = seed.copy()
         for _ in range(iterations):
-            x, R, J = self._kinematics(q)
+            x, R, J = self._kinematics(q, data)
             err = np.concatenate([target - x, _orientation_error(R, TOOL_DOWN)])
-            if np.linalg.norm(err) < 1e-9:
+            if np.linalg.norm(err) < 1e-7:
                 break
             q = q + _dls(J, err, 1e-3) + 0.05 * _nullspace(J) @ (self.posture - q)
             q = np.clip(q, -JOINT_RANGE + 0.01, JOINT_RANGE - 0.01)
         return q
 
-    def _kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _kinematics(
+        self, q: np.ndarray, data: mujoco.MjData | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """TCP position, orientation and 6x7 Jacobian of joint angles ``q`` (kinematic model)."""
-        self.kin.qpos[:7] = q
-        self.kin.qpos[7] = 0.0
-        mujoco.mj_kinematics(self.model, self.kin)
-        mujoco.mj_comPos(self.model, self.kin)
-        mujoco.mj_jacSite(self.model, self.kin, self._jacp, self._jacr, self.tcp_site)
-        J = np.vstack([self._jacp[:, :7], self._jacr[:, :7]])
+        kin = self.kin if data is None else data
+        kin.qpos[:7] = q
+        kin.qpos[7] = 0.0
+        mujoco.mj_kinematics(self.model, kin)
+        mujoco.mj_comPos(self.model, kin)
+        jacp, jacr = np.zeros((3, self.model.nv)), np.zeros((3, self.model.nv))
+        mujoco.mj_jacSite(self.model, kin, jacp, jacr, self.tcp_site)
+        J = np.vstack([jacp[:, :7], jacr[:, :7]])
         return (
-            self.kin.site_xpos[self.tcp_site].copy(),
-            self.kin.site_xmat[self.tcp_site].reshape(3, 3).copy(),
+            kin.site_xpos[self.tcp_site].copy(),
+            kin.site_xmat[self.tcp_site].reshape(3, 3).copy(),
             J,
         )
 
@@ -319,15 +361,28 @@ class Simulator:
             approach += APPROACH_DWELL_S
             t = np.concatenate([ta, [approach], t[1:] + approach])
             y = np.vstack([ya, y[:1], y[1:]])
+        if self.reference is not None:  # a new trajectory replaces the running one
+            self.finished.append(
+                Finished(self.reference.execution_id, "stopped", _to_recording(self._executed))
+            )
+        self._executed = []
         ref = Reference(t, y, execution_id, speed_scale, approach)
         ref.rate = self._target_rate(ref)
         self.reference = ref
         return ref
 
     def check_trajectory(
-        self, t: np.ndarray, y: np.ndarray, speed_scale: float = 1.0
+        self,
+        t: np.ndarray,
+        y: np.ndarray,
+        speed_scale: float = 1.0,
+        q_start: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Validate a TCP path; returns (t from 0, y). Raises :class:`TrajectoryRejected`."""
+        """Validate a TCP path; returns (t from 0, y). Raises :class:`TrajectoryRejected`.
+
+        Safe to call from another thread than the one stepping (it uses its
+        own MuJoCo data); ``q_start`` seeds the IK (default: the arm's joints).
+        """
         t = np.asarray(t, dtype=float)
         y = np.asarray(y, dtype=float)
         if y.ndim != 2 or y.shape[1] != 3 or t.shape != (y.shape[0],):
@@ -353,22 +408,25 @@ class Simulator:
                 f"point {i} ({', '.join(f'{v:.3f}' for v in y[i])}) m at {t[i]:.3f} s is "
                 "outside the reachable workspace"
             )
-        self._check_joint_motion(t, y)
+        seed = self.data.qpos[:7].copy() if q_start is None else np.asarray(q_start, float)
+        self._check_joint_motion(t, y, seed)
         return t, y
 
-    def _check_joint_motion(self, t: np.ndarray, y: np.ndarray) -> None:
+    def _check_joint_motion(self, t: np.ndarray, y: np.ndarray, seed: np.ndarray) -> None:
         """Run the IK along the path; reject if a joint range or speed limit would be exceeded."""
-        n = min(t.size, 1500)
+        data = self._check_data
+        n = int(min(t.size, max(50, t[-1] * 50)))  # every 20 ms is fine: joint motion is smooth
         ts = np.linspace(0.0, t[-1], n)
         ys = np.column_stack([np.interp(ts, t, y[:, j]) for j in range(3)])
-        q = self.inverse_kinematics(ys[0], self.data.qpos[:7].copy())
+        q = self.inverse_kinematics(ys[0], seed, data=data)
         qs = np.empty((n, 7))
         qs[0] = q
         for k in range(1, n):
-            q = self.inverse_kinematics(ys[k], q, iterations=8)
+            q = self.inverse_kinematics(ys[k], q, iterations=20, data=data)
             qs[k] = q
         x_err = max(
-            float(np.linalg.norm(self._kinematics(qs[k])[0] - ys[k])) for k in range(0, n, 25)
+            float(np.linalg.norm(self._kinematics(qs[k], data)[0] - ys[k]))
+            for k in range(0, n, 5)
         )
         if x_err > 0.002:
             raise TrajectoryRejected(
@@ -391,6 +449,19 @@ class Simulator:
                 f"{ts[k]:.3f} s, over {self.control.velocity_margin:.0%} of its limit "
                 f"({math.degrees(JOINT_SPEED[j]):.0f}°/s); slow the trajectory down"
             )
+
+    def start_recording(self) -> None:
+        """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`."""
+        self._recording = []
+
+    def stop_recording(self) -> Recording:
+        """The samples since :meth:`start_recording` (empty if it was not called)."""
+        samples, self._recording = self._recording or [], None
+        return _to_recording(samples)
+
+    @property
+    def recording(self) -> bool:
+        return self._recording is not None
 
     def stop(self) -> bool:
         """Decelerate the reference to a hold within ``stop_time_s``; False if idle."""
@@ -472,6 +543,26 @@ class Simulator:
             d.qfrc_applied[:] = self._qfrc
         self.last_wrench = (force, torque)
         mujoco.mj_step2(m, d)
+        self._steps += 1
+        if self._steps % self.record_every == 0:
+            self._record()
+
+    def _record(self) -> None:
+        sample = (self.time, self.tcp_position(), self.mode == Mode.IMPEDANCE)
+        if self._recording is not None:
+            self._recording.append(sample)
+        ref = self.reference
+        if ref is None:
+            return
+        if ref.s >= ref.approach_s:
+            self._executed.append(sample)
+        halted = ref.stopping and ref.rate <= 0.0
+        if ref.done or halted:
+            status = "completed" if ref.done and not ref.stopping else "stopped"
+            self.finished.append(Finished(ref.execution_id, status, _to_recording(self._executed)))
+            self._executed = []
+            self.hold = ref.point()[0]
+            self.reference = None
 
     def _torque(
         self,
@@ -527,16 +618,20 @@ class Simulator:
         self.dq_cmd = dq
 
 
+_I6 = np.eye(6)
+_I7 = np.eye(7)
+
+
 def _dls(J: np.ndarray, v: np.ndarray, damping: float) -> np.ndarray:
     """Damped least squares J^T (J J^T + λ² I)^-1 v: bounded near singularities."""
-    out: np.ndarray = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(J.shape[0]), v)
+    out: np.ndarray = J.T @ np.linalg.solve(J @ J.T + damping * _I6, v)
     return out
 
 
 def _nullspace(J: np.ndarray) -> np.ndarray:
     """Projector onto the joint motions that do not move the TCP (damped near singularities)."""
-    pinv = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(J.shape[0]), np.eye(J.shape[0]))
-    out: np.ndarray = np.eye(J.shape[1]) - pinv @ J
+    pinv = J.T @ np.linalg.inv(J @ J.T + 1e-4 * _I6)
+    out: np.ndarray = _I7 - pinv @ J
     return out
 
 
