@@ -87,7 +87,7 @@ class ModelSpec:
 
 
 def _f(v: float | np.floating) -> str:
-    return f"{float(v):.6g}"
+    return f"{float(v):.12g}"
 
 
 def mjcf(spec: ModelSpec | None = None) -> str:

@@ -40,7 +40,7 @@ class OperatorConfig:
 
     stiffness_n_m: float = 1500.0
     damping_n_s_m: float = 30.0
-    integral_n_m_s: float = 4000.0
+    integral_n_m_s: float = 8000.0
     max_force_n: float = 40.0
     delay_s: float = 0.15
     onset_s: float = 0.3

@@ -208,6 +208,8 @@ class Simulator:
         self.dq_cmd = np.zeros(7)
         self._ddq_cmd = np.zeros(7)
         self._blend_from: Mode | None = None
+        self._hold_force = np.zeros(3)
+        self._q_integral = np.zeros(7)
         self._blend_left = 0.0
         self.wrench_sources: list[WrenchSource] = []
         self.last_tau = np.zeros(7)
@@ -234,6 +236,7 @@ class Simulator:
         self.q_cmd = q.copy()
         self.dq_cmd[:] = 0.0
         self._ddq_cmd[:] = 0.0
+        self._q_integral = np.zeros(7)
         self.mode = Mode.POSITION
         self.reference = None
         self.hold = self.tcp_position()
@@ -329,12 +332,22 @@ class Simulator:
         if mode == previous:
             return previous
         if mode == Mode.POSITION:
-            # start the joint targets where the arm is: no pull back in one step
+            # start the joint targets where the arm is, and hold there when idle:
+            # no pull back to where the arm was before it was pushed
             self.q_cmd = self.data.qpos[:7].copy()
             self.dq_cmd = self.data.qvel[:7].copy()
             self._ddq_cmd[:] = 0.0
-        if self.reference is None:
-            self.hold = self.tcp_position()
+            self._q_integral[:] = 0.0
+            if self.reference is None:
+                self.hold = self._kinematics(self.q_cmd)[0]
+        if mode == Mode.IMPEDANCE:
+            # keep pressing as hard as the arm pressed a moment ago (the marker's
+            # force), so the compliant arm does not rise off the plate
+            self._hold_force = np.zeros(3)
+            if self._steps > 0:  # last_tau is the torque of the previous step
+                J = self.jacobian()
+                rhs = J @ (self.last_tau - self.data.qfrc_bias[:7])
+                self._hold_force = np.linalg.solve(J @ J.T + 1e-6 * _I6, rhs)[:3]
         self._blend_from = previous
         self._blend_left = self.control.switch_blend_s
         self.mode = mode
@@ -576,8 +589,19 @@ class Simulator:
     ) -> np.ndarray:
         c = self.control
         if mode == Mode.POSITION:
+            # PID with a triple pole at the bandwidth: the integral removes the
+            # static deflection under a steady push (position mode is stiff)
             w = 2 * np.pi * c.joint_bandwidth_hz
-            acc = self._ddq_cmd + w * w * (self.q_cmd - q) + 2 * w * (self.dq_cmd - dq)
+            err = self.q_cmd - q
+            if self.mode == Mode.POSITION:
+                self._q_integral += err * self.dt
+                np.clip(self._q_integral, -0.01, 0.01, out=self._q_integral)
+            acc = (
+                self._ddq_cmd
+                + 3 * w * w * err
+                + w**3 * self._q_integral
+                + 3 * w * (self.dq_cmd - dq)
+            )
             out: np.ndarray = self._mass[:7, :7] @ acc + bias
             return out
         if mode == Mode.IMPEDANCE:
@@ -588,7 +612,7 @@ class Simulator:
             d_lin = 2 * c.damping_ratio * math.sqrt(k * c.apparent_mass_kg)
             kr = c.rot_stiffness_nm_rad
             d_rot = 2 * c.damping_ratio * math.sqrt(kr * 0.05)
-            force = k * (x_ref - x) + d_lin * (v_ref - twist[:3])
+            force = k * (x_ref - x) + d_lin * (v_ref - twist[:3]) + self._hold_force
             moment = kr * _orientation_error(R, TOOL_DOWN) - d_rot * twist[3:]
             null = _nullspace(J) @ (20.0 * (self.posture - q) - 2.0 * dq)
             out = J.T @ np.concatenate([force, moment]) + null + bias
