@@ -9,7 +9,15 @@ import sys
 from collections.abc import Callable, Sequence
 
 from lap_common import __version__
-from lap_common.cli import adapt, bench, example
+from lap_common.cli import (
+    adapt,
+    bench,
+    example,
+    router,
+    schemas,
+    status,
+    up,
+)
 from lap_common.cli.common import CommandError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -23,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lap {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in (adapt, bench, example):
+    for module in (adapt, bench, example, router, schemas, status, up):
         module.register(sub)
     return parser
 

@@ -8,7 +8,11 @@ import importlib
 from lap_common.cli.common import CommandError, SubParsers, print_json
 
 #: Suite name → module in lap_common.bench with run(quick) and format_table(result).
-SUITES = {"core": "lap_common.bench.core"}
+SUITES = {
+    "core": "lap_common.bench.core",
+    "bus": "lap_common.bench.bus",
+    "robot": "services.robot_sim.bench",
+}
 
 
 def register(sub: SubParsers) -> None:

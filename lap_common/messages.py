@@ -1,0 +1,639 @@
+"""Every message LAP sends over Zenoh: pydantic v2 models, one place for all.
+
+Conventions
+-----------
+- Models are frozen, reject unknown fields, reject NaN and infinity, and carry
+  ``schema_version`` (a message with another version is rejected, naming the field).
+- Units are SI: metres, seconds, radians, newtons, newton-metres.
+- Payloads are JSON (UTF-8) with the Zenoh encoding ``application/json;<schema id>``
+  (see :func:`encoding_of`), so a client in any language can build them from the JSON
+  Schemas in ``schemas/``.
+- Large arrays (trajectories, audio) are not JSON lists: an :class:`Float64Array` /
+  :class:`Int16Array` / :class:`BoolArray` object holds the raw little-endian bytes
+  in base64 plus its shape. A 60 s, 1 kHz, 3-D trajectory is about 2 MB and
+  encodes or decodes in a few milliseconds.
+"""
+
+from __future__ import annotations
+
+import binascii
+import enum
+import math
+import re
+from functools import cached_property
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, cast
+
+import numpy as np
+import pybase64
+import zenoh
+from numpy.typing import NDArray
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    RootModel,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from lap_common.core.trajectory import Trajectory, TrajectoryError
+
+#: The version every model in this module carries; bump it on an incompatible change.
+SCHEMA_VERSION = 1
+
+_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=False)
+
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")]
+Vec3 = Annotated[tuple[float, float, float], Field(description="x, y, z")]
+Quaternion = Annotated[
+    tuple[float, float, float, float], Field(description="unit quaternion w, x, y, z")
+]
+Joints7 = Annotated[
+    tuple[float, float, float, float, float, float, float], Field(description="joints 1..7")
+]
+
+
+class Message(BaseModel):
+    """Base of every LAP message."""
+
+    model_config = _CONFIG
+
+    schema_version: Literal[1] = Field(
+        default=1, description="message schema version; receivers reject others"
+    )
+
+    def to_bytes(self) -> bytes:
+        return encode(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Self:
+        """Decode; raises :class:`pydantic.ValidationError` naming the first bad field."""
+        return cls.model_validate_json(data)
+
+
+# ============================================================== arrays
+
+_DTYPES = {"<f8": np.float64, "<i2": np.int16, "|u1": np.uint8}
+
+
+class _EncodedArray(BaseModel):
+    """An n-dimensional array as base64 of its little-endian bytes, C order."""
+
+    model_config = _CONFIG
+    DTYPE: ClassVar[str] = "<f8"
+
+    dtype: str = Field(description="numpy dtype string: <f8 float64, <i2 int16, |u1 uint8")
+    shape: tuple[Annotated[int, Field(ge=0)], ...] = Field(max_length=4)
+    data: str = Field(description="base64 (RFC 4648, with padding) of the raw bytes")
+
+    @field_validator("dtype")
+    @classmethod
+    def _dtype(cls, v: str) -> str:
+        if v != cls.DTYPE:
+            raise ValueError(f"expected dtype {cls.DTYPE!r}, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        arr = self._decode()
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+            raise ValueError(f"element {list(idx)} is {arr[idx]!r}, not a finite number")
+        self.__dict__["array"] = arr  # fills the cached_property below
+        return self
+
+    def _decode(self) -> NDArray[Any]:
+        try:
+            raw = pybase64.b64decode(self.data, validate=True)
+        except binascii.Error as exc:
+            raise ValueError(f"data is not valid base64 ({exc})") from None
+        dtype = np.dtype(_DTYPES[self.dtype])
+        expected = math.prod(self.shape) * dtype.itemsize
+        if len(raw) != expected:
+            raise ValueError(
+                f"data has {len(raw)} bytes; shape {list(self.shape)} of {self.dtype} "
+                f"needs {expected}"
+            )
+        return np.frombuffer(raw, dtype=dtype).reshape(self.shape)
+
+    def __eq__(self, other: object) -> bool:
+        # Fields only: the cached decoded array is not compared (numpy has no bool ==).
+        if not isinstance(other, _EncodedArray):
+            return NotImplemented
+        return (type(self), self.dtype, self.shape, self.data) == (
+            type(other),
+            other.dtype,
+            other.shape,
+            other.data,
+        )
+
+    def __hash__(self) -> int:
+        return hash((type(self), self.dtype, self.shape, self.data))
+
+    @cached_property
+    def array(self) -> NDArray[Any]:
+        """The decoded array (read-only view of the payload bytes)."""
+        return self._decode()
+
+    @classmethod
+    def encode(cls, arr: NDArray[Any] | list[Any]) -> Self:
+        """Encode a numpy array (converted to this class's dtype); NaN/inf raise ValueError."""
+        a = np.ascontiguousarray(arr, dtype=_DTYPES[cls.DTYPE])
+        if a.ndim > 4:
+            raise ValueError(f"at most 4 dimensions, got {a.ndim}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+            raise ValueError(f"element {list(idx)} is {a[idx]!r}, not a finite number")
+        data = pybase64.b64encode(a.data if a.flags.c_contiguous else a.tobytes()).decode("ascii")
+        # Built from a checked array: skip re-decoding what was just encoded.
+        out = cast(Self, cls.model_construct(dtype=cls.DTYPE, shape=tuple(a.shape), data=data))
+        a = a.copy() if a.base is not None or a is arr else a
+        a.setflags(write=False)
+        out.__dict__["array"] = a
+        return out
+
+
+class Float64Array(_EncodedArray):
+    """float64 array (base64 of little-endian IEEE 754 doubles). NaN and inf are rejected."""
+
+    DTYPE: ClassVar[str] = "<f8"
+    dtype: Literal["<f8"] = "<f8"
+
+
+class Int16Array(_EncodedArray):
+    """int16 array (base64 of little-endian int16), e.g. PCM audio samples."""
+
+    DTYPE: ClassVar[str] = "<i2"
+    dtype: Literal["<i2"] = "<i2"
+
+
+class BoolArray(_EncodedArray):
+    """Boolean array as uint8 0/1 (base64)."""
+
+    DTYPE: ClassVar[str] = "|u1"
+    dtype: Literal["|u1"] = "|u1"
+
+    @model_validator(mode="after")
+    def _zero_one(self) -> Self:
+        if (self.array > 1).any():
+            raise ValueError("boolean array holds a value other than 0 and 1")
+        return self
+
+
+# ============================================================== trajectories
+
+
+class TrajectoryMsg(BaseModel):
+    """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags.
+
+    Converts to and from :class:`lap_common.core.trajectory.Trajectory`, which
+    validates it (strictly increasing time, at least 20 samples, finite values).
+    """
+
+    model_config = _CONFIG
+
+    t: Float64Array = Field(description="sample times, s, shape (n,)")
+    y: Float64Array = Field(description="positions, m, shape (n, d)")
+    impedance: BoolArray | None = Field(
+        default=None, description="1 where the sample was recorded in impedance mode, shape (n,)"
+    )
+
+    @model_validator(mode="after")
+    def _valid(self) -> Self:
+        try:
+            self.trajectory  # noqa: B018  (validates and caches)
+        except TrajectoryError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, TrajectoryMsg):
+            return NotImplemented
+        return (self.t, self.y, self.impedance) == (other.t, other.y, other.impedance)
+
+    def __hash__(self) -> int:
+        return hash((self.t, self.y, self.impedance))
+
+    @cached_property
+    def trajectory(self) -> Trajectory:
+        imp = None if self.impedance is None else self.impedance.array.astype(bool)
+        t, y = self.t.array, self.y.array
+        if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
+            raise TrajectoryError(f"time must start at 0 s, starts at {t[0]!r} s")
+        return Trajectory(t, y, imp)
+
+    @classmethod
+    def from_trajectory(cls, traj: Trajectory) -> TrajectoryMsg:
+        if traj.t[0] != 0.0:
+            raise ValueError(f"time must start at 0 s, starts at {traj.t[0]!r} s")
+        # ``traj`` is already validated; skip decoding what is being encoded.
+        out = cls.model_construct(
+            t=Float64Array.encode(traj.t),
+            y=Float64Array.encode(traj.y),
+            impedance=None if traj.impedance is None else BoolArray.encode(traj.impedance),
+        )
+        out.__dict__["trajectory"] = traj
+        return out
+
+
+# ============================================================== robot
+
+
+class RobotMode(enum.StrEnum):
+    POSITION = "position"
+    IMPEDANCE = "impedance"
+    FREE_DRIVE = "free_drive"
+
+
+class RobotState(Message):
+    """One sample of the robot state stream (1 kHz)."""
+
+    seq: int = Field(ge=0, description="sample counter, +1 per sample; a gap is a lost sample")
+    stamp_s: float = Field(description="UNIX time the sample was taken, s")
+    mode: RobotMode
+    q: Joints7 = Field(description="joint positions, rad")
+    dq: Joints7 = Field(description="joint velocities, rad/s")
+    tau: Joints7 = Field(description="measured joint torques, N·m")
+    ee_position: Vec3 = Field(description="end-effector (pen tip) position in the base frame, m")
+    ee_orientation: Quaternion
+    ee_velocity: Vec3 = Field(description="end-effector linear velocity, m/s")
+    external_force: Vec3 = Field(description="estimated external force at the tip, N")
+    pen_force: float = Field(default=0.0, ge=0.0, description="marker contact force, N")
+    sim_time_s: float = Field(default=0.0, ge=0.0, description="the robot's own clock, s")
+    execution_id: Name | None = Field(default=None, description="execution in progress, if any")
+    progress: float = Field(default=0.0, ge=0.0, le=1.0, description="of that execution, 0..1")
+
+
+class Stiffness(BaseModel):
+    model_config = _CONFIG
+    translational: Vec3 = Field(description="N/m along x, y, z")
+    rotational: Vec3 = Field(description="N·m/rad about x, y, z")
+    damping_ratio: float = Field(default=0.7, gt=0.0, le=2.0)
+
+    @field_validator("translational", "rotational")
+    @classmethod
+    def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if min(v) < 0.0:
+            raise ValueError("stiffness must be >= 0")
+        return v
+
+
+class ModeRequest(Message):
+    """Switch the control mode; the current execution (if any) continues in the new mode."""
+
+    mode: RobotMode
+    stiffness: Stiffness | None = Field(default=None, description="impedance mode only")
+    speed_scale: float | None = Field(
+        default=None, gt=0.0, le=1.0, description="slow down the execution, e.g. 0.5"
+    )
+
+
+class ModeReply(Message):
+    mode: RobotMode
+    previous: RobotMode
+
+
+class ExecuteRequest(Message):
+    """Execute a trajectory (Cartesian pen-tip positions in the base frame)."""
+
+    execution_id: Name
+    trajectory: TrajectoryMsg
+    mode: RobotMode = RobotMode.POSITION
+    speed_scale: float = Field(default=1.0, gt=0.0, le=10.0, description="1 = as sampled")
+
+
+class ExecuteReply(Message):
+    execution_id: Name
+    result_key: str = Field(description="where the ExecutionResult will be published")
+    expected_duration_s: float = Field(ge=0.0)
+
+
+class ExecutionResult(Message):
+    """What the robot executed, as recorded (impedance flags mark corrections)."""
+
+    execution_id: Name
+    status: Literal["completed", "stopped", "failed"]
+    message: str = ""
+    executed: TrajectoryMsg | None = None
+
+
+class StopRequest(Message):
+    reason: str = Field(default="", max_length=500)
+
+
+class StopReply(Message):
+    stopped: bool = Field(description="false when nothing was executing")
+    execution_id: Name | None = None
+
+
+class RecordRequest(Message):
+    """Start or stop recording the end effector (500 Hz, with impedance flags)."""
+
+    action: Literal["start", "stop"]
+
+
+class RecordReply(Message):
+    recording: TrajectoryMsg | None = Field(default=None, description="on stop: what was recorded")
+    samples: int = Field(ge=0)
+
+
+class OperatorWrench(Message):
+    """Force/torque the operator applies at the end effector, base frame."""
+
+    seq: int = Field(ge=0)
+    stamp_s: float
+    force: Vec3 = Field(description="N")
+    torque: Vec3 = Field(default=(0.0, 0.0, 0.0), description="N·m")
+
+
+# ============================================================== speech
+
+
+class AudioChunk(Message):
+    """A chunk of PCM audio; samples interleaved when channels > 1."""
+
+    source: Name
+    seq: int = Field(ge=0)
+    stamp_s: float
+    sample_rate_hz: int = Field(gt=0, le=192_000)
+    channels: int = Field(default=1, ge=1, le=8)
+    pcm: Int16Array
+
+    @model_validator(mode="after")
+    def _frames(self) -> Self:
+        if self.pcm.array.ndim != 1 or self.pcm.array.shape[0] % self.channels:
+            raise ValueError(
+                f"pcm must be one-dimensional with a multiple of {self.channels} samples"
+            )
+        return self
+
+
+class VoiceCommand(enum.StrEnum):
+    """The voice commands (language packs map phrases to them: lap_common/speech/packs)."""
+
+    IMPEDANCE = "impedance"  # start correcting: impedance mode, keep executing
+    POSITION = "position"  # stop correcting: back to position mode
+    RECORD = "record"  # start teaching a demonstration
+    STOP_RECORD = "stop-record"  # end the demonstration
+    ACCEPT = "accept"  # keep the adaptation
+    UNDO = "undo"  # drop the adaptation
+    PRODUCE = "produce"  # run the skill in production
+    HALT = "halt"  # emergency stop
+
+
+class SpeechCommand(Message):
+    """A recognised voice command (published by the speech service)."""
+
+    command: VoiceCommand
+    phrase: str = Field(max_length=500, description="the pack phrase that was recognised")
+    confidence: float = Field(ge=0.0, le=1.0, description="lowest per-word confidence")
+    language: Annotated[str, Field(pattern=r"^[a-z]{2,3}(-[A-Za-z0-9]{1,8})?$")]
+    t_start_s: float = Field(ge=0.0, description="utterance start in the source's audio, s")
+    t_end_s: float = Field(ge=0.0, description="utterance end in the source's audio, s")
+    source: Name
+    stamp_s: float = Field(description="UNIX time the command was recognised, s")
+    early: bool = Field(
+        default=False, description="fired from a partial result before the utterance ended"
+    )
+
+    @model_validator(mode="after")
+    def _span(self) -> Self:
+        if self.t_end_s < self.t_start_s:
+            raise ValueError("t_end_s must be >= t_start_s")
+        return self
+
+
+# ============================================================== learning
+
+
+class Splice(enum.StrEnum):
+    SMOOTH = "smooth"
+    HARD = "hard"
+
+
+class LearnRequest(Message):
+    command: Literal["learn"] = "learn"
+    skill: Name
+    demonstration: TrajectoryMsg
+    n_kernels: int | None = Field(default=None, ge=2, le=10_000)
+
+
+class AdaptRequest(Message):
+    command: Literal["adapt"] = "adapt"
+    skill: Name
+    correction: TrajectoryMsg
+    splice: Splice = Splice.SMOOTH
+    region: tuple[float, float] | None = Field(default=None, description="T0, T1 in s")
+
+    @field_validator("region")
+    @classmethod
+    def _region(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not 0.0 <= v[0] < v[1]:
+            raise ValueError("region must be T0,T1 with 0 <= T0 < T1")
+        return v
+
+
+class GetSkillRequest(Message):
+    command: Literal["get"] = "get"
+    skill: Name
+    version: int | None = Field(default=None, ge=1, description="default: latest")
+
+
+class ListSkillsRequest(Message):
+    command: Literal["list"] = "list"
+
+
+LearningRequest = Annotated[
+    LearnRequest | AdaptRequest | GetSkillRequest | ListSkillsRequest,
+    Field(discriminator="command"),
+]
+
+
+class LearningCommand(RootModel[LearningRequest]):
+    """A learning command; ``command`` selects the kind."""
+
+    model_config = ConfigDict(frozen=True)
+
+    def to_bytes(self) -> bytes:
+        return encode(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> LearningCommand:
+        return cls.model_validate_json(data)
+
+
+class SkillInfo(BaseModel):
+    model_config = _CONFIG
+    skill: Name
+    version: int = Field(ge=1)
+    duration_s: float = Field(ge=0.0)
+    created_s: float = Field(description="UNIX time")
+
+
+class MsePerAxis(BaseModel):
+    model_config = _CONFIG
+    label: str = Field(description="e.g. 'L1 vs D2', 'L2 vs D2 (segment)'")
+    axes: tuple[str, ...]
+    mse_m2: tuple[Annotated[float, Field(ge=0.0)], ...]
+
+
+class LearningReply(Message):
+    skills: tuple[SkillInfo, ...] = Field(description="the skill(s) concerned")
+    trajectory: TrajectoryMsg | None = Field(default=None, description="for get / learn / adapt")
+    mse: tuple[MsePerAxis, ...] = ()
+
+
+class LearningEvent(Message):
+    skill: SkillInfo
+    kind: Literal["learned", "adapted"]
+
+
+# ============================================================== production
+
+
+class ProductionCommand(Message):
+    """Run a skill in production (phase 3); ``command`` leaves room for more kinds."""
+
+    command: Literal["run"] = "run"
+    skill: Name
+    version: int | None = Field(default=None, ge=1)
+    optimize_speed: bool = Field(default=True, description="as fast as the robot's limits allow")
+
+
+class ProductionReply(Message):
+    execution_id: Name
+    result_key: str
+    duration_s: float = Field(ge=0.0)
+    speedup: float = Field(gt=0.0, description="vs the demonstration's timing")
+
+
+# ============================================================== replies / services
+
+
+class ErrorCode(enum.StrEnum):
+    INVALID_PAYLOAD = "invalid_payload"  # not JSON, wrong schema, NaN, wrong version
+    OVERSIZED = "oversized"
+    INVALID_REQUEST = "invalid_request"  # well-formed but unacceptable (limits, workspace)
+    UNKNOWN_COMMAND = "unknown_command"
+    BUSY = "busy"
+    NOT_FOUND = "not_found"
+    INTERNAL = "internal"
+
+
+class ErrorReply(Message):
+    """The payload of every error reply (Zenoh ``reply_err``)."""
+
+    code: ErrorCode
+    message: str = Field(description="names the problem, e.g. the field and why")
+    field: str | None = Field(default=None, description="dotted path of the bad field, if any")
+    key: str = Field(description="the key-expression that was queried")
+
+
+class StatusRequest(Message):
+    """Empty request (the status queryable also accepts an empty payload)."""
+
+
+class StatusInfo(Message):
+    name: Name
+    version: str
+    pid: int = Field(ge=0)
+    host: str
+    started_s: float = Field(description="UNIX time the service started")
+    uptime_s: float = Field(ge=0.0)
+    session: str | None = Field(default=None, description="LAP_SESSION")
+    counters: dict[str, int] = Field(
+        description="received, rejected, handled, errors, dropped, per key as <key>:<counter>"
+    )
+
+
+# ============================================================== registry
+
+#: Every message model whose JSON Schema is written to ``schemas/``.
+MODELS: tuple[type[BaseModel], ...] = (
+    RobotState,
+    ModeRequest,
+    ModeReply,
+    ExecuteRequest,
+    ExecuteReply,
+    ExecutionResult,
+    StopRequest,
+    StopReply,
+    RecordRequest,
+    RecordReply,
+    OperatorWrench,
+    AudioChunk,
+    SpeechCommand,
+    LearnRequest,
+    AdaptRequest,
+    GetSkillRequest,
+    ListSkillsRequest,
+    LearningCommand,
+    LearningReply,
+    LearningEvent,
+    ProductionCommand,
+    ProductionReply,
+    ErrorReply,
+    StatusRequest,
+    StatusInfo,
+)
+
+BY_NAME: dict[str, type[BaseModel]] = {m.__name__: m for m in MODELS}
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def schema_id(model: type[BaseModel]) -> str:
+    """``lap.RobotState/1``: names the JSON Schema in ``schemas/`` and the Zenoh encoding."""
+    return f"lap.{model.__name__}/{SCHEMA_VERSION}"
+
+
+def encoding_of(model: type[BaseModel]) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(schema_id(model))
+
+
+def encode(msg: BaseModel) -> bytes:
+    """UTF-8 JSON bytes, serialised straight to bytes (no intermediate str)."""
+    return msg.__pydantic_serializer__.to_json(msg)
+
+
+def decode(model: type[M], data: bytes) -> M:
+    """Validate ``data`` into ``model``; raises :class:`pydantic.ValidationError`."""
+    return model.model_validate_json(data)
+
+
+def describe_error(exc: ValidationError) -> tuple[str, str | None]:
+    """One line naming the first (and how many more) problems, and the dotted field path."""
+    errors = exc.errors(include_url=False)
+    if not errors:
+        return str(exc), None
+    first = errors[0]
+    loc = [str(p) for p in first.get("loc", ()) if not _is_union_tag(p)]
+    path = ".".join(loc) or None
+    msg = str(first.get("msg", "invalid"))
+    inp = first.get("input")
+    got = ""
+    if first.get("type") == "literal_error" and not isinstance(inp, dict | list):
+        got = f", got {inp!r}"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    where = f"{path}: " if path else ""
+    return f"{where}{msg}{got}{more}", path
+
+
+_TAG = re.compile(r"^[a-z]+$")
+
+
+def _is_union_tag(part: object) -> bool:
+    # A discriminated union inserts the tag (e.g. "learn") into the location.
+    return isinstance(part, str) and part in {"learn", "adapt", "get", "list"}
+
+
+def json_schema(model: type[BaseModel]) -> dict[str, Any]:
+    schema = TypeAdapter(model).json_schema(mode="validation")
+    out: dict[str, Any] = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": schema_id(model),
+    }
+    out.update(schema)
+    return out

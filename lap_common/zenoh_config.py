@@ -1,0 +1,157 @@
+"""The one Zenoh configuration builder every LAP process uses.
+
+- Client mode by default, connecting to explicit endpoints: ``tcp/127.0.0.1:7447``,
+  or ``LAP_ZENOH_CONNECT`` (comma-separated endpoints), or everything from the file
+  named by ``ZENOH_CONFIG``.
+- Multicast scouting is always off (and gossip too: LAP has one router), whatever
+  a configuration file says: traffic must not leave loopback unasked.
+- Optional user/password authentication: ``LAP_ZENOH_USER`` and
+  ``LAP_ZENOH_PASSWORD``, or ``LAP_ZENOH_PASSWORD_FILE`` (a file holding the password).
+- The router (``lap router``, and zenohd in compose) reads ``config/zenoh-router.json5``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+#: The router configuration shared by ``lap router`` and zenohd.
+ROUTER_CONFIG_FILE = Path(__file__).resolve().parent.parent / "config" / "zenoh-router.json5"
+
+Mode = Literal["client", "peer", "router"]
+
+
+class ConfigError(ValueError):
+    """The Zenoh configuration (environment or file) is unusable."""
+
+
+def endpoint(port: int, host: str = "127.0.0.1") -> str:
+    return f"tcp/{host}:{port}"
+
+
+def connect_endpoints(env: Mapping[str, str] | None = None) -> list[str]:
+    """Endpoints from ``LAP_ZENOH_CONNECT`` (comma-separated), default ``tcp/127.0.0.1:7447``."""
+    env = os.environ if env is None else env
+    raw = env.get("LAP_ZENOH_CONNECT", "").strip()
+    if not raw:
+        return [DEFAULT_ENDPOINT]
+    eps = [e.strip() for e in raw.split(",") if e.strip()]
+    for e in eps:
+        if "/" not in e:
+            raise ConfigError(f"LAP_ZENOH_CONNECT: {e!r} is not an endpoint like tcp/HOST:PORT")
+    return eps
+
+
+def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config {key}={value!r}: {exc}") from None
+
+
+def _harden(cfg: zenoh.Config) -> None:
+    """Settings no configuration may override."""
+    _insert(cfg, "scouting/multicast/enabled", False)
+    _insert(cfg, "scouting/gossip/enabled", False)
+
+
+#: Transmission queue slots per priority (Zenoh's default is 2 batches; an express
+#: sample is one batch). With 2, a 1 ms scheduling hiccup on a loaded machine drops
+#: 1 kHz telemetry; 16 (the maximum) absorbs it. Mirrored in config/zenoh-router.json5.
+TX_QUEUE_SIZE = 16
+TX_QUEUE_PRIORITIES = ("interactive_high", "interactive_low", "data_high", "data")
+
+
+def _tuning(cfg: zenoh.Config) -> None:
+    for prio in TX_QUEUE_PRIORITIES:
+        _insert(cfg, f"transport/link/tx/queue/size/{prio}", TX_QUEUE_SIZE)
+
+
+def _credentials(cfg: zenoh.Config, env: Mapping[str, str]) -> None:
+    user = env.get("LAP_ZENOH_USER")
+    password = env.get("LAP_ZENOH_PASSWORD")
+    pw_file = env.get("LAP_ZENOH_PASSWORD_FILE")
+    if pw_file and password is None:
+        try:
+            password = Path(pw_file).read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            raise ConfigError(f"LAP_ZENOH_PASSWORD_FILE {pw_file}: {exc.strerror}") from None
+    if (user is None) != (password is None):
+        raise ConfigError("set both LAP_ZENOH_USER and a password (or neither)")
+    if user is not None and password is not None:
+        _insert(cfg, "transport/auth/usrpwd/user", user)
+        _insert(cfg, "transport/auth/usrpwd/password", password)
+
+
+def _from_file(path: str | Path) -> zenoh.Config:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"zenoh config file {p} does not exist")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config file {p}: {exc}") from None
+
+
+def client_config(
+    connect: Sequence[str] | None = None,
+    *,
+    mode: Mode = "client",
+    env: Mapping[str, str] | None = None,
+) -> zenoh.Config:
+    """The configuration of a LAP process that talks to the router.
+
+    ``connect`` overrides the endpoints; otherwise ``ZENOH_CONFIG`` (a file) or
+    ``LAP_ZENOH_CONNECT`` decides.
+    """
+    env = os.environ if env is None else env
+    file = env.get("ZENOH_CONFIG")
+    if file and connect is None:
+        cfg = _from_file(file)
+    else:
+        cfg = zenoh.Config()
+        _insert(cfg, "mode", mode)
+        _insert(cfg, "connect/endpoints", list(connect or connect_endpoints(env)))
+        # Fail fast when the router is not there, instead of retrying for ever.
+        _insert(cfg, "connect/timeout_ms", 3000)
+        _insert(cfg, "connect/exit_on_failure", True)
+        _insert(cfg, "listen/endpoints", [])
+        _tuning(cfg)
+    _credentials(cfg, env)
+    _harden(cfg)
+    return cfg
+
+
+def router_config(
+    listen: Sequence[str] | None = None,
+    *,
+    file: str | Path | None = None,
+    env: Mapping[str, str] | None = None,
+) -> zenoh.Config:
+    """The embedded router's configuration: the repository's file, listening on ``listen``."""
+    env = os.environ if env is None else env
+    cfg = _from_file(file or ROUTER_CONFIG_FILE)
+    _insert(cfg, "mode", "router")
+    if listen is not None:
+        _insert(cfg, "listen/endpoints", list(listen))
+    _insert(cfg, "connect/endpoints", [])
+    _harden(cfg)
+    return cfg
+
+
+def get_json(cfg: zenoh.Config, key: str) -> object:
+    """Read one setting back (used by tests and ``lap router`` to report what it listens on)."""
+    value: object = cfg.get_json(key)
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    return value

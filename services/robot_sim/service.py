@@ -1,0 +1,399 @@
+"""The robot-sim service: the simulator on the Zenoh backbone.
+
+One thread steps the simulation (real-time paced, or as fast as possible);
+query handlers run in the runtime's worker threads and hand their work to
+the stepping thread through a command queue, so MuJoCo's data is touched by
+one thread only. Trajectory validation (IK along the path) runs in the
+handler thread on its own MuJoCo data.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from lap_common import keys, recording
+from lap_common import messages as msgs
+from lap_common.core.trajectory import Trajectory
+from lap_common.messages import (
+    ExecuteReply,
+    ExecuteRequest,
+    ExecutionResult,
+    ModeReply,
+    ModeRequest,
+    OperatorWrench,
+    RecordReply,
+    RecordRequest,
+    RobotMode,
+    RobotState,
+    StopReply,
+    StopRequest,
+    TrajectoryMsg,
+)
+from lap_common.runtime import RequestError, Service
+from services.robot_sim.sim import Mode, Recording, Simulator, TrajectoryRejected
+
+log = logging.getLogger("lap.robot_sim")
+
+MODES = {
+    RobotMode.POSITION: Mode.POSITION,
+    RobotMode.IMPEDANCE: Mode.IMPEDANCE,
+    RobotMode.FREE_DRIVE: Mode.FREEDRIVE,
+}
+MODE_NAMES = {v: k for k, v in MODES.items()}
+
+#: An external wrench older than this is ignored (the stream went quiet), s.
+WRENCH_TIMEOUT_S = 0.1
+#: How long a handler waits for the stepping thread, s.
+COMMAND_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class Options:
+    """realtime : pace the simulation 1:1 with the wall clock (else as fast as possible)
+    state_hz : state stream rate, Hz (250 by default, up to 1000)
+    rerun_hz : rate of the robot's samples on the Rerun recording, Hz
+    """
+
+    realtime: bool = True
+    state_hz: float = 250.0
+    rerun_hz: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.state_hz <= 1000.0:
+            raise ValueError(f"state rate must be in [1, 1000] Hz, got {self.state_hz}")
+
+
+class WrenchInput:
+    """The latest wrench from ``lap/operator/wrench`` with a watchdog."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._force = np.zeros(3)
+        self._torque = np.zeros(3)
+        self._stamp = -np.inf  # monotonic wall time of the last message
+        self.active = False  # a stream was live and has not gone quiet since
+
+    def update(self, msg: OperatorWrench) -> None:
+        with self._lock:
+            self._force = np.asarray(msg.force, dtype=float)
+            self._torque = np.asarray(msg.torque, dtype=float)
+            self._stamp = time.monotonic()
+
+    def fresh(self) -> bool:
+        with self._lock:
+            return time.monotonic() - self._stamp <= WRENCH_TIMEOUT_S
+
+    def __call__(
+        self, t: float, x: np.ndarray, v: np.ndarray, tool_z: np.ndarray, w: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            if time.monotonic() - self._stamp > WRENCH_TIMEOUT_S:
+                return np.zeros(3), np.zeros(3)
+            return self._force.copy(), self._torque.copy()
+
+
+def to_msg(rec: Recording | Trajectory) -> TrajectoryMsg:
+    if isinstance(rec, Recording):
+        rec = Trajectory.from_arrays(rec.t, rec.y, rec.impedance)
+    return TrajectoryMsg.from_trajectory(rec)
+
+
+class RobotSim:
+    """The service logic around one :class:`Simulator`."""
+
+    def __init__(
+        self, svc: Service, sim: Simulator, options: Options | None = None, record: bool = True
+    ) -> None:
+        self.svc = svc
+        self._record_rerun = record
+        self.sim = sim
+        self.options = options or Options()
+        self.wrench = WrenchInput()
+        sim.wrench_sources.append(self.wrench)
+        self._commands: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
+        self._seq = 0
+        self._state = svc.publisher(keys.ROBOT_STATE, RobotState)
+        self._rec = None
+        self._rerun_buf: list[tuple[float, np.ndarray, np.ndarray, float, bool]] = []
+        svc.queryable(keys.ROBOT_MODE, ModeRequest, self.on_mode)
+        svc.queryable(keys.ROBOT_EXECUTE, ExecuteRequest, self.on_execute)
+        svc.queryable(keys.ROBOT_STOP, StopRequest, self.on_stop, allow_empty=True)
+        svc.queryable(keys.ROBOT_RECORD, RecordRequest, self.on_record)
+        svc.subscribe(keys.OPERATOR_WRENCH, OperatorWrench, self.on_wrench)
+        self._thread = threading.Thread(target=self._loop, name="robot-sim:step", daemon=True)
+        #: a mujoco.viewer handle, synced from the stepping thread (``--viewer``)
+        self.viewer: Any = None
+
+    # ----------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        if self._record_rerun:
+            try:
+                self._rec = recording.open_recording("robot-sim")
+            except OSError as exc:
+                log.warning("no Rerun recording: %s", exc)
+        self._thread.start()
+
+    def join(self, timeout: float = 5.0) -> None:
+        self._thread.join(timeout)
+        if self._rec is not None:
+            self._flush_rerun()
+            recording.close_recording(self._rec)
+            self._rec = None
+
+    def _call(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn`` in the stepping thread between two steps; return its result."""
+        fut: Future[Any] = Future()
+        self._commands.put((fn, fut))
+        return fut.result(timeout=COMMAND_TIMEOUT_S)
+
+    # ----------------------------------------------------------- handlers
+
+    def on_mode(self, req: ModeRequest) -> ModeReply:
+        mode = MODES[req.mode]
+        control = self.sim.control
+        changes: dict[str, float] = {}
+        if req.stiffness is not None:
+            if mode != Mode.IMPEDANCE:
+                raise RequestError("stiffness applies to impedance mode only", field="stiffness")
+            changes["stiffness_n_m"] = float(np.mean(req.stiffness.translational))
+            changes["rot_stiffness_nm_rad"] = float(np.mean(req.stiffness.rotational))
+            changes["damping_ratio"] = req.stiffness.damping_ratio
+        if req.speed_scale is not None:
+            changes["impedance_speed"] = req.speed_scale
+        try:
+            new_control = replace(control, **changes) if changes else control
+        except ValueError as exc:
+            raise RequestError(str(exc)) from None
+
+        def apply() -> Mode:
+            self.sim.control = new_control
+            previous = self.sim.set_mode(mode)
+            if previous != mode:
+                self._log_text(f"mode {previous} -> {mode}")
+            return previous
+
+        previous = self._call(apply)
+        return ModeReply(mode=req.mode, previous=MODE_NAMES[previous])
+
+    def on_execute(self, req: ExecuteRequest) -> ExecuteReply:
+        traj = req.trajectory.trajectory
+        q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
+        try:
+            t, y = self.sim.check_trajectory(traj.t, traj.y, req.speed_scale, q_start=q_now)
+        except TrajectoryRejected as exc:
+            raise RequestError(f"trajectory rejected: {exc}", field="trajectory") from None
+        mode = MODES[req.mode]
+
+        def start() -> float:
+            if self.sim.mode != mode:
+                self.sim.set_mode(mode)
+            ref = self.sim.execute(t, y, req.execution_id)
+            self._log_text(f"execute {req.execution_id} ({ref.duration_s:.2f} s)")
+            return ref.duration_s
+
+        duration = self._call(start)
+        return ExecuteReply(
+            execution_id=req.execution_id,
+            result_key=keys.robot_execution(req.execution_id),
+            expected_duration_s=duration,
+        )
+
+    def on_stop(self, req: StopRequest) -> StopReply:
+        def stop() -> tuple[bool, str | None]:
+            ref = self.sim.reference
+            stopped = self.sim.stop()
+            if stopped:
+                self._log_text(f"stop ({req.reason or 'requested'})", "WARN")
+            return stopped, ref.execution_id if (ref is not None and stopped) else None
+
+        stopped, execution_id = self._call(stop)
+        return StopReply(stopped=stopped, execution_id=execution_id)
+
+    def on_record(self, req: RecordRequest) -> RecordReply:
+        def record() -> RecordReply:
+            if req.action == "start":
+                if self.sim.recording:
+                    raise RequestError("already recording; stop first", field="action")
+                self.sim.start_recording()
+                self._log_text("recording started")
+                return RecordReply(recording=None, samples=0)
+            if not self.sim.recording:
+                raise RequestError("not recording; start first", field="action")
+            rec = self.sim.stop_recording()
+            self._log_text(f"recording stopped ({rec.t.size} samples)")
+            if rec.t.size < 2:
+                raise RequestError("the recording holds fewer than 2 samples", field="action")
+            return RecordReply(recording=to_msg(rec), samples=int(rec.t.size))
+
+        result: RecordReply = self._call(record)
+        return result
+
+    def on_wrench(self, msg: OperatorWrench, _key: str) -> None:
+        self.wrench.update(msg)
+
+    # ----------------------------------------------------------- stepping
+
+    def _loop(self) -> None:
+        sim, opts = self.sim, self.options
+        state_every = max(1, round(1.0 / (opts.state_hz * sim.dt)))
+        rerun_every = max(1, round(1.0 / (opts.rerun_hz * sim.dt)))
+        batch = 4  # steps between command checks and pacing (4 ms)
+        start_wall = time.monotonic()
+        start_sim = sim.time
+        steps = 0
+        try:
+            while not self.svc.stopping:
+                self._run_commands()
+                for _ in range(batch):
+                    sim.step()
+                    steps += 1
+                    if steps % state_every == 0:
+                        self._publish_state()
+                    if steps % rerun_every == 0 and self._rec is not None:
+                        self._buffer_rerun()
+                self._watchdog()
+                self._publish_results()
+                if self.viewer is not None and steps % 16 == 0:
+                    self.viewer.sync()
+                if opts.realtime:
+                    ahead = (sim.time - start_sim) - (time.monotonic() - start_wall)
+                    if ahead > 0:
+                        time.sleep(ahead)
+                    elif ahead < -0.5:  # fell behind (loaded machine): do not try to catch up
+                        start_wall = time.monotonic() - (sim.time - start_sim)
+        finally:
+            self._run_commands()  # answer what is pending rather than time it out
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                fn, fut = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                fut.set_result(fn())
+            except (RequestError, ValueError) as exc:
+                fut.set_exception(exc)
+
+    def _watchdog(self) -> None:
+        """Hold position when a streamed wrench goes quiet in free-drive."""
+        fresh = self.wrench.fresh()
+        if fresh:
+            self.wrench.active = True
+        elif self.wrench.active:
+            self.wrench.active = False
+            if self.sim.mode == Mode.FREEDRIVE:
+                log.warning("operator wrench stream went quiet: holding position")
+                self.sim.set_mode(Mode.POSITION)
+                self._log_text("wrench stream quiet: holding position", "WARN")
+
+    def _publish_state(self) -> None:
+        sim = self.sim
+        d = sim.data
+        twist = sim.tcp_twist()
+        ref = sim.reference
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[sim.tcp_site])
+        force, _ = sim.last_wrench
+        # every value comes from the simulator: construct without re-validating
+        msg = RobotState.model_construct(
+            schema_version=1,
+            seq=self._seq,
+            stamp_s=time.time(),
+            mode=MODE_NAMES[sim.mode],
+            q=tuple(float(v) for v in d.qpos[:7]),
+            dq=tuple(float(v) for v in d.qvel[:7]),
+            tau=tuple(float(v) for v in sim.last_tau),
+            ee_position=tuple(float(v) for v in d.site_xpos[sim.tcp_site]),
+            ee_orientation=tuple(float(v) for v in quat),
+            ee_velocity=tuple(float(v) for v in twist[:3]),
+            external_force=tuple(float(v) for v in force),
+            pen_force=sim.pen_force(),
+            sim_time_s=sim.time,
+            execution_id=None if ref is None else ref.execution_id,
+            progress=0.0 if ref is None else ref.progress,
+        )
+        self._seq += 1
+        self._state.put(msg)
+
+    def _publish_results(self) -> None:
+        while self.sim.finished:
+            done = self.sim.finished.pop(0)
+            executed = to_msg(done.executed) if done.executed.t.size >= 2 else None
+            result = ExecutionResult(
+                execution_id=done.execution_id, status=done.status, executed=executed
+            )
+            key = keys.robot_execution(done.execution_id)
+            qos = keys.qos_for(key)
+            self.svc.session.put(
+                key,
+                msgs.encode(result),
+                encoding=msgs.encoding_of(ExecutionResult),
+                congestion_control=qos.congestion,
+                priority=qos.priority,
+            )
+            self.svc.counters.inc(keys.ROBOT_EXECUTION_ALL, "published")
+            self._log_text(f"execution {done.execution_id} {done.status}")
+
+    # ----------------------------------------------------------- rerun
+
+    def _log_text(self, text: str, level: str = "INFO") -> None:
+        log.info("%s", text)
+        if self._rec is not None:
+            self._rec.set_time(recording.TIME, duration=self.sim.time)
+            recording.log_command(self._rec, f"robot-sim: {text}", level)
+
+    def _buffer_rerun(self) -> None:
+        sim = self.sim
+        self._rerun_buf.append(
+            (sim.time, sim.tcp_position(), sim.data.qpos[:7].copy(), sim.pen_force(), sim.pen_drawing())
+        )
+        if len(self._rerun_buf) >= 50:
+            self._flush_rerun()
+
+    def _flush_rerun(self) -> None:
+        buf, self._rerun_buf = self._rerun_buf, []
+        if not buf or self._rec is None:
+            return
+        import rerun as rr
+
+        t = np.array([b[0] for b in buf])
+        ee = np.array([b[1] for b in buf])
+        q = np.array([b[2] for b in buf])
+        force = np.array([b[3] for b in buf])
+        drawing = np.array([b[4] for b in buf])
+        times = [rr.TimeColumn(recording.TIME, duration=t)]
+        for j, axis in enumerate("xyz"):
+            self._rec.send_columns(
+                recording.entity("robot", "ee", axis),
+                indexes=times,
+                columns=rr.Scalars.columns(scalars=ee[:, j]),
+            )
+        for j in range(7):
+            self._rec.send_columns(
+                recording.entity("robot", "joints", f"a{j + 1}"),
+                indexes=times,
+                columns=rr.Scalars.columns(scalars=q[:, j]),
+            )
+        self._rec.send_columns(
+            recording.entity("robot", "pen_force"),
+            indexes=times,
+            columns=rr.Scalars.columns(scalars=force),
+        )
+        if drawing.any():
+            self._rec.set_time(recording.TIME, duration=float(t[-1]))
+            self._rec.log(
+                recording.entity("path3d", "pen trace"),
+                rr.Points3D(ee[drawing], radii=0.0005),
+            )

@@ -1,0 +1,57 @@
+"""Fixtures: a real ``lap router`` subprocess on a free port (multicast off), Zenoh configs."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from lap_common.supervisor import Router, router_process
+from lap_common.zenoh_config import client_config
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def router() -> Iterator[Router]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    with router_process(env=env) as r:
+        yield r
+
+
+@pytest.fixture
+def cfg(router: Router) -> zenoh.Config:
+    return client_config([router.endpoint], env={})
+
+
+@pytest.fixture
+def session(router: Router) -> Iterator[zenoh.Session]:
+    s = zenoh.open(client_config([router.endpoint], env={}))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    for k in list(os.environ):
+        if k.startswith(("LAP_", "ZENOH_")):
+            monkeypatch.delenv(k)
+    monkeypatch.setenv("LAP_RECORDINGS_DIR", str(tmp_path / "recordings"))
+    monkeypatch.setenv("LAP_DATA_DIR", str(tmp_path / "data"))
+    return tmp_path
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The bus's ``slow`` tests run only when asked for (``pytest -m slow``)."""
+    if config.getoption("markexpr"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with -m slow")
+    here = Path(__file__).parent
+    for item in items:
+        if "slow" in item.keywords and here in Path(item.path).parents:
+            item.add_marker(skip)

@@ -1,0 +1,105 @@
+"""One valid instance of every message model (the tests check that none is missing)."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel
+
+from lap_common import messages as m
+from lap_common.core.trajectory import Trajectory
+
+
+def trajectory(n: int = 200, impedance: bool = True) -> Trajectory:
+    t = np.arange(n) / 1000.0
+    y = np.stack([0.5 + 0.1 * np.sin(t), 0.1 * np.cos(t), 0.2 + t], axis=1)
+    imp = (np.arange(n) % 7 == 0) if impedance else None
+    return Trajectory(t, y, imp)
+
+
+def examples() -> dict[type[BaseModel], BaseModel]:
+    tm = m.TrajectoryMsg.from_trajectory(trajectory())
+    skill = m.SkillInfo(skill="eight", version=2, duration_s=20.0, created_s=1.7e9)
+    joints = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+    out: list[BaseModel] = [
+        m.RobotState(
+            seq=3,
+            stamp_s=1.7e9,
+            mode=m.RobotMode.IMPEDANCE,
+            q=joints,
+            dq=joints,
+            tau=joints,
+            ee_position=(0.5, 0.0, 0.2),
+            ee_orientation=(1.0, 0.0, 0.0, 0.0),
+            ee_velocity=(0.0, 0.01, 0.0),
+            external_force=(1.0, 2.0, 3.0),
+            execution_id="run-1",
+            progress=0.25,
+        ),
+        m.ModeRequest(
+            mode=m.RobotMode.IMPEDANCE,
+            stiffness=m.Stiffness(translational=(300.0, 300.0, 300.0), rotational=(30.0,) * 3),
+            speed_scale=0.5,
+        ),
+        m.ModeReply(mode=m.RobotMode.IMPEDANCE, previous=m.RobotMode.POSITION),
+        m.ExecuteRequest(execution_id="run-1", trajectory=tm, speed_scale=0.8),
+        m.ExecuteReply(
+            execution_id="run-1", result_key="lap/robot/execution/run-1", expected_duration_s=0.2
+        ),
+        m.ExecutionResult(execution_id="run-1", status="completed", executed=tm),
+        m.StopRequest(reason="operator said stop"),
+        m.StopReply(stopped=True, execution_id="run-1"),
+        m.RecordRequest(action="start"),
+        m.RecordReply(recording=tm, samples=200),
+        m.OperatorWrench(seq=1, stamp_s=1.7e9, force=(0.0, -5.0, 0.0)),
+        m.AudioChunk(
+            source="mic",
+            seq=0,
+            stamp_s=1.7e9,
+            sample_rate_hz=16000,
+            channels=2,
+            pcm=m.Int16Array.encode(np.arange(-100, 100, dtype=np.int16)),
+        ),
+        m.SpeechCommand(
+            command=m.VoiceCommand.IMPEDANCE,
+            phrase="보정 모드",
+            confidence=0.9,
+            language="ko",
+            t_start_s=1.0,
+            t_end_s=1.8,
+            source="mic",
+            stamp_s=1.7e9,
+        ),
+        m.LearnRequest(skill="eight", demonstration=tm, n_kernels=100),
+        m.AdaptRequest(skill="eight", correction=tm, splice=m.Splice.HARD, region=(0.05, 0.1)),
+        m.GetSkillRequest(skill="eight", version=1),
+        m.ListSkillsRequest(),
+        m.LearningCommand(m.AdaptRequest(skill="eight", correction=tm)),
+        m.LearningReply(
+            skills=(skill,),
+            trajectory=tm,
+            mse=(m.MsePerAxis(label="L2 vs D2", axes=("x", "y"), mse_m2=(4.4e-4, 2.7e-4)),),
+        ),
+        m.LearningEvent(skill=skill, kind="adapted"),
+        m.ProductionCommand(skill="eight", version=2),
+        m.ProductionReply(
+            execution_id="prod-1",
+            result_key="lap/robot/execution/prod-1",
+            duration_s=8.0,
+            speedup=2.5,
+        ),
+        m.ErrorReply(
+            code=m.ErrorCode.INVALID_PAYLOAD, message="x: bad", field="x", key="lap/robot/mode"
+        ),
+        m.StatusRequest(),
+        m.StatusInfo(
+            name="robot-sim",
+            version="0.1.0",
+            pid=12,
+            host="h",
+            started_s=1.7e9,
+            uptime_s=3.0,
+            session="s",
+            counters={"received": 3},
+        ),
+    ]
+    return {type(x): x for x in out}

@@ -1,0 +1,196 @@
+"""Messages: every model round-trips (in memory and through a real router), bad input is named."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from lap_common import keys
+from lap_common import messages as m
+from lap_common.core.trajectory import Trajectory
+from tests.bus.examples import examples, trajectory
+
+
+def test_every_model_has_an_example() -> None:
+    assert set(examples()) == set(m.MODELS)
+
+
+@pytest.mark.parametrize("model", m.MODELS, ids=lambda c: c.__name__)
+def test_round_trip_in_memory(model: type[BaseModel]) -> None:
+    msg = examples()[model]
+    back = m.decode(model, m.encode(msg))
+    assert back == msg
+    assert m.encode(back) == m.encode(msg)
+
+
+def test_round_trip_through_the_router(session: zenoh.Session, router: object) -> None:
+    """Every message published through the router arrives intact, with its schema encoding."""
+    got: dict[str, tuple[bytes, str]] = {}
+    done = threading.Event()
+    exs = examples()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        got[keys.last_chunk(str(sample.key_expr))] = (
+            sample.payload.to_bytes(),
+            str(sample.encoding),
+        )
+        if len(got) == len(exs):
+            done.set()
+
+    sub = session.declare_subscriber("lap/test/roundtrip/*", on_sample)
+    other = zenoh.open(zenoh.Config.from_json5(session_cfg(router)))
+    try:
+        time.sleep(0.2)
+        for model, msg in exs.items():
+            other.put(f"lap/test/roundtrip/{model.__name__}", m.encode(msg),
+                      encoding=m.encoding_of(model))  # fmt: skip
+        assert done.wait(5.0), f"missing {set(c.__name__ for c in exs) - set(got)}"
+    finally:
+        sub.undeclare()
+        other.close()
+    for model, msg in exs.items():
+        data, enc = got[model.__name__]
+        assert m.decode(model, data) == msg
+        assert enc == f"application/json;{m.schema_id(model)}"
+
+
+def session_cfg(router: object) -> str:
+    ep = router.endpoint  # type: ignore[attr-defined]
+    return json.dumps(
+        {
+            "mode": "client",
+            "connect": {"endpoints": [ep]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        }
+    )
+
+
+def test_trajectory_converts_to_and_from_core() -> None:
+    traj = trajectory(500)
+    msg = m.TrajectoryMsg.from_trajectory(traj)
+    back = m.TrajectoryMsg.model_validate_json(msg.model_dump_json()).trajectory
+    assert isinstance(back, Trajectory)
+    np.testing.assert_array_equal(back.t, traj.t)
+    np.testing.assert_array_equal(back.y, traj.y)
+    assert back.impedance is not None
+    assert traj.impedance is not None
+    np.testing.assert_array_equal(back.impedance, traj.impedance)
+    no_imp = m.TrajectoryMsg.from_trajectory(trajectory(50, impedance=False))
+    assert (
+        m.TrajectoryMsg.model_validate_json(no_imp.model_dump_json()).trajectory.impedance is None
+    )
+
+
+def test_large_trajectory_is_compact_and_fast() -> None:
+    t = np.arange(60_000) / 1000.0
+    traj = Trajectory(t, np.stack([t, t, t], axis=1))
+    t0 = time.perf_counter()
+    data = m.encode(
+        m.ExecuteRequest(execution_id="big", trajectory=m.TrajectoryMsg.from_trajectory(traj))
+    )
+    back = m.ExecuteRequest.from_bytes(data).trajectory.trajectory
+    elapsed = time.perf_counter() - t0
+    assert len(data) < 60_000 * 4 * 8 * 1.4  # base64 of the raw doubles, not JSON floats
+    np.testing.assert_array_equal(back.y, traj.y)
+    assert elapsed < 0.5  # generous: CI machines vary; the bench measures the real figure
+
+
+def _err(model: type[BaseModel], payload: bytes | str) -> tuple[str, str | None]:
+    with pytest.raises(ValidationError) as info:
+        model.model_validate_json(payload)
+    return m.describe_error(info.value)
+
+
+def _with(msg: BaseModel, **changes: object) -> str:
+    d = json.loads(m.encode(msg))
+    d.update(changes)
+    return json.dumps(d)
+
+
+def test_bad_input_names_the_problem() -> None:
+    ex = examples()
+    state = ex[m.RobotState]
+    text, field = _err(m.RobotState, _with(state, schema_version=2))
+    assert field == "schema_version"
+    assert "got 2" in text
+    text, field = _err(m.RobotState, _with(state, colour="red"))
+    assert field == "colour"
+    assert "Extra inputs" in text
+    text, field = _err(m.RobotState, _with(state, q=[0.0] * 6))
+    assert field is not None
+    assert field.startswith("q")
+    # NaN in a small field (JSON has no NaN: Python's json writes it, pydantic refuses it)
+    text, field = _err(m.RobotState, _with(state, stamp_s=float("nan")))
+    assert field == "stamp_s"
+    text, field = _err(m.RobotState, b"\xff\xfe not json")
+    assert "JSON" in text
+    text, field = _err(m.LearningCommand, b'{"command": "fly"}')
+    assert "fly" in text or "command" in text
+
+
+def test_bad_arrays_are_rejected() -> None:
+    good = m.Float64Array.encode(np.ones((20, 3)))
+    d = json.loads(good.model_dump_json())
+    with pytest.raises(ValidationError, match="base64"):
+        m.Float64Array.model_validate({**d, "data": "!!!not base64!!!"})
+    with pytest.raises(ValidationError, match="bytes"):
+        m.Float64Array.model_validate({**d, "shape": [21, 3]})
+    with pytest.raises(ValidationError, match="dtype"):
+        m.Float64Array.model_validate({**d, "dtype": "<f4"})
+    bad = np.ones((20, 3))
+    bad[4, 2] = np.nan
+    raw = m.Float64Array.model_construct(
+        dtype="<f8", shape=(20, 3), data=m.pybase64.b64encode(bad.tobytes()).decode()
+    )
+    with pytest.raises(ValidationError, match=r"element \[4, 2\].*not a finite number"):
+        m.Float64Array.model_validate(raw.model_dump())
+    with pytest.raises(ValueError, match="finite"):
+        m.Float64Array.encode(bad)
+
+
+def test_bad_trajectory_is_rejected_with_the_row() -> None:
+    t = np.arange(30) / 100.0
+    t[10] = t[9]
+    tm = {
+        "t": m.Float64Array.encode(t).model_dump(),
+        "y": m.Float64Array.encode(np.zeros((30, 3))).model_dump(),
+    }
+    with pytest.raises(ValidationError, match="does not increase"):
+        m.TrajectoryMsg.model_validate(tm)
+    tm["t"] = m.Float64Array.encode(np.arange(5) / 10).model_dump()
+    with pytest.raises(ValidationError, match="shape"):
+        m.TrajectoryMsg.model_validate(tm)
+
+
+def test_models_are_frozen() -> None:
+    msg = examples()[m.StopRequest]
+    with pytest.raises(ValidationError):
+        msg.reason = "changed"  # type: ignore[misc]
+
+
+def test_key_table_names_real_messages() -> None:
+    for spec in keys.KEYS:
+        for name in (spec.message, spec.reply):
+            if name not in (None, "-"):
+                assert name in m.BY_NAME, f"{spec.key}: no message {name}"
+    assert keys.spec_for("lap/audio/mic") is not None
+    assert keys.qos_for(keys.ROBOT_STATE) is keys.TELEMETRY
+    with pytest.raises(ValueError, match="not a valid name"):
+        keys.robot_execution("a/b")
+    with pytest.raises(ValueError, match="not a valid name"):
+        keys.alive("*")
+
+
+def test_docs_list_every_key() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "backbone.md").read_text()
+    for spec in keys.KEYS:
+        row = f"| `{spec.key}` | {spec.kind} |"
+        assert row in doc, f"docs/backbone.md does not list {spec.key} as {spec.kind}"

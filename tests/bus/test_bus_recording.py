@@ -1,0 +1,127 @@
+"""Rerun: two processes write one recording; the reader finds what each logged."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lap_common import recording
+from lap_common.core.trajectory import Trajectory
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _write(name: str, offset: float, env: dict[str, str]) -> None:
+    env = {**env, "LAP_TEST_SERVICE": name, "LAP_TEST_OFFSET": str(offset)}
+    subprocess.run(
+        [sys.executable, "-m", "tests.bus.echo_service", "--record-only"],
+        cwd=REPO, env=env, check=True, timeout=60,
+    )  # fmt: skip
+
+
+def test_two_processes_make_one_recording(clean_env: Path) -> None:
+    env = {**os.environ, "LAP_SESSION": "rec-test", "PYTHONPATH": str(REPO)}
+    _write("alpha", 0.0, env)
+    _write("beta", 10.0, env)
+    folder = clean_env / "recordings" / "rec-test"
+    files = sorted(folder.glob("*.rrd"))
+    assert [f.name for f in files] == ["alpha.rrd", "beta.rrd"]
+    data = recording.read_rrd(files)
+    assert (data.application_id, data.recording_id) == (recording.APPLICATION_ID, "rec-test")
+    t = np.linspace(0.0, 1.0, 50)
+    for name, offset in (("alpha", 0.0), ("beta", 10.0)):
+        x = data.scalars(recording.entity("displacement", "x", name))
+        np.testing.assert_allclose(x.index, t, atol=1e-9)
+        np.testing.assert_allclose(x.values[:, 0], t + offset)
+        assert recording.entity("shape2d", name) in data.entities
+        assert recording.entity("path3d", name) in data.entities
+    assert sorted(data.texts()) == ["alpha started", "beta started"]
+
+
+def test_helpers_log_what_the_blueprint_shows(tmp_path: Path) -> None:
+    rec = recording.open_recording("helpers", session="h-1", root=tmp_path)
+    t = np.linspace(0.0, 2.0, 100)
+    traj = Trajectory(t, np.stack([np.sin(t), np.cos(t), t], axis=1))
+    recording.log_trajectory(rec, "L1", traj)
+    recording.log_segment(rec, traj, [0.5, 1.5, 0.4, 1.6])
+    phase = np.exp(-np.linspace(0.0, 3.0, 40))
+    recording.log_forcing_term(rec, "L1", phase, np.ones((40, 3)))
+    recording.log_mse(rec, "L2 vs D2", [4.4e-4, 2.7e-4, 0.0], iteration=2)
+    recording.log_command(rec, "correct")
+    recording.close_recording(rec)
+    data = recording.read_rrd([tmp_path / "h-1" / "helpers.rrd"])
+    seg = data.scalars(recording.entity("displacement", "y", "segment"))
+    np.testing.assert_allclose(seg.index, [0.4, 0.5, 1.5, 1.6])
+    np.testing.assert_allclose(seg.values[:, 0], np.interp(seg.index, t, np.cos(t)))
+    f = data.scalars(recording.entity("forcing", "z", "L1"), recording.PHASE)
+    assert f.values.shape == (40, 1)
+    np.testing.assert_allclose(data.scalars("forcing/phase", recording.PHASE).values[:, 0], phase)
+    mse = data.scalars(recording.entity("mse", "L2 vs D2", "y"), recording.ITERATION)
+    assert mse.index.tolist() == [2.0]
+    assert mse.values[0, 0] == pytest.approx(2.7e-4)
+    assert data.texts() == ["correct"]
+    assert recording.default_blueprint() is not None
+
+
+def test_reader_refuses_mixed_recordings(tmp_path: Path) -> None:
+    for sid in ("one", "two"):
+        rec = recording.open_recording("svc", session=sid, root=tmp_path, blueprint=False)
+        recording.log_command(rec, sid)
+        recording.close_recording(rec)
+    files = [tmp_path / "one" / "svc.rrd", tmp_path / "two" / "svc.rrd"]
+    with pytest.raises(ValueError, match="2 recordings"):
+        recording.read_rrd(files)
+    assert recording.read_rrd(files, recording_id="two").texts() == ["two"]
+    with pytest.raises(ValueError, match="no such file"):
+        recording.read_rrd([tmp_path / "missing.rrd"])
+    with pytest.raises(KeyError, match="no entity"):
+        recording.read_rrd(files[:1]).scalars("nothing/here")
+
+
+def test_session_ids() -> None:
+    sid = recording.new_session_id()
+    assert recording.check_session_id(sid) == sid
+    with pytest.raises(ValueError, match="session id"):
+        recording.check_session_id("../etc")
+
+
+def test_live_streaming_to_a_viewer(tmp_path: Path) -> None:
+    """``--rerun-connect``: the same data goes to the file and to a (headless) viewer."""
+    from lap_common.supervisor import free_port, spawn, stop, wait_for_port
+
+    rerun_bin = Path(sys.executable).parent / "rerun"
+    if not rerun_bin.exists():
+        pytest.skip("the rerun CLI is not installed next to this interpreter")
+    port = free_port()
+    live = tmp_path / "live.rrd"
+    viewer = spawn([str(rerun_bin), "--bind", "127.0.0.1", "--port", str(port),
+                    "--save", str(live)])  # fmt: skip
+    try:
+        wait_for_port(port, timeout=30.0, proc=viewer)
+        rec = recording.open_recording(
+            "live", session="live-1", root=tmp_path, connect=f"rerun+http://127.0.0.1:{port}/proxy"
+        )
+        recording.log_command(rec, "over the wire")
+        recording.close_recording(rec)
+        assert recording.read_rrd([tmp_path / "live-1" / "live.rrd"]).texts() == ["over the wire"]
+        # the viewer writes what it received as it arrives (a stream file, no footer)
+        texts: list[str] = []
+        deadline = time.monotonic() + 15.0
+        while not texts and time.monotonic() < deadline:
+            time.sleep(0.1)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    texts = recording.read_rrd([live]).texts()
+                except (ValueError, KeyError, RuntimeError, OSError):  # partial file
+                    continue
+        assert texts == ["over the wire"]
+    finally:
+        stop(viewer)

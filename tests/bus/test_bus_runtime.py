@@ -1,0 +1,285 @@
+"""The service runtime on real Zenoh sessions: replies, error replies, counters, liveliness."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from lap_common import keys
+from lap_common import messages as m
+from lap_common.runtime import NoReplyError, RemoteError, RequestError, Service, request
+from tests.bus.examples import examples, trajectory
+
+MODE = "lap/test/rt/mode"
+EXEC = "lap/test/rt/execute"
+STATE = "lap/test/rt/state"
+
+
+@pytest.fixture
+def service(cfg: zenoh.Config) -> Iterator[Service]:
+    svc = Service("rt-test", config=cfg)
+    received: list[m.RobotState] = []
+
+    def on_mode(req: m.ModeRequest) -> m.ModeReply:
+        if req.mode is m.RobotMode.FREE_DRIVE:
+            raise RequestError("free-drive is not allowed while executing", field="mode")
+        if req.speed_scale == 0.25:
+            raise ValueError("speed_scale 0.25 is outside the robot's limits")
+        if req.speed_scale == 0.125:
+            raise ZeroDivisionError("a bug")  # the runtime must survive this
+        return m.ModeReply(mode=req.mode, previous=m.RobotMode.POSITION)
+
+    def on_exec(req: m.ExecuteRequest) -> m.ExecuteReply:
+        return m.ExecuteReply(
+            execution_id=req.execution_id,
+            result_key=keys.robot_execution(req.execution_id),
+            expected_duration_s=req.trajectory.trajectory.duration_s,
+        )
+
+    def on_state(msg: m.RobotState, key: str) -> None:
+        if msg.seq == 13:
+            raise ValueError("unlucky sample")
+        received.append(msg)
+
+    with svc:
+        svc.queryable(MODE, m.ModeRequest, on_mode, max_bytes=4096)
+        svc.queryable(EXEC, m.ExecuteRequest, on_exec)
+        svc.subscribe(STATE, m.RobotState, on_state)
+        svc.received = received  # type: ignore[attr-defined]
+        time.sleep(0.2)
+        yield svc
+
+
+def _raw_error(session: zenoh.Session, key: str, payload: bytes | None) -> m.ErrorReply:
+    with pytest.raises(RemoteError) as info:
+        request(session, key, payload, m.ModeReply, timeout=3.0)
+    return info.value.reply
+
+
+def test_valid_command_gets_a_reply(service: Service, session: zenoh.Session) -> None:
+    reply = request(session, MODE, m.ModeRequest(mode=m.RobotMode.IMPEDANCE), m.ModeReply)
+    assert reply == m.ModeReply(mode=m.RobotMode.IMPEDANCE, previous=m.RobotMode.POSITION)
+    traj = trajectory(300)
+    req = m.ExecuteRequest(execution_id="t-1", trajectory=m.TrajectoryMsg.from_trajectory(traj))
+    rep = request(session, EXEC, req, m.ExecuteReply)
+    assert rep.result_key == "lap/robot/execution/t-1"
+    assert rep.expected_duration_s == pytest.approx(traj.duration_s)
+
+
+GARBAGE: list[tuple[str, bytes | None, str, str | None]] = [
+    ("empty", None, "invalid_payload", None),
+    ("not json", b"\x00\x01\x02garbage", "invalid_payload", None),
+    ("not utf-8", b"\xff\xfe\xfa", "invalid_payload", None),
+    ("json list", b"[1, 2, 3]", "invalid_payload", None),
+    ("wrong schema", json.dumps({"speed": 3}).encode(), "invalid_payload", "mode"),
+    ("wrong version", b'{"schema_version": 7, "mode": "position"}', "invalid_payload",
+     "schema_version"),
+    ("unknown mode", b'{"mode": "turbo"}', "invalid_payload", "mode"),
+    ("NaN", b'{"mode": "position", "speed_scale": NaN}', "invalid_payload", "speed_scale"),
+    ("extra field", b'{"mode": "position", "colour": 1}', "invalid_payload", "colour"),
+    ("oversized", b'{"mode": "position", "pad": "' + b"x" * 5000 + b'"}', "oversized", None),
+    ("refused", b'{"mode": "free_drive"}', "invalid_request", "mode"),
+    ("out of limits", b'{"mode": "position", "speed_scale": 0.25}', "invalid_request", None),
+    ("handler bug", b'{"mode": "position", "speed_scale": 0.125}', "internal", None),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("case", "payload", "code", "field"), GARBAGE, ids=[g[0] for g in GARBAGE])
+def test_bad_queries_get_error_replies_and_the_service_stays_up(
+    service: Service,
+    session: zenoh.Session,
+    case: str,
+    payload: bytes | None,
+    code: str,
+    field: str | None,
+) -> None:
+    err = _raw_error(session, MODE, payload)
+    assert err.code.value == code, err
+    assert err.key == MODE
+    assert err.message
+    if field is not None:
+        assert err.field == field, err
+    # still serving, data intact
+    assert request(session, MODE, m.ModeRequest(mode=m.RobotMode.POSITION), m.ModeReply)
+
+
+def test_every_queryable_rejects_garbage(service: Service, session: zenoh.Session) -> None:
+    for key in (MODE, EXEC, keys.status("rt-test")):
+        for junk in (b"\x00garbage", b'{"schema_version": 99}', b"[]"):
+            err = _raw_error(session, key, junk)
+            assert err.code is m.ErrorCode.INVALID_PAYLOAD, (key, junk, err)
+    nan = np.ones((30, 3))
+    bad = json.loads(m.encode(examples()[m.ExecuteRequest]))
+    bad["trajectory"]["y"] = {"dtype": "<f8", "shape": [200, 3], "data": "AAAA"}
+    err = _raw_error(session, EXEC, json.dumps(bad).encode())
+    assert err.field is not None
+    assert err.field.startswith("trajectory.y")
+    nan[3, 1] = np.inf
+    bad["trajectory"]["y"] = m.Float64Array.model_construct(
+        dtype="<f8", shape=(30, 3), data=m.pybase64.b64encode(nan.tobytes()).decode()
+    ).model_dump()
+    err = _raw_error(session, EXEC, json.dumps(bad).encode())
+    assert "not a finite number" in err.message
+    assert service.counters.get("rejected", EXEC) == 2 + 3
+    assert request(session, MODE, m.ModeRequest(mode=m.RobotMode.POSITION), m.ModeReply)
+
+
+def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Session) -> None:
+    pub = session.declare_publisher(STATE)
+    state = examples()[m.RobotState]
+    try:
+        pub.put(b"garbage")
+        pub.put(b'{"schema_version": 2}')
+        pub.put(m.encode(state.model_copy(update={"seq": 13})))  # handler raises ValueError
+        pub.put(m.encode(state))
+        deadline = time.monotonic() + 5.0
+        while not service.received and time.monotonic() < deadline:  # type: ignore[attr-defined]
+            time.sleep(0.02)
+    finally:
+        pub.undeclare()
+    assert service.received == [state]  # type: ignore[attr-defined]
+    assert service.counters.get("received", STATE) == 4
+    assert service.counters.get("rejected", STATE) == 3
+    assert service.counters.get("handled", STATE) == 1
+
+
+def test_status_reports_counters(service: Service, session: zenoh.Session) -> None:
+    request(session, MODE, m.ModeRequest(mode=m.RobotMode.POSITION), m.ModeReply)
+    info = request(session, keys.status("rt-test"), None, m.StatusInfo)
+    assert info.name == "rt-test"
+    assert info.pid > 0
+    assert info.uptime_s >= 0.0
+    assert info.counters[f"{MODE}:handled"] >= 1
+
+
+def test_liveliness_appears_and_disappears(cfg: zenoh.Config, session: zenoh.Session) -> None:
+    events: list[tuple[str, str]] = []
+    changed = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        with changed:
+            events.append((str(sample.kind), keys.last_chunk(str(sample.key_expr))))
+            changed.notify_all()
+
+    sub = session.liveliness().declare_subscriber(keys.ALIVE_ALL, on_token)
+    try:
+        with Service("alive-test", config=cfg):
+            with changed:
+                assert changed.wait_for(lambda: ("SampleKind.PUT", "alive-test") in events, 5.0)
+            # zenoh 1.10.2: a liveliness get right after the token appeared can still miss it
+            # (a ~10 ms window); it is there on the next query.
+            deadline = time.monotonic() + 5.0
+            names: list[str] = []
+            while "alive-test" not in names and time.monotonic() < deadline:
+                names = [
+                    keys.last_chunk(str(r.ok.key_expr))
+                    for r in session.liveliness().get(keys.ALIVE_ALL, timeout=2.0)
+                    if r.ok is not None
+                ]
+            assert "alive-test" in names
+        with changed:
+            assert changed.wait_for(lambda: ("SampleKind.DELETE", "alive-test") in events, 5.0)
+    finally:
+        sub.undeclare()
+
+
+def test_no_server_means_no_reply_error(session: zenoh.Session) -> None:
+    with pytest.raises(NoReplyError, match="no reply"):
+        request(session, "lap/test/nobody", m.StopRequest(), m.StopReply, timeout=0.5)
+
+
+def test_publisher_checks_the_type(cfg: zenoh.Config) -> None:
+    with Service("pub-test", config=cfg) as svc:
+        pub = svc.publisher(STATE, m.RobotState)
+        with pytest.raises(TypeError, match="carries RobotState"):
+            pub.put(m.StopRequest())  # type: ignore[arg-type]
+        pub.put(examples()[m.RobotState])
+        assert svc.counters.get("published", STATE) == 1
+
+
+def test_a_slow_subscriber_does_not_stall_the_producer(cfg: zenoh.Config) -> None:
+    gate = threading.Event()
+    with Service("slow-test", config=cfg, queue_size=4) as slow:
+        slow.subscribe(STATE, m.RobotState, lambda msg, key: gate.wait(10.0), queue_size=4)
+        with Service("fast-test", config=cfg) as fast:
+            pub = fast.publisher(STATE, m.RobotState, keys.TELEMETRY)
+            state = examples()[m.RobotState]
+            deadline = time.monotonic() + 5.0  # until the subscription is in place
+            while slow.counters.get("received", STATE) == 0 and time.monotonic() < deadline:
+                pub.put(state)
+                time.sleep(0.05)
+            t0 = time.perf_counter()
+            for i in range(500):
+                pub.put(state.model_copy(update={"seq": i}))
+            elapsed = time.perf_counter() - t0
+            gate.set()
+        assert elapsed < 2.0
+        deadline = time.monotonic() + 3.0
+        while slow.counters.get("dropped", STATE) == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert slow.counters.get("dropped", STATE) > 0
+
+
+def test_service_closes_cleanly_from_run(cfg: zenoh.Config) -> None:
+    svc = Service("run-test", config=cfg).open()
+    threading.Timer(0.2, svc.stop).start()
+    t0 = time.monotonic()
+    svc.run(install_signals=False)
+    svc.close()
+    assert time.monotonic() - t0 < 3.0
+    with pytest.raises(RuntimeError, match="not open"):
+        _ = svc.session
+
+
+def test_a_full_command_queue_answers_busy(cfg: zenoh.Config, session: zenoh.Session) -> None:
+    gate = threading.Event()
+
+    def slow(req: m.StopRequest) -> m.StopReply:
+        gate.wait(10.0)
+        return m.StopReply(stopped=False)
+
+    with Service("busy-test", config=cfg) as svc:
+        svc.queryable("lap/test/busy", m.StopRequest, slow, queue_size=1)
+        time.sleep(0.2)
+        results: list[object] = []
+
+        def ask() -> None:
+            try:
+                results.append(request(session, "lap/test/busy", m.StopRequest(), m.StopReply))
+            except RemoteError as exc:
+                results.append(exc.reply.code)
+
+        threads = [threading.Thread(target=ask) for _ in range(4)]
+        for t in threads:
+            t.start()
+            time.sleep(0.1)
+        deadline = time.monotonic() + 5.0
+        while m.ErrorCode.BUSY not in results and time.monotonic() < deadline:
+            time.sleep(0.02)
+        gate.set()
+        for t in threads:
+            t.join(10.0)
+    assert m.ErrorCode.BUSY in results
+    assert any(isinstance(r, m.StopReply) for r in results)
+    assert len(results) == 4  # every query got an answer
+
+
+def test_service_recording_is_opened_on_use_and_finalised(
+    cfg: zenoh.Config, clean_env: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from pathlib import Path
+
+    from lap_common import recording
+
+    monkeypatch.setenv("LAP_SESSION", "svc-rec")
+    with Service("rec-test", config=cfg) as svc:
+        recording.log_command(svc.recording, "hello")
+        assert svc.recording is svc.recording
+    path = Path(str(clean_env)) / "recordings" / "svc-rec" / "rec-test.rrd"
+    assert recording.read_rrd([path]).texts() == ["hello"]

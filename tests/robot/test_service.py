@@ -1,0 +1,268 @@
+"""robot-sim as a real process on a real router: queries, streams, the operator's wrench."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from lap_common import keys
+from lap_common import messages as m
+from lap_common.core.examples import EightSpec, eight_demo
+from lap_common.runtime import RemoteError, request
+from lap_common.supervisor import Router, router_process
+from lap_common.zenoh_config import client_config
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[Router]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    with router_process(env=env) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def session(router: Router) -> Iterator[zenoh.Session]:
+    s = zenoh.open(client_config([router.endpoint], env={}))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture(scope="module")
+def robot(
+    router: Router, session: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[subprocess.Popen[bytes]]:
+    tmp = tmp_path_factory.mktemp("robot")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env.update(
+        LAP_ZENOH_CONNECT=router.endpoint,
+        LAP_SESSION="test-robot",
+        LAP_RECORDINGS_DIR=str(tmp / "recordings"),
+        LAP_DATA_DIR=str(tmp / "data"),
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.robot_sim", "--fast"],
+        cwd=REPO,
+        env=env,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            replies = list(session.liveliness().get(keys.alive("robot-sim"), timeout=1.0))
+            if any(r.ok is not None for r in replies):
+                break
+            assert proc.poll() is None, "robot-sim exited during start-up"
+            time.sleep(0.2)
+        else:
+            pytest.fail("robot-sim did not come up within 60 s")
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+
+class States:
+    """Collects the state stream."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.items: list[m.RobotState] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.ROBOT_STATE, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.items.append(m.decode(m.RobotState, sample.payload.to_bytes()))
+
+    def latest(self) -> m.RobotState:
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            with self._lock:
+                if self.items:
+                    return self.items[-1]
+            time.sleep(0.01)
+        raise AssertionError("no robot state within 5 s")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@pytest.fixture
+def states(session: zenoh.Session) -> Iterator[States]:
+    s = States(session)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def _mode(session: zenoh.Session, mode: m.RobotMode) -> m.ModeReply:
+    return request(session, keys.ROBOT_MODE, m.ModeRequest(mode=mode), m.ModeReply)
+
+
+def _wait_result(session: zenoh.Session, key: str, timeout: float) -> m.ExecutionResult:
+    got: list[m.ExecutionResult] = []
+    sub = session.declare_subscriber(
+        key, lambda s: got.append(m.decode(m.ExecutionResult, s.payload.to_bytes()))
+    )
+    try:
+        deadline = time.monotonic() + timeout
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+    assert got, f"no result on {key} within {timeout} s"
+    return got[0]
+
+
+def test_state_stream_and_modes(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    first = states.latest()
+    assert first.mode == m.RobotMode.POSITION
+    assert len(first.q) == 7
+    reply = _mode(session, m.RobotMode.IMPEDANCE)
+    assert reply.previous == m.RobotMode.POSITION
+    time.sleep(0.2)
+    assert states.latest().mode == m.RobotMode.IMPEDANCE
+    assert _mode(session, m.RobotMode.POSITION).previous == m.RobotMode.IMPEDANCE
+    seqs = [s.seq for s in states.items[-50:]]
+    assert seqs == sorted(seqs)
+    assert len(set(seqs)) == len(seqs)
+
+
+def test_execute_the_eight_and_receive_what_the_robot_did(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=200.0))
+    req = m.ExecuteRequest(execution_id="eight-1", trajectory=m.TrajectoryMsg.from_trajectory(demo))
+    reply = request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
+    assert reply.result_key == keys.robot_execution("eight-1")
+    result = _wait_result(session, reply.result_key, timeout=60)
+    assert result.status == "completed"
+    assert result.executed is not None
+    done = result.executed.trajectory
+    assert done.duration_s == pytest.approx(10.0, abs=0.02)
+    assert 1.0 / np.median(np.diff(done.t)) >= 499
+    err = np.linalg.norm(done.y - np.column_stack([np.interp(done.t, demo.t, demo.y[:, j]) for j in range(3)]), axis=1)
+    assert np.sqrt(np.mean(err**2)) < 1e-3
+
+
+@pytest.mark.parametrize(
+    ("payload", "field_or_text"),
+    [
+        (b"\x00\xffgarbage", "payload"),
+        (b'{"schema_version": 1}', "execution_id"),
+        (b'{"schema_version": 9, "execution_id": "x"}', "schema_version"),
+    ],
+)
+def test_bad_payloads_get_error_replies_and_the_service_stays_up(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, payload: bytes, field_or_text: str
+) -> None:
+    for key in (keys.ROBOT_EXECUTE, keys.ROBOT_MODE, keys.ROBOT_RECORD):
+        replies = list(session.get(key, payload=payload, timeout=5.0))
+        assert replies, key
+        err = replies[0].err
+        assert err is not None, key
+        error = m.decode(m.ErrorReply, err.payload.to_bytes())
+        assert error.key == key
+        assert error.message
+    assert robot.poll() is None
+    assert _mode(session, m.RobotMode.POSITION).mode == m.RobotMode.POSITION
+
+
+def test_trajectories_outside_the_workspace_are_rejected_with_the_reason(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=100.0))
+    y = demo.y.copy()
+    y[300] = [1.4, 0.0, 0.2]
+    from lap_common.core.trajectory import Trajectory
+
+    bad = m.TrajectoryMsg.from_trajectory(Trajectory(demo.t, y))
+    with pytest.raises(RemoteError, match="outside the reachable workspace"):
+        request(session, keys.ROBOT_EXECUTE, m.ExecuteRequest(execution_id="far", trajectory=bad), m.ExecuteReply, timeout=30)
+    fast = m.ExecuteRequest(execution_id="fast", trajectory=m.TrajectoryMsg.from_trajectory(demo), speed_scale=4.0)
+    with pytest.raises(RemoteError, match="would move at"):
+        request(session, keys.ROBOT_EXECUTE, fast, m.ExecuteReply, timeout=30)
+
+
+def test_a_wrench_from_another_process_moves_the_arm_in_impedance_mode(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    _mode(session, m.RobotMode.IMPEDANCE)
+    before = np.array(states.latest().ee_position)
+    pub = session.declare_publisher(keys.OPERATOR_WRENCH)
+    try:
+        for seq in range(150):  # 10 N along +y at 100 Hz for 1.5 s
+            pub.put(m.encode(m.OperatorWrench(seq=seq, stamp_s=time.time(), force=(0.0, 10.0, 0.0))))
+            time.sleep(0.01)
+        moved = np.array(states.latest().ee_position) - before
+    finally:
+        pub.undeclare()
+        _mode(session, m.RobotMode.POSITION)
+    assert moved[1] > 0.01  # about 10 N / 300 N/m
+    assert abs(moved[0]) < 0.01
+
+
+def test_stop_decelerates_and_reports_a_stopped_execution(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=100.0))
+    req = m.ExecuteRequest(execution_id="to-stop", trajectory=m.TrajectoryMsg.from_trajectory(demo))
+    reply = request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
+    time.sleep(0.3)
+    stop = request(session, keys.ROBOT_STOP, m.StopRequest(reason="test"), m.StopReply)
+    assert stop.stopped
+    assert stop.execution_id == "to-stop"
+    result = _wait_result(session, reply.result_key, timeout=10)
+    assert result.status == "stopped"
+
+
+def test_recording_a_demonstration_by_query(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    start = request(session, keys.ROBOT_RECORD, m.RecordRequest(action="start"), m.RecordReply)
+    assert start.samples == 0
+    with pytest.raises(RemoteError, match="already recording"):
+        request(session, keys.ROBOT_RECORD, m.RecordRequest(action="start"), m.RecordReply)
+    time.sleep(0.3)
+    stop = request(session, keys.ROBOT_RECORD, m.RecordRequest(action="stop"), m.RecordReply)
+    assert stop.recording is not None
+    assert stop.samples >= 20
+    with pytest.raises(RemoteError, match="not recording"):
+        request(session, keys.ROBOT_RECORD, m.RecordRequest(action="stop"), m.RecordReply)
+
+
+def test_robot_holds_when_the_wrench_stream_goes_quiet_in_free_drive(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    _mode(session, m.RobotMode.FREE_DRIVE)
+    pub = session.declare_publisher(keys.OPERATOR_WRENCH)
+    try:
+        for seq in range(30):
+            pub.put(m.encode(m.OperatorWrench(seq=seq, stamp_s=time.time(), force=(0.0, 0.0, 0.0))))
+            time.sleep(0.01)
+        assert states.latest().mode == m.RobotMode.FREE_DRIVE
+    finally:
+        pub.undeclare()
+    time.sleep(0.5)  # the stream has gone quiet: the watchdog holds position
+    assert states.latest().mode == m.RobotMode.POSITION
