@@ -91,9 +91,10 @@ def rtf_unpaced() -> dict[str, float]:
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
     with router_process(env=env) as router:
         cfg = client_config([router.endpoint], env={})
-        with Service("robot-sim-bench", config=cfg) as svc, zenoh.open(
-            client_config([router.endpoint], env={})
-        ) as client:
+        with (
+            Service("robot-sim-bench", config=cfg) as svc,
+            zenoh.open(client_config([router.endpoint], env={})) as client,
+        ):
             sim = Simulator()
             robot = RobotSim(svc, sim, Options(realtime=False), record=False)
             states = []
@@ -145,10 +146,18 @@ def run(quick: bool = False) -> dict[str, Any]:
 def format_table(result: dict[str, Any]) -> str:
     r = result["robot"]
     rows = [
-        ("rtf_unpaced", f"{r['rtf_unpaced']:.1f}", "eight 20 s, service + router, as fast as possible"),
+        (
+            "rtf_unpaced",
+            f"{r['rtf_unpaced']:.1f}",
+            "eight 20 s, service + router, as fast as possible",
+        ),
         ("tracking_rms_mm", f"{r['tracking_rms_mm']:.3f}", f"max {r['tracking_max_mm']:.3f} mm"),
         ("pen_contact_fraction", f"{r['pen_contact_fraction']:.4f}", "marker drawing on the plate"),
-        ("operator_reach_fraction", f"{r['operator_reach_fraction']:.3f}", "impedance mode, <= 40 N"),
+        (
+            "operator_reach_fraction",
+            f"{r['operator_reach_fraction']:.3f}",
+            "impedance mode, <= 40 N",
+        ),
         ("mode_switch_jump_mm", f"{r['mode_switch_jump_mm']:.3f}", "within 0.3 s of a switch"),
     ]
     lines = ["robot-sim (MuJoCo iiwa 14, 1 kHz)", f"{'figure':26}{'value':>10}  {'goal':8}  note"]

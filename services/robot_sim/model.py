@@ -110,12 +110,18 @@ def mjcf(spec: ModelSpec | None = None) -> str:
     tool = f"""
 {indent * 9}<site name="flange" pos="0 0 {_f(FLANGE_OFFSET)}"/>
 {indent * 9}<body name="tool" pos="0 0 {_f(FLANGE_OFFSET)}">
-{indent * 10}<geom class="link" type="cylinder" fromto="0 0 0 0 0 {_f(pen.holder_length_m - 0.03)}" size="0.025" mass="0.3"/>
+{indent * 10}<geom class="link" type="cylinder"
+{indent * 10}  fromto="0 0 0 0 0 {_f(pen.holder_length_m - 0.03)}" size="0.025" mass="0.3"/>
 {indent * 10}<site name="tcp" pos="0 0 {_f(pen.holder_length_m)}"/>
 {indent * 10}<body name="pen" pos="0 0 {_f(pen.holder_length_m)}">
-{indent * 11}<joint name="pen" type="slide" axis="0 0 1" range="{_f(-pen.travel_m)} 0.002" stiffness="{_f(pen.stiffness_n_m)}" springref="0" damping="{_f(pen.damping_n_s_m)}" limited="true"/>
-{indent * 11}<geom name="pen_body" class="link" fromto="0 0 -0.06 0 0 -0.012" size="0.006" contype="0" mass="{_f(pen.mass_kg)}"/>
-{indent * 11}<geom name="pen_tip" type="sphere" size="0.003" pos="0 0 -0.003" mass="0.001" contype="1" conaffinity="1" condim="3" friction="{_f(plate.friction)} 0.005 0.0001" solref="-5000 -100"/>
+{indent * 11}<joint name="pen" type="slide" axis="0 0 1" range="{_f(-pen.travel_m)} 0.002"
+{indent * 11}  stiffness="{_f(pen.stiffness_n_m)}" springref="0"
+{indent * 11}  damping="{_f(pen.damping_n_s_m)}" limited="true"/>
+{indent * 11}<geom name="pen_body" class="link" fromto="0 0 -0.06 0 0 -0.012" size="0.006"
+{indent * 11}  contype="0" mass="{_f(pen.mass_kg)}"/>
+{indent * 11}<geom name="pen_tip" type="sphere" size="0.003" pos="0 0 -0.003" mass="0.001"
+{indent * 11}  contype="1" conaffinity="1" condim="3"
+{indent * 11}  friction="{_f(plate.friction)} 0.005 0.0001" solref="-5000 -100"/>
 {indent * 11}<site name="pen_tip" pos="0 0 0"/>
 {indent * 10}</body>
 {indent * 9}</body>"""
@@ -129,7 +135,8 @@ def mjcf(spec: ModelSpec | None = None) -> str:
     sx, sy = plate.size_m
     return f"""<mujoco model="lap_iiwa14">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{_f(spec.timestep_s)}" integrator="implicitfast" cone="elliptic" gravity="0 0 -9.81"/>
+  <option timestep="{_f(spec.timestep_s)}" integrator="implicitfast" cone="elliptic"
+      gravity="0 0 -9.81"/>
   <default>
     <default class="link">
       <geom type="capsule" contype="2" conaffinity="0" rgba="1 0.5 0.1 1"/>
@@ -137,10 +144,14 @@ def mjcf(spec: ModelSpec | None = None) -> str:
   </default>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1"/>
-    <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.001" contype="1" conaffinity="3" rgba="0.3 0.3 0.3 1"/>
-    <geom name="base" type="cylinder" fromto="0 0 0 0 0 0.1575" size="0.09" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.001" contype="1" conaffinity="3"
+        rgba="0.3 0.3 0.3 1"/>
+    <geom name="base" type="cylinder" fromto="0 0 0 0 0 0.1575" size="0.09" contype="0"
+        conaffinity="0" rgba="0.3 0.3 0.3 1"/>
     <body name="plate" pos="{_f(px)} {_f(py)} {_f(plate.surface_m - plate.thickness_m / 2)}">
-      <geom name="plate" type="box" size="{_f(sx / 2)} {_f(sy / 2)} {_f(plate.thickness_m / 2)}" contype="1" conaffinity="3" friction="{_f(plate.friction)} 0.005 0.0001" rgba="0.8 0.9 1 0.5"/>
+      <geom name="plate" type="box" size="{_f(sx / 2)} {_f(sy / 2)} {_f(plate.thickness_m / 2)}"
+          contype="1" conaffinity="3" friction="{_f(plate.friction)} 0.005 0.0001"
+          rgba="0.8 0.9 1 0.5"/>
     </body>
     <body name="robot">
 {chr(10).join(bodies)}{tool}
@@ -154,7 +165,9 @@ def mjcf(spec: ModelSpec | None = None) -> str:
 """
 
 
-def forward_kinematics(q: np.ndarray, holder_length_m: float = PenSpec().holder_length_m) -> np.ndarray:
+def forward_kinematics(
+    q: np.ndarray, holder_length_m: float = PenSpec().holder_length_m
+) -> np.ndarray:
     """TCP pose from the datasheet chain alone (no MuJoCo): 4x4 homogeneous matrix.
 
     ``q`` (7,) rad. An independent check of the MJCF's kinematics.

@@ -357,7 +357,13 @@ class RobotSim:
     def _buffer_rerun(self) -> None:
         sim = self.sim
         self._rerun_buf.append(
-            (sim.time, sim.tcp_position(), sim.data.qpos[:7].copy(), sim.pen_force(), sim.pen_drawing())
+            (
+                sim.time,
+                sim.tcp_position(),
+                sim.data.qpos[:7].copy(),
+                sim.pen_force(),
+                sim.pen_drawing(),
+            )
         )
         if len(self._rerun_buf) >= 50:
             self._flush_rerun()

@@ -54,7 +54,7 @@ class Mode(enum.StrEnum):
     FREEDRIVE = "freedrive"
 
 
-class TrajectoryRejected(ValueError):
+class TrajectoryRejected(ValueError):  # noqa: N818 - reads as what happened
     """A trajectory the robot must not execute; the message says why."""
 
 
@@ -438,8 +438,7 @@ class Simulator:
             q = self.inverse_kinematics(ys[k], q, iterations=20, data=data)
             qs[k] = q
         x_err = max(
-            float(np.linalg.norm(self._kinematics(qs[k], data)[0] - ys[k]))
-            for k in range(0, n, 5)
+            float(np.linalg.norm(self._kinematics(qs[k], data)[0] - ys[k])) for k in range(0, n, 5)
         )
         if x_err > 0.002:
             raise TrajectoryRejected(
@@ -625,7 +624,9 @@ class Simulator:
         """One step of differential IK on the commanded joints."""
         c = self.control
         x, R, J = self._kinematics(self.q_cmd)
-        v = np.concatenate([v_ref + c.ik_gain_1_s * (x_ref - x), c.ik_gain_1_s * _orientation_error(R, TOOL_DOWN)])
+        v = np.concatenate(
+            [v_ref + c.ik_gain_1_s * (x_ref - x), c.ik_gain_1_s * _orientation_error(R, TOOL_DOWN)]
+        )
         dq = _dls(J, v, 1e-4) + _nullspace(J) @ (c.null_gain_1_s * (self.posture - self.q_cmd))
         limit = JOINT_SPEED * c.velocity_margin
         scale = float(np.max(np.abs(dq) / limit))

@@ -162,7 +162,10 @@ def test_execute_the_eight_and_receive_what_the_robot_did(
     done = result.executed.trajectory
     assert done.duration_s == pytest.approx(10.0, abs=0.02)
     assert 1.0 / np.median(np.diff(done.t)) >= 499
-    err = np.linalg.norm(done.y - np.column_stack([np.interp(done.t, demo.t, demo.y[:, j]) for j in range(3)]), axis=1)
+    err = np.linalg.norm(
+        done.y - np.column_stack([np.interp(done.t, demo.t, demo.y[:, j]) for j in range(3)]),
+        axis=1,
+    )
     assert np.sqrt(np.mean(err**2)) < 1e-3
 
 
@@ -199,8 +202,16 @@ def test_trajectories_outside_the_workspace_are_rejected_with_the_reason(
 
     bad = m.TrajectoryMsg.from_trajectory(Trajectory(demo.t, y))
     with pytest.raises(RemoteError, match="outside the reachable workspace"):
-        request(session, keys.ROBOT_EXECUTE, m.ExecuteRequest(execution_id="far", trajectory=bad), m.ExecuteReply, timeout=30)
-    fast = m.ExecuteRequest(execution_id="fast", trajectory=m.TrajectoryMsg.from_trajectory(demo), speed_scale=4.0)
+        request(
+            session,
+            keys.ROBOT_EXECUTE,
+            m.ExecuteRequest(execution_id="far", trajectory=bad),
+            m.ExecuteReply,
+            timeout=30,
+        )
+    fast = m.ExecuteRequest(
+        execution_id="fast", trajectory=m.TrajectoryMsg.from_trajectory(demo), speed_scale=4.0
+    )
     with pytest.raises(RemoteError, match="would move at"):
         request(session, keys.ROBOT_EXECUTE, fast, m.ExecuteReply, timeout=30)
 
@@ -213,7 +224,9 @@ def test_a_wrench_from_another_process_moves_the_arm_in_impedance_mode(
     pub = session.declare_publisher(keys.OPERATOR_WRENCH)
     try:
         for seq in range(150):  # 10 N along +y at 100 Hz for 1.5 s
-            pub.put(m.encode(m.OperatorWrench(seq=seq, stamp_s=time.time(), force=(0.0, 10.0, 0.0))))
+            pub.put(
+                m.encode(m.OperatorWrench(seq=seq, stamp_s=time.time(), force=(0.0, 10.0, 0.0)))
+            )
             time.sleep(0.01)
         moved = np.array(states.latest().ee_position) - before
     finally:
