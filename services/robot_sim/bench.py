@@ -21,6 +21,10 @@ mode_switch_jump_mm
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import tempfile
 import time
 from typing import Any
 
@@ -30,11 +34,10 @@ import zenoh
 from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
-from lap_common.runtime import Service, request
+from lap_common.runtime import request
 from lap_common.supervisor import router_process
 from lap_common.zenoh_config import client_config
 from services.robot_sim.scenarios import correct
-from services.robot_sim.service import Options, RobotSim
 from services.robot_sim.sim import Mode, Simulator
 
 EIGHT = EightSpec(duration_s=20.0)
@@ -87,41 +90,63 @@ def switch_jump() -> float:
 
 
 def rtf_unpaced() -> dict[str, float]:
+    """robot-sim as its own process (``--fast``) on a router; the figure from its state stream."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
     with router_process(env=env) as router:
-        cfg = client_config([router.endpoint], env={})
-        with (
-            Service("robot-sim-bench", config=cfg) as svc,
-            zenoh.open(client_config([router.endpoint], env={})) as client,
-        ):
-            sim = Simulator()
-            robot = RobotSim(svc, sim, Options(realtime=False), record=False)
-            states = []
-            sub = client.declare_subscriber(keys.ROBOT_STATE, lambda s: states.append(1))
-            robot.start()
-            try:
-                req = m.ExecuteRequest(
-                    execution_id="rtf", trajectory=m.TrajectoryMsg.from_trajectory(demo)
-                )
+        child_env = dict(env, LAP_ZENOH_CONNECT=router.endpoint, LAP_SESSION="bench-robot")
+        child_env["LAP_RECORDINGS_DIR"] = tempfile.mkdtemp(prefix="lap-bench-robot-")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.robot_sim", "--fast"],
+            env=child_env,
+            start_new_session=True,
+        )
+        try:
+            with zenoh.open(client_config([router.endpoint], env={})) as client:
+                _wait_alive(client, proc)
+                states: list[tuple[float, float]] = []
                 done: list[float] = []
+                sub = client.declare_subscriber(
+                    keys.ROBOT_STATE,
+                    lambda s: states.append(
+                        (time.monotonic(), m.decode(m.RobotState, s.payload.to_bytes()).sim_time_s)
+                    ),
+                )
                 res = client.declare_subscriber(
                     keys.robot_execution("rtf"), lambda s: done.append(time.monotonic())
                 )
+                req = m.ExecuteRequest(
+                    execution_id="rtf", trajectory=m.TrajectoryMsg.from_trajectory(demo)
+                )
                 request(client, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=60)
-                # from the reply (validation done) to the result: stepping, control, state
-                t_sim0 = sim.time
                 t0 = time.monotonic()
                 while not done and time.monotonic() - t0 < 120:
-                    time.sleep(0.002)
-                wall = (done[0] if done else time.monotonic()) - t0
-                sim_s = sim.time - t_sim0
+                    time.sleep(0.01)
                 res.undeclare()
-            finally:
-                svc.stop()
-                robot.join()
                 sub.undeclare()
-    return {"rtf_unpaced": sim_s / wall, "states_received": float(len(states))}
+        finally:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    run = [s for s in states if t0 <= s[0] <= (done[0] if done else np.inf)]
+    (w0, s0), (w1, s1) = run[0], run[-1]
+    return {"rtf_unpaced": (s1 - s0) / (w1 - w0), "states_received": float(len(run))}
+
+
+def _wait_alive(client: zenoh.Session, proc: subprocess.Popen[bytes]) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if any(
+            r.ok is not None for r in client.liveliness().get(keys.alive("robot-sim"), timeout=1.0)
+        ):
+            return
+        if proc.poll() is not None:
+            raise RuntimeError("robot-sim exited during start-up")
+        time.sleep(0.2)
+    raise RuntimeError("robot-sim did not come up within 60 s")
 
 
 def run(quick: bool = False) -> dict[str, Any]:

@@ -269,9 +269,9 @@ class Simulator:
         kin.qpos[7] = 0.0
         mujoco.mj_kinematics(self.model, kin)
         mujoco.mj_comPos(self.model, kin)
-        jacp, jacr = np.zeros((3, self.model.nv)), np.zeros((3, self.model.nv))
-        mujoco.mj_jacSite(self.model, kin, jacp, jacr, self.tcp_site)
-        J = np.vstack([jacp[:, :7], jacr[:, :7]])
+        jac = np.zeros((6, self.model.nv))
+        mujoco.mj_jacSite(self.model, kin, jac[:3], jac[3:], self.tcp_site)
+        J = jac[:, :7].copy()
         return (
             kin.site_xpos[self.tcp_site].copy(),
             kin.site_xmat[self.tcp_site].reshape(3, 3).copy(),
@@ -294,8 +294,12 @@ class Simulator:
         return np.asarray(self.data.site_xpos[self.pen_site]).copy()
 
     def jacobian(self) -> np.ndarray:
+        """6x7 Jacobian of the TCP (linear rows first) at the current state."""
         mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.tcp_site)
-        return np.vstack([self._jacp[:, :7], self._jacr[:, :7]])
+        J = np.empty((6, 7))
+        J[:3] = self._jacp[:, :7]
+        J[3:] = self._jacr[:, :7]
+        return J
 
     def tcp_twist(self) -> np.ndarray:
         """Linear (m/s) and angular (rad/s) velocity of the TCP, (6,)."""
@@ -550,9 +554,10 @@ class Simulator:
             for source in self.wrench_sources:
                 f, t = source(self.time, x, twist[:3], tool_z, twist[3:])
                 force, torque = force + f, torque + t
-            self._qfrc[:] = 0.0
-            mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
-            d.qfrc_applied[:] = self._qfrc
+            if force.any() or torque.any():
+                self._qfrc[:] = 0.0
+                mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
+                d.qfrc_applied[:] = self._qfrc
         self.last_wrench = (force, torque)
         mujoco.mj_step2(m, d)
         self._steps += 1
@@ -624,10 +629,12 @@ class Simulator:
         """One step of differential IK on the commanded joints."""
         c = self.control
         x, R, J = self._kinematics(self.q_cmd)
-        v = np.concatenate(
-            [v_ref + c.ik_gain_1_s * (x_ref - x), c.ik_gain_1_s * _orientation_error(R, TOOL_DOWN)]
-        )
-        dq = _dls(J, v, 1e-4) + _nullspace(J) @ (c.null_gain_1_s * (self.posture - self.q_cmd))
+        v = np.empty(6)
+        v[:3] = v_ref + c.ik_gain_1_s * (x_ref - x)
+        v[3:] = c.ik_gain_1_s * _orientation_error(R, TOOL_DOWN)
+        pinv = J.T @ np.linalg.inv(J @ J.T + 1e-4 * _I6)  # damped: bounded near singularities
+        null = c.null_gain_1_s * (self.posture - self.q_cmd)
+        dq = pinv @ v + null - pinv @ (J @ null)
         limit = JOINT_SPEED * c.velocity_margin
         scale = float(np.max(np.abs(dq) / limit))
         if scale > 1.0:
@@ -635,8 +642,9 @@ class Simulator:
         q_next = self.q_cmd + dq * self.dt
         hi = JOINT_RANGE - c.range_margin_rad
         blocked = np.abs(q_next) > hi
-        dq[blocked] = 0.0
-        q_next = np.clip(q_next, -hi, hi)
+        if blocked.any():
+            dq[blocked] = 0.0
+            q_next = np.minimum(np.maximum(q_next, -hi), hi)
         ddq = (dq - self.dq_cmd) / self.dt
         self._ddq_cmd += 0.2 * (ddq - self._ddq_cmd)  # light filter of the feedforward
         self.q_cmd = q_next
@@ -664,8 +672,8 @@ def _orientation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     """Rotation vector (axis times angle, world frame) taking ``R`` to ``R_ref``."""
     E = R_ref @ R.T
     vee = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    cos = float(np.clip((np.trace(E) - 1.0) / 2.0, -1.0, 1.0))
-    sin = float(np.linalg.norm(vee))
+    cos = max(-1.0, min(1.0, 0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0)))
+    sin = math.sqrt(vee[0] * vee[0] + vee[1] * vee[1] + vee[2] * vee[2])
     angle = math.atan2(sin, cos)
     if sin < 1e-9:
         if cos > 0:
