@@ -187,10 +187,11 @@ def test_key_table_names_real_messages() -> None:
         keys.alive("*")
 
 
-def test_docs_list_every_key() -> None:
+@pytest.mark.parametrize("doc", ["docs/backbone.md", "README.md"])
+def test_docs_list_every_key(doc: str) -> None:
     from pathlib import Path
 
-    doc = (Path(__file__).resolve().parents[2] / "docs" / "backbone.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / doc).read_text()
     for spec in keys.KEYS:
         row = f"| `{spec.key}` | {spec.kind} |"
-        assert row in doc, f"docs/backbone.md does not list {spec.key} as {spec.kind}"
+        assert row in text, f"{doc} does not list {spec.key} as {spec.kind}"
