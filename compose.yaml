@@ -1,0 +1,47 @@
+# LAP on Docker: the Zenoh router (zenohd) and one container per service.
+#
+#   docker compose up -d                      # router + services
+#   docker compose run --rm demo              # the eight-figure experiment (profile "demo")
+#   docker compose logs -f robot-sim
+#
+# Host networking: every container talks to zenohd on tcp/127.0.0.1:7447 and nothing
+# listens beyond loopback (the router's configuration binds 127.0.0.1 only, and
+# multicast scouting is off). It is also the only networking available where the
+# engine runs with --bridge=none.
+name: lap
+
+x-lap: &lap
+  image: lap:0.1.0
+  build:
+    context: .
+    args:
+      BASE_IMAGE: python:3.11-slim-bookworm
+  network_mode: host
+  environment:
+    LAP_ZENOH_CONNECT: tcp/127.0.0.1:7447
+    LAP_SESSION: ${LAP_SESSION:-compose}
+    LAP_DATA_DIR: /data
+    LAP_RECORDINGS_DIR: /recordings
+  volumes:
+    - data:/data
+    - recordings:/recordings
+  depends_on:
+    - zenohd
+  restart: unless-stopped
+
+services:
+  zenohd:
+    image: eclipse/zenoh:1.10.2  # the same Zenoh release as the pinned Python binding
+    network_mode: host
+    command: ["-c", "/etc/lap/zenoh-router.json5"]
+    volumes:
+      - ./config/zenoh-router.json5:/etc/lap/zenoh-router.json5:ro
+    restart: unless-stopped
+
+  robot-sim:
+    <<: *lap
+    command: ["python", "-m", "services.robot_sim"]
+
+volumes:
+  data: {}
+  recordings: {}
