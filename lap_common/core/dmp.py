@@ -49,7 +49,6 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-import scipy.signal
 from numpy.typing import NDArray
 
 from lap_common.core.approximators import BSplineLS, FittedFunction, FunctionApproximator, Target
@@ -125,6 +124,8 @@ def _filters(
     Returns (zoh, foh): zero-order hold is exact for a constant input, first-
     order hold for a piecewise-linear one.
     """
+    import scipy.signal  # 0.8 s to import: only integrated rollouts need it
+
     a = np.array([[0.0, 1.0], [-stiffness, -alpha_z]])
     b = np.array([[0.0], [1.0]])
     c = np.eye(2)
@@ -152,6 +153,8 @@ def integrate(f: FloatArray, du: float, params: DMPParams) -> tuple[FloatArray, 
     e, e1 : arrays, shape (n, d)
         The exact solution and its derivative d/du at the grid points.
     """
+    import scipy.signal  # imported here: see _filters
+
     (num_z, den_z), (num_f, den_f) = _filters(float(du), params.alpha_z, params.stiffness)
     f0 = f[:1]
     step = np.broadcast_to(f0, f.shape)
@@ -178,6 +181,8 @@ def forcing_target(
     samples (odd; 0 picks about 1 % of the samples, at least 7): the classic
     recipe for an LWR fit, which needs the twice-differentiated trajectory.
     """
+    import scipy.signal  # imported here: see _filters
+
     n = y.shape[0]
     du = float(u[1] - u[0])
     if window <= 0:
