@@ -4,26 +4,20 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from lap_common.cli.common import CommandError, SubParsers, print_json
-from lap_common.core import dmp
-from lap_common.core.adaptation import (
+from lap_common.core.defaults import (
+    APPROXIMATOR_NAMES,
+    DEFAULT_KERNELS,
     DEFAULT_THRESHOLD_M,
     DEFAULT_WINDOW,
     SPLICES,
-    AdaptationError,
-    AdaptResult,
-    adapt,
 )
-from lap_common.core.approximators import APPROXIMATORS, make_approximator
-from lap_common.core.trajectory import (
-    AXES,
-    Trajectory,
-    TrajectoryError,
-    read_trajectory,
-    write_trajectory,
-)
+
+if TYPE_CHECKING:
+    from lap_common.core.adaptation import AdaptResult
+    from lap_common.core.trajectory import Trajectory
 
 
 def register(sub: SubParsers) -> None:
@@ -66,8 +60,10 @@ def register(sub: SubParsers) -> None:
         help=f"automatic segment: deviation that marks a correction, m "
         f"(default {DEFAULT_THRESHOLD_M})",
     )
-    p.add_argument("--approximator", choices=sorted(APPROXIMATORS), default="bspline")
-    p.add_argument("--kernels", type=int, default=100, metavar="N", help="basis functions")
+    p.add_argument("--approximator", choices=APPROXIMATOR_NAMES, default=APPROXIMATOR_NAMES[0])
+    p.add_argument(
+        "--kernels", type=int, default=DEFAULT_KERNELS, metavar="N", help="basis functions"
+    )
     p.add_argument("--out", metavar="L2.csv", help="write L2 on L1's time grid (.csv or .npz)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(handler=run)
@@ -102,6 +98,8 @@ def parse_window(text: str) -> int | float:
 
 
 def _read(path: str) -> Trajectory:
+    from lap_common.core.trajectory import TrajectoryError, read_trajectory
+
     try:
         return read_trajectory(path)
     except TrajectoryError as exc:
@@ -109,6 +107,12 @@ def _read(path: str) -> Trajectory:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the numerical core (numpy, scipy) is imported only when the command runs
+    from lap_common.core import dmp
+    from lap_common.core.adaptation import AdaptationError, adapt
+    from lap_common.core.approximators import make_approximator
+    from lap_common.core.trajectory import write_trajectory
+
     region = parse_region(args.region)
     window = parse_window(args.window)
     if args.kernels < 10:
@@ -190,6 +194,8 @@ def to_report(result: AdaptResult, learn_ms: float) -> dict[str, Any]:
 
 def format_report(r: dict[str, Any]) -> str:
     """The paper's Tables 1 and 2, as text."""
+    from lap_common.core.trajectory import AXES
+
     dims = len(r["mse_mm2"]["L1_vs_D2"]["full"])
     names = [a.upper() for a in AXES[:dims]] + [f"Q{j}" for j in range(len(AXES), dims)]
     seg = r["segment"]

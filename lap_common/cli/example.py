@@ -6,8 +6,6 @@ import argparse
 from pathlib import Path
 
 from lap_common.cli.common import CommandError, SubParsers
-from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
-from lap_common.core.trajectory import write_trajectory
 
 
 def register(sub: SubParsers) -> None:
@@ -31,6 +29,9 @@ def register(sub: SubParsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+    from lap_common.core.trajectory import write_trajectory
+
     for name in ("duration", "rate", "d2_rate"):
         if not getattr(args, name) > 0:
             raise CommandError(f"--{name.replace('_', '-')} must be > 0")

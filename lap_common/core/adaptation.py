@@ -56,6 +56,13 @@ from numpy.typing import NDArray
 
 from lap_common.core.alignment import Alignment, align, retime_linear
 from lap_common.core.approximators import LWR, BSplineLS, LWRFunction, SplineFunction
+from lap_common.core.defaults import (
+    DEFAULT_THRESHOLD_M,
+    DEFAULT_TRANSITION_FRACTION,
+    DEFAULT_WINDOW,
+    SPLICES,
+    Splice,
+)
 from lap_common.core.dmp import (
     DMP,
     DMPParams,
@@ -69,15 +76,6 @@ from lap_common.core.metrics import deviation_mm, jumps_at, mse_mm2
 from lap_common.core.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
-Splice = Literal["smooth", "hard"]
-SPLICES: tuple[Splice, ...] = ("smooth", "hard")
-
-#: Default window extension at both ends of the segment, samples (the paper's).
-DEFAULT_WINDOW = 20
-#: Default deviation that marks a correction when neither region nor flags are given, m.
-DEFAULT_THRESHOLD_M = 0.0015
-#: Shortest default taper at each end of a smooth splice, as a fraction of the segment.
-DEFAULT_TRANSITION_FRACTION = 0.03
 #: The default taper is lengthened so that it adds at most about this acceleration, m/s².
 TAPER_ACCEL_M_S2 = 1.0
 #: Fewest samples of L(n) a segment may cover.

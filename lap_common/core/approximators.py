@@ -56,6 +56,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 from scipy.interpolate import BSpline
 
+from lap_common.core.defaults import APPROXIMATOR_NAMES
+
 FloatArray = NDArray[np.float64]
 Target = Literal["position", "forcing"]
 
@@ -339,6 +341,7 @@ class BSplineLS:
 
 
 APPROXIMATORS: dict[str, type[LWR] | type[BSplineLS]] = {"bspline": BSplineLS, "lwr": LWR}
+assert tuple(APPROXIMATORS) == APPROXIMATOR_NAMES
 
 
 def make_approximator(name: str, n_basis: int = 100) -> LWR | BSplineLS:
