@@ -59,6 +59,7 @@ def robot(
         env=env,
         start_new_session=True,
     )
+    proc.recordings = tmp / "recordings" / "test-robot"  # type: ignore[attr-defined]
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -279,3 +280,38 @@ def test_robot_holds_when_the_wrench_stream_goes_quiet_in_free_drive(
         pub.undeclare()
     time.sleep(0.5)  # the stream has gone quiet: the watchdog holds position
     assert states.latest().mode == m.RobotMode.POSITION
+
+
+def test_garbage_on_the_wrench_stream_is_counted_and_ignored(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    pub = session.declare_publisher(keys.OPERATOR_WRENCH)
+    try:
+        for payload in (b"\x00\x01", b"{}", b'{"schema_version": 1, "seq": -1}'):
+            pub.put(payload)
+        time.sleep(0.3)
+    finally:
+        pub.undeclare()
+    info = request(session, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo)
+    assert info.counters[f"{keys.OPERATOR_WRENCH}:rejected"] >= 3
+    assert robot.poll() is None
+
+
+def test_zz_the_recording_holds_the_robot(
+    robot: subprocess.Popen[bytes], session: zenoh.Session
+) -> None:
+    """Last in the module: stops the service and reads its .rrd back."""
+    os.killpg(robot.pid, signal.SIGINT)
+    assert robot.wait(timeout=20) == 0
+    from lap_common.recording import read_rrd
+
+    data = read_rrd(sorted(robot.recordings.glob("*.rrd")))  # type: ignore[attr-defined]
+    for axis in "xyz":
+        ee = data.scalars(f"/robot/ee/{axis}")
+        assert ee.values.size > 10
+    assert data.scalars("/robot/joints/a4").values.size > 10
+    assert data.scalars("/robot/pen_force").values.max() > 0.5
+    assert any("/path3d/" in e for e in data.entities)  # the pen trace
+    texts = " ".join(data.texts())
+    assert "mode position -> impedance" in texts
+    assert "execution eight-1 completed" in texts
