@@ -46,7 +46,8 @@ def test_the_router_file_is_shared_and_hardened() -> None:
     assert zc.get_json(cfg, "mode") == "router"
     assert zc.get_json(cfg, "listen/endpoints") == ["tcp/127.0.0.1:17447"]
     assert zc.get_json(cfg, "scouting/multicast/enabled") is False
-    assert zc.get_json(cfg, "plugins/rest/http_port") == 8000  # for zenohd in compose
+    # for zenohd in compose: REST on loopback only
+    assert zc.get_json(cfg, "plugins/rest/http_port") == "127.0.0.1:8000"
 
 
 def test_credentials_both_or_neither(tmp_path: Path) -> None:
