@@ -42,6 +42,10 @@ services:
     <<: *lap
     command: ["python", "-m", "services.robot_sim"]
 
+  speech:
+    <<: *lap
+    command: ["python", "-m", "services.speech"]
+
 volumes:
   data: {}
   recordings: {}

@@ -5,6 +5,27 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 python="${PYTHON:-python3}"
+# Debian packages: espeak-ng and sox (speech test audio), libportaudio2 (the microphone).
+# Installed only when missing; that needs root (CI runs this as root on a fresh machine).
+need=()
+command -v espeak-ng > /dev/null 2>&1 || need+=(espeak-ng)
+command -v sox > /dev/null 2>&1 || need+=(sox)
+compgen -G "/usr/lib/*/libportaudio.so.2*" > /dev/null \
+    || compgen -G "/usr/lib/libportaudio.so.2*" > /dev/null || need+=(libportaudio2)
+if [ "${#need[@]}" -gt 0 ]; then
+    if [ "$(id -u)" -ne 0 ] || ! command -v apt-get > /dev/null 2>&1; then
+        echo "setup: missing Debian packages: ${need[*]}; install them as root:" \
+            "apt-get install -y --no-install-recommends ${need[*]}" >&2
+        exit 1
+    fi
+    echo "setup: installing ${need[*]} with apt-get (log: /tmp/lap-apt.log)"
+    if ! { apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y \
+        --no-install-recommends "${need[@]}"; } > /tmp/lap-apt.log 2>&1; then
+        tail -n 30 /tmp/lap-apt.log >&2
+        echo "setup: apt-get install ${need[*]} failed; the full log is /tmp/lap-apt.log" >&2
+        exit 1
+    fi
+fi
 if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
     echo "setup: Python >= 3.11 is required (found $("$python" --version 2>&1))" >&2
     exit 1

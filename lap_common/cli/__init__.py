@@ -12,10 +12,13 @@ from lap_common import __version__
 from lap_common.cli import (
     adapt,
     bench,
+    commands,
     example,
+    mic,
     router,
     schemas,
     status,
+    transcribe,
     up,
 )
 from lap_common.cli.common import CommandError
@@ -31,7 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lap {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in (adapt, bench, example, router, schemas, status, up):
+    for module in (
+        adapt,
+        bench,
+        commands,
+        example,
+        mic,
+        router,
+        schemas,
+            status,
+        transcribe,
+        up,
+    ):
         module.register(sub)
     return parser
 

@@ -11,6 +11,7 @@ from lap_common.cli.common import CommandError, SubParsers, print_json
 SUITES = {
     "core": "lap_common.bench.core",
     "bus": "lap_common.bench.bus",
+    "speech": "lap_common.bench.speech",
     "robot": "services.robot_sim.bench",
 }
 

@@ -1,0 +1,1 @@
+"""Voice commands: language packs, the Vosk command recogniser, audio in, the service."""

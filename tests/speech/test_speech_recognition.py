@@ -1,0 +1,91 @@
+"""The recogniser on real espeak-ng speech through the real Korean Vosk model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lap_common.cli import main
+from lap_common.messages import VoiceCommand
+from lap_common.speech import synth
+from lap_common.speech.audio import Audio, AudioError, resample
+from lap_common.speech.corpus import NON_COMMANDS_EN, NON_COMMANDS_KO
+from lap_common.speech.recognizer import Engine
+
+
+def _commands(engine: Engine, a: Audio) -> list[str]:
+    return [d.command.value for d in engine.transcribe(a.pcm, a.sample_rate_hz)]
+
+
+def test_every_phrase_in_three_voice_variants_and_with_noise(engine: Engine) -> None:
+    for command, phrases in engine.pack.commands.items():
+        for phrase in phrases:
+            clean = noisy = 0
+            for v in synth.VARIANTS:
+                a = synth.speak(phrase, "ko", v)
+                clean += _commands(engine, a) == [command.value]
+                noisy += _commands(engine, synth.add_noise(a, 20.0, seed=3)) == [command.value]
+            assert clean >= 3, f"{phrase!r} ({command.value}) recognised in {clean}/4 variants"
+            assert noisy >= 1, f"{phrase!r} ({command.value}) never recognised with noise"
+
+
+@pytest.mark.parametrize(("lang", "sentences"), [("ko", NON_COMMANDS_KO), ("en", NON_COMMANDS_EN)])
+def test_no_command_from_non_command_speech(engine: Engine, lang: str, sentences) -> None:  # type: ignore[no-untyped-def]
+    assert len(sentences) >= 20
+    heard = {s: d for s in sentences if (d := _commands(engine, synth.speak(s, lang)))}
+    assert heard == {}
+
+
+@pytest.mark.parametrize("kind", ["white", "pink", "babble"])
+def test_no_command_from_noise(engine: Engine, kind: str) -> None:
+    a = Audio(synth.noise(6.0, 16000, -20.0, seed=11, kind=kind), 16000)
+    assert _commands(engine, a) == []
+    assert _commands(engine, Audio(np.zeros(16000 * 3, np.int16), 16000)) == []
+
+
+def test_times_chunking_and_sample_rates(engine: Engine) -> None:
+    """Commands inside a longer stream: times in the stream; any chunking; 8-48 kHz input."""
+    a = synth.speak("비상 정지")
+    b = synth.speak("녹화 시작")
+    gap = synth.silence(1.0, a.sample_rate_hz)
+    pcm = np.concatenate([gap, a.pcm, gap, b.pcm])
+    whole = engine.transcribe(pcm, a.sample_rate_hz)
+    assert [d.command for d in whole] == [VoiceCommand.HALT, VoiceCommand.RECORD]
+    t_b = (2 * len(gap) + len(a.pcm)) / a.sample_rate_hz
+    assert 1.0 <= whole[0].t_start < whole[0].t_end < t_b <= whole[1].t_start + 0.35
+    s = engine.stream(a.sample_rate_hz)
+    got = []
+    for i in range(0, len(pcm), 777):  # odd chunk sizes, as a network delivers them
+        got += s.feed(pcm[i : i + 777])
+    got += s.flush()
+    assert [(d.command, round(d.t_start, 1)) for d in got] == [
+        (d.command, round(d.t_start, 1)) for d in whole
+    ]
+    for rate in (16000, 44100, 48000):
+        r = resample(a.pcm, a.sample_rate_hz, rate)
+        assert _commands(engine, Audio(r, rate)) == ["halt"], rate
+    with pytest.raises(AudioError, match=r"8000 Hz is outside 16000\.\.48000 Hz"):
+        engine.stream(8000)
+
+
+def test_lap_transcribe_json(wav, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
+    halt = wav("비상 정지", name="halt.wav")
+    other = wav("안녕하세요 오늘 날씨가 좋네요", name="hello.wav")
+    two = Path(str(halt).replace("halt.wav", "two.wav"))
+    from lap_common.speech.audio import read_wav, write_wav
+
+    a, b = read_wav(halt), read_wav(wav("위치 모드", name="pos.wav"))
+    write_wav(two, np.concatenate([a.pcm, synth.silence(0.8, 22050), b.pcm]), 22050)
+    assert main(["transcribe", str(halt), str(other), str(two), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == [str(halt), str(other), str(two)]
+    assert out[str(other)] == []
+    (h,) = out[str(halt)]
+    assert set(h) == {"command", "phrase", "confidence", "t_start", "t_end"}
+    assert h["command"] == "halt" and h["phrase"] == "비상 정지" and 0.7 <= h["confidence"] <= 1
+    assert [d["command"] for d in out[str(two)]] == ["halt", "position"]
+    assert main(["transcribe", str(halt)]) == 0
+    assert "halt" in capsys.readouterr().out

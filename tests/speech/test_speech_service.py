@@ -1,0 +1,215 @@
+"""The running speech service over Zenoh: commands from audio streams, no command from other
+speech, bad chunks rejected and counted while it keeps serving, the Rerun log, ``lap mic``."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from lap_common import keys, recording
+from lap_common import messages as m
+from lap_common.runtime import request
+from lap_common.speech import synth
+from lap_common.speech.audio import write_wav
+from lap_common.speech.mic import AudioPublisher, stream_pcm
+from lap_common.supervisor import lap_command
+from lap_common.zenoh_config import client_config
+
+
+@pytest.fixture
+def bus(speech_service) -> Iterator[tuple[zenoh.Session, queue.SimpleQueue[m.SpeechCommand]]]:  # type: ignore[no-untyped-def]
+    session = zenoh.open(client_config([speech_service.router.endpoint], env={}))
+    got: queue.SimpleQueue[m.SpeechCommand] = queue.SimpleQueue()
+    sub = session.declare_subscriber(
+        keys.SPEECH_COMMAND,
+        lambda s: got.put(m.SpeechCommand.model_validate_json(s.payload.to_bytes())),
+    )
+    try:
+        yield session, got
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def _drain(q: queue.SimpleQueue[m.SpeechCommand], wait_s: float) -> list[m.SpeechCommand]:
+    out, deadline = [], time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            out.append(q.get(timeout=0.05))
+    return out
+
+
+def _counters(session: zenoh.Session) -> dict[str, int]:
+    return request(session, keys.status("speech"), None, m.StatusInfo, timeout=5.0).counters
+
+
+def test_commands_over_zenoh_and_nothing_else(bus, speech_service) -> None:  # type: ignore[no-untyped-def]
+    session, got = bus
+    pub = AudioPublisher(session, "t1")
+    rate = 22050
+    parts = [
+        synth.speak("비상 정지"),
+        synth.speak("안녕하세요 오늘 날씨가 좋네요"),
+        synth.speak("녹화 시작", variant=synth.VARIANTS[2]),
+    ]
+    pcm = np.concatenate([p.pcm for p in parts])
+    t0 = time.time()
+    stream_pcm(pub, pcm, rate, realtime=False)  # the service needs no pacing
+    cmds = _drain(got, 2.0)
+    assert [(c.command, c.phrase) for c in cmds] == [
+        (m.VoiceCommand.HALT, "비상 정지"),
+        (m.VoiceCommand.RECORD, "녹화 시작"),
+    ]
+    halt, rec = cmds
+    assert halt.source == "t1" and halt.language == "ko" and 0.7 <= halt.confidence <= 1.0
+    assert 0.0 < halt.t_start_s < halt.t_end_s < len(parts[0].pcm) / rate
+    start_rec = (len(parts[0].pcm) + len(parts[1].pcm)) / rate
+    assert start_rec < rec.t_start_s < rec.t_end_s < len(pcm) / rate
+    assert t0 <= halt.stamp_s <= time.time()
+
+
+def test_an_unfinished_utterance_is_flushed_when_the_source_goes_quiet(bus) -> None:  # type: ignore[no-untyped-def]
+    session, got = bus
+    pub = AudioPublisher(session, "t2")
+    a = synth.synthesize("위치 모드", "ko")  # no trailing silence: the stream just stops
+    stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
+    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.POSITION]
+
+
+def test_bad_chunks_are_rejected_and_counted_and_the_service_keeps_running(bus) -> None:  # type: ignore[no-untyped-def]
+    session, got = bus
+    before = _counters(session)
+    pub = AudioPublisher(session, "t3")
+    pcm = m.Int16Array.encode(np.zeros(1600, np.int16))
+    good = {
+        "source": "t3",
+        "seq": 0,
+        "stamp_s": 1.0,
+        "sample_rate_hz": 16000,
+        "channels": 1,
+        "pcm": json.loads(pcm.model_dump_json()),
+    }
+    bad = [
+        b"\x00\xffnot json",
+        b"{}",
+        json.dumps(good | {"channels": 2}).encode(),  # stereo
+        json.dumps(good | {"sample_rate_hz": 8000}).encode(),  # wrong rate
+        json.dumps(good | {"source": "other"}).encode(),  # source does not match the key
+        json.dumps(good | {"pcm": {"dtype": "<i2", "shape": [3], "data": "!!"}}).encode(),
+        json.dumps(good | {"pcm": {"dtype": "<f8", "shape": [1], "data": "AAAAAAAAAAA="}}).encode(),
+        json.dumps(good | {"sample_rate_hz": float("nan")}).encode(),
+    ]
+    for data in bad:
+        pub.put_raw(data)
+    time.sleep(0.5)
+    after = _counters(session)
+    key = keys.AUDIO_ALL
+    assert after.get(f"{key}:rejected", 0) - before.get(f"{key}:rejected", 0) == len(bad)
+    # Still serving: a command on the same source right after the garbage.
+    a = synth.speak("취소 해")
+    stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
+    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.UNDO]
+    # A sequence gap is counted as lost audio (the recogniser goes on).
+    pub.seq += 5
+    pub.put(np.zeros(1600, np.int16), a.sample_rate_hz)
+    time.sleep(0.3)
+    assert _counters(session).get(f"{keys.audio('t3')}:lost", 0) >= 1
+    # A repeated seq is rejected; a seq going back means the source restarted: new stream.
+    rejected = _counters(session).get(f"{keys.AUDIO_ALL}:rejected", 0)
+    pub.seq -= 1
+    pub.put(np.zeros(1600, np.int16), a.sample_rate_hz)
+    time.sleep(0.3)
+    assert _counters(session).get(f"{keys.AUDIO_ALL}:rejected", 0) == rejected + 1
+    pub.seq = 0
+    stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
+    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.UNDO]
+
+
+def test_noise_on_the_stream_gives_no_command(bus) -> None:  # type: ignore[no-untyped-def]
+    session, got = bus
+    pub = AudioPublisher(session, "t4")
+    stream_pcm(pub, synth.noise(4.0, 16000, -20.0, seed=5, kind="babble"), 16000, realtime=False)
+    assert _drain(got, 1.0) == []
+
+
+def test_lap_mic_publishes_a_wav_file(bus, speech_service, speech_dir) -> None:  # type: ignore[no-untyped-def]
+    _, got = bus
+    a = synth.speak("생산 운전", variant=synth.VARIANTS[2])
+    path = speech_dir / "produce.wav"
+    write_wav(path, a.pcm, a.sample_rate_hz)
+    proc = subprocess.run(
+        [
+            *lap_command(
+                "mic",
+                "--wav",
+                str(path),
+                "--name",
+                "cli",
+                "--fast",
+                "--json",
+                "--connect",
+                speech_service.router.endpoint,
+            )
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["key"] == "lap/audio/cli" and summary["chunks"] > 10
+    cmds = _drain(got, 1.5)
+    assert [(c.command, c.source) for c in cmds] == [(m.VoiceCommand.PRODUCE, "cli")]
+
+
+def test_lap_mic_errors(speech_dir) -> None:  # type: ignore[no-untyped-def]
+    bad = speech_dir / "stereo.wav"
+    import wave
+
+    with wave.open(str(bad), "wb") as w:
+        w.setnchannels(2)
+        w.setsampwidth(2)
+        w.setframerate(16000)
+        w.writeframes(bytes(6400))
+    for args, message in [
+        (["--wav", str(bad)], "2 channels"),
+        (["--name", "a/b"], "audio source 'a/b' is not a valid name"),
+        (["--rate", "8000"], "8000 Hz is outside"),
+    ]:
+        proc = subprocess.run(
+            [*lap_command("mic", *args)], capture_output=True, text=True, timeout=60, check=False
+        )
+        assert proc.returncode == 1 and message in proc.stderr, proc.stderr
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  # type: ignore[no-untyped-def]
+    """Runs last in this module: stops nothing itself, reads the file the service flushed."""
+    session, got = bus
+    pub = AudioPublisher(session, "t5")
+    a = synth.speak("멈춰 멈춰")
+    stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
+    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.HALT]
+    path = speech_service.recordings / speech_service.session_id / "speech.rrd"
+    deadline = time.monotonic() + 10
+    texts: list[str] = []
+    while time.monotonic() < deadline:
+        try:
+            texts = recording.read_rrd([path]).texts(recording.COMMANDS)
+        except (KeyError, ValueError, OSError):
+            texts = []
+        if any("멈춰 멈춰" in t for t in texts):
+            break
+        time.sleep(0.5)
+    assert any(t.startswith("voice: halt ('멈춰 멈춰'") for t in texts), texts
+    assert sys.executable
