@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         mic,
         router,
         schemas,
-            status,
+        status,
         transcribe,
         up,
     ):
