@@ -44,14 +44,3 @@ def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     monkeypatch.setenv("LAP_RECORDINGS_DIR", str(tmp_path / "recordings"))
     monkeypatch.setenv("LAP_DATA_DIR", str(tmp_path / "data"))
     return tmp_path
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """The bus's ``slow`` tests run only when asked for (``pytest -m slow``)."""
-    if config.getoption("markexpr"):
-        return
-    skip = pytest.mark.skip(reason="slow: run with -m slow")
-    here = Path(__file__).parent
-    for item in items:
-        if "slow" in item.keywords and here in Path(item.path).parents:
-            item.add_marker(skip)

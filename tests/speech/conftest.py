@@ -88,14 +88,3 @@ def speech_service(
         yield RunningService(router, rec, "test-speech", proc.pid)
     finally:
         stop(proc)
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """The speech ``slow`` tests run only when asked for (``pytest -m slow``)."""
-    if config.getoption("markexpr"):
-        return
-    skip = pytest.mark.skip(reason="slow: run with -m slow")
-    here = Path(__file__).parent
-    for item in items:
-        if "slow" in item.keywords and here in Path(item.path).parents:
-            item.add_marker(skip)
