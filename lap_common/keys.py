@@ -34,6 +34,8 @@ ROBOT_RECORD = "lap/robot/record"
 ROBOT_EXECUTION_ALL = "lap/robot/execution/*"
 #: The operator's wrench on the end effector (simulated hand, or a force sensor).
 OPERATOR_WRENCH = "lap/operator/wrench"
+#: Give the simulated operator in robot-sim a path to teach or to correct toward.
+OPERATOR_SCRIPT = "lap/operator/script"
 # -------------------------------------------------------------- speech
 #: All audio sources.
 AUDIO_ALL = "lap/audio/*"
@@ -156,6 +158,8 @@ KEYS: tuple[KeySpec, ...] = (
             "robot-sim", CONTROL, "start / stop recording the end effector (teaching)"),
     KeySpec(OPERATOR_WRENCH, "pubsub", "OperatorWrench", None, "operator (sim or sensor)",
             "robot-sim", TELEMETRY, "force/torque the operator applies to the end effector"),
+    KeySpec(OPERATOR_SCRIPT, "query", "OperatorScript", "OperatorScriptReply", "lap demo, clients",
+            "robot-sim", BULK_COMMAND, "the simulated operator: teach or correct a path"),
     KeySpec("lap/audio/<source>", "pubsub", "AudioChunk", None, "microphone / WAV player",
             "speech", AUDIO, "PCM audio, int16"),
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",

@@ -339,6 +339,36 @@ class RecordReply(Message):
     samples: int = Field(ge=0)
 
 
+class OperatorScript(Message):
+    """What robot-sim's simulated operator should do (headless runs, the demo).
+
+    ``teach``: pull the tool along ``path`` starting ``start_in_s`` from now (robot
+    time), e.g. in free-drive while a demonstration is recorded. ``correct``: while
+    the robot is in impedance mode, push toward ``path`` at the executing
+    trajectory's progress (``path`` on that trajectory's clock). ``cancel``: let go.
+    """
+
+    script_id: Name
+    kind: Literal["teach", "correct", "cancel"]
+    path: TrajectoryMsg | None = Field(default=None, description="teach / correct: the target")
+    start_in_s: float = Field(default=1.5, ge=0.0, le=60.0, description="teach: lead time, s")
+    seed: int = Field(default=0, ge=0, description="the tremor's seed")
+    max_force_n: float = Field(default=40.0, gt=0.0, le=200.0)
+    delay_s: float = Field(default=0.15, ge=0.0, le=1.0, description="reaction time, s")
+
+    @model_validator(mode="after")
+    def _path(self) -> Self:
+        if self.kind != "cancel" and self.path is None:
+            raise ValueError(f"a {self.kind} script needs a path")
+        return self
+
+
+class OperatorScriptReply(Message):
+    script_id: Name
+    starts_at_s: float = Field(description="robot time the operator engages, s")
+    ends_at_s: float | None = Field(default=None, description="teach: robot time it lets go, s")
+
+
 class OperatorWrench(Message):
     """Force/torque the operator applies at the end effector, base frame."""
 
@@ -562,6 +592,8 @@ MODELS: tuple[type[BaseModel], ...] = (
     StopReply,
     RecordRequest,
     RecordReply,
+    OperatorScript,
+    OperatorScriptReply,
     OperatorWrench,
     AudioChunk,
     SpeechCommand,

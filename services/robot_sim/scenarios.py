@@ -43,6 +43,58 @@ def teach(
     return demo
 
 
+class CorrectingHand:
+    """A person who corrects an execution: pushes while the robot is in impedance mode.
+
+    ``wanted`` maps the executing trajectory's progress (path time, s) to the
+    point the person wants the pen at; what they see and act on is delayed
+    by the reaction time. They engage when the robot enters impedance mode
+    and let go (smoothly) when it leaves it. Use as a wrench source.
+    """
+
+    def __init__(
+        self,
+        sim: Simulator,
+        wanted: Callable[[float], np.ndarray],
+        operator: OperatorConfig | None = None,
+    ) -> None:
+        self.sim = sim
+        self.wanted = wanted
+        self.config = operator or OperatorConfig()
+        self.hand: SimulatedOperator | None = None
+        self.reach: list[float] = []
+        self._seen_t: list[float] = []
+        self._seen_s: list[float] = []
+
+    def progress(self) -> float | None:
+        ref = self.sim.reference
+        return None if ref is None else ref.s - ref.approach_s
+
+    def _intention(self, at: float) -> np.ndarray:
+        return self.wanted(float(np.interp(at, self._seen_t, self._seen_s)))
+
+    def __call__(
+        self, t: float, x: np.ndarray, v: np.ndarray, tool_z: np.ndarray, w: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        s = self.progress()
+        if s is not None:
+            self._seen_t.append(t)
+            self._seen_s.append(s)
+        impedance = self.sim.mode == Mode.IMPEDANCE and s is not None
+        if impedance and (self.hand is None or self.hand.t_end < t):
+            self.hand = SimulatedOperator(self._intention, t, np.inf, self.config)
+        elif not impedance and self.hand is not None and self.hand.t_end == np.inf:
+            self.hand.t_end = t + self.config.onset_s  # let go smoothly
+        if self.hand is None or not self._seen_t:
+            return np.zeros(3), np.zeros(3)
+        if impedance and s is not None and self.hand.envelope(t) >= 1.0:
+            x_ref, _ = self.sim.reference_point()
+            want = self.wanted(s) - x_ref
+            if np.linalg.norm(want) > 0.005:
+                self.reach.append(float(np.dot(x - x_ref, want) / np.dot(want, want)))
+        return self.hand.wrench(t, x, v, tool_z, w)
+
+
 @dataclass(frozen=True)
 class CorrectionRun:
     """What a correction run produced: D2 and how close the operator got."""
@@ -69,34 +121,19 @@ def correct(
     switches (with its own reaction time and onset).
     """
     ref = sim.execute(t, y, execution_id)
-    # the robot's progress along the path over time: what the operator sees
-    seen_t: list[float] = []
-    seen_s: list[float] = []
-
-    def intention(at: float) -> np.ndarray:
-        return wanted(float(np.interp(at, seen_t, seen_s)))
-
-    hand: SimulatedOperator | None = None
-    reach: list[float] = []
-    while not sim.finished:
-        s = ref.s - ref.approach_s
-        seen_t.append(sim.time)
-        seen_s.append(s)
-        if hand is None and sim.mode == Mode.POSITION and segment[0] <= s < segment[1]:
-            sim.set_mode(Mode.IMPEDANCE)  # "impedance", said by the operator
-            cfg = operator or OperatorConfig()
-            hand = SimulatedOperator(intention, sim.time, np.inf, cfg)
-            sim.wrench_sources.append(hand.wrench)
-        elif hand is not None and sim.mode == Mode.IMPEDANCE and s >= segment[1]:
-            sim.set_mode(Mode.POSITION)  # "position"
-            sim.wrench_sources.remove(hand.wrench)
-        if hand is not None and sim.mode == Mode.IMPEDANCE and hand.envelope(sim.time) >= 1.0:
-            x_ref, _ = sim.reference_point()
-            goal = wanted(s)
-            want = goal - x_ref
-            if np.linalg.norm(want) > 0.005:
-                got = sim.tcp_position() - x_ref
-                reach.append(float(np.dot(got, want) / np.dot(want, want)))
-        sim.step(2)
+    hand = CorrectingHand(sim, wanted, operator)
+    sim.wrench_sources.append(hand)
+    try:
+        while not sim.finished:
+            s = ref.s - ref.approach_s
+            if sim.mode == Mode.POSITION and segment[0] <= s < segment[1]:
+                sim.set_mode(Mode.IMPEDANCE)  # "impedance", said by the operator
+            elif sim.mode == Mode.IMPEDANCE and s >= segment[1]:
+                sim.set_mode(Mode.POSITION)  # "position"
+            sim.step(2)
+    finally:
+        sim.wrench_sources.remove(hand)
+        if sim.mode != Mode.POSITION:
+            sim.set_mode(Mode.POSITION)
     finished = sim.finished.pop()
-    return CorrectionRun(finished.executed, np.asarray(reach))
+    return CorrectionRun(finished.executed, np.asarray(hand.reach))

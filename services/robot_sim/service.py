@@ -30,6 +30,8 @@ from lap_common.messages import (
     ExecutionResult,
     ModeReply,
     ModeRequest,
+    OperatorScript,
+    OperatorScriptReply,
     OperatorWrench,
     RecordReply,
     RecordRequest,
@@ -40,7 +42,15 @@ from lap_common.messages import (
     TrajectoryMsg,
 )
 from lap_common.runtime import RequestError, Service
-from services.robot_sim.sim import Mode, Recording, Simulator, TrajectoryRejected
+from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
+from services.robot_sim.scenarios import CorrectingHand
+from services.robot_sim.sim import (
+    Mode,
+    Recording,
+    Simulator,
+    TrajectoryRejected,
+    WrenchSource,
+)
 
 log = logging.getLogger("lap.robot_sim")
 
@@ -130,6 +140,8 @@ class RobotSim:
         svc.queryable(keys.ROBOT_STOP, StopRequest, self.on_stop, allow_empty=True)
         svc.queryable(keys.ROBOT_RECORD, RecordRequest, self.on_record)
         svc.subscribe(keys.OPERATOR_WRENCH, OperatorWrench, self.on_wrench)
+        svc.queryable(keys.OPERATOR_SCRIPT, OperatorScript, self.on_script)
+        self._script: WrenchSource | None = None
         self._thread = threading.Thread(target=self._loop, name="robot-sim:step", daemon=True)
         #: a mujoco.viewer handle, synced from the stepping thread (``--viewer``)
         self.viewer: Any = None
@@ -237,6 +249,40 @@ class RobotSim:
             return RecordReply(recording=to_msg(rec), samples=int(rec.t.size))
 
         result: RecordReply = self._call(record)
+        return result
+
+    def on_script(self, req: OperatorScript) -> OperatorScriptReply:
+        """Give the simulated operator a path to teach or to correct toward (or cancel)."""
+        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        path = None if req.path is None else req.path.trajectory
+        if path is not None and path.dims != 3:
+            raise RequestError(f"the path must be 3-D, got {path.dims} columns", field="path")
+
+        def install() -> OperatorScriptReply:
+            if self._script is not None:
+                self.sim.wrench_sources.remove(self._script)
+                self._script = None
+            now = self.sim.time
+            if req.kind == "cancel" or path is None:
+                self._log_text(f"operator script {req.script_id}: cancelled")
+                return OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
+            if req.kind == "teach":
+                t0 = now + req.start_in_s
+                end = t0 + path.duration_s
+                hand: WrenchSource = SimulatedOperator(
+                    path_target(path.t, path.y, t0), now, end + config.onset_s, config
+                ).wrench
+                reply = OperatorScriptReply(script_id=req.script_id, starts_at_s=t0, ends_at_s=end)
+            else:
+                target = path_target(path.t, path.y)
+                hand = CorrectingHand(self.sim, lambda s: target(s), config)  # type: ignore[arg-type, return-value]
+                reply = OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
+            self._script = hand
+            self.sim.wrench_sources.append(hand)
+            self._log_text(f"operator script {req.script_id}: {req.kind}")
+            return reply
+
+        result: OperatorScriptReply = self._call(install)
         return result
 
     def on_wrench(self, msg: OperatorWrench, _key: str) -> None:

@@ -49,6 +49,8 @@ def examples() -> dict[type[BaseModel], BaseModel]:
         m.StopRequest(reason="operator said stop"),
         m.StopReply(stopped=True, execution_id="run-1"),
         m.RecordRequest(action="start"),
+        m.OperatorScript(script_id="teach-1", kind="teach", path=tm, seed=3),
+        m.OperatorScriptReply(script_id="teach-1", starts_at_s=12.5, ends_at_s=33.0),
         m.RecordReply(recording=tm, samples=200),
         m.OperatorWrench(seq=1, stamp_s=1.7e9, force=(0.0, -5.0, 0.0)),
         m.AudioChunk(

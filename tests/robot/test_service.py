@@ -282,6 +282,103 @@ def test_robot_holds_when_the_wrench_stream_goes_quiet_in_free_drive(
     assert states.latest().mode == m.RobotMode.POSITION
 
 
+def _wait_sim_time(states: States, t: float, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while states.latest().sim_time_s < t:
+        assert time.monotonic() < deadline, f"robot time did not reach {t} s"
+        time.sleep(0.01)
+
+
+def test_the_simulated_operator_teaches_in_free_drive_by_script(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    start = np.array(states.latest().ee_position)
+    t = np.linspace(0.0, 2.0, 201)
+    s = 0.5 - 0.5 * np.cos(np.pi * t / 2.0)
+    path = start + s[:, None] * np.array([0.0, 0.06, 0.0])
+    from lap_common.core.trajectory import Trajectory
+
+    script = m.OperatorScript(
+        script_id="teach-line",
+        kind="teach",
+        path=m.TrajectoryMsg.from_trajectory(Trajectory(t, path)),
+        start_in_s=0.5,
+    )
+    _mode(session, m.RobotMode.FREE_DRIVE)
+    reply = request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
+    assert reply.ends_at_s is not None
+    request(session, keys.ROBOT_RECORD, m.RecordRequest(action="start"), m.RecordReply)
+    _wait_sim_time(states, reply.ends_at_s + 0.5)
+    rec = request(session, keys.ROBOT_RECORD, m.RecordRequest(action="stop"), m.RecordReply)
+    cancel = m.OperatorScript(script_id="teach-line", kind="cancel")
+    request(session, keys.OPERATOR_SCRIPT, cancel, m.OperatorScriptReply)
+    _mode(session, m.RobotMode.POSITION)
+    assert rec.recording is not None
+    y = rec.recording.trajectory.y
+    # the hand took the arm along the line (a person's lag and a little tremor)
+    assert y[-1, 1] - y[0, 1] > 0.05
+    assert np.abs(y[:, 0] - start[0]).max() < 0.01
+    with pytest.raises(RemoteError, match="needs a path"):
+        request(
+            session,
+            keys.OPERATOR_SCRIPT,
+            b'{"schema_version": 1, "script_id": "x", "kind": "teach"}',
+            m.OperatorScriptReply,
+        )
+
+
+def test_the_simulated_operator_corrects_an_execution_by_script(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=200.0))
+    from lap_common.core.trajectory import Trajectory
+
+    wanted = Trajectory(demo.t, demo.y + np.array([0.0, 0.02, 0.0]))  # 2 cm to the left
+    script = m.OperatorScript(
+        script_id="shift", kind="correct", path=m.TrajectoryMsg.from_trajectory(wanted)
+    )
+    request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
+    req = m.ExecuteRequest(
+        execution_id="corrected", trajectory=m.TrajectoryMsg.from_trajectory(demo)
+    )
+    got: list[m.ExecutionResult] = []
+    sub = session.declare_subscriber(
+        keys.robot_execution("corrected"),
+        lambda smp: got.append(m.decode(m.ExecutionResult, smp.payload.to_bytes())),
+    )
+    try:
+        request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
+        for mode, at in ((m.RobotMode.IMPEDANCE, 0.3), (m.RobotMode.POSITION, 0.6)):
+            deadline = time.monotonic() + 60
+            while states.latest().progress < at:
+                assert time.monotonic() < deadline
+                time.sleep(0.002)
+            _mode(session, mode)
+        deadline = time.monotonic() + 60
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+        request(
+            session,
+            keys.OPERATOR_SCRIPT,
+            m.OperatorScript(script_id="shift", kind="cancel"),
+            m.OperatorScriptReply,
+        )
+    executed = got[0].executed.trajectory  # type: ignore[union-attr]
+    assert executed.impedance is not None
+    flagged = executed.impedance
+    assert 0.1 < flagged.mean() < 0.6  # the corrected part, slowed down
+    planned = np.column_stack([np.interp(executed.t, demo.t, demo.y[:, j]) for j in range(3)])
+    assert executed.y[~flagged][:, 1].mean() - planned[~flagged][:, 1].mean() < 0.005
+    mid = np.flatnonzero(flagged)
+    core = executed.y[mid[len(mid) // 3 : 2 * len(mid) // 3]]
+    # pushed to the left of the planned path: compare with the nearest planned point
+    # (the robot ran slower there, so its own clock says nothing)
+    nearest = demo.y[np.argmin(np.linalg.norm(demo.y[None] - core[:, None], axis=2), axis=1)]
+    assert np.median(core[:, 1] - nearest[:, 1]) > 0.005
+
+
 def test_garbage_on_the_wrench_stream_is_counted_and_ignored(
     robot: subprocess.Popen[bytes], session: zenoh.Session
 ) -> None:
