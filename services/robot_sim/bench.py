@@ -21,8 +21,6 @@ mode_switch_jump_mm
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,7 +33,7 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
 from lap_common.runtime import request
-from lap_common.supervisor import router_process
+from lap_common.supervisor import router_process, spawn, stop, wait_for_token
 from lap_common.zenoh_config import client_config
 from services.robot_sim.scenarios import correct
 from services.robot_sim.sim import Mode, Simulator
@@ -94,16 +92,15 @@ def rtf_unpaced() -> dict[str, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
     with router_process(env=env) as router:
-        child_env = dict(env, LAP_ZENOH_CONNECT=router.endpoint, LAP_SESSION="bench-robot")
-        child_env["LAP_RECORDINGS_DIR"] = tempfile.mkdtemp(prefix="lap-bench-robot-")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.robot_sim", "--fast"],
-            env=child_env,
-            start_new_session=True,
-        )
+        child_env = {
+            "LAP_ZENOH_CONNECT": router.endpoint,
+            "LAP_SESSION": "bench-robot",
+            "LAP_RECORDINGS_DIR": tempfile.mkdtemp(prefix="lap-bench-robot-"),
+        }
+        proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast"], child_env)
         try:
+            wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
             with zenoh.open(client_config([router.endpoint], env={})) as client:
-                _wait_alive(client, proc)
                 states: list[tuple[float, float]] = []
                 done: list[float] = []
                 sub = client.declare_subscriber(
@@ -125,28 +122,10 @@ def rtf_unpaced() -> dict[str, float]:
                 res.undeclare()
                 sub.undeclare()
         finally:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            stop(proc)
     run = [s for s in states if t0 <= s[0] <= (done[0] if done else np.inf)]
     (w0, s0), (w1, s1) = run[0], run[-1]
     return {"rtf_unpaced": (s1 - s0) / (w1 - w0), "states_received": float(len(run))}
-
-
-def _wait_alive(client: zenoh.Session, proc: subprocess.Popen[bytes]) -> None:
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if any(
-            r.ok is not None for r in client.liveliness().get(keys.alive("robot-sim"), timeout=1.0)
-        ):
-            return
-        if proc.poll() is not None:
-            raise RuntimeError("robot-sim exited during start-up")
-        time.sleep(0.2)
-    raise RuntimeError("robot-sim did not come up within 60 s")
 
 
 def run(quick: bool = False) -> dict[str, Any]:

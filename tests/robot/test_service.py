@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -19,7 +18,7 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.runtime import RemoteError, request
-from lap_common.supervisor import Router, router_process
+from lap_common.supervisor import Router, router_process, spawn, stop, wait_for_token
 from lap_common.zenoh_config import client_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -43,42 +42,22 @@ def session(router: Router) -> Iterator[zenoh.Session]:
 
 @pytest.fixture(scope="module")
 def robot(
-    router: Router, session: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
+    router: Router, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[subprocess.Popen[bytes]]:
     tmp = tmp_path_factory.mktemp("robot")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
-    env.update(
-        LAP_ZENOH_CONNECT=router.endpoint,
-        LAP_SESSION="test-robot",
-        LAP_RECORDINGS_DIR=str(tmp / "recordings"),
-        LAP_DATA_DIR=str(tmp / "data"),
-    )
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "services.robot_sim", "--fast"],
-        cwd=REPO,
-        env=env,
-        start_new_session=True,
-    )
+    env = {
+        "LAP_ZENOH_CONNECT": router.endpoint,
+        "LAP_SESSION": "test-robot",
+        "LAP_RECORDINGS_DIR": str(tmp / "recordings"),
+        "LAP_DATA_DIR": str(tmp / "data"),
+    }
+    proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast"], env)
     proc.recordings = tmp / "recordings" / "test-robot"  # type: ignore[attr-defined]
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            replies = list(session.liveliness().get(keys.alive("robot-sim"), timeout=1.0))
-            if any(r.ok is not None for r in replies):
-                break
-            assert proc.poll() is None, "robot-sim exited during start-up"
-            time.sleep(0.2)
-        else:
-            pytest.fail("robot-sim did not come up within 60 s")
+        wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
         yield proc
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+        stop(proc)
 
 
 class States:
@@ -398,8 +377,7 @@ def test_zz_the_recording_holds_the_robot(
     robot: subprocess.Popen[bytes], session: zenoh.Session
 ) -> None:
     """Last in the module: stops the service and reads its .rrd back."""
-    os.killpg(robot.pid, signal.SIGINT)
-    assert robot.wait(timeout=20) == 0
+    assert stop(robot, timeout=20) == 0
     from lap_common.recording import read_rrd
 
     data = read_rrd(sorted(robot.recordings.glob("*.rrd")))  # type: ignore[attr-defined]
