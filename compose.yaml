@@ -46,6 +46,14 @@ services:
     <<: *lap
     command: ["python", "-m", "services.speech"]
 
+  learning:
+    <<: *lap
+    command: ["python", "-m", "services.learning"]
+
+  executor:
+    <<: *lap
+    command: ["python", "-m", "services.executor"]
+
 volumes:
   data: {}
   recordings: {}

@@ -46,7 +46,7 @@ SPEECH_COMMAND = "lap/speech/command"
 LEARNING_COMMAND = "lap/learning/command"
 #: Learning events (a new skill version exists).
 LEARNING_EVENT = "lap/learning/event"
-#: Production (phase 3): run a skill feed-forward.
+#: Production (phase 3): run a skill feed-forward, or halt.
 PRODUCTION_COMMAND = "lap/production/command"
 # -------------------------------------------------------------- services
 #: Liveliness tokens of all services.
@@ -165,11 +165,12 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
             "learning, robot-sim", CONTROL, "a recognised voice command"),
     KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply", "clients, lap CLI",
-            "learning", BULK_COMMAND, "learn / adapt / get / list skills"),
+            "learning", BULK_COMMAND, "teach / run / correct / accept / undo / get / list skills"),
     KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",
-            "executor, Rerun", RESULT, "a skill version was created"),
+            "executor, clients, Rerun", RESULT, "a version was created / state changed / rejected"),
     KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",
-            "clients, lap CLI", "executor", BULK_COMMAND, "run a skill in production"),
+            "clients, lap CLI, learning", "executor", BULK_COMMAND,
+            "run a skill in production, halt, status"),
     KeySpec("lap/alive/<service>", "liveliness", "-", None, "every service",
             "lap status, lap up", CONTROL, "held while the service runs"),
     KeySpec("lap/status/<service>", "query", "StatusRequest", "StatusInfo", "every service",

@@ -444,17 +444,22 @@ class Splice(enum.StrEnum):
 
 
 class LearnRequest(Message):
+    """Phase 1 from a trajectory given in the request: D1 → L1 (a new skill, or a new L1)."""
+
     command: Literal["learn"] = "learn"
     skill: Name
     demonstration: TrajectoryMsg
     n_kernels: int | None = Field(default=None, ge=2, le=10_000)
+    splice: Splice = Field(default=Splice.SMOOTH, description="the skill's splice setting")
 
 
 class AdaptRequest(Message):
+    """Phase 2 offline: a correction run D2 given in the request → L(n+1) of the current one."""
+
     command: Literal["adapt"] = "adapt"
     skill: Name
     correction: TrajectoryMsg
-    splice: Splice = Splice.SMOOTH
+    splice: Splice | None = Field(default=None, description="default: the skill's setting")
     region: tuple[float, float] | None = Field(default=None, description="T0, T1 in s")
 
     @field_validator("region")
@@ -468,15 +473,78 @@ class AdaptRequest(Message):
 class GetSkillRequest(Message):
     command: Literal["get"] = "get"
     skill: Name
-    version: int | None = Field(default=None, ge=1, description="default: latest")
+    version: int | None = Field(default=None, ge=1, description="default: the current one")
 
 
 class ListSkillsRequest(Message):
     command: Literal["list"] = "list"
 
 
+class RecordCommand(Message):
+    """Phase 1 on the robot: free-drive and record (the voice command ``record``)."""
+
+    command: Literal["record"] = "record"
+    skill: Name | None = Field(default=None, description="default: the active skill, or 'skill'")
+    n_kernels: int | None = Field(default=None, ge=2, le=10_000)
+
+
+class RunRequest(Message):
+    """Phase 2 on the robot: execute the skill's current version in position mode."""
+
+    command: Literal["run"] = "run"
+    skill: Name | None = Field(default=None, description="default: the active skill")
+    correction_speed: float = Field(
+        default=0.5, gt=0.0, le=1.0, description="speed in impedance mode, fraction"
+    )
+
+
+class ActionRequest(Message):
+    """A workflow step, the same as the voice command of that name (``redo`` and ``abort``
+    are queries only)."""
+
+    command: Literal["stop-record", "impedance", "position", "accept", "undo", "redo", "abort"]
+    skill: Name | None = Field(default=None, description="default: the active skill")
+
+
+class ConfigureRequest(Message):
+    """Per-skill settings."""
+
+    command: Literal["configure"] = "configure"
+    skill: Name
+    splice: Splice | None = None
+
+
+class DeleteSkillRequest(Message):
+    command: Literal["delete"] = "delete"
+    skill: Name
+
+
+class ExportSkillRequest(Message):
+    command: Literal["export"] = "export"
+    skill: Name
+
+
+class ImportSkillRequest(Message):
+    """Import an archive made by ``export`` (optionally under another name)."""
+
+    command: Literal["import"] = "import"
+    archive: str = Field(description="base64 of the zip archive that export returned")
+    skill: Name | None = Field(default=None, description="default: the archive's name")
+    replace: bool = False
+
+
 LearningRequest = Annotated[
-    LearnRequest | AdaptRequest | GetSkillRequest | ListSkillsRequest,
+    LearnRequest
+    | AdaptRequest
+    | GetSkillRequest
+    | ListSkillsRequest
+    | RecordCommand
+    | RunRequest
+    | ActionRequest
+    | ConfigureRequest
+    | DeleteSkillRequest
+    | ExportSkillRequest
+    | ImportSkillRequest,
     Field(discriminator="command"),
 ]
 
@@ -494,12 +562,44 @@ class LearningCommand(RootModel[LearningRequest]):
         return cls.model_validate_json(data)
 
 
+class VersionMetrics(BaseModel):
+    """Figures of one version; mm² per axis as in the paper's Tables 1-2 (vs the aligned D2)."""
+
+    model_config = _CONFIG
+    mse_before_full_mm2: tuple[float, ...] = ()
+    mse_before_segment_mm2: tuple[float, ...] = ()
+    mse_after_full_mm2: tuple[float, ...] = ()
+    mse_after_segment_mm2: tuple[float, ...] = ()
+    outside_rms_mm: float | None = Field(default=None, description="L(n+1) vs L(n) outside")
+    outside_max_mm: float | None = None
+    fit_rmse_mm: float | None = Field(default=None, description="L1 vs D1 (learning)")
+    compute_ms: float | None = Field(default=None, description="learning / adaptation time")
+
+
+class VersionInfo(BaseModel):
+    """One version L(n) of a skill, with its provenance."""
+
+    model_config = _CONFIG
+    version: int = Field(ge=1)
+    created_s: float = Field(description="UNIX time")
+    parent: int | None = Field(default=None, description="the version it adapts")
+    demonstration: str = Field(description="id of D1 (learned) or of the D2 it was adapted to")
+    splice: Splice | None = Field(default=None, description="None for a learned L1")
+    segment: tuple[float, float] | None = Field(default=None, description="corrected, s")
+    window: tuple[float, float] | None = Field(default=None, description="re-learned, s")
+    duration_s: float = Field(ge=0.0)
+    accepted: bool = False
+    metrics: VersionMetrics = VersionMetrics()
+
+
 class SkillInfo(BaseModel):
     model_config = _CONFIG
     skill: Name
-    version: int = Field(ge=1)
+    version: int = Field(ge=1, description="the current version")
     duration_s: float = Field(ge=0.0)
     created_s: float = Field(description="UNIX time")
+    splice: Splice = Splice.SMOOTH
+    versions: tuple[VersionInfo, ...] = ()
 
 
 class MsePerAxis(BaseModel):
@@ -509,34 +609,99 @@ class MsePerAxis(BaseModel):
     mse_m2: tuple[Annotated[float, Field(ge=0.0)], ...]
 
 
+LearningState = Literal["idle", "recording", "running", "correcting", "finishing"]
+
+
 class LearningReply(Message):
     skills: tuple[SkillInfo, ...] = Field(description="the skill(s) concerned")
     trajectory: TrajectoryMsg | None = Field(default=None, description="for get / learn / adapt")
     mse: tuple[MsePerAxis, ...] = ()
+    state: LearningState = "idle"
+    message: str = ""
+    archive: str | None = Field(default=None, description="export: base64 zip archive")
 
 
 class LearningEvent(Message):
-    skill: SkillInfo
-    kind: Literal["learned", "adapted"]
+    skill: SkillInfo | None = None
+    kind: Literal[
+        "learned",
+        "adapted",
+        "accepted",
+        "undone",
+        "redone",
+        "deleted",
+        "imported",
+        "state",
+        "rejected",
+    ]
+    state: LearningState = "idle"
+    version: VersionInfo | None = None
+    message: str = Field(default="", description="what happened; for rejected: why")
+    command: str | None = Field(default=None, description="the command (voice or query)")
+    stamp_s: float = Field(default=0.0, description="UNIX time of the event")
 
 
 # ============================================================== production
 
 
 class ProductionCommand(Message):
-    """Run a skill in production (phase 3); ``command`` leaves room for more kinds."""
+    """Phase 3: ``run`` a skill feed-forward, ``halt`` (stop the robot now), or ``status``
+    (the cycles of the latest runs)."""
 
-    command: Literal["run"] = "run"
+    command: Literal["run", "halt", "status"] = "run"
+    skill: Name | None = Field(default=None, description="required for run")
+    version: int | None = Field(default=None, ge=1, description="default: the current one")
+    cycles: int = Field(default=1, ge=1, le=10_000)
+    speed: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=10.0,
+        description="speed-up over the demonstration; default: the fastest within limits",
+    )
+    margin: float = Field(default=0.8, gt=0.0, le=1.0, description="fraction of the limits")
+    scaling: Literal["optimal", "uniform"] = "optimal"
+    optimize_speed: bool = Field(default=True, description="false: the demonstration's timing")
+
+    @model_validator(mode="after")
+    def _skill(self) -> Self:
+        if self.command == "run" and self.skill is None:
+            raise ValueError("skill: required for run")
+        return self
+
+
+class ProductionEvent(Message):
+    """One production cycle done (or stopped): what the robot did against T."""
+
+    execution_id: Name
     skill: Name
-    version: int | None = Field(default=None, ge=1)
-    optimize_speed: bool = Field(default=True, description="as fast as the robot's limits allow")
+    version: int = Field(ge=1)
+    cycle: int = Field(ge=1)
+    cycles: int = Field(ge=1)
+    status: Literal["completed", "stopped", "failed"]
+    cycle_time_s: float = Field(ge=0.0)
+    speedup: float = Field(gt=0.0)
+    binding: str = ""
+    tracking_rms_mm: float | None = Field(default=None, ge=0.0)
+    tracking_max_mm: float | None = Field(default=None, ge=0.0)
+    within_limits: bool = True
+    message: str = ""
 
 
 class ProductionReply(Message):
     execution_id: Name
     result_key: str
-    duration_s: float = Field(ge=0.0)
+    duration_s: float = Field(ge=0.0, description="cycle time, s")
     speedup: float = Field(gt=0.0, description="vs the demonstration's timing")
+    skill: Name | None = None
+    version: int | None = None
+    cycles: int = 1
+    binding: str = Field(default="", description="the limit that binds, e.g. 'A4 velocity'")
+    peak_velocity_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
+    peak_acceleration_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
+    within_limits: bool = True
+    halted: bool = Field(default=False, description="halt: the robot was moving")
+    running: bool = Field(default=False, description="a production run is in progress")
+    events: tuple[ProductionEvent, ...] = Field(default=(), description="status: latest cycles")
 
 
 # ============================================================== replies / services
@@ -601,11 +766,19 @@ MODELS: tuple[type[BaseModel], ...] = (
     AdaptRequest,
     GetSkillRequest,
     ListSkillsRequest,
+    RecordCommand,
+    RunRequest,
+    ActionRequest,
+    ConfigureRequest,
+    DeleteSkillRequest,
+    ExportSkillRequest,
+    ImportSkillRequest,
     LearningCommand,
     LearningReply,
     LearningEvent,
     ProductionCommand,
     ProductionReply,
+    ProductionEvent,
     ErrorReply,
     StatusRequest,
     StatusInfo,
@@ -658,7 +831,13 @@ _TAG = re.compile(r"^[a-z]+$")
 
 def _is_union_tag(part: object) -> bool:
     # A discriminated union inserts the tag (e.g. "learn") into the location.
-    return isinstance(part, str) and part in {"learn", "adapt", "get", "list"}
+    return isinstance(part, str) and part in _TAGS
+
+
+_TAGS = {
+    "learn", "adapt", "get", "list", "record", "run", "stop-record", "impedance", "position",
+    "accept", "undo", "redo", "abort", "configure", "delete", "export", "import",
+}  # fmt: skip
 
 
 def json_schema(model: type[BaseModel]) -> dict[str, Any]:

@@ -34,4 +34,12 @@ SERVICES: list[ServiceEntry] = [
     ServiceEntry(
         "speech", "services.speech", "Vosk voice commands: lap/audio/* -> lap/speech/command"
     ),
+    ServiceEntry(
+        "learning",
+        "services.learning",
+        "phases 1-2: teach, adapt (DTW, re-learn, splice), versioned skill store",
+    ),
+    ServiceEntry(
+        "executor", "services.executor", "phase 3: production runs at optimised speed, halt"
+    ),
 ]

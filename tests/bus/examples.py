@@ -18,7 +18,25 @@ def trajectory(n: int = 200, impedance: bool = True) -> Trajectory:
 
 def examples() -> dict[type[BaseModel], BaseModel]:
     tm = m.TrajectoryMsg.from_trajectory(trajectory())
-    skill = m.SkillInfo(skill="eight", version=2, duration_s=20.0, created_s=1.7e9)
+    version = m.VersionInfo(
+        version=2,
+        created_s=1.7e9,
+        parent=1,
+        demonstration="d0002",
+        splice=m.Splice.SMOOTH,
+        segment=(8.0, 12.0),
+        window=(7.96, 12.04),
+        duration_s=20.0,
+        metrics=m.VersionMetrics(
+            mse_before_full_mm2=(537.9, 605.0, 0.1),
+            mse_after_full_mm2=(4.0, 3.0, 0.1),
+            outside_rms_mm=0.01,
+            compute_ms=30.0,
+        ),
+    )
+    skill = m.SkillInfo(
+        skill="eight", version=2, duration_s=20.0, created_s=1.7e9, versions=(version,)
+    )
     joints = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
     out: list[BaseModel] = [
         m.RobotState(
@@ -81,13 +99,46 @@ def examples() -> dict[type[BaseModel], BaseModel]:
             trajectory=tm,
             mse=(m.MsePerAxis(label="L2 vs D2", axes=("x", "y"), mse_m2=(4.4e-4, 2.7e-4)),),
         ),
-        m.LearningEvent(skill=skill, kind="adapted"),
-        m.ProductionCommand(skill="eight", version=2),
+        m.RecordCommand(skill="eight", n_kernels=100),
+        m.RunRequest(skill="eight", correction_speed=0.4),
+        m.ActionRequest(command="accept", skill="eight"),
+        m.ConfigureRequest(skill="eight", splice=m.Splice.HARD),
+        m.DeleteSkillRequest(skill="eight"),
+        m.ExportSkillRequest(skill="eight"),
+        m.ImportSkillRequest(archive="UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA==", skill="eight2"),
+        m.LearningEvent(
+            skill=skill,
+            kind="adapted",
+            state="finishing",
+            version=version,
+            message="L2 from D2 d0002",
+            command="position",
+            stamp_s=1.7e9,
+        ),
+        m.ProductionCommand(skill="eight", version=2, cycles=3, speed=2.0),
         m.ProductionReply(
             execution_id="prod-1",
             result_key="lap/robot/execution/prod-1",
             duration_s=8.0,
             speedup=2.5,
+            skill="eight",
+            version=2,
+            binding="A4 velocity",
+            peak_velocity_ratio=0.8,
+            peak_acceleration_ratio=0.5,
+        ),
+        m.ProductionEvent(
+            execution_id="prod-1-c1",
+            skill="eight",
+            version=2,
+            cycle=1,
+            cycles=3,
+            status="completed",
+            cycle_time_s=8.0,
+            speedup=2.5,
+            binding="A4 velocity",
+            tracking_rms_mm=0.4,
+            tracking_max_mm=0.9,
         ),
         m.ErrorReply(
             code=m.ErrorCode.INVALID_PAYLOAD, message="x: bad", field="x", key="lap/robot/mode"

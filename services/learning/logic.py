@@ -1,0 +1,171 @@
+"""Pure logic of the learning service: learn L1, adapt L(n) → L(n+1), assemble D2.
+
+No Zenoh here: functions over numpy arrays and the core, tested on their own.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lap_common.core import adaptation
+from lap_common.core.approximators import BSplineLS
+from lap_common.core.dmp import DMP, Rollout, learn
+from lap_common.core.trajectory import Trajectory, resample_uniform
+from lap_common.messages import Splice, VersionInfo, VersionMetrics
+
+FloatArray = NDArray[np.float64]
+
+
+class LearningError(ValueError):
+    """The data cannot be learned from (too short, NaN, no correction found, ...)."""
+
+
+@dataclass(frozen=True)
+class Learned:
+    dmp: DMP
+    trajectory: Trajectory
+    info: VersionInfo
+
+
+@dataclass(frozen=True)
+class Adapted:
+    dmp: DMP
+    trajectory: Trajectory
+    info: VersionInfo
+    result: adaptation.AdaptResult
+
+
+def rollout_trajectory(dmp: DMP) -> Trajectory:
+    return dmp.rollout().as_trajectory()
+
+
+def learn_version(demo: Trajectory, demo_id: str, n_kernels: int | None = None) -> Learned:
+    """Phase 1: D1 → L1 (version number filled in by the store)."""
+    t0 = time.perf_counter()
+    if demo.duration_s < 0.1:
+        raise LearningError(f"the demonstration lasts {demo.duration_s:.3f} s; at least 0.1 s")
+    demo = Trajectory(demo.t - demo.t[0], demo.y)
+    n_basis = n_kernels or 100
+    n_basis = max(10, min(n_basis, demo.n // 2))
+    try:
+        dmp = learn(demo, BSplineLS(n_basis=n_basis))
+    except ValueError as exc:
+        raise LearningError(f"cannot learn from the demonstration: {exc}") from None
+    traj = rollout_trajectory(dmp)
+    ref = resample_uniform(demo, traj.n)
+    rmse = float(np.sqrt(np.mean(np.sum((traj.y - ref.y) ** 2, axis=1)))) * 1000.0
+    ms = (time.perf_counter() - t0) * 1000.0
+    info = VersionInfo(
+        version=1,
+        created_s=time.time(),
+        demonstration=demo_id,
+        duration_s=dmp.duration_s,
+        metrics=VersionMetrics(fit_rmse_mm=rmse, compute_ms=ms),
+    )
+    return Learned(dmp, traj, info)
+
+
+def adapt_version(
+    ln: DMP,
+    ln_version: int,
+    d2: Trajectory,
+    d2_id: str,
+    splice: Splice,
+    region: tuple[float, float] | None = None,
+    before: Rollout | None = None,
+) -> Adapted:
+    """Phase 2: L(n) and the correction run D2 → L(n+1) with the paper's metrics."""
+    t0 = time.perf_counter()
+    try:
+        res = adaptation.adapt(ln, d2, splice=splice.value, region=region, before_rollout=before)
+    except ValueError as exc:  # AdaptationError, TrajectoryError
+        raise LearningError(f"cannot adapt: {exc}") from None
+    traj = res.after_rollout.as_trajectory()
+    ms = (time.perf_counter() - t0) * 1000.0
+    seg = res.segment
+    roll_t = res.before_rollout.t
+    w0 = float(roll_t[max(0, seg.i0 - res.window)])
+    w1 = float(roll_t[min(roll_t.size - 1, seg.i1 + res.window)])
+    mt = res.metrics
+
+    def tup(a: FloatArray) -> tuple[float, ...]:
+        return tuple(float(v) for v in a)
+
+    info = VersionInfo(
+        version=ln_version + 1,
+        created_s=time.time(),
+        parent=ln_version,
+        demonstration=d2_id,
+        splice=splice,
+        segment=(float(seg.t_start), float(seg.t_end)),
+        window=(w0, w1),
+        duration_s=res.after.duration_s,
+        metrics=VersionMetrics(
+            mse_before_full_mm2=tup(mt.mse_before_full),
+            mse_before_segment_mm2=tup(mt.mse_before_segment),
+            mse_after_full_mm2=tup(mt.mse_after_full),
+            mse_after_segment_mm2=tup(mt.mse_after_segment),
+            outside_rms_mm=float(mt.outside_rms_mm),
+            outside_max_mm=float(mt.outside_max_mm),
+            compute_ms=ms,
+        ),
+    )
+    return Adapted(res.after, traj, info, res)
+
+
+@dataclass
+class RunSamples:
+    """The robot-state samples of one adaptation run: sim time, TCP, impedance, progress."""
+
+    t: list[float]
+    y: list[tuple[float, float, float]]
+    impedance: list[bool]
+    progress: list[float]
+
+    @classmethod
+    def empty(cls) -> RunSamples:
+        return cls([], [], [], [])
+
+    def append(
+        self, t: float, y: tuple[float, float, float], impedance: bool, progress: float
+    ) -> None:
+        if self.t and t <= self.t[-1]:
+            return  # a duplicate or out-of-order sample
+        self.t.append(t)
+        self.y.append(y)
+        self.impedance.append(impedance)
+        self.progress.append(progress)
+
+
+def assemble_d2(samples: RunSamples, reference: Trajectory, complete: bool = False) -> Trajectory:
+    """D2 of a run from its state samples; ``reference`` is the executed L(n).
+
+    The approach to the first point (progress 0) is cut except its last sample. When
+    the run is not complete (the operator has just said ``position``; the robot goes on
+    following ``reference`` in position mode), the rest of ``reference`` from the last
+    sample's progress on is appended, so that D2 covers the whole of L(n).
+    """
+    t = np.asarray(samples.t, dtype=np.float64)
+    if t.size < 2:
+        raise LearningError("the run recorded fewer than 2 robot states")
+    y = np.asarray(samples.y, dtype=np.float64)
+    imp = np.asarray(samples.impedance, dtype=bool)
+    prog = np.asarray(samples.progress, dtype=np.float64)
+    moving = np.flatnonzero(prog > 0.0)
+    if moving.size == 0:
+        raise LearningError("the robot has not started along the trajectory yet")
+    start = max(0, int(moving[0]) - 1)
+    t, y, imp, prog = t[start:] - t[start], y[start:], imp[start:], prog[start:]
+    if not complete:
+        s_now = float(prog[-1]) * reference.duration_s
+        rest = reference.t > s_now + 1e-9
+        if rest.any():
+            t_rest = t[-1] + (reference.t[rest] - s_now)
+            t = np.concatenate([t, t_rest])
+            y = np.vstack([y, reference.y[rest]])
+            imp = np.concatenate([imp, np.zeros(int(rest.sum()), dtype=bool)])
+    return Trajectory(t, y, imp)
