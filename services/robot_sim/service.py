@@ -61,8 +61,9 @@ MODES = {
 }
 MODE_NAMES = {v: k for k, v in MODES.items()}
 
-#: An external wrench older than this is ignored (the stream went quiet), s.
-WRENCH_TIMEOUT_S = 0.1
+#: An external wrench older than this is ignored (the stream went quiet), s. A haptic
+#: device streams at 100 Hz or more; a quarter second tolerates a loaded machine.
+WRENCH_TIMEOUT_S = 0.25
 #: How long a handler waits for the stepping thread, s.
 COMMAND_TIMEOUT_S = 5.0
 

@@ -39,6 +39,8 @@ TOOL_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 SHOULDER = np.array([0.0, 0.0, 0.36])
 #: A2→A6 at full stretch, m (datasheet 0.42 + 0.40).
 REACH = 0.82
+#: Free-drive: stiffness of the null-space posture spring, N·m/rad.
+FREEDRIVE_NULL_STIFFNESS = 10.0
 #: The marker draws while its tip is at most this far above the plate, m.
 DRAWING_GAP_M = 1e-4
 #: After approaching a trajectory's first point the robot waits this long, s.
@@ -436,6 +438,9 @@ class Simulator:
         ts = np.linspace(0.0, t[-1], n)
         ys = np.column_stack([np.interp(ts, t, y[:, j]) for j in range(3)])
         q = self.inverse_kinematics(ys[0], seed, data=data)
+        if np.linalg.norm(self._kinematics(q, data)[0] - ys[0]) > 1e-4:
+            # the arm is far from its posture (e.g. after free-drive): start from the posture
+            q = self.inverse_kinematics(ys[0], self.posture.copy(), data=data)
         qs = np.empty((n, 7))
         qs[0] = q
         for k in range(1, n):
@@ -621,8 +626,11 @@ class Simulator:
             null = _nullspace(J) @ (20.0 * (self.posture - q) - 2.0 * dq)
             out = J.T @ np.concatenate([force, moment]) + null + bias
             return out
-        # free-drive: float, with a little damping like the real robot's hand guiding
-        out = bias - c.freedrive_damping_nms_rad * dq
+        # free-drive: float, with a little damping like the real robot's hand guiding, and
+        # a weak posture spring in the null space (it does not move the TCP) so that the
+        # elbow does not drift while the hand guides the tool
+        null = _nullspace(J) @ (FREEDRIVE_NULL_STIFFNESS * (self.posture - q))
+        out = bias - c.freedrive_damping_nms_rad * dq + null
         return out
 
     def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
