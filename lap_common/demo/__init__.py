@@ -1,0 +1,1 @@
+"""``lap demo``: the paper's eight-figure experiment through the live services."""

@@ -1,0 +1,87 @@
+"""``lap demo`` end to end: router, robot-sim, speech, learning and executor as processes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lap_common.recording import read_rrd
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:  # type: ignore[type-arg]
+    out = tmp_path_factory.mktemp("demo")
+    env = {
+        k: v for k, v in __import__("os").environ.items() if not k.startswith(("LAP_", "ZENOH_"))
+    }
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lap_common.cli",
+            "demo",
+            "--trials",
+            "1",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(proc.stdout)
+    assert json.loads((out / "report.json").read_text()) == data
+    return data, out
+
+
+def test_one_trial_meets_the_figures(report: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    data, _ = report
+    rows = {row["splice"]: row for row in data["trials"]}
+    assert set(rows) == {"smooth", "hard"}
+    smooth, hard = rows["smooth"], rows["hard"]
+    # every voice command was heard
+    assert all(c["recognised"] for c in smooth["commands"])
+    assert {c["command"] for c in smooth["commands"]} >= {"stop-record", "impedance", "position"}
+    # the correction is real (L1 far from D2 in the segment) and L2 follows it. (How
+    # close depends on when the voice commands land on a loaded machine: the goal of
+    # 1 mm² is reported by lap demo over five trials, not asserted on one.)
+    before, after = smooth["mse_mm2"]["L1_vs_D2"], smooth["mse_mm2"]["L2_vs_D2"]
+    assert min(before["segment"][:2]) > 50.0
+    for part in ("full", "segment"):
+        for axis in (0, 1):
+            assert after[part][axis] < before[part][axis] / 3, (part, axis, after, before)
+    # the hard splice on the same data shows the paper's drift
+    assert hard["outside_rms_mm"] > 10 * max(smooth["outside_rms_mm"], 0.01)
+    prod = smooth["production"]
+    assert prod["status"] == "completed"
+    assert prod["speedup"] > 1.0
+    assert prod["within_limits"]
+    assert prod["tracking_rms_mm"] < 1.0
+    assert data["paper"]["L2_vs_D2"]["segment"] == [52.3, 102.1]
+
+
+def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    _, out = report
+    rrds = sorted(out.glob("*.rrd"))
+    assert {p.stem for p in rrds} >= {"robot-sim", "speech", "learning"}
+    data = read_rrd(rrds)  # one recording id across the files
+    assert data.scalars("/robot/ee/x").values.size > 100
+    assert any(e.startswith("/displacement/") for e in data.entities)
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if rerun is not None:
+        verify = subprocess.run(
+            [rerun, "rrd", "verify", *map(str, rrds)], capture_output=True, text=True, check=False
+        )
+        assert verify.returncode == 0, verify.stderr
