@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
 from hypothesis import settings
+
+from lap_common.supervisor import Router, router_process
 
 # CI runs the same examples every time (no flaky discoveries in a gate);
 # locally hypothesis explores new ones.
@@ -22,3 +25,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def router() -> Iterator[Router]:
+    """A real ``lap router`` on a free 127.0.0.1 port (multicast off), for the whole run."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    with router_process(env=env) as r:
+        yield r

@@ -179,16 +179,7 @@ def bench_adapt(repeat: int) -> dict[str, Any]:
         r = adapt(l1, d2, splice=splice, before_rollout=roll)
         m = r.metrics
         out[splice] = {
-            "mse_mm2": {
-                "L1_vs_D2": {
-                    "full": m.mse_before_full.tolist(),
-                    "segment": m.mse_before_segment.tolist(),
-                },
-                "L2_vs_D2": {
-                    "full": m.mse_after_full.tolist(),
-                    "segment": m.mse_after_segment.tolist(),
-                },
-            },
+            "mse_mm2": m.tables(),
             "outside_rms_mm": m.outside_rms_mm,
             "outside_max_mm": m.outside_max_mm,
             "cut_acceleration_jump_m_s2": m.cut_acceleration_jump,

@@ -3,27 +3,30 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
 
 from lap_common import __version__
-from lap_common.cli import (
-    adapt,
-    bench,
-    commands,
-    demo,
-    example,
-    mic,
-    router,
-    schemas,
-    skills,
-    status,
-    transcribe,
-    up,
-)
 from lap_common.cli.common import CommandError
+
+#: The sub-commands: one module each in lap_common.cli, with ``register(sub)``.
+COMMANDS = (
+    "adapt",
+    "bench",
+    "commands",
+    "demo",
+    "example",
+    "mic",
+    "router",
+    "schemas",
+    "skills",
+    "status",
+    "transcribe",
+    "up",
+)
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -36,21 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lap {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in (
-        adapt,
-        bench,
-        commands,
-        demo,
-        example,
-        mic,
-        router,
-        schemas,
-        skills,
-        status,
-        transcribe,
-        up,
-    ):
-        module.register(sub)
+    for name in COMMANDS:
+        importlib.import_module(f"lap_common.cli.{name}").register(sub)
     return parser
 
 

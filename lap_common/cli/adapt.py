@@ -168,16 +168,7 @@ def to_report(result: AdaptResult, learn_ms: float) -> dict[str, Any]:
             "source": seg.source,
             "window_samples": result.window,
         },
-        "mse_mm2": {
-            "L1_vs_D2": {
-                "full": m.mse_before_full.tolist(),
-                "segment": m.mse_before_segment.tolist(),
-            },
-            "L2_vs_D2": {
-                "full": m.mse_after_full.tolist(),
-                "segment": m.mse_after_segment.tolist(),
-            },
-        },
+        "mse_mm2": m.tables(),
         "outside_rms_mm": m.outside_rms_mm,
         "outside_max_mm": m.outside_max_mm,
         "cut_jumps": {

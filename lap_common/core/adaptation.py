@@ -340,6 +340,22 @@ class AdaptMetrics:
     cut_velocity_jump: float
     cut_acceleration_jump: float
 
+    def tables(self) -> dict[str, dict[str, list[float]]]:
+        """The paper's Tables 1-2, mm² per axis: ``{which: {"full", "segment"}}``.
+
+        ``which`` is ``L1_vs_D2`` (before) or ``L2_vs_D2`` (after the adaptation).
+        """
+        return {
+            "L1_vs_D2": {
+                "full": self.mse_before_full.tolist(),
+                "segment": self.mse_before_segment.tolist(),
+            },
+            "L2_vs_D2": {
+                "full": self.mse_after_full.tolist(),
+                "segment": self.mse_after_segment.tolist(),
+            },
+        }
+
 
 @dataclass(frozen=True)
 class AdaptResult:

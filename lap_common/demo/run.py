@@ -378,16 +378,7 @@ def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) ->
         r = adapt(model, d2, splice=splice)  # type: ignore[arg-type]
         mt = r.metrics
         out[splice] = {
-            "mse_mm2": {
-                "L1_vs_D2": {
-                    "full": mt.mse_before_full.tolist(),
-                    "segment": mt.mse_before_segment.tolist(),
-                },
-                "L2_vs_D2": {
-                    "full": mt.mse_after_full.tolist(),
-                    "segment": mt.mse_after_segment.tolist(),
-                },
-            },
+            "mse_mm2": mt.tables(),
             "outside_rms_mm": mt.outside_rms_mm,
             "segment_s": [r.segment.t_start, r.segment.t_end],
         }

@@ -9,17 +9,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common.supervisor import Router, router_process
+from lap_common.supervisor import Router
 from lap_common.zenoh_config import client_config
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="session")
-def router() -> Iterator[Router]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
-    with router_process(env=env) as r:
-        yield r
 
 
 @pytest.fixture

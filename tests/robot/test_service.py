@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import threading
@@ -18,17 +17,10 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.runtime import RemoteError, request
-from lap_common.supervisor import Router, router_process, spawn, stop, wait_for_token
+from lap_common.supervisor import Router, spawn, stop, wait_for_token
 from lap_common.zenoh_config import client_config
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def router() -> Iterator[Router]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
-    with router_process(env=env) as r:
-        yield r
 
 
 @pytest.fixture(scope="module")
