@@ -68,15 +68,24 @@ class PenSpec:
 class PlateSpec:
     """The acrylic plate: a box whose top surface is at ``surface_m``.
 
-    centre_m : (x, y) of its centre, m; surface_m : height of the top, m;
-    size_m : (x, y) edge lengths, m; thickness_m, friction (sliding).
+    centre_m : (x, y) of its centre, m; surface_m : height of the top at the
+    centre, m; tilt_rad : rotation about x then y through the centre of the top,
+    rad (0, 0: horizontal); size_m : (x, y) edge lengths, m; thickness_m,
+    friction (sliding).
     """
 
     centre_m: tuple[float, float] = (0.55, 0.0)
     surface_m: float = 0.102
+    tilt_rad: tuple[float, float] = (0.0, 0.0)
     size_m: tuple[float, float] = (0.5, 0.6)
     thickness_m: float = 0.008
     friction: float = 0.15
+
+    def __post_init__(self) -> None:
+        if max(abs(a) for a in self.tilt_rad) > 0.5:
+            raise ValueError(f"plate tilt must be within ±0.5 rad, got {self.tilt_rad}")
+        if not (self.thickness_m > 0 and min(self.size_m) > 0):
+            raise ValueError("plate size and thickness must be > 0")
 
 
 @dataclass(frozen=True)
@@ -148,8 +157,10 @@ def mjcf(spec: ModelSpec | None = None) -> str:
         rgba="0.3 0.3 0.3 1"/>
     <geom name="base" type="cylinder" fromto="0 0 0 0 0 0.1575" size="0.09" contype="0"
         conaffinity="0" rgba="0.3 0.3 0.3 1"/>
-    <body name="plate" pos="{_f(px)} {_f(py)} {_f(plate.surface_m - plate.thickness_m / 2)}">
+    <body name="plate" pos="{_f(px)} {_f(py)} {_f(plate.surface_m)}"
+        euler="{_f(plate.tilt_rad[0])} {_f(plate.tilt_rad[1])} 0">
       <geom name="plate" type="box" size="{_f(sx / 2)} {_f(sy / 2)} {_f(plate.thickness_m / 2)}"
+          pos="0 0 {_f(-plate.thickness_m / 2)}"
           contype="1" conaffinity="3" friction="{_f(plate.friction)} 0.005 0.0001"
           rgba="0.8 0.9 1 0.5"/>
     </body>

@@ -204,3 +204,17 @@ def test_teaching_in_free_drive_and_a_correction_run(
     # the slowed segment makes D2 longer than the trajectory
     assert d2.t[-1] > t[-1] + 1.0
     assert np.median(run.reach) > 0.9
+
+
+def test_the_plate_pose_is_configurable() -> None:
+    from services.robot_sim.model import ModelSpec, PlateSpec
+
+    tilted = PlateSpec(centre_m=(0.5, 0.1), surface_m=0.12, tilt_rad=(0.0, 0.2))
+    sim = Simulator(spec=ModelSpec(plate=tilted), start_tcp=np.array([0.5, 0.1, 0.2]))
+    body = sim.model.body("plate")
+    np.testing.assert_allclose(body.pos, [0.5, 0.1, 0.12])
+    # the plate's normal is tilted by 0.2 rad about y
+    normal = sim.data.geom_xmat[sim.plate_geom].reshape(3, 3)[:, 2]
+    assert np.degrees(np.arccos(normal[2])) == pytest.approx(np.degrees(0.2), abs=1e-6)
+    with pytest.raises(ValueError, match="tilt"):
+        PlateSpec(tilt_rad=(1.0, 0.0))
