@@ -25,7 +25,12 @@ def register(sub: SubParsers) -> None:
     )
     p.add_argument("--trials", type=int, default=5, metavar="N", help="default 5")
     p.add_argument("--splice", choices=("smooth", "hard", "both"), default="both")
-    p.add_argument("--task", choices=("eight",), default="eight")
+    p.add_argument(
+        "--task",
+        choices=("eight", "pick-place"),
+        default="eight",
+        help="the eight (default) or the paper's pick-and-place, where the height varies",
+    )
     p.add_argument("--out", default="out/demo", metavar="DIR", help="default out/demo")
     p.add_argument("--realtime", action="store_true", help="run the robot 1:1 with the clock")
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer")
@@ -36,6 +41,7 @@ def register(sub: SubParsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from lap_common.demo.run import PAPER, Demo, DemoError
     from lap_common.demo.stack import services
+    from lap_common.runtime import RemoteError
 
     if not 1 <= args.trials <= 50:
         raise CommandError(f"--trials {args.trials}: between 1 and 50")
@@ -47,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     def say(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    say(f"lap demo: {args.trials} trials, splice {args.splice}, output {out}")
+    say(f"lap demo: {args.task}, {args.trials} trials, splice {args.splice}, output {out}")
     trials = []
     try:
         with services(out, realtime=args.realtime, viewer=args.viewer) as stack:
@@ -55,11 +61,11 @@ def run(args: argparse.Namespace) -> int:
             demo = Demo(stack.endpoint, say, out)
             try:
                 for seed in range(1, args.trials + 1):
-                    trials.append(demo.trial(seed, splices))
+                    trials.append(demo.trial(seed, splices, args.task))
             finally:
                 demo.close()
             recordings = stack.recordings
-    except DemoError as exc:
+    except (DemoError, RemoteError, TimeoutError) as exc:
         raise CommandError(str(exc)) from None
     copied = _collect_recordings(recordings, out)
     report = _report(trials, splices, PAPER, time.monotonic() - t_start)

@@ -177,3 +177,55 @@ def random_rest_to_rest(
         ph = rng.uniform(0, 2 * np.pi)
         y = y + env[:, None] * np.sin(2 * np.pi * freq * s + ph)[:, None] * amp
     return Trajectory(t, y)
+
+
+@dataclass(frozen=True)
+class PickPlaceSpec:
+    """The paper's second task: pick at one place, put down at another; the height varies.
+
+    pick_m, place_m : (x, y, z) of the grasp and of the put-down, m
+    travel_height_m : height of the transfer, m
+    place_error_m : the demonstration puts down this much too high, m (the correction)
+    duration_s : the whole motion, s (six rest-to-rest legs); rate_hz : sampling, Hz
+    """
+
+    pick_m: tuple[float, float, float] = (0.50, -0.15, 0.15)
+    place_m: tuple[float, float, float] = (0.55, 0.15, 0.15)
+    travel_height_m: float = 0.26
+    place_error_m: float = 0.04
+    duration_s: float = 12.0
+    rate_hz: float = 500.0
+
+
+def _legs(points: list[tuple[float, float, float]], spec: PickPlaceSpec) -> Trajectory:
+    """Minimum-jerk legs through ``points`` (rest at each), equal durations."""
+    n = round(spec.duration_s * spec.rate_hz) + 1
+    t = np.linspace(0.0, spec.duration_s, n)
+    legs = len(points) - 1
+    k = np.minimum((t / spec.duration_s * legs).astype(int), legs - 1)
+    s = t / spec.duration_s * legs - k
+    b, _, _ = min_jerk(s)
+    p = np.asarray(points, dtype=np.float64)
+    y = p[k] + b[:, None] * (p[k + 1] - p[k])
+    return Trajectory(t, y)
+
+
+def pick_place_paths(spec: PickPlaceSpec | None = None) -> tuple[Trajectory, Trajectory]:
+    """D1 (puts down ``place_error_m`` too high) and the intended path on D1's timing."""
+    spec = spec or PickPlaceSpec()
+    h = spec.travel_height_m
+    px, py, pz = spec.pick_m
+    qx, qy, qz = spec.place_m
+
+    def points(place_z: float) -> list[tuple[float, float, float]]:
+        return [(px, py, h), (px, py, pz), (px, py, h), (qx, qy, h), (qx, qy, place_z),
+                (qx, qy, h), (px, py, h)]  # fmt: skip
+
+    return _legs(points(qz + spec.place_error_m), spec), _legs(points(qz), spec)
+
+
+def pick_place_segment(spec: PickPlaceSpec | None = None) -> tuple[float, float]:
+    """Where (D1's clock, s) the put-down differs: the descent to it and the rise from it."""
+    spec = spec or PickPlaceSpec()
+    leg = spec.duration_s / 6
+    return 3 * leg, 5 * leg

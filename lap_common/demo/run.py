@@ -32,7 +32,15 @@ import zenoh
 from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.dmp import min_jerk
-from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+from lap_common.core.examples import (
+    CorrectionSpec,
+    EightSpec,
+    PickPlaceSpec,
+    eight_correction,
+    eight_demo,
+    pick_place_paths,
+    pick_place_segment,
+)
 from lap_common.core.trajectory import Trajectory, write_trajectory
 from lap_common.demo.clips import load_clip
 from lap_common.runtime import request
@@ -86,6 +94,27 @@ def shifted(path: Trajectory, shift: float, t: np.ndarray) -> Trajectory:
     """``path`` on another clock: sampled at ``t``, ``shift`` s later (held at the ends)."""
     y = np.column_stack([np.interp(t - shift, path.t, path.y[:, j]) for j in range(3)])
     return Trajectory(t - t[0], y)
+
+
+TASKS = ("eight", "pick-place")
+
+
+def task_paths(task: str, seed: int) -> tuple[Trajectory, Trajectory, tuple[float, float]]:
+    """D1 as taught (deliberately wrong), what the operator wants, and where it differs, s.
+
+    ``eight``: the lower half 1.5x too big, corrected in the middle of the lower loop.
+    ``pick-place``: the part put down 4 cm too high, corrected on the way down and up.
+    """
+    if task == "eight":
+        spec = EightSpec(duration_s=EIGHT_S, rate_hz=500.0)
+        corr = CorrectionSpec(seed=seed)
+        _, intended = eight_correction(spec, corr)
+        return eight_demo(spec), intended, segment_times(spec, corr)
+    if task == "pick-place":
+        pp = PickPlaceSpec()
+        wrong, intended = pick_place_paths(pp)
+        return wrong, intended, pick_place_segment(pp)
+    raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
 
 
 def segment_times(spec: EightSpec, corr: CorrectionSpec) -> tuple[float, float]:
@@ -253,15 +282,13 @@ class Demo:
 
     # ------------------------------------------------------------ a trial
 
-    def trial(self, seed: int, splices: tuple[str, ...]) -> Trial:
+    def trial(self, seed: int, splices: tuple[str, ...], task: str = "eight") -> Trial:
         trial = Trial(seed)
-        spec = EightSpec(duration_s=EIGHT_S, rate_hz=500.0)
-        corr = CorrectionSpec(seed=seed)
-        wrong = eight_demo(spec)
-        _, intended = eight_correction(spec, corr)
-        skill = f"eight-{seed}"
+        wrong, intended, (t0, t1) = task_paths(task, seed)
+        skill = f"{task}-{seed}"
 
-        self.progress(f"  trial {seed}: teaching the wrong eight in free-drive")
+        self.progress(f"  trial {seed}: teaching a wrong {task} in free-drive")
+        self.move_to(wrong, f"to-start-{seed}")  # the operator starts where the task starts
         self.learning(m.RecordCommand(skill=skill))
         path = m.TrajectoryMsg.from_trajectory(wrong)
         taught = self.script(
@@ -290,7 +317,6 @@ class Demo:
         )
         self.learning(m.RunRequest(skill=skill))
         execution = self._running(f"adapt-{skill}-")
-        t0, t1 = segment_times(spec, corr)
         # A person says "impedance" before they start to push and "position" after they
         # have let go: early and late are harmless (D2 is L1 there), a switch inside the
         # correction is not. Speaking takes wall time, which is more of the robot's time.
@@ -323,6 +349,15 @@ class Demo:
         self.say("produce", trial)
         trial.production = self._production(skill)
         return trial
+
+    def move_to(self, path: Trajectory, execution_id: str) -> None:
+        """Bring the robot to the first point of ``path`` (in position mode) and wait."""
+        hold = Trajectory(np.linspace(0.0, 0.5, 26), np.repeat(path.y[:1], 26, axis=0))
+        req = m.ExecuteRequest(
+            execution_id=execution_id, trajectory=m.TrajectoryMsg.from_trajectory(hold)
+        )
+        request(self.session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30.0)
+        self._wait_result(execution_id)
 
     def _running(self, prefix: str, timeout: float = 30.0) -> str:
         """The id of the execution the robot runs, once it starts with ``prefix``."""
