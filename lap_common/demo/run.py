@@ -301,7 +301,9 @@ class Demo:
         self.progress(f"    L1 learned ({learned.message})")
 
         self.progress(f"  trial {seed}: adaptation run (correcting the lower loop)")
-        l1 = self.learning(m.GetSkillRequest(skill=skill, version=1)).trajectory
+        # the version just learned (a skill of that name may exist from an earlier demo)
+        l1_version = learned.version.version if learned.version is not None else None
+        l1 = self.learning(m.GetSkillRequest(skill=skill, version=l1_version)).trajectory
         if l1 is None:
             raise DemoError(f"{skill}: the learning service returned no L1")
         # L1 runs on the demonstration's clock: from the start of the recording
