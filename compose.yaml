@@ -54,6 +54,20 @@ services:
     <<: *lap
     command: ["python", "-m", "services.executor"]
 
+  # `docker compose run --rm demo`: the experiment against the services above
+  # (robot-sim then runs in real time: add LAP_SIM_FAST=1 to its environment to
+  # run it as fast as possible, as the local `lap demo` does).
+  demo:
+    <<: *lap
+    profiles: ["demo"]
+    restart: "no"
+    depends_on:
+      - robot-sim
+      - speech
+      - learning
+      - executor
+    command: ["lap", "demo", "--out", "/recordings/demo"]
+
 volumes:
   data: {}
   recordings: {}
