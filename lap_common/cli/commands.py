@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 from lap_common.cli.common import CommandError, SubParsers, print_json
 
@@ -21,9 +20,9 @@ def register(sub: SubParsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lap_common.speech.packs import PackError, load_pack
+    from lap_common.speech.packs import PackError, chosen_language, load_pack
 
-    lang = args.lang or os.environ.get("LAP_SPEECH_LANG") or "ko"
+    lang = chosen_language(args.lang)
     try:
         pack = load_pack(lang)
     except PackError as exc:

@@ -8,7 +8,6 @@ empty list when a file holds no command). Every file is checked before the model
 from __future__ import annotations
 
 import argparse
-import os
 
 from lap_common.cli.common import CommandError, SubParsers, print_json
 
@@ -29,10 +28,10 @@ def register(sub: SubParsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from lap_common.speech.audio import AudioError, read_wav
     from lap_common.speech.model import ModelError
-    from lap_common.speech.packs import PackError
+    from lap_common.speech.packs import PackError, chosen_language
     from lap_common.speech.recognizer import engine_for
 
-    lang = args.lang or os.environ.get("LAP_SPEECH_LANG") or "ko"
+    lang = chosen_language(args.lang)
     try:
         audio = {path: read_wav(path) for path in args.files}
     except AudioError as exc:

@@ -135,6 +135,15 @@ def load_pack_file(path: str | Path) -> LanguagePack:
     return pack
 
 
+#: The language when none is given and LAP_SPEECH_LANG is not set.
+DEFAULT_LANGUAGE = "ko"
+
+
+def chosen_language(explicit: str | None = None) -> str:
+    """``explicit``, else ``LAP_SPEECH_LANG``, else :data:`DEFAULT_LANGUAGE`."""
+    return explicit or os.environ.get("LAP_SPEECH_LANG") or DEFAULT_LANGUAGE
+
+
 def load_pack(language: str) -> LanguagePack:
     """The pack for ``language`` (first found in ``LAP_SPEECH_PACKS``, then the built-in)."""
     if not re.match(_LANG, language):

@@ -30,6 +30,7 @@ from lap_common import keys, recording
 from lap_common.messages import AudioChunk, SpeechCommand
 from lap_common.runtime import Service, TypedPublisher, configure_logging
 from lap_common.speech.audio import AudioError, Pcm, check_channels, check_rate, read_wav
+from lap_common.speech.packs import chosen_language
 from lap_common.speech.recognizer import CommandStream, Detection, Engine, engine_for
 
 log = logging.getLogger("speech")
@@ -226,11 +227,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import os
 
     args = parse_args(argv)
     configure_logging(NAME)
-    lang = args.lang or os.environ.get("LAP_SPEECH_LANG") or "ko"
+    lang = chosen_language(args.lang)
     engine = engine_for(lang)  # loads the model once, before going on the bus
     log.info(
         "language %s, model %s (%s), grammar %s",
