@@ -22,16 +22,9 @@ from lap_common.supervisor import (
     wait_for_token,
 )
 from lap_common.zenoh_config import client_config
+from services import SERVICES
 
 log = logging.getLogger("lap.demo")
-
-#: The services of the experiment, in start order: name, module, arguments.
-SERVICES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
-    ("robot-sim", "services.robot_sim", ()),
-    ("speech", "services.speech", ()),
-    ("learning", "services.learning", ()),
-    ("executor", "services.executor", ()),
-)
 
 
 @dataclass
@@ -61,7 +54,7 @@ def services(
     connect = os.environ.get("LAP_ZENOH_CONNECT")
     if connect:
         endpoint = connect.split(",")[0]
-        if all(_alive(endpoint, name) for name, _, _ in SERVICES):
+        if all(_alive(endpoint, entry.name) for entry in SERVICES):
             log.info("using the running services on %s", endpoint)
             yield Stack(endpoint, os.environ.get("LAP_SESSION", ""), out)
             return
@@ -77,12 +70,12 @@ def services(
         procs = []
         stack = Stack(router.endpoint, session, out / "recordings" / session)
         try:
-            for name, module, args in SERVICES:
-                extra = list(args)
+            for entry in SERVICES:  # what lap up starts, in its order
+                name, extra = entry.name, list(entry.args)
                 if name == "robot-sim":
                     extra += [] if realtime else ["--fast"]
                     extra += ["--viewer"] if viewer else []
-                proc = spawn([sys.executable, "-m", module, *extra], env)
+                proc = spawn([sys.executable, "-m", entry.module, *extra], env)
                 procs.append(proc)
                 wait_for_token(router.endpoint, keys.alive(name), timeout=90.0, proc=proc)
                 stack.started.append(name)
