@@ -105,27 +105,39 @@ Kind = Literal["pubsub", "query", "liveliness"]
 
 @dataclass(frozen=True)
 class QoS:
-    """Quality of service of one stream or command."""
+    """Quality of service of one stream or command, and how a receiver queues it."""
 
     congestion: zenoh.CongestionControl
     priority: zenoh.Priority
     express: bool
     #: Largest payload a receiver accepts, bytes; bigger is rejected unparsed.
     max_bytes: int
+    #: Items a receiver queues before its handler runs; beyond, a sample is dropped
+    #: (counted) or a query answered ``busy``.
+    queue: int = 1024
+    #: Bytes a receiver queues at most (bounded memory whatever the senders do).
+    queue_bytes: int = 64 << 20
 
 
-#: Commands and control: never dropped (the producer waits), high priority.
-CONTROL = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.INTERACTIVE_HIGH, True, 1 << 20)
+#: Commands and control: never dropped (the producer waits), high priority; a burst of
+#: 10,000 small commands is queued whole.
+CONTROL = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.INTERACTIVE_HIGH, True, 1 << 20, 1 << 16
+)
 #: Commands that carry trajectories (60 s at 1 kHz is about 2 MB of JSON).
-BULK_COMMAND = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, False, 64 << 20)
+BULK_COMMAND = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, False, 64 << 20, 1 << 14, 512 << 20
+)
 #: Emergency stop: highest user priority.
-STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10)
+STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10, 1 << 14)
 #: Telemetry: may drop under congestion, so a slow subscriber never stalls the producer.
 TELEMETRY = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW, True, 64 << 10)
 #: Audio: may drop, bulk priority.
 AUDIO = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA, False, 4 << 20)
 #: Results and events: reliable, not urgent.
-RESULT = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 64 << 20)
+RESULT = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 64 << 20, 1 << 14, 512 << 20
+)
 
 
 @dataclass(frozen=True)

@@ -741,6 +741,10 @@ class StatusInfo(Message):
     counters: dict[str, int] = Field(
         description="received, rejected, handled, errors, dropped, per key as <key>:<counter>"
     )
+    rss_bytes: int | None = Field(default=None, ge=0, description="resident memory now, bytes")
+    peak_rss_bytes: int | None = Field(
+        default=None, ge=0, description="largest resident memory so far, bytes"
+    )
 
 
 # ============================================================== registry

@@ -73,6 +73,24 @@ class NoReplyError(TimeoutError):
     """A query got no reply at all (nobody serves the key, or the timeout elapsed)."""
 
 
+def rss_bytes() -> int | None:
+    """This process's resident memory now, bytes (Linux ``/proc``; None elsewhere)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def peak_rss_bytes() -> int | None:
+    """The largest resident memory this process has had, bytes."""
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return None
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux
+
+
 def configure_logging(service: str, level: str | None = None) -> None:
     """Service logging on stderr; level from ``LAP_LOG_LEVEL`` (default INFO)."""
     level = (level or os.environ.get("LAP_LOG_LEVEL", "INFO")).upper()
@@ -104,31 +122,42 @@ class Counters:
 
 
 class _BoundedQueue:
-    """A bounded hand-off queue on :class:`queue.SimpleQueue` (C, no Python-level lock).
+    """A hand-off queue bounded in items and in bytes, on :class:`queue.SimpleQueue`.
 
-    ``offer`` never blocks: it refuses the item when ``maxsize`` items wait. The bound is
-    approximate by at most the number of concurrent producers, which is fine for a drop
-    policy.
+    ``offer`` never blocks: it refuses the item when ``maxsize`` items or ``max_bytes``
+    bytes wait, so memory stays bounded whatever the senders do.
     """
 
-    def __init__(self, maxsize: int):
-        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    def __init__(self, maxsize: int, max_bytes: int = 64 << 20):
+        self._q: queue.SimpleQueue[tuple[Any, int]] = queue.SimpleQueue()
         self.maxsize = maxsize
+        self.max_bytes = max_bytes
+        self._bytes = 0
+        self._lock = threading.Lock()
 
-    def offer(self, item: Any) -> bool:
-        if self._q.qsize() >= self.maxsize:
-            return False
-        self._q.put(item)
+    def offer(self, item: Any, nbytes: int = 0) -> bool:
+        with self._lock:
+            if self._q.qsize() >= self.maxsize or self._bytes + nbytes > self.max_bytes:
+                return False
+            self._bytes += nbytes
+        self._q.put((item, nbytes))
         return True
 
     def put(self, item: Any) -> None:
-        self._q.put(item)
+        self._q.put((item, 0))
 
     def get(self) -> Any:
-        return self._q.get()
+        return self._took(self._q.get())
 
     def get_nowait(self) -> Any:
-        return self._q.get_nowait()
+        return self._took(self._q.get_nowait())
+
+    def _took(self, entry: tuple[Any, int]) -> Any:
+        item, nbytes = entry
+        if nbytes:
+            with self._lock:
+                self._bytes -= nbytes
+        return item
 
 
 @dataclass
@@ -183,7 +212,7 @@ class Service:
         *,
         version: str = __version__,
         config: zenoh.Config | None = None,
-        queue_size: int = 256,
+        queue_size: int | None = None,
     ):
         keys.alive(name)  # validates the name
         self.name = name
@@ -310,6 +339,8 @@ class Service:
             uptime_s=time.monotonic() - self._status.started_mono,
             session=os.environ.get("LAP_SESSION"),
             counters=self.counters.snapshot(),
+            rss_bytes=rss_bytes(),
+            peak_rss_bytes=peak_rss_bytes(),
         )
 
     def _status_reply(self, _req: StatusRequest) -> StatusInfo:
@@ -343,11 +374,13 @@ class Service:
         The handler returns the reply model, or raises :class:`RequestError` / ``ValueError``
         (an error reply naming the problem). It runs in this queryable's worker thread.
         """
-        limit = max_bytes if max_bytes is not None else keys.qos_for(key).max_bytes
-        q = _BoundedQueue(queue_size or self._queue_size)
+        qos = keys.qos_for(key)
+        limit = max_bytes if max_bytes is not None else qos.max_bytes
+        q = _BoundedQueue(queue_size or self._queue_size or qos.queue, qos.queue_bytes)
 
         def on_query(query: zenoh.Query) -> None:  # zenoh thread: never block, never raise
-            if not q.offer(query):
+            payload = query.payload
+            if not q.offer(query, 0 if payload is None else len(payload)):
                 self.counters.inc(key, "dropped")
                 _reply_error(query, key, ErrorCode.BUSY, f"{self.name} is busy; retry later")
                 query.drop()  # type: ignore[no-untyped-call]
@@ -373,14 +406,16 @@ class Service:
     ) -> None:
         """Subscribe to ``key``; valid samples go to ``handler(msg, key)`` in a worker thread.
 
-        When the handler falls behind and the queue is full, new samples are dropped and
-        counted (``dropped``): a slow subscriber never stalls the producer.
+        Samples wait in a queue bounded by the key's QoS (items and bytes); when the
+        handler falls that far behind, new samples are dropped and counted (``dropped``):
+        a slow subscriber never stalls the producer, and memory stays bounded.
         """
-        limit = max_bytes if max_bytes is not None else keys.qos_for(key).max_bytes
-        q: _BoundedQueue = _BoundedQueue(queue_size or 4 * self._queue_size)
+        qos = keys.qos_for(key)
+        limit = max_bytes if max_bytes is not None else qos.max_bytes
+        q = _BoundedQueue(queue_size or self._queue_size or qos.queue, qos.queue_bytes)
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: never block, never raise
-            if not q.offer(sample):
+            if not q.offer(sample, len(sample.payload)):
                 self.counters.inc(key, "dropped")
 
         worker = threading.Thread(
