@@ -69,9 +69,28 @@ TX_QUEUE_SIZE = 16
 TX_QUEUE_PRIORITIES = ("interactive_high", "interactive_low", "data_high", "data")
 
 
+#: A link that hears nothing for this long is dead (Zenoh's default is 10 s): a peer that
+#: vanished without closing its socket loses its liveliness tokens this soon, which is
+#: what robot-sim watches to stop a motion whose commander is gone. Keep-alives go out
+#: 4 times per lease. Mirrored in config/zenoh-router.json5.
+LEASE_MS = 3000
+#: Reconnection after the router went away: first retry after 200 ms, then doubling up to
+#: 1 s (Zenoh's default goes up to 4 s), so a restarted router has every service back
+#: within about a second of listening again.
+RETRY_INIT_MS = 200
+RETRY_MAX_MS = 1000
+
+
 def _tuning(cfg: zenoh.Config) -> None:
     for prio in TX_QUEUE_PRIORITIES:
         _insert(cfg, f"transport/link/tx/queue/size/{prio}", TX_QUEUE_SIZE)
+    _insert(cfg, "transport/link/tx/lease", LEASE_MS)
+    _insert(
+        cfg,
+        "connect/retry",
+        {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS,
+         "period_increase_factor": 2},
+    )  # fmt: skip
 
 
 def _credentials(cfg: zenoh.Config, env: Mapping[str, str]) -> None:
