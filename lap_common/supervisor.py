@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -47,9 +48,15 @@ def lap_command(*args: str) -> list[str]:
 
 
 def spawn(
-    argv: Sequence[str], env: Mapping[str, str] | None = None, *, die_with_parent: bool = False
+    argv: Sequence[str],
+    env: Mapping[str, str] | None = None,
+    *,
+    die_with_parent: bool = False,
+    log_file: Path | None = None,
 ) -> subprocess.Popen[bytes]:
     """Start ``argv`` in a new session (its own process group, pgid == pid).
+
+    ``log_file``: append the child's stdout and stderr there (default: inherit ours).
 
     ``die_with_parent`` (Linux): the child gets SIGTERM if this process dies without
     stopping it (e.g. ``lap up`` killed with SIGKILL). Only for single-threaded parents:
@@ -59,7 +66,19 @@ def spawn(
     if env:
         full_env.update(env)
     preexec = _die_with_parent if die_with_parent and sys.platform == "linux" else None
-    return subprocess.Popen(list(argv), env=full_env, start_new_session=True, preexec_fn=preexec)
+    if log_file is None:
+        return subprocess.Popen(
+            list(argv), env=full_env, start_new_session=True, preexec_fn=preexec
+        )
+    with open(log_file, "ab") as out:  # the child keeps its own descriptor
+        return subprocess.Popen(
+            list(argv),
+            env=full_env,
+            start_new_session=True,
+            preexec_fn=preexec,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
 
 
 def _die_with_parent() -> None:
@@ -127,6 +146,59 @@ def router_process(
         yield Router(port, proc)
     finally:
         stop(proc)
+
+
+@dataclass
+class Up:
+    """A running ``lap up``: its router endpoint, process, data and recordings directories."""
+
+    port: int
+    proc: subprocess.Popen[bytes]
+    data_dir: Path
+    recordings_dir: Path
+    log_file: Path
+
+    @property
+    def endpoint(self) -> str:
+        return endpoint(self.port)
+
+
+#: ``lap up`` stops its services one by one (each up to STOP_TIMEOUT_S): give it time.
+UP_STOP_TIMEOUT_S = 30.0
+
+
+@contextlib.contextmanager
+def lap_up_process(
+    workdir: Path,
+    *,
+    port: int | None = None,
+    env: Mapping[str, str] | None = None,
+    services: Sequence[str] = (),
+    args: Sequence[str] = (),
+    timeout: float = 120.0,
+) -> Iterator[Up]:
+    """``lap up`` (router + services, supervised) on ``port`` for the duration of the block.
+
+    Data, recordings and the log (``lap-up.log``) go under ``workdir``. ``services``
+    names the tokens to wait for (default: every entry of ``services.SERVICES``);
+    ``args`` are extra ``lap up`` arguments (``--only NAME``, ``--secure``, ...).
+    """
+    from services import SERVICES  # the registry lap up itself starts
+
+    port = port or free_port()
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, recs, log_file = workdir / "data", workdir / "recordings", workdir / "lap-up.log"
+    full_env = dict(env or {})
+    full_env.update(LAP_DATA_DIR=str(data), LAP_RECORDINGS_DIR=str(recs))
+    argv = lap_command("up", "--port", str(port), *args)
+    proc = spawn(argv, full_env, log_file=log_file)
+    try:
+        wait_for_port(port, timeout=timeout, proc=proc)
+        for name in services or [s.name for s in SERVICES]:
+            wait_for_token(endpoint(port), keys.alive(name), timeout=timeout, proc=proc)
+        yield Up(port, proc, data, recs, log_file)
+    finally:
+        stop(proc, timeout=UP_STOP_TIMEOUT_S)
 
 
 def wait_for_token(

@@ -1,0 +1,41 @@
+"""The whole stack under ``lap up`` (router + every service, supervised), for reliability tests."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from lap_common.supervisor import Up, lap_up_process
+from lap_common.zenoh_config import client_config
+
+
+def clean_env() -> dict[str, str]:
+    """The test's environment without any LAP_* / ZENOH_* setting of the outer shell."""
+    return {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Up]:
+    """``lap up`` on a free port with its data in a temporary directory; stopped at the end.
+
+    robot-sim runs as fast as it can (``LAP_SIM_FAST=1``), as in ``lap demo``.
+    """
+    workdir: Path = tmp_path_factory.mktemp("lap-up")
+    env = clean_env()
+    env.update(LAP_SESSION="test-reliability", LAP_SIM_FAST="1")
+    with lap_up_process(workdir, env=env) as up:
+        yield up
+
+
+@pytest.fixture(scope="module")
+def client(stack: Up) -> Iterator[zenoh.Session]:
+    """An operator's Zenoh session on the stack's router."""
+    session = zenoh.open(client_config([stack.endpoint], env={}))
+    try:
+        yield session
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
