@@ -302,6 +302,11 @@ class ExecuteRequest(Message):
     trajectory: TrajectoryMsg
     mode: RobotMode = RobotMode.POSITION
     speed_scale: float = Field(default=1.0, gt=0.0, le=10.0, description="1 = as sampled")
+    owner: Name | None = Field(
+        default=None,
+        description="the service commanding this motion: if its liveliness token "
+        "lap/alive/<owner> vanishes (crash, lost connection), the robot stops and holds",
+    )
 
 
 class ExecuteReply(Message):

@@ -352,6 +352,11 @@ class Service:
         with self._lock:
             self._entities.append(ent)
 
+    def on_close(self, undeclare: Callable[[], None], key: str = "-") -> None:
+        """Call ``undeclare`` when the service closes (for entities declared on
+        :attr:`session` directly, e.g. liveliness subscribers)."""
+        self._add(_Entity(key, undeclare))
+
     def publisher(
         self, key: str, message: type[MsgT], qos: keys.QoS | None = None
     ) -> TypedPublisher[MsgT]:

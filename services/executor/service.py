@@ -90,6 +90,12 @@ class Executor:
         svc.queryable(keys.PRODUCTION_COMMAND, m.ProductionCommand, self.on_command)
         svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
         svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state)
+        #: set while robot-sim's liveliness token is gone (a cycle in progress fails at once)
+        self._robot_lost = threading.Event()
+        watch = svc.session.liveliness().declare_subscriber(
+            keys.alive("robot-sim"), self._on_robot_alive
+        )
+        svc.on_close(watch.undeclare)
 
     @property
     def running(self) -> bool:
@@ -98,6 +104,13 @@ class Executor:
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
         self._q_now = np.array(st.q)
+
+    def _on_robot_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: never block
+        if sample.kind == zenoh.SampleKind.DELETE:
+            log.warning("robot-sim went away")
+            self._robot_lost.set()
+        else:
+            self._robot_lost.clear()
 
     def on_speech(self, cmd: m.SpeechCommand, _key: str) -> None:
         if cmd.command == m.VoiceCommand.HALT:
@@ -221,15 +234,21 @@ class Executor:
                 "within_limits": p.scaling.within_limits}  # fmt: skip
         try:
             try:
-                rep = self.svc.request(keys.ROBOT_EXECUTE,
-                                       m.ExecuteRequest(execution_id=execution_id, trajectory=traj),
-                                       m.ExecuteReply, timeout=30)  # fmt: skip
+                req = m.ExecuteRequest(execution_id=execution_id, trajectory=traj,
+                                       owner=self.svc.name)  # fmt: skip
+                rep = self.svc.request(keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
             except (RemoteError, NoReplyError) as exc:
                 return m.ProductionEvent(status="failed", message=str(exc), **base)
             if self._halt.is_set():  # a halt came while the robot was accepting the run
                 self._stop_robot("halt during start")
-            if not done.wait(rep.expected_duration_s * 20 + RESULT_MARGIN_S):
-                return m.ProductionEvent(status="failed", message="no execution result", **base)
+            deadline = time.monotonic() + rep.expected_duration_s * 20 + RESULT_MARGIN_S
+            while not done.wait(0.05):
+                if self._robot_lost.is_set():
+                    return m.ProductionEvent(status="failed", message="robot-sim went away "
+                                             "during the cycle", **base)  # fmt: skip
+                if time.monotonic() > deadline:
+                    return m.ProductionEvent(status="failed", message="no execution result",
+                                             **base)  # fmt: skip
         finally:
             sub.undeclare()  # type: ignore[no-untyped-call]
         res = got[0]

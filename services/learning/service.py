@@ -333,6 +333,7 @@ class Learning:
                     execution_id=execution_id,
                     trajectory=m.TrajectoryMsg.from_trajectory(ln.trajectory),
                     mode=m.RobotMode.POSITION,
+                    owner=self.svc.name,
                 ),
                 m.ExecuteReply,
             )

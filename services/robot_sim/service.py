@@ -20,6 +20,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+import zenoh
 
 from lap_common import keys, recording
 from lap_common import messages as msgs
@@ -143,6 +144,12 @@ class RobotSim:
         svc.subscribe(keys.OPERATOR_WRENCH, OperatorWrench, self.on_wrench)
         svc.queryable(keys.OPERATOR_SCRIPT, OperatorScript, self.on_script)
         self._script: WrenchSource | None = None
+        #: execution id -> the service whose liveliness it depends on (ExecuteRequest.owner)
+        self._owners: dict[str, str] = {}
+        #: execution id -> why it was stopped, for its ExecutionResult
+        self._stop_reasons: dict[str, str] = {}
+        watch = svc.session.liveliness().declare_subscriber(keys.ALIVE_ALL, self._on_alive)
+        svc.on_close(watch.undeclare)
         self._thread = threading.Thread(target=self._loop, name="robot-sim:step", daemon=True)
         #: a mujoco.viewer handle, synced from the stepping thread (``--viewer``)
         self.viewer: Any = None
@@ -212,6 +219,8 @@ class RobotSim:
             if self.sim.mode != mode:
                 self.sim.set_mode(mode)
             ref = self.sim.execute(t, y, req.execution_id)
+            if req.owner is not None:
+                self._owners[req.execution_id] = req.owner
             self._log_text(f"execute {req.execution_id} ({ref.duration_s:.2f} s)")
             return ref.duration_s
 
@@ -288,6 +297,23 @@ class RobotSim:
 
     def on_wrench(self, msg: OperatorWrench, _key: str) -> None:
         self.wrench.update(msg)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand over, never block
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        gone = keys.last_chunk(str(sample.key_expr))
+
+        def stop_if_owned() -> None:
+            ref = self.sim.reference
+            if ref is None or self._owners.get(ref.execution_id) != gone:
+                return
+            if self.sim.stop():
+                why = f"{gone} went away (crashed or lost its connection): stopped and holding"
+                self._stop_reasons[ref.execution_id] = why
+                log.warning("execution %s: %s", ref.execution_id, why)
+                self._log_text(f"stop: {why}", "WARN")
+
+        self._commands.put((stop_if_owned, Future()))
 
     # ----------------------------------------------------------- stepping
 
@@ -378,8 +404,12 @@ class RobotSim:
         while self.sim.finished:
             done = self.sim.finished.pop(0)
             executed = to_msg(done.executed) if done.executed.t.size >= 2 else None
+            self._owners.pop(done.execution_id, None)
             result = ExecutionResult(
-                execution_id=done.execution_id, status=done.status, executed=executed
+                execution_id=done.execution_id,
+                status=done.status,
+                message=self._stop_reasons.pop(done.execution_id, ""),
+                executed=executed,
             )
             key = keys.robot_execution(done.execution_id)
             qos = keys.qos_for(key)
