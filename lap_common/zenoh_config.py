@@ -6,8 +6,13 @@
 - Multicast scouting is always off (and gossip too: LAP has one router), whatever
   a configuration file says: traffic must not leave loopback unasked.
 - Optional user/password authentication: ``LAP_ZENOH_USER`` and
-  ``LAP_ZENOH_PASSWORD``, or ``LAP_ZENOH_PASSWORD_FILE`` (a file holding the password).
+  ``LAP_ZENOH_PASSWORD``, or ``LAP_ZENOH_PASSWORD_FILE`` (a file holding the password;
+  refused unless private, mode 0600).
 - The router (``lap router``, and zenohd in compose) reads ``config/zenoh-router.json5``.
+  ``router_config(secure=True)`` adds user/password authentication (a dictionary file:
+  ``dictionary_file``, ``LAP_ZENOH_DICTIONARY_FILE`` or ``$LAP_DATA_DIR/secrets/users.txt``)
+  and the access control of :mod:`lap_common.security`; ``zenohd_config`` exports the same
+  for zenohd.
 """
 
 from __future__ import annotations
@@ -16,9 +21,11 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import zenoh
+
+from lap_common import security
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -98,10 +105,10 @@ def _credentials(cfg: zenoh.Config, env: Mapping[str, str]) -> None:
     password = env.get("LAP_ZENOH_PASSWORD")
     pw_file = env.get("LAP_ZENOH_PASSWORD_FILE")
     if pw_file and password is None:
-        try:
-            password = Path(pw_file).read_text(encoding="utf-8").strip()
-        except OSError as exc:
-            raise ConfigError(f"LAP_ZENOH_PASSWORD_FILE {pw_file}: {exc.strerror}") from None
+        try:  # must be private (0600): a password others can read is no password
+            password = security.read_secret(pw_file)
+        except security.SecretsError as exc:
+            raise ConfigError(f"LAP_ZENOH_PASSWORD_FILE: {exc}") from None
     if (user is None) != (password is None):
         raise ConfigError("set both LAP_ZENOH_USER and a password (or neither)")
     if user is not None and password is not None:
@@ -153,16 +160,89 @@ def router_config(
     *,
     file: str | Path | None = None,
     env: Mapping[str, str] | None = None,
+    secure: bool = False,
+    dictionary_file: str | Path | None = None,
 ) -> zenoh.Config:
-    """The embedded router's configuration: the repository's file, listening on ``listen``."""
+    """The embedded router's configuration: the repository's file, listening on ``listen``.
+
+    ``secure``: sessions must authenticate with a user and password of the dictionary
+    file (``dictionary_file``, else ``LAP_ZENOH_DICTIONARY_FILE``, else
+    ``$LAP_DATA_DIR/secrets/users.txt``; it must be private, mode 0600) and the access
+    control of :func:`lap_common.security.acl_config` applies (default deny).
+    """
     env = os.environ if env is None else env
     cfg = _from_file(file or ROUTER_CONFIG_FILE)
     _insert(cfg, "mode", "router")
     if listen is not None:
         _insert(cfg, "listen/endpoints", list(listen))
     _insert(cfg, "connect/endpoints", [])
+    if secure:
+        _secure(cfg, dictionary_path(dictionary_file, env))
     _harden(cfg)
     return cfg
+
+
+def dictionary_path(
+    dictionary_file: str | Path | None = None, env: Mapping[str, str] | None = None
+) -> Path:
+    """The router's ``user:password`` file: the argument, ``LAP_ZENOH_DICTIONARY_FILE``, or
+    ``users.txt`` in :func:`lap_common.security.default_secrets_dir`."""
+    env = os.environ if env is None else env
+    if dictionary_file is not None:
+        return Path(dictionary_file)
+    explicit = env.get("LAP_ZENOH_DICTIONARY_FILE")
+    if explicit:
+        return Path(explicit)
+    return security.default_secrets_dir(env) / security.DICTIONARY_FILE
+
+
+def _secure(cfg: zenoh.Config, dictionary: Path, *, check: bool = True) -> None:
+    """User/password authentication against ``dictionary`` and the LAP access control."""
+    if check:
+        try:
+            security.read_dictionary(dictionary)
+        except security.SecretsError as exc:
+            raise ConfigError(
+                f"secure router: {exc} (create the credentials with `lap secure init`)"
+            ) from None
+        dictionary = dictionary.resolve()
+    _insert(cfg, "transport/auth/usrpwd/dictionary_file", str(dictionary))
+    _insert(cfg, "access_control", security.acl_config())
+
+
+#: The sections of a router configuration that ``zenohd_config`` exports.
+ZENOHD_SECTIONS = ("mode", "listen", "connect", "scouting", "transport", "access_control")
+
+
+def zenohd_config(
+    dictionary_file: str | Path,
+    *,
+    file: str | Path | None = None,
+    env: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
+    """The secure router configuration as a JSON document for zenohd (compose).
+
+    The same settings as ``router_config(secure=True)`` (the repository's file, hardened,
+    with authentication and access control), with the dictionary at ``dictionary_file``
+    as zenohd will see it (a path inside its container, not checked here). There is no
+    ``plugins`` section: the REST plugin runs inside the router, beyond the access
+    control, so a secure zenohd must not load it.
+    """
+    cfg = router_config(file=file, env={} if env is None else env)
+    _secure(cfg, Path(dictionary_file), check=False)
+    return {section: _unset_dropped(get_json(cfg, section)) for section in ZENOHD_SECTIONS}
+
+
+def _unset_dropped(value: Any) -> Any:
+    """Drop ``null`` (unset: Zenoh's default) members, recursively, and emptied objects."""
+    if not isinstance(value, dict):
+        return value
+    out = {}
+    for k, v in value.items():
+        v = _unset_dropped(v)
+        if v is not None and v != {}:
+            out[k] = v
+    return out
 
 
 def get_json(cfg: zenoh.Config, key: str) -> object:

@@ -22,6 +22,7 @@ COMMANDS = (
     "mic",
     "router",
     "schemas",
+    "secure",
     "skills",
     "status",
     "transcribe",

@@ -13,6 +13,7 @@ from pathlib import Path
 from types import FrameType
 
 import services
+from lap_common import security
 from lap_common.cli.common import CommandError, SubParsers
 from lap_common.supervisor import Child, lap_command, port_open, wait_for_port
 from lap_common.zenoh_config import DEFAULT_PORT, endpoint
@@ -29,7 +30,9 @@ def register(sub: SubParsers) -> None:
             "each in its own process group with LAP_SESSION, LAP_ZENOH_CONNECT, LAP_DATA_DIR "
             "and LAP_RECORDINGS_DIR set. A service that exits is restarted with exponential "
             "back-off (0.5 s doubling to 30 s). Ctrl-C (or SIGTERM) stops the services, then "
-            "the router (SIGINT, SIGKILL after 5 s)."
+            "the router (SIGINT, SIGKILL after 5 s). --secure: the router requires a user and "
+            "password and applies LAP's access control; each service runs as its own user "
+            "(credentials generated into $LAP_DATA_DIR/secrets on first use, mode 0600)."
         ),
     )
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"default: {DEFAULT_PORT}")
@@ -47,6 +50,18 @@ def register(sub: SubParsers) -> None:
         default=[],
         metavar="NAME=MODULE",
         help="also supervise `python -m MODULE` as NAME (development, tests)",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="user/password authentication and access control: the router admits only the "
+        "roles' users, each service runs as its own user (credentials generated on first use)",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="with --secure: the credentials directory (default LAP_SECRETS_DIR, else "
+        "$LAP_DATA_DIR/secrets)",
     )
     p.set_defaults(handler=run)
 
@@ -67,6 +82,15 @@ def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
     return [
         Child(name, [sys.executable, "-m", module, *a], dict(env)) for name, module, a in entries
     ]
+
+
+def _secure(children: list[Child], secrets: security.Secrets) -> None:
+    """Each child authenticates as the role of its name (an unknown name: as the operator)."""
+    # A password in the environment would win over the children's password files.
+    os.environ.pop("LAP_ZENOH_PASSWORD", None)
+    for child in children:
+        role = child.name if child.name in secrets.roles else security.OPERATOR
+        child.env.update(secrets.client_env(role))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,7 +120,21 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.rerun_connect:
         env["LAP_RERUN_CONNECT"] = args.rerun_connect
+    if args.secrets and not args.secure:
+        raise CommandError("--secrets needs --secure")
     children = _children(args, env)
+    secrets: security.Secrets | None = None
+    if args.secure:
+        secrets_dir = (
+            Path(args.secrets)
+            if args.secrets
+            else security.default_secrets_dir({**os.environ, "LAP_DATA_DIR": str(data_dir)})
+        )
+        try:
+            secrets = security.init_secrets(secrets_dir)
+        except security.SecretsError as exc:
+            raise CommandError(f"credentials: {exc}") from None
+        _secure(children, secrets)
 
     stop = threading.Event()
 
@@ -112,10 +150,18 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(
                 f"127.0.0.1:{args.port} is in use (another router?); use --port or --no-router"
             )
-        router = Child("router", lap_command("router", "--listen", endpoint(args.port)), env)
+        argv = lap_command("router", "--listen", endpoint(args.port))
+        if secrets is not None:
+            argv += ["--secure", "--dictionary", str(secrets.dictionary.resolve())]
+        router = Child("router", argv, env)
     print(f"session {session}", flush=True)
     print(f"recordings {rec_root / session}", flush=True)
     print(f"zenoh {endpoint(args.port)}", flush=True)
+    if secrets is not None:
+        where = secrets.directory.resolve()
+        print(f"secure: user/password + access control; credentials in {where}", flush=True)
+        op = secrets.client_env(security.OPERATOR)
+        print("  operator clients: export " + " ".join(f"{k}={v}" for k, v in op.items()))
     try:
         if router is not None:
             router.start()

@@ -55,6 +55,7 @@ def test_credentials_both_or_neither(tmp_path: Path) -> None:
         zc.client_config(env={"LAP_ZENOH_USER": "lap"})
     pw = tmp_path / "pw"
     pw.write_text("secret\n")
+    pw.chmod(0o600)  # a password file others can read is refused
     cfg = zc.client_config(env={"LAP_ZENOH_USER": "lap", "LAP_ZENOH_PASSWORD_FILE": str(pw)})
     assert zc.get_json(cfg, "transport/auth/usrpwd/user") == "lap"
     assert zc.get_json(cfg, "transport/auth/usrpwd/password") == "secret"

@@ -87,3 +87,118 @@ def test_compose_config_is_accepted_by_docker() -> None:
         check=False,
     )
     assert out.returncode == 0, out.stderr
+
+
+# ------------------------------------------------------------------ compose.secure.yaml
+
+
+@pytest.fixture(scope="module")
+def secure() -> dict:  # type: ignore[type-arg]
+    data = yaml.safe_load((REPO / "compose.secure.yaml").read_text())
+    assert isinstance(data, dict)
+    return data
+
+
+def _mounts(svc: dict) -> dict[str, str]:  # type: ignore[type-arg]
+    """Short-syntax volumes as {target: "source[:ro]"}."""
+    out = {}
+    for v in svc.get("volumes", []):
+        source, target = v.removesuffix(":ro").rsplit(":", 1)
+        out[target] = source + (":ro" if v.endswith(":ro") else "")
+    return out
+
+
+def test_secure_override_gives_every_service_its_own_user(
+    compose: dict,  # type: ignore[type-arg]
+    secure: dict,  # type: ignore[type-arg]
+) -> None:
+    from lap_common.security import CONTAINER_SECRETS_DIR, OPERATOR, ROLES
+
+    for name in compose["services"]:
+        if name == "zenohd":
+            continue
+        svc = secure["services"][name]
+        role = name if name in ROLES else OPERATOR
+        pw = f"{CONTAINER_SECRETS_DIR}/{role}.password"
+        assert svc["environment"] == {"LAP_ZENOH_USER": role, "LAP_ZENOH_PASSWORD_FILE": pw}
+        # only its own password file, read-only, from the host's secrets directory
+        assert _mounts(svc) == {pw: f"${{LAP_SECRETS_DIR:?}}/{role}.password:ro"}, name
+    assert set(secure["services"]) <= set(compose["services"])
+
+
+def test_secure_zenohd_reads_the_generated_config_without_rest(
+    secure: dict,  # type: ignore[type-arg]
+) -> None:
+    from lap_common.security import CONTAINER_SECRETS_DIR, DICTIONARY_FILE, ZENOHD_CONFIG_FILE
+
+    router = secure["services"]["zenohd"]
+    conf = f"{CONTAINER_SECRETS_DIR}/{ZENOHD_CONFIG_FILE}"
+    assert router["command"] == ["-c", conf, "--rest-http-port", "none"]
+    mounts = _mounts(router)
+    assert set(mounts) == {conf, f"{CONTAINER_SECRETS_DIR}/{DICTIONARY_FILE}"}  # no passwords
+    assert all(src.startswith("${LAP_SECRETS_DIR:?") and src.endswith(":ro")
+               for src in mounts.values())  # fmt: skip
+
+
+def test_secure_init_writes_what_compose_mounts(
+    tmp_path: Path,
+    secure: dict,  # type: ignore[type-arg]
+) -> None:
+    """``lap secure init --out DIR``: the files compose.secure.yaml mounts, private."""
+    import json
+    import stat
+
+    import zenoh
+
+    from lap_common.cli import main
+    from lap_common.security import CONTAINER_SECRETS_DIR
+
+    out = tmp_path / "secrets"
+    assert main(["secure", "init", "--out", str(out)]) == 0
+    mounted = {
+        src.split("}/", 1)[1].removesuffix(":ro")
+        for svc in secure["services"].values()
+        for src in _mounts(svc).values()
+    }
+    assert mounted == {p.name for p in out.iterdir()}
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in out.iterdir())
+    cfg = zenoh.Config.from_json5((out / "zenohd.json5").read_text())  # zenohd's parser
+
+    def get(key: str) -> object:
+        return json.loads(cfg.get_json(key))
+
+    assert get("mode") == "router"
+    assert get("listen/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get("scouting/multicast/enabled") is False
+    assert get("access_control/enabled") is True
+    assert get("access_control/default_permission") == "deny"
+    assert get("transport/auth/usrpwd/dictionary_file") == f"{CONTAINER_SECRETS_DIR}/users.txt"
+    assert "rest" not in (get("plugins") or {})
+
+
+def test_credentials_are_never_in_the_image_or_the_repository() -> None:
+    dockerignore = (REPO / ".dockerignore").read_text().split()
+    gitignore = (REPO / ".gitignore").read_text().split()
+    assert "secrets" in dockerignore and "**/*.password" in dockerignore and "data" in dockerignore
+    assert "/secrets/" in gitignore and "*.password" in gitignore and "/data/" in gitignore
+    copies = [ln for ln in (REPO / "Dockerfile").read_text().splitlines() if ln.startswith("COPY")]
+    assert not [ln for ln in copies if "secrets" in ln or "password" in ln or " data" in ln]
+
+
+@pytest.mark.skipif(not _docker_compose(), reason="no Docker engine with compose here")
+def test_secure_override_is_accepted_by_docker(tmp_path: Path) -> None:
+    import os
+
+    from lap_common.cli import main
+
+    assert main(["secure", "init", "--out", str(tmp_path)]) == 0
+    files = ["-f", str(REPO / "compose.yaml"), "-f", str(REPO / "compose.secure.yaml")]
+    out = subprocess.run(
+        ["docker", "compose", *files, "config", "--quiet"],
+        env={**os.environ, "LAP_SECRETS_DIR": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
