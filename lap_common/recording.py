@@ -109,13 +109,23 @@ def open_recording(
     return rec
 
 
-def close_recording(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
-    """Flush (at most ``timeout_s``: an unreachable live viewer must not hold up a shutdown)
-    and finalise the file."""
+def flush(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
+    """Hand everything logged so far to the sinks (at most ``timeout_s``).
+
+    Call it after a burst of logging (a learned version, a production cycle): rerun 0.41
+    otherwise lets its pending batches grow with every burst (measured: +0.45 MB per
+    10 s trajectory logged, flat with a flush after each).
+    """
     try:
         rec.flush(timeout_sec=timeout_s)
     except RuntimeError as exc:  # rerun 0.41: raised when the live viewer is unreachable
         log.warning("recording flush: %s (the .rrd file is still written)", exc)
+
+
+def close_recording(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
+    """Flush (at most ``timeout_s``: an unreachable live viewer must not hold up a shutdown)
+    and finalise the file."""
+    flush(rec, timeout_s)
     rec.disconnect()
 
 

@@ -1,0 +1,48 @@
+"""Load against the real stack: adaptation cycles (memory), command bursts, a slow subscriber."""
+
+from __future__ import annotations
+
+import pytest
+import zenoh
+
+from lap_common import keys
+from lap_common.reliability import load
+from lap_common.supervisor import Up
+
+#: The issue's bound on memory growth over consecutive adaptation cycles.
+GROWTH_BOUND = 0.10
+
+
+@pytest.mark.parametrize("cycles", [pytest.param(100), pytest.param(200, marks=pytest.mark.slow)])
+def test_offline_adaptation_cycles_keep_memory_flat(cycles: int) -> None:
+    res = load.adapt_offline(cycles, warmup=20)
+    assert res.growth <= GROWTH_BOUND, res
+
+
+@pytest.mark.parametrize("cycles", [pytest.param(60), pytest.param(200, marks=pytest.mark.slow)])
+def test_adaptation_cycles_over_zenoh_keep_the_learning_service_flat(
+    stack: Up, client: zenoh.Session, cycles: int
+) -> None:
+    res = load.adapt_over_zenoh(client, cycles, warmup=20)
+    assert res.growth <= GROWTH_BOUND, res
+
+
+def test_a_burst_of_10000_voice_commands_loses_none(stack: Up, client: zenoh.Session) -> None:
+    res = load.speech_command_burst(client, 10_000)
+    assert res.received == {"learning": 10_000, "executor": 10_000}, res
+    assert res.dropped == {"learning": 0, "executor": 0}
+    assert res.lost == 0
+
+
+def test_a_burst_of_10000_queries_is_answered_in_full(stack: Up, client: zenoh.Session) -> None:
+    res = load.status_query_burst(client, "learning", 10_000)
+    assert res.received == {"learning": 10_000}, res
+    assert res.key == keys.status("learning")
+
+
+def test_a_slow_subscriber_does_not_slow_the_robot(stack: Up) -> None:
+    res = load.slow_subscriber(stack.endpoint, seconds=2.0)
+    assert res.slow_received > 0  # it was subscribed and really slow
+    assert res.rate_with_slow_hz > 0
+    # robot-sim runs as fast as it can here: the slow client must not drag it down
+    assert res.ratio > 0.7, res
