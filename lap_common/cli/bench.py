@@ -13,6 +13,7 @@ SUITES = {
     "bus": "lap_common.bench.bus",
     "speech": "lap_common.bench.speech",
     "robot": "services.robot_sim.bench",
+    "reliability": "lap_common.bench.reliability",
 }
 
 
