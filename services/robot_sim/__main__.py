@@ -41,6 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.viewer and not os.environ.get("DISPLAY"):
         print("robot-sim: error: --viewer needs a display (DISPLAY is not set)", file=sys.stderr)
         return 2
+    import mujoco
+
+    # MuJoCo's own warnings (e.g. an unstable simulation) go to the service's log, not to a
+    # MUJOCO_LOG.TXT in whatever directory the service was started from
+    mujoco.set_mju_user_warning(lambda msg: log.warning("mujoco: %s", msg))
     sim = Simulator()
     with Service("robot-sim") as svc:
         robot = RobotSim(svc, sim, options)
