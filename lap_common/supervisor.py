@@ -176,12 +176,14 @@ def lap_up_process(
     services: Sequence[str] = (),
     args: Sequence[str] = (),
     timeout: float = 120.0,
+    client_env: Mapping[str, str] | None = None,
 ) -> Iterator[Up]:
     """``lap up`` (router + services, supervised) on ``port`` for the duration of the block.
 
     Data, recordings and the log (``lap-up.log``) go under ``workdir``. ``services``
     names the tokens to wait for (default: every entry of ``services.SERVICES``);
-    ``args`` are extra ``lap up`` arguments (``--only NAME``, ``--secure``, ...).
+    ``args`` are extra ``lap up`` arguments (``--only NAME``, ``--secure``, ...);
+    ``client_env`` the credentials to wait with (with ``--secure``: an operator's).
     """
     from services import SERVICES  # the registry lap up itself starts
 
@@ -195,17 +197,27 @@ def lap_up_process(
     try:
         wait_for_port(port, timeout=timeout, proc=proc)
         for name in services or [s.name for s in SERVICES]:
-            wait_for_token(endpoint(port), keys.alive(name), timeout=timeout, proc=proc)
+            wait_for_token(
+                endpoint(port), keys.alive(name), timeout=timeout, proc=proc, env=client_env
+            )
         yield Up(port, proc, data, recs, log_file)
     finally:
         stop(proc, timeout=UP_STOP_TIMEOUT_S)
 
 
 def wait_for_token(
-    ep: str, token: str, timeout: float = 15.0, proc: subprocess.Popen[bytes] | None = None
+    ep: str,
+    token: str,
+    timeout: float = 15.0,
+    proc: subprocess.Popen[bytes] | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
 ) -> None:
-    """Wait until the liveliness token ``token`` is visible through the router at ``ep``."""
-    session = zenoh.open(client_config([ep], env={}))
+    """Wait until the liveliness token ``token`` is visible through the router at ``ep``.
+
+    ``env``: the client's credentials, if the router wants them (``credentials_env``).
+    """
+    session = zenoh.open(client_config([ep], env=dict(env or {})))
     try:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

@@ -100,6 +100,17 @@ def _tuning(cfg: zenoh.Config) -> None:
     )  # fmt: skip
 
 
+#: The environment variables that carry a client's credentials.
+CREDENTIAL_VARS = ("LAP_ZENOH_USER", "LAP_ZENOH_PASSWORD", "LAP_ZENOH_PASSWORD_FILE")
+
+
+def credentials_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Only the credential variables of ``env`` (default: this process's environment), for
+    a session to an explicit endpoint that must still authenticate."""
+    env = os.environ if env is None else env
+    return {k: env[k] for k in CREDENTIAL_VARS if k in env}
+
+
 def _credentials(cfg: zenoh.Config, env: Mapping[str, str]) -> None:
     user = env.get("LAP_ZENOH_USER")
     password = env.get("LAP_ZENOH_PASSWORD")
