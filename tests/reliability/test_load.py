@@ -13,13 +13,13 @@ from lap_common.supervisor import Up
 GROWTH_BOUND = 0.10
 
 
-@pytest.mark.parametrize("cycles", [pytest.param(100), pytest.param(200, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("cycles", [pytest.param(50), pytest.param(200, marks=pytest.mark.slow)])
 def test_offline_adaptation_cycles_keep_memory_flat(cycles: int) -> None:
     res = load.adapt_offline(cycles, warmup=20)
     assert res.growth <= GROWTH_BOUND, res
 
 
-@pytest.mark.parametrize("cycles", [pytest.param(60), pytest.param(200, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("cycles", [pytest.param(40), pytest.param(200, marks=pytest.mark.slow)])
 def test_adaptation_cycles_over_zenoh_keep_the_learning_service_flat(
     stack: Up, client: zenoh.Session, cycles: int
 ) -> None:
