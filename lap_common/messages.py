@@ -54,6 +54,57 @@ Joints7 = Annotated[
     tuple[float, float, float, float, float, float, float], Field(description="joints 1..7")
 ]
 
+# Physical sanity bounds: far beyond any LAP robot, sensor or hand, so that a value past
+# them is an encoding or unit error (or a forgery), refused by the schema.
+#: Positions, m (the robot reaches about 1 m; 100 m is no position of a robot cell).
+MAX_ABS_POSITION_M = 100.0
+#: Joint angles, rad (two turns either way: any revolute joint).
+MAX_JOINT_ANGLE_RAD = 4 * math.pi
+#: Joint speeds, rad/s, and torques, N·m.
+MAX_JOINT_SPEED_RAD_S = 100.0
+MAX_JOINT_TORQUE_NM = 1e5
+#: Speeds, m/s, and estimated forces, N.
+MAX_SPEED_M_S = 100.0
+MAX_FORCE_N = 1e6
+#: What a hand (or a haptic device) may push the tool with: N, N·m.
+MAX_WRENCH_FORCE_N = 1000.0
+MAX_WRENCH_TORQUE_NM = 200.0
+#: Sequence counters fit a signed 64-bit integer (every language's integers).
+MAX_SEQ = 2**63 - 1
+#: UNIX times, s (up to the year 5138).
+MAX_STAMP_S = 1e11
+#: Trajectories: samples, position columns, duration (s).
+MAX_SAMPLES = 500_000
+MAX_DIMS = 16
+MAX_DURATION_S = 3600.0
+
+Stamp = Annotated[float, Field(ge=0.0, le=MAX_STAMP_S)]
+Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+_Pos = Annotated[float, Field(ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
+_Angle = Annotated[float, Field(ge=-MAX_JOINT_ANGLE_RAD, le=MAX_JOINT_ANGLE_RAD)]
+_JointSpeed = Annotated[float, Field(ge=-MAX_JOINT_SPEED_RAD_S, le=MAX_JOINT_SPEED_RAD_S)]
+_Torque = Annotated[float, Field(ge=-MAX_JOINT_TORQUE_NM, le=MAX_JOINT_TORQUE_NM)]
+_Speed = Annotated[float, Field(ge=-MAX_SPEED_M_S, le=MAX_SPEED_M_S)]
+_Force = Annotated[float, Field(ge=-MAX_FORCE_N, le=MAX_FORCE_N)]
+_HandForce = Annotated[float, Field(ge=-MAX_WRENCH_FORCE_N, le=MAX_WRENCH_FORCE_N)]
+_HandTorque = Annotated[float, Field(ge=-MAX_WRENCH_TORQUE_NM, le=MAX_WRENCH_TORQUE_NM)]
+Position3 = Annotated[tuple[_Pos, _Pos, _Pos], Field(description="x, y, z")]
+JointAngles7 = Annotated[
+    tuple[_Angle, _Angle, _Angle, _Angle, _Angle, _Angle, _Angle], Field(description="joints 1..7")
+]
+JointSpeeds7 = Annotated[
+    tuple[_JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed,
+          _JointSpeed], Field(description="joints 1..7")
+]  # fmt: skip
+JointTorques7 = Annotated[
+    tuple[_Torque, _Torque, _Torque, _Torque, _Torque, _Torque, _Torque],
+    Field(description="joints 1..7"),
+]
+Velocity3 = Annotated[tuple[_Speed, _Speed, _Speed], Field(description="x, y, z")]
+Force3 = Annotated[tuple[_Force, _Force, _Force], Field(description="x, y, z")]
+HandForce3 = Annotated[tuple[_HandForce, _HandForce, _HandForce], Field(description="x, y, z")]
+HandTorque3 = Annotated[tuple[_HandTorque, _HandTorque, _HandTorque], Field(description="x, y, z")]
+
 
 class Message(BaseModel):
     """Base of every LAP message."""
@@ -63,6 +114,23 @@ class Message(BaseModel):
     schema_version: Literal[1] = Field(
         default=1, description="message schema version; receivers reject others"
     )
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_not_bool(cls, v: Any) -> Any:
+        if isinstance(v, bool):  # True == 1 in Python: refuse it explicitly
+            raise ValueError(f"schema_version must be the number 1, got {v!r}")
+        return v
+
+    @classmethod
+    def model_validate_json(
+        cls, json_data: str | bytes | bytearray, *, strict: bool | None = None, **kwargs: Any
+    ) -> Self:
+        """Validate JSON strictly by default, as the JSON Schemas say: a number is no
+        string, ``true`` is no number (building models in Python stays lax)."""
+        return super().model_validate_json(
+            json_data, strict=True if strict is None else strict, **kwargs
+        )
 
     def to_bytes(self) -> bytes:
         return encode(self)
@@ -189,7 +257,9 @@ class TrajectoryMsg(BaseModel):
     """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags.
 
     Converts to and from :class:`lap_common.core.trajectory.Trajectory`, which
-    validates it (strictly increasing time, at least 20 samples, finite values).
+    validates it (strictly increasing time from 0, at least 20 samples, finite values);
+    at most :data:`MAX_SAMPLES` samples, :data:`MAX_DIMS` columns, :data:`MAX_DURATION_S`
+    seconds, positions within ±:data:`MAX_ABS_POSITION_M` m.
     """
 
     model_config = _CONFIG
@@ -220,9 +290,25 @@ class TrajectoryMsg(BaseModel):
     def trajectory(self) -> Trajectory:
         imp = None if self.impedance is None else self.impedance.array.astype(bool)
         t, y = self.t.array, self.y.array
+        if t.ndim == 1 and t.shape[0] > MAX_SAMPLES:
+            raise TrajectoryError(f"{t.shape[0]} samples; at most {MAX_SAMPLES} (the limit)")
+        if y.ndim == 2 and y.shape[1] > MAX_DIMS:
+            raise TrajectoryError(f"{y.shape[1]} position columns; at most {MAX_DIMS}")
         if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
             raise TrajectoryError(f"time must start at 0 s, starts at {t[0]!r} s")
-        return Trajectory(t, y, imp)
+        traj = Trajectory(t, y, imp)
+        if traj.duration_s > MAX_DURATION_S:
+            raise TrajectoryError(
+                f"duration {traj.duration_s:g} s; at most {MAX_DURATION_S:g} s (the limit)"
+            )
+        far = np.abs(y) > MAX_ABS_POSITION_M
+        if far.any():
+            row, col = (int(v) for v in np.argwhere(far)[0])
+            raise TrajectoryError(
+                f"position {float(y[row, col]):g} m (sample {row}, column {col}) is beyond "
+                f"±{MAX_ABS_POSITION_M:g} m: not metres?"
+            )
+        return traj
 
     @classmethod
     def from_trajectory(cls, traj: Trajectory) -> TrajectoryMsg:
@@ -250,26 +336,51 @@ class RobotMode(enum.StrEnum):
 class RobotState(Message):
     """One sample of the robot state stream (1 kHz)."""
 
-    seq: int = Field(ge=0, description="sample counter, +1 per sample; a gap is a lost sample")
-    stamp_s: float = Field(description="UNIX time the sample was taken, s")
+    seq: Seq = Field(description="sample counter, +1 per sample; a gap is a lost sample")
+    stamp_s: Stamp = Field(description="UNIX time the sample was taken, s")
     mode: RobotMode
-    q: Joints7 = Field(description="joint positions, rad")
-    dq: Joints7 = Field(description="joint velocities, rad/s")
-    tau: Joints7 = Field(description="measured joint torques, N·m")
-    ee_position: Vec3 = Field(description="end-effector (pen tip) position in the base frame, m")
+    q: JointAngles7 = Field(description="joint positions, rad")
+    dq: JointSpeeds7 = Field(description="joint velocities, rad/s")
+    tau: JointTorques7 = Field(description="measured joint torques, N·m")
+    ee_position: Position3 = Field(
+        description="end-effector (pen tip) position in the base frame, m"
+    )
     ee_orientation: Quaternion
-    ee_velocity: Vec3 = Field(description="end-effector linear velocity, m/s")
-    external_force: Vec3 = Field(description="estimated external force at the tip, N")
-    pen_force: float = Field(default=0.0, ge=0.0, description="marker contact force, N")
-    sim_time_s: float = Field(default=0.0, ge=0.0, description="the robot's own clock, s")
+    ee_velocity: Velocity3 = Field(description="end-effector linear velocity, m/s")
+    external_force: Force3 = Field(description="estimated external force at the tip, N")
+    pen_force: float = Field(
+        default=0.0, ge=0.0, le=MAX_FORCE_N, description="marker contact force, N"
+    )
+    sim_time_s: float = Field(
+        default=0.0, ge=0.0, le=MAX_STAMP_S, description="the robot's own clock, s"
+    )
     execution_id: Name | None = Field(default=None, description="execution in progress, if any")
     progress: float = Field(default=0.0, ge=0.0, le=1.0, description="of that execution, 0..1")
+
+    @field_validator("ee_orientation")
+    @classmethod
+    def _unit(cls, v: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        norm = math.sqrt(sum(c * c for c in v))
+        if not 0.99 <= norm <= 1.01:
+            raise ValueError(f"not a unit quaternion (norm {norm:.3g})")
+        return v
+
+
+#: Cartesian stiffness a robot like the iiwa accepts: N/m, N·m/rad.
+MAX_STIFFNESS_N_M = 5000.0
+MAX_ROT_STIFFNESS_NM_RAD = 300.0
+_TransStiffness = Annotated[float, Field(le=MAX_STIFFNESS_N_M)]
+_RotStiffness = Annotated[float, Field(le=MAX_ROT_STIFFNESS_NM_RAD)]
 
 
 class Stiffness(BaseModel):
     model_config = _CONFIG
-    translational: Vec3 = Field(description="N/m along x, y, z")
-    rotational: Vec3 = Field(description="N·m/rad about x, y, z")
+    translational: tuple[_TransStiffness, _TransStiffness, _TransStiffness] = Field(
+        description="N/m along x, y, z"
+    )
+    rotational: tuple[_RotStiffness, _RotStiffness, _RotStiffness] = Field(
+        description="N·m/rad about x, y, z"
+    )
     damping_ratio: float = Field(default=0.7, gt=0.0, le=2.0)
 
     @field_validator("translational", "rotational")
@@ -350,11 +461,14 @@ class OperatorScript(Message):
     ``teach``: pull the tool along ``path`` starting ``start_in_s`` from now (robot
     time), e.g. in free-drive while a demonstration is recorded. ``correct``: while
     the robot is in impedance mode, push toward ``path`` at the executing
-    trajectory's progress (``path`` on that trajectory's clock). ``cancel``: let go.
+    trajectory's progress (``path`` on that trajectory's clock). ``place``: put the tool
+    at ``path``'s first point (robot-sim moves there in position mode, as a hand guiding
+    the arm would; the result is published as an execution ``script_id``). ``cancel``:
+    let go.
     """
 
     script_id: Name
-    kind: Literal["teach", "correct", "cancel"]
+    kind: Literal["teach", "correct", "place", "cancel"]
     path: TrajectoryMsg | None = Field(default=None, description="teach / correct: the target")
     start_in_s: float = Field(default=1.5, ge=0.0, le=60.0, description="teach: lead time, s")
     seed: int = Field(default=0, ge=0, description="the tremor's seed")
@@ -377,10 +491,10 @@ class OperatorScriptReply(Message):
 class OperatorWrench(Message):
     """Force/torque the operator applies at the end effector, base frame."""
 
-    seq: int = Field(ge=0)
-    stamp_s: float
-    force: Vec3 = Field(description="N")
-    torque: Vec3 = Field(default=(0.0, 0.0, 0.0), description="N·m")
+    seq: Seq
+    stamp_s: Stamp
+    force: HandForce3 = Field(description="N")
+    torque: HandTorque3 = Field(default=(0.0, 0.0, 0.0), description="N·m")
 
 
 # ============================================================== speech
@@ -390,8 +504,8 @@ class AudioChunk(Message):
     """A chunk of PCM audio; samples interleaved when channels > 1."""
 
     source: Name
-    seq: int = Field(ge=0)
-    stamp_s: float
+    seq: Seq
+    stamp_s: Stamp
     sample_rate_hz: int = Field(gt=0, le=192_000)
     channels: int = Field(default=1, ge=1, le=8)
     pcm: Int16Array
@@ -428,7 +542,7 @@ class SpeechCommand(Message):
     t_start_s: float = Field(ge=0.0, description="utterance start in the source's audio, s")
     t_end_s: float = Field(ge=0.0, description="utterance end in the source's audio, s")
     source: Name
-    stamp_s: float = Field(description="UNIX time the command was recognised, s")
+    stamp_s: Stamp = Field(description="UNIX time the command was recognised, s")
     early: bool = Field(
         default=False, description="fired from a partial result before the utterance ended"
     )
@@ -448,13 +562,17 @@ class Splice(enum.StrEnum):
     HARD = "hard"
 
 
+#: Kernels of a DMP: its fit solves a dense system of this size (1000: 8 MB, ~0.1 s).
+MAX_KERNELS = 1000
+
+
 class LearnRequest(Message):
     """Phase 1 from a trajectory given in the request: D1 → L1 (a new skill, or a new L1)."""
 
     command: Literal["learn"] = "learn"
     skill: Name
     demonstration: TrajectoryMsg
-    n_kernels: int | None = Field(default=None, ge=2, le=10_000)
+    n_kernels: int | None = Field(default=None, ge=2, le=MAX_KERNELS)
     splice: Splice = Field(default=Splice.SMOOTH, description="the skill's splice setting")
 
 
@@ -490,7 +608,7 @@ class RecordCommand(Message):
 
     command: Literal["record"] = "record"
     skill: Name | None = Field(default=None, description="default: the active skill, or 'skill'")
-    n_kernels: int | None = Field(default=None, ge=2, le=10_000)
+    n_kernels: int | None = Field(default=None, ge=2, le=MAX_KERNELS)
 
 
 class RunRequest(Message):
@@ -558,6 +676,15 @@ class LearningCommand(RootModel[LearningRequest]):
     """A learning command; ``command`` selects the kind."""
 
     model_config = ConfigDict(frozen=True)
+
+    @classmethod
+    def model_validate_json(
+        cls, json_data: str | bytes | bytearray, *, strict: bool | None = None, **kwargs: Any
+    ) -> Self:
+        """Strict by default, like :meth:`Message.model_validate_json`."""
+        return super().model_validate_json(
+            json_data, strict=True if strict is None else strict, **kwargs
+        )
 
     def to_bytes(self) -> bytes:
         return encode(self)
@@ -643,7 +770,7 @@ class LearningEvent(Message):
     version: VersionInfo | None = None
     message: str = Field(default="", description="what happened; for rejected: why")
     command: str | None = Field(default=None, description="the command (voice or query)")
-    stamp_s: float = Field(default=0.0, description="UNIX time of the event")
+    stamp_s: Stamp = Field(default=0.0, description="UNIX time of the event")
 
 
 # ============================================================== production
