@@ -91,6 +91,31 @@ def peak_rss_bytes() -> int | None:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux
 
 
+def bound_allocator() -> None:
+    """glibc only (a no-op elsewhere): keep the resident memory near the live data.
+
+    A fixed mmap threshold (1 MiB) hands every large transient buffer (a 64 MiB payload,
+    a decoded trajectory) back to the OS when it is freed (glibc's dynamic threshold
+    would move such buffers into the heap, where they stay), and two malloc arenas
+    instead of eight per core keep freed memory of many worker threads from piling up.
+    Measured with the bad-input fuzzing (lap_common.reliability.fuzz): the first pass
+    over every key grows a service by ~60-110 MiB instead of ~200-470 MiB.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None or not name.startswith("libc.so"):
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        m_mmap_threshold, m_arena_max = -3, -8  # <malloc.h>
+        libc.mallopt(m_mmap_threshold, 1 << 20)
+        libc.mallopt(m_arena_max, 2)
+    except (OSError, AttributeError):
+        pass
+
+
 def configure_logging(service: str, level: str | None = None) -> None:
     """Service logging on stderr; level from ``LAP_LOG_LEVEL`` (default INFO)."""
     level = (level or os.environ.get("LAP_LOG_LEVEL", "INFO")).upper()
@@ -236,6 +261,7 @@ class Service:
         return self._session
 
     def open(self) -> Service:
+        bound_allocator()  # before zenoh and the workers start their threads
         cfg = self._config if self._config is not None else client_config()
         self._session = zenoh.open(cfg)
         try:
