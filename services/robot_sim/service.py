@@ -267,6 +267,14 @@ class RobotSim:
         path = None if req.path is None else req.path.trajectory
         if path is not None and path.dims != 3:
             raise RequestError(f"the path must be 3-D, got {path.dims} columns", field="path")
+        if req.kind == "place" and path is not None:
+            return self._place(req.script_id, path)
+        if path is not None:  # the hand takes the arm along it: the robot's checks apply
+            q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
+            try:
+                self.sim.check_trajectory(path.t, path.y, q_start=q_now, approach=False)
+            except TrajectoryRejected as exc:
+                raise RequestError(f"path rejected: {exc}", field="path") from None
 
         def install() -> OperatorScriptReply:
             if self._script is not None:
@@ -293,6 +301,34 @@ class RobotSim:
             return reply
 
         result: OperatorScriptReply = self._call(install)
+        return result
+
+    def _place(self, script_id: str, path: Trajectory) -> OperatorScriptReply:
+        """The operator puts the tool at ``path``'s first point: an approach in position
+        mode (the hand guiding the arm there), then a short hold, as execution
+        ``script_id``."""
+        hold_t = np.linspace(0.0, 0.5, 26)
+        hold_y = np.repeat(path.y[:1], hold_t.size, axis=0)
+        q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
+        try:
+            t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=q_now)
+        except TrajectoryRejected as exc:
+            raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
+
+        def start() -> OperatorScriptReply:
+            if self._script is not None:
+                self.sim.wrench_sources.remove(self._script)
+                self._script = None
+            if self.sim.mode != Mode.POSITION:
+                self.sim.set_mode(Mode.POSITION)
+            now = self.sim.time
+            ref = self.sim.execute(t, y, script_id)
+            self._log_text(f"operator script {script_id}: place ({ref.duration_s:.2f} s)")
+            return OperatorScriptReply(
+                script_id=script_id, starts_at_s=now, ends_at_s=now + ref.duration_s
+            )
+
+        result: OperatorScriptReply = self._call(start)
         return result
 
     def on_wrench(self, msg: OperatorWrench, _key: str) -> None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -45,6 +46,15 @@ FREEDRIVE_NULL_STIFFNESS = 10.0
 DRAWING_GAP_M = 1e-4
 #: After approaching a trajectory's first point the robot waits this long, s.
 APPROACH_DWELL_S = 0.3
+#: The longest trajectory the robot executes (after speed scaling), s.
+MAX_EXECUTION_S = 900.0
+#: The most points the IK check of a trajectory visits (every 20 ms up to 10 minutes).
+MAX_CHECK_POINTS = 30_000
+#: Samples farther than this from the polyline of a trajectory's 20 ms check points are
+#: checked themselves (m): detail below it is left to the controller's speed clamp.
+CHECK_DETAIL_M = 5e-4
+#: A recording keeps at most this long (the first 15 minutes), s: bounded memory.
+MAX_RECORDING_S = 900.0
 
 Wrench = tuple[np.ndarray, np.ndarray]
 WrenchSource = Callable[[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray], Wrench]
@@ -101,6 +111,7 @@ class ControlConfig:
             ("velocity_margin", 0.1, 1.0),
             ("damping_ratio", 0.05, 3.0),
             ("stop_time_s", 0.001, 0.1),
+            ("rot_stiffness_nm_rad", 0.0, 300.0),
         ):
             value = getattr(self, name)
             if not lo <= value <= hi:
@@ -189,6 +200,9 @@ class Simulator:
         self.data = mujoco.MjData(self.model)
         self.kin = mujoco.MjData(self.model)  # kinematics of the commanded joints
         self._check_data = mujoco.MjData(self.model)  # for validating trajectories
+        self._check_lock = threading.Lock()  # _check_data is used by one check at a time
+        #: (t, y) check_trajectory returned last: execute() need not check them again
+        self._checked: tuple[np.ndarray, np.ndarray] | None = None
         self.dt = float(self.model.opt.timestep)
         site = mujoco.mjtObj.mjOBJ_SITE
         self.tcp_site = mujoco.mj_name2id(self.model, site, "tcp")
@@ -218,6 +232,7 @@ class Simulator:
         self.last_wrench: Wrench = (np.zeros(3), np.zeros(3))
         #: record every this many steps (2: 500 Hz)
         self.record_every = 2
+        self._max_recording = int(MAX_RECORDING_S / (self.dt * self.record_every))
         self._steps = 0
         self._recording: list[tuple[float, np.ndarray, bool]] | None = None
         self._executed: list[tuple[float, np.ndarray, bool]] = []
@@ -366,9 +381,14 @@ class Simulator:
 
         If the path starts away from the TCP the robot first approaches its
         first point (minimum jerk, at most 0.1 m/s). Raises
-        :class:`TrajectoryRejected` naming the problem.
+        :class:`TrajectoryRejected` naming the problem. ``t, y`` just returned by
+        :meth:`check_trajectory` (e.g. in a request handler's thread) are not checked
+        again: the IK along the path takes up to seconds and this runs between two
+        control steps.
         """
-        t, y = self.check_trajectory(t, y, speed_scale)
+        checked = self._checked
+        if not (checked is not None and checked[0] is t and checked[1] is y and speed_scale == 1):
+            t, y = self.check_trajectory(t, y, speed_scale)
         here = self.tcp_position()
         gap = float(np.linalg.norm(y[0] - here))
         approach = max(0.5, gap / 0.05) if gap > 1e-4 else 0.0
@@ -396,8 +416,19 @@ class Simulator:
         y: np.ndarray,
         speed_scale: float = 1.0,
         q_start: np.ndarray | None = None,
+        *,
+        approach: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Validate a TCP path; returns (t from 0, y). Raises :class:`TrajectoryRejected`.
+
+        Before any motion, every point must be in the reachable workspace (above the
+        table, within reach, away from the base), the duration within
+        :data:`MAX_EXECUTION_S`, and the IK along the path within the joint ranges and
+        ``velocity_margin`` of the joint speeds: on points every 20 ms and on every sample
+        that leaves their polyline by more than :data:`CHECK_DETAIL_M` (so that a fast
+        wiggle between the checked points is refused too). ``approach``: the straight
+        approach from the tool to the first point must stay in the workspace as well (not
+        for a path the tool is not sent along, e.g. an operator script's).
 
         Safe to call from another thread than the one stepping (it uses its
         own MuJoCo data); ``q_start`` seeds the IK (default: the arm's joints).
@@ -418,23 +449,63 @@ class Simulator:
         t = (t - t[0]) / speed_scale
         if t[-1] < 0.05:
             raise TrajectoryRejected(f"too short: {t[-1]:.3f} s")
-        wrist = y + np.array([0.0, 0.0, self.spec.pen.holder_length_m + 0.126])
-        reach = np.linalg.norm(wrist - SHOULDER, axis=1)
-        bad = np.flatnonzero((reach > REACH - 0.02) | (y[:, 2] < 0.0) | (reach < 0.2))
-        if bad.size:
-            i = int(bad[0])
+        if t[-1] > MAX_EXECUTION_S:
             raise TrajectoryRejected(
-                f"point {i} ({', '.join(f'{v:.3f}' for v in y[i])}) m at {t[i]:.3f} s is "
+                f"too long: {t[-1]:.6g} s at speed scale {speed_scale:g}; the robot executes "
+                f"at most {MAX_EXECUTION_S:.0f} s"
+            )
+        bad = self._outside(y)
+        if bad is not None:
+            raise TrajectoryRejected(
+                f"point {bad} ({', '.join(f'{v:.3f}' for v in y[bad])}) m at {t[bad]:.3f} s is "
                 "outside the reachable workspace"
             )
         seed = self.data.qpos[:7].copy() if q_start is None else np.asarray(q_start, float)
-        self._check_joint_motion(t, y, seed)
+        with self._check_lock:
+            if approach:
+                self._check_approach(y[0], seed)
+            self._check_joint_motion(t, y, seed)
+        self._checked = (t, y)
         return t, y
+
+    def _outside(self, y: np.ndarray) -> int | None:
+        """Index of the first point outside the reachable workspace, or None."""
+        wrist = y + np.array([0.0, 0.0, self.spec.pen.holder_length_m + 0.126])
+        with np.errstate(over="ignore", invalid="ignore"):
+            reach = np.linalg.norm(wrist - SHOULDER, axis=1)
+        ok = (reach <= REACH - 0.02) & (y[:, 2] >= 0.0) & (reach >= 0.2)
+        bad = np.flatnonzero(~ok)
+        return int(bad[0]) if bad.size else None
+
+    def _check_approach(self, first: np.ndarray, seed: np.ndarray) -> None:
+        """The straight approach from the tool (at joints ``seed``) to ``first``.
+
+        Both ends are in reach and above the table, and so is the line between them (those
+        regions are convex); what it can cross is the column around the robot's base.
+        """
+        here = self._kinematics(seed, self._check_data)[0]
+        gap = float(np.linalg.norm(first - here))
+        if gap <= 1e-4:
+            return
+        s = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap / 0.01)) + 1))[:, None]
+        line = here + s * (first - here)
+        wrist = line + np.array([0.0, 0.0, self.spec.pen.holder_length_m + 0.126])
+        inside = np.linalg.norm(wrist - SHOULDER, axis=1) < 0.2
+        # (a tool already there, e.g. after free-drive, may leave; not come back in)
+        entering = np.flatnonzero(inside & (np.cumsum(~inside) > 0))
+        if entering.size:
+            p = line[int(entering[0])]
+            raise TrajectoryRejected(
+                f"the approach from the tool ({', '.join(f'{v:.3f}' for v in here)}) m to the "
+                f"first point passes outside the reachable workspace, through the robot's "
+                f"base at ({', '.join(f'{v:.3f}' for v in p)}) m"
+            )
 
     def _check_joint_motion(self, t: np.ndarray, y: np.ndarray, seed: np.ndarray) -> None:
         """Run the IK along the path; reject if a joint range or speed limit would be exceeded."""
         data = self._check_data
-        n = int(min(t.size, max(50, t[-1] * 50)))  # every 20 ms is fine: joint motion is smooth
+        # every 20 ms is fine for smooth motion (samples off that polyline: see _check_between)
+        n = int(min(t.size, max(50, t[-1] * 50), MAX_CHECK_POINTS))
         ts = np.linspace(0.0, t[-1], n)
         ys = np.column_stack([np.interp(ts, t, y[:, j]) for j in range(3)])
         q = self.inverse_kinematics(ys[0], seed, data=data)
@@ -462,17 +533,61 @@ class Simulator:
                 f"at {ts[k]:.3f} s"
             )
         speed = np.abs(np.diff(qs, axis=0)) / np.diff(ts)[:, None]
+        self._check_speed(speed, ts[:-1])
+        if t.size > n:
+            self._check_between(t, y, ts, ys, qs)
+
+    def _check_between(
+        self, t: np.ndarray, y: np.ndarray, ts: np.ndarray, ys: np.ndarray, qs: np.ndarray
+    ) -> None:
+        """Where samples leave the checked polyline (a wiggle between the 20 ms points), run
+        the IK on those samples themselves and check their joint speeds."""
+        data = self._check_data
+        line = np.column_stack([np.interp(t, ts, ys[:, j]) for j in range(3)])
+        off = np.linalg.norm(y - line, axis=1) > CHECK_DETAIL_M
+        if not off.any():
+            return
+        k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 2)
+        rough = np.unique(k[off])
+        if np.isin(k, rough).sum() > MAX_CHECK_POINTS:
+            raise TrajectoryRejected(
+                f"the path has detail finer than its 20 ms points (over {CHECK_DETAIL_M * 1e3:g} "
+                f"mm) at {rough.size} places, too many to check; smooth or resample it"
+            )
+        for kk in rough:  # in time order: the first violation is reported
+            idx = np.flatnonzero((t >= ts[kk]) & (t <= ts[kk + 1]))
+            tt = np.concatenate([[ts[kk]], t[idx], [ts[kk + 1]]])
+            q = qs[kk]
+            qq = [q]
+            for i in idx:
+                q = self.inverse_kinematics(y[i], q, iterations=20, data=data)
+                qq.append(q)
+            qq.append(qs[kk + 1])
+            near = np.abs(np.asarray(qq)) > JOINT_RANGE - 0.02
+            if near.any():
+                i, j = (int(v) for v in np.argwhere(near)[0])
+                raise TrajectoryRejected(
+                    f"joint A{j + 1} would reach its range (±{math.degrees(JOINT_RANGE[j]):.0f}°) "
+                    f"at {tt[i]:.3f} s"
+                )
+            dt = np.diff(tt)
+            keep = dt > 1e-9
+            speed = np.abs(np.diff(np.asarray(qq), axis=0))[keep] / dt[keep][:, None]
+            self._check_speed(speed, tt[:-1][keep])
+
+    def _check_speed(self, speed: np.ndarray, at: np.ndarray) -> None:
         over = speed > JOINT_SPEED * self.control.velocity_margin
         if over.any():
             k, j = (int(v) for v in np.argwhere(over)[0])
             raise TrajectoryRejected(
                 f"joint A{j + 1} would move at {math.degrees(speed[k, j]):.0f}°/s at "
-                f"{ts[k]:.3f} s, over {self.control.velocity_margin:.0%} of its limit "
+                f"{at[k]:.3f} s, over {self.control.velocity_margin:.0%} of its limit "
                 f"({math.degrees(JOINT_SPEED[j]):.0f}°/s); slow the trajectory down"
             )
 
     def start_recording(self) -> None:
-        """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`."""
+        """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`, at
+        most :data:`MAX_RECORDING_S` (the rest is not kept: bounded memory)."""
         self._recording = []
 
     def stop_recording(self) -> Recording:
@@ -571,7 +686,7 @@ class Simulator:
 
     def _record(self) -> None:
         sample = (self.time, self.tcp_position(), self.mode == Mode.IMPEDANCE)
-        if self._recording is not None:
+        if self._recording is not None and len(self._recording) < self._max_recording:
             self._recording.append(sample)
         ref = self.reference
         if ref is None:

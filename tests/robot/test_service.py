@@ -222,6 +222,40 @@ def test_stop_decelerates_and_reports_a_stopped_execution(
     assert result.status == "stopped"
 
 
+def test_the_operator_places_the_tool_at_a_path_s_start(
+    robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
+) -> None:
+    demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=100.0))
+    start = demo.y[len(demo.t) // 4]  # somewhere else on the plate than where it is
+    from lap_common.core.trajectory import Trajectory
+
+    path = m.TrajectoryMsg.from_trajectory(Trajectory(demo.t[:25], np.tile(start, (25, 1))))
+    script = m.OperatorScript(script_id="place-1", kind="place", path=path)
+    key = keys.robot_execution("place-1")
+    got: list[m.ExecutionResult] = []
+    sub = session.declare_subscriber(
+        key, lambda s: got.append(m.decode(m.ExecutionResult, s.payload.to_bytes()))
+    )
+    try:
+        reply = request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
+        assert reply.ends_at_s is not None and reply.ends_at_s > reply.starts_at_s
+        deadline = time.monotonic() + 30
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+    assert got and got[0].status == "completed"
+    time.sleep(0.1)
+    assert np.linalg.norm(np.array(states.latest().ee_position) - start) < 1e-3
+    assert states.latest().mode == m.RobotMode.POSITION
+    # a place far outside the workspace is refused before any motion
+    far = m.TrajectoryMsg.from_trajectory(Trajectory(demo.t[:25], np.tile([3.0, 0, 0.1], (25, 1))))
+    with pytest.raises(RemoteError, match="cannot place the tool there"):
+        request(session, keys.OPERATOR_SCRIPT,
+                m.OperatorScript(script_id="place-far", kind="place", path=far),
+                m.OperatorScriptReply)  # fmt: skip
+
+
 def test_recording_a_demonstration_by_query(
     robot: subprocess.Popen[bytes], session: zenoh.Session
 ) -> None:
