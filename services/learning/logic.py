@@ -15,13 +15,58 @@ from lap_common.core import adaptation
 from lap_common.core.approximators import BSplineLS
 from lap_common.core.dmp import DMP, Rollout, learn
 from lap_common.core.trajectory import Trajectory, resample_uniform
-from lap_common.messages import Splice, VersionInfo, VersionMetrics
+from lap_common.messages import RobotState, Splice, VersionInfo, VersionMetrics
+from services.robot_sim.model import JOINT_RANGE
 
 FloatArray = NDArray[np.float64]
 
 
 class LearningError(ValueError):
     """The data cannot be learned from (too short, NaN, no correction found, ...)."""
+
+
+#: Nothing the arm does lies farther than this from its base, m (the iiwa 14 reaches
+#: about 1.2 m with the tool): a point beyond is a unit error (mm for m) or a forgery.
+ENVELOPE_M = 1.5
+#: A robot state may be this far outside a joint's range, rad (a forged or corrupt state
+#: beyond it is refused).
+JOINT_RANGE_SLACK_RAD = 0.1
+#: The shortest demonstration or correction, s.
+MIN_DURATION_S = 0.1
+
+
+def check_path(traj: Trajectory, what: str) -> None:
+    """A demonstration or correction the robot could have made: 3-D tool positions (x, y,
+    z, m) within :data:`ENVELOPE_M` of the robot's base. Raises :class:`LearningError`."""
+    if traj.dims != 3:
+        raise LearningError(
+            f"{what}: {traj.dims} position columns; a skill is a 3-D tool path (x, y, z)"
+        )
+    if traj.duration_s < MIN_DURATION_S:
+        raise LearningError(
+            f"{what}: lasts {traj.duration_s:.3g} s, too short (at least {MIN_DURATION_S:g} s)"
+        )
+    dist = np.linalg.norm(traj.y, axis=1)
+    far = np.flatnonzero(dist > ENVELOPE_M)
+    if far.size:
+        i = int(far[0])
+        raise LearningError(
+            f"{what}: point {i} ({', '.join(f'{v:.3f}' for v in traj.y[i])}) m is "
+            f"{dist[i]:.2f} m from the robot's base, outside its workspace (it reaches about "
+            f"{ENVELOPE_M:g} m): not metres?"
+        )
+
+
+def implausible_state(st: RobotState) -> str | None:
+    """Why a robot state cannot be the robot's (joints beyond their ranges, the tool
+    outside the workspace), or None."""
+    for j, (q, limit) in enumerate(zip(st.q, JOINT_RANGE, strict=True)):
+        if abs(q) > limit + JOINT_RANGE_SLACK_RAD:
+            return f"joint A{j + 1} at {q:.3g} rad is beyond its range (±{limit:.2f} rad)"
+    x, y, z = st.ee_position
+    if x * x + y * y + z * z > ENVELOPE_M * ENVELOPE_M:
+        return f"the tool at ({x:.3g}, {y:.3g}, {z:.3g}) m is outside the robot's workspace"
+    return None
 
 
 @dataclass(frozen=True)
@@ -46,8 +91,10 @@ def rollout_trajectory(dmp: DMP) -> Trajectory:
 def learn_version(demo: Trajectory, demo_id: str, n_kernels: int | None = None) -> Learned:
     """Phase 1: D1 → L1 (version number filled in by the store)."""
     t0 = time.perf_counter()
-    if demo.duration_s < 0.1:
-        raise LearningError(f"the demonstration lasts {demo.duration_s:.3f} s; at least 0.1 s")
+    if demo.duration_s < MIN_DURATION_S:
+        raise LearningError(
+            f"the demonstration lasts {demo.duration_s:.3f} s; at least {MIN_DURATION_S:g} s"
+        )
     demo = Trajectory(demo.t - demo.t[0], demo.y)
     n_basis = n_kernels or 100
     n_basis = max(10, min(n_basis, demo.n // 2))

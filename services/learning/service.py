@@ -40,6 +40,9 @@ ROBOT_TIMEOUT_S = 30.0
 #: (robot time, s) before assembling D2, or at most ``SETTLE_WALL_S`` of wall time.
 SETTLE_S = 0.02
 SETTLE_WALL_S = 0.05
+#: A robot state of the run this much robot time after the previous one is refused, s
+#: (the robot publishes every few ms; one state far ahead would hide the rest of the run).
+MAX_STATE_GAP_S = 2.0
 
 
 @dataclass
@@ -110,10 +113,18 @@ class Learning:
             self._event("rejected", message=str(exc), command=v.value)
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
+        why = logic.implausible_state(st)
+        if why is not None:
+            raise ValueError(f"robot state refused: {why}")  # counted as rejected
         run = self.run
         if run is None or st.execution_id != run.execution_id:
             return
         with self._samples_lock:
+            last = run.samples.t[-1] if run.samples.t else None
+            if last is not None and st.sim_time_s > last + MAX_STATE_GAP_S:
+                raise ValueError(f"robot state refused: robot time {st.sim_time_s:.6g} s is "
+                                 f"{st.sim_time_s - last:.3g} s after the run's previous "
+                                 "state")  # fmt: skip
             run.samples.append(
                 st.sim_time_s, st.ee_position, st.mode == m.RobotMode.IMPEDANCE, st.progress
             )
@@ -216,6 +227,7 @@ class Learning:
 
     def learn(self, req: m.LearnRequest) -> m.LearningReply:
         self._need("idle", command="learn")
+        logic.check_path(req.demonstration.trajectory, "demonstration")
         return self._learn(req.skill, req.demonstration.trajectory, req.n_kernels, req.splice)
 
     def _learn(
@@ -273,6 +285,7 @@ class Learning:
 
     def adapt_offline(self, req: m.AdaptRequest) -> m.LearningReply:
         self._need("idle", command="adapt")
+        logic.check_path(req.correction.trajectory, "correction")
         name = self._skill(req.skill)
         skill = self.store.skill(name)
         return self._adapt(name, skill.current, req.correction.trajectory,
@@ -506,6 +519,7 @@ class Learning:
         r.log_forcing_term(rec, f"{name} L{version}", np.exp(-dmp.params.alpha_x * u),
                            dmp.forcing_term(u))  # fmt: skip
         r.log_command(rec, f"learning: {name} L{version} learned")
+        r.flush(rec)  # keeps the service's memory flat over many versions
 
     def _log_adapted(self, name: str, adapted: logic.Adapted, d2: Trajectory) -> None:
         rec = self._rec()
@@ -525,13 +539,16 @@ class Learning:
             r.log_segment(rec, adapted.trajectory, info.window, f"{name} window")
         mt = info.metrics
         for label, values in (
-            (f"{name} L{n - 1} vs D{n}", mt.mse_before_full_mm2),
-            (f"{name} L{n} vs D{n}", mt.mse_after_full_mm2),
-            (f"{name} L{n - 1} vs D{n} segment", mt.mse_before_segment_mm2),
-            (f"{name} L{n} vs D{n} segment", mt.mse_after_segment_mm2),
+            # one series per comparison over the iterations n (not one entity per version:
+            # rerun keeps a few kB per entity for good, which grew the service's memory)
+            (f"{name} L(n-1) vs D(n)", mt.mse_before_full_mm2),
+            (f"{name} L(n) vs D(n)", mt.mse_after_full_mm2),
+            (f"{name} L(n-1) vs D(n) segment", mt.mse_before_segment_mm2),
+            (f"{name} L(n) vs D(n) segment", mt.mse_after_segment_mm2),
         ):
             r.log_mse(rec, label, [v * 1e-6 for v in values], iteration=n)
         r.log_command(rec, f"learning: {name} L{n} adapted ({info.splice})")
+        r.flush(rec)  # keeps the service's memory flat over many versions
 
 
 def _field_of(req: Any) -> str | None:

@@ -28,6 +28,7 @@ import tempfile
 import threading
 import time
 import zipfile
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,15 @@ FORMAT = 1
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 #: Samples of the forcing term stored with each version (over u in [0, 1]).
 FORCING_SAMPLES = 501
+#: Versions kept decoded in memory (the rest are read from disk when asked for), so that
+#: memory stays flat however many versions a skill accumulates.
+CACHE_VERSIONS = 16
+
+
+#: An archive to import holds at most this many files and bytes (uncompressed): an export
+#: of a skill with hundreds of versions is a few tens of MB; a zip bomb is refused unread.
+MAX_ARCHIVE_MEMBERS = 10_000
+MAX_ARCHIVE_BYTES = 256 << 20
 
 
 class StoreError(ValueError):
@@ -137,6 +147,9 @@ class Skill:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Skill:
+        """Parse an index; raises ValueError (or KeyError, TypeError) when it is not one."""
+        if not isinstance(data, dict):
+            raise StoreError(f"a skill index is a JSON object, not {type(data).__name__}")
         if data.get("format") != FORMAT:
             raise StoreError(f"unsupported skill index format {data.get('format')!r}")
         return cls(
@@ -166,7 +179,8 @@ class SkillStore:
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
         self._skills: dict[str, Skill] = {}
-        self._cache: dict[tuple[str, int], StoredVersion] = {}
+        #: the versions used last (least recently used first), at most CACHE_VERSIONS
+        self._cache: OrderedDict[tuple[str, int], StoredVersion] = OrderedDict()
         self.reload()
 
     # ------------------------------------------------------------ loading
@@ -182,9 +196,11 @@ class SkillStore:
                 index = d / INDEX
                 if not d.is_dir() or not index.exists():
                     continue
+                for tmp in d.rglob(".*.tmp"):  # an atomic write interrupted by a crash
+                    tmp.unlink(missing_ok=True)
                 try:
                     skill = Skill.from_json(json.loads(index.read_text("utf-8")))
-                except (OSError, ValueError, KeyError) as exc:
+                except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
                     log.error("skipping %s: %s", index, exc)
                     continue
                 self._skills[skill.name] = skill
@@ -226,14 +242,22 @@ class SkillStore:
             info = skill.version(version)
             key = (name, info.version)
             if key in self._cache:
+                self._cache.move_to_end(key)
                 return self._cache[key]
             arrays = _load_npz(self._dir(name) / f"v{info.version:04d}.npz")
             dmp_arrays = {k[4:]: v for k, v in arrays.items() if k.startswith("dmp/")}
             out = StoredVersion(
                 info, dmp_from_arrays(dmp_arrays), Trajectory(arrays["traj/t"], arrays["traj/y"])
             )
-            self._cache[key] = out
+            self._remember(key, out)
             return out
+
+    def _remember(self, key: tuple[str, int], version: StoredVersion) -> None:
+        """Keep ``version`` in the bounded cache (the least recently used one goes)."""
+        self._cache[key] = version
+        self._cache.move_to_end(key)
+        while len(self._cache) > CACHE_VERSIONS:
+            self._cache.popitem(last=False)
 
     def demonstration(self, name: str, demo_id: str) -> Trajectory:
         path = self._dir(name) / "demos" / f"{demo_id}.npz"
@@ -280,7 +304,7 @@ class SkillStore:
         arrays["forcing/u"] = u
         arrays["forcing/f"] = dmp.forcing_term(u)
         atomic_write(self._dir(name) / f"v{info.version:04d}.npz", _npz_bytes(arrays))
-        self._cache[(name, info.version)] = StoredVersion(info, dmp, traj)
+        self._remember((name, info.version), StoredVersion(info, dmp, traj))
 
     def create(
         self,
@@ -380,7 +404,8 @@ class SkillStore:
             os.replace(d, trash)
             _fsync_dir(self.root)
             del self._skills[name]
-            self._cache = {k: v for k, v in self._cache.items() if k[0] != name}
+            for key in [k for k in self._cache if k[0] == name]:
+                del self._cache[key]
             shutil.rmtree(trash, ignore_errors=True)
 
     def export(self, name: str) -> str:
@@ -408,9 +433,11 @@ class SkillStore:
             for m in members:
                 if m.startswith("/") or ".." in Path(m).parts:
                     raise StoreError(f"archive: unsafe member {m!r}")
+            _check_sizes(z, "archive")
             try:
                 skill = Skill.from_json(json.loads(z.read(INDEX)))
-            except (ValueError, KeyError) as exc:
+                _check_index(skill)
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 raise StoreError(f"archive: bad {INDEX} ({exc})") from None
             skill.name = name or skill.name
             with self._lock:
@@ -428,9 +455,13 @@ class SkillStore:
                 # validate every version before it becomes visible
                 for v in skill.versions:
                     try:
-                        a = _load_npz(staging / f"v{v.version:04d}.npz")
+                        path = staging / f"v{v.version:04d}.npz"
+                        with zipfile.ZipFile(path) as npz:  # an npz is a zip: no bomb inside
+                            _check_sizes(npz, f"version {v.version}")
+                        a = _load_npz(path)
                         dmp_from_arrays({k[4:]: x for k, x in a.items() if k.startswith("dmp/")})
-                    except (OSError, ValueError, KeyError) as exc:
+                        Trajectory(a["traj/t"], a["traj/y"])
+                    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
                         shutil.rmtree(staging, ignore_errors=True)
                         raise StoreError(f"archive: version {v.version}: {exc}") from None
                 if d.exists():
@@ -440,5 +471,33 @@ class SkillStore:
                 os.replace(staging, d)
                 _fsync_dir(self.root)
                 self._skills[skill.name] = skill
-                self._cache = {k: v for k, v in self._cache.items() if k[0] != skill.name}
+                for key in [k for k in self._cache if k[0] == skill.name]:
+                    del self._cache[key]
                 return skill
+
+
+def _check_sizes(z: zipfile.ZipFile, what: str) -> None:
+    """Refuse a zip with too many members or too many bytes once uncompressed, unread."""
+    infos = z.infolist()
+    if len(infos) > MAX_ARCHIVE_MEMBERS:
+        raise StoreError(f"{what}: {len(infos)} files; at most {MAX_ARCHIVE_MEMBERS}")
+    total = sum(i.file_size for i in infos)
+    if total > MAX_ARCHIVE_BYTES:
+        raise StoreError(
+            f"{what}: {total / 2**20:.0f} MiB uncompressed; at most "
+            f"{MAX_ARCHIVE_BYTES / 2**20:.0f} MiB (a zip bomb?)"
+        )
+
+
+def _check_index(skill: Skill) -> None:
+    """Every version the index points at (current, redo, parents) is in it."""
+    numbers = {v.version for v in skill.versions}
+    if not numbers:
+        raise StoreError("no versions")
+    for what, n in [
+        ("current", skill.current),
+        *(("redo", r) for r in skill.redo),
+        *(("parent", v.parent) for v in skill.versions if v.parent is not None),
+    ]:
+        if n not in numbers:
+            raise StoreError(f"{what} version {n} is not among the versions {sorted(numbers)}")

@@ -242,7 +242,7 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     rrd = read_rrd([st.tmp / "recordings" / "test-learning" / "learning.rrd"])
     for parts in (("displacement", "x", "offline L2"), ("path3d", "offline D2"),
                   ("forcing", "y", "offline L2"), ("displacement", "y", "offline segment"),
-                  ("mse", "offline L2 vs D2", "y")):  # fmt: skip
+                  ("mse", "offline L(n) vs D(n)", "y")):  # fmt: skip
         assert entity(*parts) in rrd.entities, parts
     st.start("learning", "services.learning")
     names = [s.skill for s in st.learning(m.ListSkillsRequest()).skills]

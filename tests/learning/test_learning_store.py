@@ -108,3 +108,30 @@ def test_export_import_delete(tmp_path: Path, data: tuple[logic.Learned, logic.A
     assert SkillStore(tmp_path / "two").names() == ["copy"]
     with pytest.raises(StoreError, match="no skill"):
         other.delete("eight")
+
+
+def test_memory_holds_a_bounded_number_of_versions(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+) -> None:
+    from services.learning.store import CACHE_VERSIONS
+
+    store = SkillStore(tmp_path)
+    _fill(store, data)
+    l2 = data[1]
+    for _ in range(CACHE_VERSIONS + 8):  # each becomes the next version number
+        store.add_version("eight", l2.dmp, l2.trajectory, l2.info)
+    assert len(store._cache) == CACHE_VERSIONS
+    first = store.get("eight", 1)  # long evicted: read back from disk, exactly
+    np.testing.assert_array_equal(first.trajectory.y, data[0].trajectory.y)
+
+
+def test_a_reload_removes_what_an_interrupted_write_left(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+) -> None:
+    store = SkillStore(tmp_path)
+    _fill(store, data)
+    leftover = tmp_path / "eight" / ".v0003.npz.abc123.tmp"  # as atomic_write names them
+    leftover.write_bytes(b"half a file")
+    again = SkillStore(tmp_path)
+    assert not leftover.exists()
+    assert [v.version for v in again.skill("eight").versions] == [1, 2]
