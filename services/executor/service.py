@@ -25,6 +25,7 @@ from lap_common import messages as m
 from lap_common.core.trajectory import Trajectory
 from lap_common.runtime import NoReplyError, RemoteError, RequestError, Service
 from services.executor import scaling
+from services.robot_sim.model import JOINT_RANGE
 
 log = logging.getLogger("lap.executor")
 
@@ -33,6 +34,13 @@ PLAN_RATE_HZ = 50.0
 #: The trajectory sent to the robot, Hz.
 EXEC_RATE_HZ = 500.0
 RESULT_MARGIN_S = 30.0
+#: robot-sim refuses a trajectory whose joints would move faster than this fraction of
+#: the datasheet speeds (its ControlConfig.velocity_margin); plans stay 2 % below it.
+ROBOT_SPEED_FRACTION = 0.9
+#: A robot state farther than this from the base, or with a joint this far beyond its
+#: range (rad), is refused (forged or corrupt: it would seed the IK wrongly).
+ENVELOPE_M = 1.5
+JOINT_RANGE_SLACK_RAD = 0.1
 
 
 @dataclass(frozen=True)
@@ -54,14 +62,23 @@ def plan(
     margin: float = 0.8,
     method: scaling.Method = "optimal",
     speed: float | None = None,
+    robot_speed: float = ROBOT_SPEED_FRACTION,
 ) -> Plan:
-    """Plan T for ``path`` (pure but for the IK callable)."""
+    """Plan T for ``path`` (pure but for the IK callable).
+
+    The joint limits are checked on the path sampled at :data:`PLAN_RATE_HZ` of its own
+    time, and T is made from those very samples (linear between them), so that nothing
+    between them (a wiggle the samples miss) runs faster than planned. The joint speeds
+    stay below ``robot_speed`` of the datasheet's whatever ``margin`` asks (the robot
+    refuses faster trajectories).
+    """
     n = max(20, int(np.ceil(path.duration_s * PLAN_RATE_HZ)) + 1)
     s = np.linspace(0.0, path.duration_s, n)
     y = np.column_stack([np.interp(s, path.t, path.y[:, j]) for j in range(path.dims)])
     q = scaling.joint_path(y, seed, ik)
-    sc = scaling.time_scale(s, q, margin=margin, method=method, speed=speed)
-    yt = sc.resample(path.y, path.t, EXEC_RATE_HZ)
+    vmax = scaling.JOINT_SPEED * min(1.0, 0.98 * robot_speed / margin)
+    sc = scaling.time_scale(s, q, margin=margin, method=method, speed=speed, vmax=vmax)
+    yt = sc.resample(y, s, EXEC_RATE_HZ)
     t = np.linspace(0.0, sc.duration_s, yt.shape[0])
     return Plan(skill, version, path, sc, Trajectory(t, yt))
 
@@ -103,7 +120,16 @@ class Executor:
         return t is not None and t.is_alive()
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
-        self._q_now = np.array(st.q)
+        q = np.array(st.q)
+        over = np.abs(q) > JOINT_RANGE + JOINT_RANGE_SLACK_RAD
+        if over.any():
+            j = int(np.argmax(over))
+            raise ValueError(f"robot state refused: joint A{j + 1} at {q[j]:.3g} rad is beyond "
+                             f"its range (±{JOINT_RANGE[j]:.2f} rad)")  # fmt: skip
+        if float(np.linalg.norm(st.ee_position)) > ENVELOPE_M:
+            raise ValueError(f"robot state refused: the tool at {st.ee_position} m is outside "
+                             "the robot's workspace")  # fmt: skip
+        self._q_now = q
 
     def _on_robot_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: never block
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -272,3 +298,4 @@ class Executor:
             f"{ev.speedup:.2f}x ({ev.binding}), tracking RMS {ev.tracking_rms_mm} mm"
         )
         r.log_command(rec, text)
+        r.flush(rec)
