@@ -111,8 +111,9 @@ def _adapt_payloads(rate_hz: float = 250.0) -> tuple[m.LearningCommand, m.Learni
     spec = EightSpec(duration_s=6.0, rate_hz=rate_hz)
     d2, _ = eight_correction(spec)
     learn = m.LearningCommand(
-        m.LearnRequest(skill="reliability", demonstration=m.TrajectoryMsg.from_trajectory(
-            eight_demo(spec)))  # fmt: skip
+        m.LearnRequest(
+            skill="reliability", demonstration=m.TrajectoryMsg.from_trajectory(eight_demo(spec))
+        )
     )
     adapt = m.LearningCommand(
         m.AdaptRequest(skill="reliability", correction=m.TrajectoryMsg.from_trajectory(d2))

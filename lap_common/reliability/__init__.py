@@ -1,0 +1,1 @@
+"""Reliability: fuzzing, fault and load scenarios against a running stack (tests, bench)."""
