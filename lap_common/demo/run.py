@@ -45,7 +45,7 @@ from lap_common.core.trajectory import Trajectory, write_trajectory
 from lap_common.demo.clips import load_clip
 from lap_common.runtime import request
 from lap_common.speech.mic import AudioPublisher
-from lap_common.zenoh_config import client_config
+from lap_common.zenoh_config import client_config, credentials_env
 
 log = logging.getLogger("lap.demo")
 
@@ -135,7 +135,8 @@ class Demo:
         self.out = out
         #: wall time from speaking a command to hearing it on lap/speech/command, s
         self.voice_delay_s = 0.6
-        self.session = zenoh.open(client_config([endpoint], env={}))
+        # as the operator under `lap up --secure` (LAP_ZENOH_USER, ..._PASSWORD_FILE)
+        self.session = zenoh.open(client_config([endpoint], env=credentials_env()))
         self.audio = AudioPublisher(self.session, "demo")
         self.events: queue.Queue[m.LearningEvent] = queue.Queue()
         self.heard: list[m.SpeechCommand] = []
@@ -353,12 +354,15 @@ class Demo:
         return trial
 
     def move_to(self, path: Trajectory, execution_id: str) -> None:
-        """Bring the robot to the first point of ``path`` (in position mode) and wait."""
-        hold = Trajectory(np.linspace(0.0, 0.5, 26), np.repeat(path.y[:1], 26, axis=0))
-        req = m.ExecuteRequest(
-            execution_id=execution_id, trajectory=m.TrajectoryMsg.from_trajectory(hold)
+        """The operator places the tool at the first point of ``path``; wait until it is there.
+
+        (An operator script, not ``lap/robot/execute``: only learning and the executor
+        command the robot, and under ``lap up --secure`` the operator may not.)
+        """
+        script = m.OperatorScript(
+            script_id=execution_id, kind="place", path=m.TrajectoryMsg.from_trajectory(path)
         )
-        request(self.session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30.0)
+        self.script(script)
         self._wait_result(execution_id)
 
     def _running(self, prefix: str, timeout: float = 30.0) -> str:

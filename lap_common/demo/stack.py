@@ -21,7 +21,7 @@ from lap_common.supervisor import (
     stop,
     wait_for_token,
 )
-from lap_common.zenoh_config import client_config
+from lap_common.zenoh_config import client_config, credentials_env
 from services import SERVICES
 
 log = logging.getLogger("lap.demo")
@@ -38,7 +38,7 @@ class Stack:
 
 
 def _alive(endpoint: str, name: str) -> bool:
-    with zenoh.open(client_config([endpoint], env={})) as s:
+    with zenoh.open(client_config([endpoint], env=credentials_env())) as s:
         return any(r.ok is not None for r in s.liveliness().get(keys.alive(name), timeout=1.0))
 
 

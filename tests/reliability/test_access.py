@@ -567,6 +567,23 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(tmp_path: Path) ->
         text = log.read_text()
         pw_file = s.client_env(OPERATOR)["LAP_ZENOH_PASSWORD_FILE"]
         assert f"export LAP_ZENOH_USER=operator LAP_ZENOH_PASSWORD_FILE={pw_file}" in text
+        # the experiment itself, as the operator, against the secured services
+        demo = subprocess.run(
+            lap_command("demo", "--trials", "1", "--out", str(tmp_path / "demo"), "--json"),
+            env={**os.environ, **s.client_env(OPERATOR), "LAP_ZENOH_CONNECT": ep},
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+        assert demo.returncode == 0, demo.stderr[-3000:]
+        with zenoh.open(client_config([ep], env=s.client_env(OPERATOR))) as op:
+            robot = request(op, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo)
+        assert robot.counters.get(f"{keys.OPERATOR_SCRIPT}:handled", 0) >= 3  # it ran here
+        report = json.loads(demo.stdout)
+        smooth = next(row for row in report["trials"] if row["splice"] == "smooth")
+        assert all(c["recognised"] for c in smooth["commands"])
+        assert smooth["production"]["status"] == "completed"
     finally:
         stop(proc, timeout=30)
 
