@@ -180,6 +180,9 @@ def format_table(res: dict[str, Any]) -> str:
         ("bad inputs tried", f"{fz['cases']} on {fz['keys']} keys", "every key"),
         ("crashes under fuzzing", f"{fz['crashes']}", "0"),
         ("bad inputs not refused with a named error", f"{fz['failures']}", "0"),
+        ("RSS growth under fuzzing (first pass), MB", ", ".join(
+            f"{sv['name']} {sv['rss_growth_bytes'] / 2**20:+.0f}" for sv in fz["services"]
+            if sv.get("rss_growth_bytes") is not None), "bounded"),
         ("adaptation cycles offline: RSS growth",
          f"{off['growth']:+.1%} ({off['rss_warm_mb']:.0f} -> {off['rss_end_mb']:.0f} MB, "
          f"{off['cycles']} cycles)", "<= +10 %"),
