@@ -82,6 +82,16 @@ def recording_path(service: str, session: str | None = None, root: Path | None =
     return (root or recordings_root()) / (session or session_id()) / f"{service}.rrd"
 
 
+def _unused(path: Path) -> Path:
+    """``path``, or the first ``<stem>.<n>.rrd`` beside it that does not exist yet."""
+    n = 0
+    candidate = path
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
+    return candidate
+
+
 def open_recording(
     service: str,
     *,
@@ -92,10 +102,13 @@ def open_recording(
 ) -> rr.RecordingStream:
     """A recording stream saving to ``<root>/<session>/<service>.rrd`` (and live to ``connect``).
 
+    When that file exists (the service restarted within the session, e.g. after a crash),
+    the stream goes to ``<service>.1.rrd``, ``<service>.2.rrd``, ...: nothing recorded
+    earlier is overwritten, and the same recording id makes rerun open them as one.
     Call :func:`close_recording` at the end (it flushes and finalises the file).
     """
     session = check_session_id(session or session_id())
-    path = recording_path(service, session, root)
+    path = _unused(recording_path(service, session, root))
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session, send_properties=False)
     sinks: list[Any] = [rr.FileSink(str(path))]

@@ -125,3 +125,14 @@ def test_live_streaming_to_a_viewer(tmp_path: Path) -> None:
         assert texts == ["over the wire"]
     finally:
         stop(viewer)
+
+
+def test_a_restarted_service_does_not_overwrite_its_recording(clean_env: Path) -> None:
+    env = {**os.environ, "LAP_SESSION": "restart-test", "PYTHONPATH": str(REPO)}
+    _write("gamma", 0.0, env)
+    _write("gamma", 5.0, env)  # the same service again in the same session (a restart)
+    folder = clean_env / "recordings" / "restart-test"
+    files = sorted(folder.glob("*.rrd"))
+    assert [f.name for f in files] == ["gamma.1.rrd", "gamma.rrd"]
+    data = recording.read_rrd(files)
+    assert data.texts() == ["gamma started", "gamma started"]  # both runs are there
