@@ -48,6 +48,8 @@ Rep = TypeVar("Rep", bound=BaseModel)
 MsgT = TypeVar("MsgT", bound=BaseModel)
 
 _STOP = object()
+#: Warnings about bad input logged per key and second, at most (the rest are summarised).
+WARNINGS_PER_S = 5
 
 
 class RequestError(ValueError):
@@ -251,6 +253,8 @@ class Service:
         self._status = _Status()
         self._lock = threading.Lock()
         self._recording: rr.RecordingStream | None = None
+        #: per key: (start of the current second, warnings logged in it, warnings hidden)
+        self._warned: dict[str, tuple[float, int, int]] = {}
 
     # ---------------------------------------------------------- lifecycle
 
@@ -485,11 +489,12 @@ class Service:
     ) -> None:
         self.counters.inc(key, "received")
         payload = query.payload
-        data = payload.to_bytes() if payload is not None else b""
-        if len(data) > limit:
-            self._reject(query, key, ErrorCode.OVERSIZED, f"payload of {len(data)} bytes; the "
+        size = 0 if payload is None else len(payload)
+        if size > limit:  # refused before copying it out of Zenoh's buffer
+            self._reject(query, key, ErrorCode.OVERSIZED, f"payload of {size} bytes; the "
                          f"limit on {key} is {limit}")  # fmt: skip
             return
+        data = payload.to_bytes() if payload is not None else b""
         if not data and allow_empty:
             data = b"{}"
         try:
@@ -520,6 +525,23 @@ class Service:
             return
         self.counters.inc(key, "handled")
 
+    def _warn(self, key: str, fmt: str, *args: Any) -> None:
+        """A warning about bad input on ``key``, at most :data:`WARNINGS_PER_S` per second
+        per key (a flood of bad input must not flood the log; the counters count all)."""
+        now = time.monotonic()
+        with self._lock:
+            start, n, hidden = self._warned.get(key, (now, 0, 0))
+            if now - start >= 1.0:
+                if hidden:
+                    log.warning("%s: %d more warning(s) about %s were not logged",
+                                self.name, hidden, key)  # fmt: skip
+                start, n, hidden = now, 0, 0
+            if n >= WARNINGS_PER_S:
+                self._warned[key] = (start, n, hidden + 1)
+                return
+            self._warned[key] = (start, n + 1, hidden)
+        log.warning(fmt, *args)
+
     def _reject(
         self,
         query: zenoh.Query,
@@ -529,7 +551,7 @@ class Service:
         field: str | None = None,
     ) -> None:
         self.counters.inc(key, "rejected")
-        log.warning("%s: rejected query on %s: %s", self.name, key, message)
+        self._warn(key, "%s: rejected query on %s: %s", self.name, key, message)
         _reply_error(query, key, code, message, field)
 
     def _sample_worker(
@@ -543,25 +565,26 @@ class Service:
         for sample in _items(q):
             sample_key = str(sample.key_expr)
             self.counters.inc(key, "received")
-            data = sample.payload.to_bytes()
-            if len(data) > limit:
+            size = len(sample.payload)
+            if size > limit:  # refused before copying it out of Zenoh's buffer
                 self.counters.inc(key, "rejected")
-                log.warning("%s: dropped %d-byte sample on %s (limit %d)", self.name,
-                            len(data), sample_key, limit)  # fmt: skip
+                self._warn(key, "%s: dropped %d-byte sample on %s (limit %d)", self.name,
+                           size, sample_key, limit)  # fmt: skip
                 continue
+            data = sample.payload.to_bytes()
             try:
                 msg = message.model_validate_json(data)
             except ValidationError as exc:
                 self.counters.inc(key, "rejected")
                 text, _ = msgs.describe_error(exc)
-                log.warning("%s: rejected sample on %s: invalid %s: %s", self.name, sample_key,
+                self._warn(key, "%s: rejected sample on %s: invalid %s: %s", self.name, sample_key,
                             message.__name__, text)  # fmt: skip
                 continue
             try:
                 handler(msg, sample_key)
             except ValueError as exc:
                 self.counters.inc(key, "rejected")
-                log.warning("%s: rejected sample on %s: %s", self.name, sample_key, exc)
+                self._warn(key, "%s: rejected sample on %s: %s", self.name, sample_key, exc)
                 continue
             except Exception:  # a bug in the handler: log the traceback, keep serving
                 self.counters.inc(key, "errors")

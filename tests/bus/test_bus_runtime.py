@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections.abc import Iterator
@@ -147,6 +148,27 @@ def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Se
     assert service.counters.get("received", STATE) == 4
     assert service.counters.get("rejected", STATE) == 3
     assert service.counters.get("handled", STATE) == 1
+
+
+def test_a_flood_of_bad_samples_is_counted_in_full_but_logged_sparingly(
+    service: Service, session: zenoh.Session, caplog: pytest.LogCaptureFixture
+) -> None:
+    from lap_common.runtime import WARNINGS_PER_S
+
+    before = service.counters.get("rejected", STATE)
+    pub = session.declare_publisher(STATE)
+    with caplog.at_level(logging.WARNING, logger="lap_common.runtime"):
+        try:
+            for i in range(200):
+                pub.put(f"garbage {i}".encode())
+            deadline = time.monotonic() + 5.0
+            while service.counters.get("rejected", STATE) - before < 200:
+                assert time.monotonic() < deadline, "the bad samples were not all counted"
+                time.sleep(0.02)
+        finally:
+            pub.undeclare()
+    flood = [r for r in caplog.records if "rejected sample" in r.getMessage()]
+    assert 1 <= len(flood) <= 2 * WARNINGS_PER_S  # at most two one-second windows
 
 
 def test_status_reports_counters(service: Service, session: zenoh.Session) -> None:
