@@ -207,6 +207,11 @@ class RobotSim:
         return ModeReply(mode=req.mode, previous=MODE_NAMES[previous])
 
     def on_execute(self, req: ExecuteRequest) -> ExecuteReply:
+        if req.mode == RobotMode.FREE_DRIVE:  # nothing follows a reference in free-drive
+            raise RequestError(
+                "a trajectory cannot be executed in free-drive; use position or impedance",
+                field="mode",
+            )
         traj = req.trajectory.trajectory
         q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
         try:

@@ -248,6 +248,11 @@ def test_the_operator_places_the_tool_at_a_path_s_start(
     time.sleep(0.1)
     assert np.linalg.norm(np.array(states.latest().ee_position) - start) < 1e-3
     assert states.latest().mode == m.RobotMode.POSITION
+    # executing in free-drive would do nothing: refused, naming the field
+    free = m.ExecuteRequest(execution_id="free", trajectory=path, mode=m.RobotMode.FREE_DRIVE)
+    with pytest.raises(RemoteError, match="free-drive") as err:
+        request(session, keys.ROBOT_EXECUTE, free, m.ExecuteReply)
+    assert err.value.reply.field == "mode"
     # a place far outside the workspace is refused before any motion
     far = m.TrajectoryMsg.from_trajectory(Trajectory(demo.t[:25], np.tile([3.0, 0, 0.1], (25, 1))))
     with pytest.raises(RemoteError, match="cannot place the tool there"):
