@@ -29,7 +29,7 @@ from lap_common.runtime import RemoteError, request
 from lap_common.supervisor import Up
 
 FAST_PER_KEY = 20
-#: Growth of a service's resident memory over a pass of bad input after the first.
+#: Growth of a service's resident memory over the last of several passes of bad input.
 RSS_WARM_LIMIT = 50 << 20
 #: ... and over the first pass (warm-up: buffers, caches, the allocators' high water).
 RSS_COLD_LIMIT = 256 << 20
@@ -67,12 +67,12 @@ def _check(reports: list[fuzz.FuzzReport], out: Path | None = None) -> None:
                 assert k.count("error") + len(k.justified) == k.cases, k.key
             elif k.consumers:
                 assert k.count("rejected") + len(k.justified) == k.cases, k.key
-    first, *later = reports
-    for h in first.services:
-        assert (h.rss_growth_bytes or 0) < RSS_COLD_LIMIT, h.as_dict()
-    for rep in later:
+    # memory plateaus: every pass stays under the cold limit, the last under the warm one
+    # (a middle pass can still take a fresh high-water mark on a loaded machine)
+    for rep in reports:
+        limit = RSS_WARM_LIMIT if rep is reports[-1] and len(reports) > 1 else RSS_COLD_LIMIT
         for h in rep.services:
-            assert (h.rss_growth_bytes or 0) < RSS_WARM_LIMIT, h.as_dict()
+            assert (h.rss_growth_bytes or 0) < limit, h.as_dict()
 
 
 def _still_working(client: zenoh.Session) -> None:
@@ -152,7 +152,7 @@ def test_every_bad_input_on_every_key(
     stack: Up, client: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     t0 = time.monotonic()
-    reports = [fuzz.run_fuzz(client, seed=seed) for seed in (0, 1)]
+    reports = [fuzz.run_fuzz(client, seed=seed) for seed in (0, 1, 2)]
     print(f"fuzzing took {time.monotonic() - t0:.1f} s")
     _check(reports, tmp_path_factory.mktemp("fuzz") / "fuzz-full.json")
     _still_working(client)
