@@ -239,7 +239,8 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     assert adapted.skills[0].versions[-1].splice == m.Splice.HARD  # the skill's setting
     assert [x.label for x in adapted.mse] == ["L1 vs D2", "L2 vs D2"]
     st.kill("learning", signal.SIGINT)
-    rrd = read_rrd([st.tmp / "recordings" / "test-learning" / "learning.rrd"])
+    # every file of the session: a service restarted earlier (kill -9) wrote learning.N.rrd
+    rrd = read_rrd(sorted((st.tmp / "recordings" / "test-learning").glob("learning*.rrd")))
     for parts in (("displacement", "x", "offline L2"), ("path3d", "offline D2"),
                   ("forcing", "y", "offline L2"), ("displacement", "y", "offline segment"),
                   ("mse", "offline L(n) vs D(n)", "y")):  # fmt: skip
