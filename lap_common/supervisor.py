@@ -29,6 +29,12 @@ log = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 5.0
 
 
+def clean_env() -> dict[str, str]:
+    """This process's environment without any ``LAP_*`` or ``ZENOH_*`` setting: for a child
+    that must not inherit the outer shell's router, session or credentials."""
+    return {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port nobody listens on right now (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

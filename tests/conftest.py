@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 from hypothesis import settings
 
-from lap_common.supervisor import Router, router_process
+from lap_common.supervisor import Router, clean_env, router_process
 
 # CI runs the same examples every time (no flaky discoveries in a gate);
 # locally hypothesis explores new ones.
@@ -30,6 +30,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(scope="session")
 def router() -> Iterator[Router]:
     """A real ``lap router`` on a free 127.0.0.1 port (multicast off), for the whole run."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env = clean_env()
     with router_process(env=env) as r:
         yield r

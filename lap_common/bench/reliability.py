@@ -29,8 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from lap_common.reliability import faults, fuzz, load
-from lap_common.supervisor import lap_up_process
+from lap_common.reliability import SERVICE_NAMES, faults, fuzz, load
+from lap_common.supervisor import clean_env, lap_up_process
 
 RECONNECT_GOAL_S = 5.0
 GROWTH_GOAL = 0.10
@@ -58,7 +58,7 @@ def _burst(b: load.Burst) -> dict[str, Any]:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env = clean_env()
     env.update(LAP_SESSION="bench-reliability", LAP_SIM_FAST="1")
     workdir = Path(tempfile.mkdtemp(prefix="lap-bench-reliability-"))
     out: dict[str, Any] = {
@@ -128,9 +128,9 @@ def _faults(session: Any, endpoint: str, quick: bool) -> dict[str, Any]:
     _say("faults: a commanding process killed -9 mid-motion")
     owner = faults.owner_loss(endpoint)
     rounds = 1 if quick else 3
-    restarts: dict[str, list[float]] = {n: [] for n in faults.SERVICE_NAMES}
+    restarts: dict[str, list[float]] = {n: [] for n in SERVICE_NAMES}
     for r in range(rounds):
-        for name in faults.SERVICE_NAMES:
+        for name in SERVICE_NAMES:
             _say(f"faults: kill -9 {name} ({r + 1}/{rounds})")
             restarts[name].append(faults.kill_service(session, name).restart_s)
     kills = 2 if quick else 5
@@ -138,7 +138,7 @@ def _faults(session: Any, endpoint: str, quick: bool) -> dict[str, Any]:
     audit = faults.learning_kills(session, kills=kills)
     n_router = 2 if quick else 5
     reconnect: list[float] = []
-    per_service: dict[str, list[float]] = {n: [] for n in faults.SERVICE_NAMES}
+    per_service: dict[str, list[float]] = {n: [] for n in SERVICE_NAMES}
     router_back: list[float] = []
     resumed = 0
     for i in range(n_router):

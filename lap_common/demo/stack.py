@@ -15,6 +15,7 @@ import zenoh
 
 from lap_common import keys
 from lap_common.supervisor import (
+    clean_env,
     free_port,
     router_process,
     spawn,
@@ -59,7 +60,7 @@ def services(
             yield Stack(endpoint, os.environ.get("LAP_SESSION", ""), out)
             return
     session = session or time.strftime("demo-%Y%m%dT%H%M%S")
-    env_base = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env_base = clean_env()
     with router_process(free_port(), env=env_base) as router:
         env = {
             "LAP_ZENOH_CONNECT": router.endpoint,

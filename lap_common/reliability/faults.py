@@ -25,12 +25,10 @@ import zenoh
 from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
+from lap_common.reliability import SERVICE_NAMES
 from lap_common.runtime import NoReplyError, RemoteError, request
 from lap_common.supervisor import port_open
 from lap_common.zenoh_config import client_config
-
-#: Every service lap up starts, by the names of their liveliness tokens.
-SERVICE_NAMES = ("robot-sim", "speech", "learning", "executor")
 
 
 @contextlib.contextmanager

@@ -69,9 +69,7 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
-
-#: Every service ``lap up`` starts.
-SERVICE_NAMES: tuple[str, ...] = ("robot-sim", "speech", "learning", "executor")
+from lap_common.reliability import SERVICE_NAMES
 
 #: Case families, in the order :func:`cases_for` samples them.
 FAMILIES: tuple[str, ...] = (

@@ -20,7 +20,6 @@ mode_switch_jump_mm
 
 from __future__ import annotations
 
-import os
 import sys
 import tempfile
 import time
@@ -33,7 +32,7 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
 from lap_common.runtime import request
-from lap_common.supervisor import router_process, spawn, stop, wait_for_token
+from lap_common.supervisor import clean_env, router_process, spawn, stop, wait_for_token
 from lap_common.zenoh_config import client_config
 from services.robot_sim.scenarios import correct
 from services.robot_sim.sim import Mode, Simulator
@@ -89,7 +88,7 @@ def switch_jump() -> float:
 
 def rtf_unpaced() -> dict[str, float]:
     """robot-sim as its own process (``--fast``) on a router; the figure from its state stream."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env = clean_env()
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
     with router_process(env=env) as router:
         child_env = {

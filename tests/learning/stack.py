@@ -21,14 +21,10 @@ from lap_common import keys
 from lap_common import messages as m
 from lap_common.core.trajectory import Trajectory
 from lap_common.runtime import request
-from lap_common.supervisor import Router, router_process
+from lap_common.supervisor import Router, clean_env, router_process
 from lap_common.zenoh_config import client_config
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def clean_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
 
 
 @dataclass

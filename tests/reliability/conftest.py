@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from lap_common.supervisor import Up, lap_up_process
+from lap_common.supervisor import Up, clean_env, lap_up_process
 from lap_common.zenoh_config import client_config
-
-
-def clean_env() -> dict[str, str]:
-    """The test's environment without any LAP_* / ZENOH_* setting of the outer shell."""
-    return {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
 
 
 @pytest.fixture(scope="module")

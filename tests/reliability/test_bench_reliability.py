@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
+
+from lap_common.supervisor import clean_env
 
 
 @pytest.mark.slow
 def test_lap_bench_reliability_prints_the_figures() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "lap_common.cli", "bench", "reliability", "--quick", "--json"],
-        env={k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))},
+        env=clean_env(),
         capture_output=True,
         timeout=900,
         check=False,

@@ -7,7 +7,7 @@ import zenoh
 
 from lap_common import keys
 from lap_common import messages as m
-from lap_common.reliability import faults
+from lap_common.reliability import SERVICE_NAMES, faults
 from lap_common.runtime import request
 from lap_common.supervisor import Up
 
@@ -23,7 +23,7 @@ def test_the_robot_stops_when_the_process_commanding_it_dies(stack: Up) -> None:
     assert res.stop_latency_s < 2.0
 
 
-@pytest.mark.parametrize("name", faults.SERVICE_NAMES)
+@pytest.mark.parametrize("name", SERVICE_NAMES)
 def test_lap_up_restarts_a_service_killed_with_sigkill(
     stack: Up, client: zenoh.Session, name: str
 ) -> None:
@@ -44,6 +44,6 @@ def test_no_acknowledged_version_is_lost_when_learning_is_killed_mid_write(
 
 def test_every_service_reconnects_after_a_router_restart(stack: Up) -> None:
     res = faults.restart_router(stack.endpoint)
-    assert set(res.reconnect_s) == set(faults.SERVICE_NAMES)
+    assert set(res.reconnect_s) == set(SERVICE_NAMES)
     assert max(res.reconnect_s.values()) <= RECONNECT_BOUND_S, res.reconnect_s
     assert res.state_resumed

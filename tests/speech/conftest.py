@@ -15,7 +15,7 @@ from lap_common import keys
 from lap_common.speech import synth
 from lap_common.speech.audio import write_wav
 from lap_common.speech.recognizer import Engine, engine_for
-from lap_common.supervisor import Router, router_process, spawn, stop, wait_for_token
+from lap_common.supervisor import Router, clean_env, router_process, spawn, stop, wait_for_token
 
 if not synth.have_espeak():
     if os.environ.get("CI"):
@@ -55,7 +55,7 @@ def wav(speech_dir: Path):  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="session")
 def router() -> Iterator[Router]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env = clean_env()
     with router_process(env=env) as r:
         yield r
 
@@ -73,7 +73,7 @@ def speech_service(
     router: Router, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[RunningService]:
     rec = tmp_path_factory.mktemp("recordings")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env = clean_env()
     env.update(
         {
             "LAP_ZENOH_CONNECT": router.endpoint,
