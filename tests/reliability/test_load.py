@@ -44,5 +44,9 @@ def test_a_slow_subscriber_does_not_slow_the_robot(stack: Up) -> None:
     res = load.slow_subscriber(stack.endpoint, seconds=2.0)
     assert res.slow_received > 0  # it was subscribed and really slow
     assert res.rate_with_slow_hz > 0
-    # robot-sim runs as fast as it can here: the slow client must not drag it down
-    assert res.ratio > 0.7, res
+    # robot-sim runs as fast as it can here, so its speed also follows the load on the two
+    # cores (lap bench reliability reports the ratio). A producer that waited for the slow
+    # client would fall to its 20 samples/s (~1 % of alone); the loop must keep running
+    # faster than real time, i.e. a real-time robot would not miss its pace.
+    assert res.rtf_with_slow > 1.0, res
+    assert res.ratio > 0.3, res
