@@ -382,10 +382,16 @@ class Service:
         with self._lock:
             self._entities.append(ent)
 
-    def on_close(self, undeclare: Callable[[], None], key: str = "-") -> None:
-        """Call ``undeclare`` when the service closes (for entities declared on
-        :attr:`session` directly, e.g. liveliness subscribers)."""
-        self._add(_Entity(key, undeclare))
+    def watch_alive(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """Call ``on_change(name, alive)`` when a liveliness token under ``key`` (e.g.
+        ``lap/alive/*``) appears or vanishes; a crashed or disconnected holder's token
+        vanishes within the lease. Runs in Zenoh's thread: ``on_change`` must not block."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(keys.last_chunk(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(key, _direct(on_sample))
+        self._add(_Entity(key, sub.undeclare))
 
     def publisher(
         self, key: str, message: type[MsgT], qos: keys.QoS | None = None

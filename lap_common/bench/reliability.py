@@ -19,6 +19,7 @@ lost in a burst, a slow subscriber does not slow the robot.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import shutil
@@ -158,7 +159,7 @@ def _faults(session: Any, endpoint: str, quick: bool) -> dict[str, Any]:
             "of_s": owner.duration_s,
         },
         "service_restart_s": {n: [round(v, 2) for v in vs] for n, vs in restarts.items()},
-        "store": faults.as_dict(audit),
+        "store": dataclasses.asdict(audit),
         "router": {
             "restarts": n_router,
             "router_back_s": [round(v, 2) for v in router_back],

@@ -16,9 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, field
 
 import zenoh
 
@@ -327,15 +325,3 @@ def _state_resumed(session: zenoh.Session, timeout: float = 5.0) -> bool:
         return False
     key = f"{keys.ROBOT_STATE}:received"
     return after.counters.get(key, 0) > before.counters.get(key, 0)
-
-
-def as_dict(obj: Any) -> dict[str, Any]:
-    """A result dataclass as plain JSON-able data."""
-    out: dict[str, Any] = asdict(obj)
-    return out
-
-
-def store_leftovers(data_dir: Path) -> list[str]:
-    """Temporary files an interrupted atomic write left in the skill store (should be none
-    that the store would read)."""
-    return sorted(str(p.relative_to(data_dir)) for p in data_dir.rglob("*.tmp*"))

@@ -109,10 +109,7 @@ class Executor:
         svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state)
         #: set while robot-sim's liveliness token is gone (a cycle in progress fails at once)
         self._robot_lost = threading.Event()
-        watch = svc.session.liveliness().declare_subscriber(
-            keys.alive("robot-sim"), self._on_robot_alive
-        )
-        svc.on_close(watch.undeclare)
+        svc.watch_alive(keys.alive("robot-sim"), self._on_robot_alive)
 
     @property
     def running(self) -> bool:
@@ -131,12 +128,12 @@ class Executor:
                              "the robot's workspace")  # fmt: skip
         self._q_now = q
 
-    def _on_robot_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: never block
-        if sample.kind == zenoh.SampleKind.DELETE:
+    def _on_robot_alive(self, _name: str, alive: bool) -> None:  # zenoh thread: never block
+        if alive:
+            self._robot_lost.clear()
+        else:
             log.warning("robot-sim went away")
             self._robot_lost.set()
-        else:
-            self._robot_lost.clear()
 
     def on_speech(self, cmd: m.SpeechCommand, _key: str) -> None:
         if cmd.command == m.VoiceCommand.HALT:

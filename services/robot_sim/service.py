@@ -20,7 +20,6 @@ from typing import Any
 
 import mujoco
 import numpy as np
-import zenoh
 
 from lap_common import keys, recording
 from lap_common import messages as msgs
@@ -148,8 +147,7 @@ class RobotSim:
         self._owners: dict[str, str] = {}
         #: execution id -> why it was stopped, for its ExecutionResult
         self._stop_reasons: dict[str, str] = {}
-        watch = svc.session.liveliness().declare_subscriber(keys.ALIVE_ALL, self._on_alive)
-        svc.on_close(watch.undeclare)
+        svc.watch_alive(keys.ALIVE_ALL, self._on_alive)
         self._thread = threading.Thread(target=self._loop, name="robot-sim:step", daemon=True)
         #: a mujoco.viewer handle, synced from the stepping thread (``--viewer``)
         self.viewer: Any = None
@@ -282,9 +280,7 @@ class RobotSim:
                 raise RequestError(f"path rejected: {exc}", field="path") from None
 
         def install() -> OperatorScriptReply:
-            if self._script is not None:
-                self.sim.wrench_sources.remove(self._script)
-                self._script = None
+            self._release_hand()
             now = self.sim.time
             if req.kind == "cancel" or path is None:
                 self._log_text(f"operator script {req.script_id}: cancelled")
@@ -321,9 +317,7 @@ class RobotSim:
             raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
 
         def start() -> OperatorScriptReply:
-            if self._script is not None:
-                self.sim.wrench_sources.remove(self._script)
-                self._script = None
+            self._release_hand()
             if self.sim.mode != Mode.POSITION:
                 self.sim.set_mode(Mode.POSITION)
             now = self.sim.time
@@ -336,13 +330,18 @@ class RobotSim:
         result: OperatorScriptReply = self._call(start)
         return result
 
+    def _release_hand(self) -> None:
+        """The simulated operator lets go (stepping thread)."""
+        if self._script is not None:
+            self.sim.wrench_sources.remove(self._script)
+            self._script = None
+
     def on_wrench(self, msg: OperatorWrench, _key: str) -> None:
         self.wrench.update(msg)
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand over, never block
-        if sample.kind != zenoh.SampleKind.DELETE:
+    def _on_alive(self, gone: str, alive: bool) -> None:  # zenoh thread: hand over, never block
+        if alive:
             return
-        gone = keys.last_chunk(str(sample.key_expr))
 
         def stop_if_owned() -> None:
             ref = self.sim.reference
