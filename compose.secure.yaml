@@ -1,5 +1,5 @@
 # LAP on Docker with access control: zenohd admits only LAP's users, each container runs
-# as its own user, and every user gets only its flows (lap_common/security.py).
+# as its own user, and every user gets only its flows (lap_common/bus/security.py).
 #
 #   lap secure init --out ./secrets        # once: dictionary, passwords, zenohd.json5 (0600)
 #   export LAP_SECRETS_DIR=$PWD/secrets

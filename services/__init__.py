@@ -1,45 +1,4 @@
-"""LAP services. ``lap up`` starts every entry of :data:`SERVICES` (after the router).
+"""LAP services, one package each (``python -m services.<name>``), on the bus layer.
 
-Each service issue adds its own entry, e.g.::
-
-    ServiceEntry("robot-sim", "services.robot_sim", "MuJoCo iiwa: modes, execution, state")
-
-and implements ``services/<name>/__main__.py`` on :class:`lap_common.runtime.Service`.
-A service reads its Zenoh endpoint from ``LAP_ZENOH_CONNECT``, its session from
-``LAP_SESSION``, and writes under ``LAP_DATA_DIR`` and ``LAP_RECORDINGS_DIR``
-(all set by ``lap up``).
+The registry that ``lap up`` starts is :data:`lap_common.bus.registry.SERVICES`.
 """
-
-from __future__ import annotations
-
-from dataclasses import dataclass
-
-
-@dataclass(frozen=True)
-class ServiceEntry:
-    name: str
-    #: Run as ``python -m <module> [args]``.
-    module: str
-    description: str = ""
-    args: tuple[str, ...] = ()
-
-
-#: Every service ``lap up`` starts, in start order.
-SERVICES: list[ServiceEntry] = [
-    ServiceEntry(
-        "robot-sim",
-        "services.robot_sim",
-        "MuJoCo iiwa 14: position, impedance and free-drive modes, execution, state",
-    ),
-    ServiceEntry(
-        "speech", "services.speech", "Vosk voice commands: lap/audio/* -> lap/speech/command"
-    ),
-    ServiceEntry(
-        "learning",
-        "services.learning",
-        "phases 1-2: teach, adapt (DTW, re-learn, splice), versioned skill store",
-    ),
-    ServiceEntry(
-        "executor", "services.executor", "phase 3: production runs at optimised speed, halt"
-    ),
-]

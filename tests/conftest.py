@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 from hypothesis import settings
 
-from lap_common.supervisor import Router, clean_env, router_process
+from lap_common.tools.supervisor import Router, clean_env, router_process
 
 # CI runs the same examples every time (no flaky discoveries in a gate);
 # locally hypothesis explores new ones.

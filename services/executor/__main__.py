@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from lap_common.runtime import Service, configure_logging
+from lap_common.bus.runtime import Service, configure_logging
 
 log = logging.getLogger("lap.executor")
 

@@ -14,9 +14,8 @@ timing ``s(t)`` gives joint velocities ``q' ṡ`` and accelerations ``q' s̈ + q
   than the uniform scaling, and checked afterwards by finite differences; a small
   safety factor is applied if the discretisation overshoots.
 
-Joint acceleration limits are not in the iiwa's datasheet. :data:`JOINT_ACCEL` are
-chosen plausible values (rad/s²), of the order of what the KUKA controller allows for a
-14 kg payload arm on the base axes and more on the wrist.
+The limits are the robot layer's (:mod:`lap_common.robot.iiwa14`): the datasheet speeds
+and the project's chosen accelerations.
 """
 
 from __future__ import annotations
@@ -29,13 +28,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 
+from lap_common.robot.iiwa14 import JOINT_ACCEL, JOINT_SPEED
+
 FloatArray = NDArray[np.float64]
 
-DEG = np.pi / 180.0
-#: Datasheet max joint speeds of the LBR iiwa 14 R820, rad/s (85, 85, 100, 75, 130, 135, 135 °/s).
-JOINT_SPEED = np.array([85, 85, 100, 75, 130, 135, 135], dtype=float) * DEG
-#: Chosen joint acceleration limits, rad/s² (not in the datasheet).
-JOINT_ACCEL = np.array([4.0, 4.0, 5.0, 5.0, 8.0, 8.0, 8.0])
 
 Method = Literal["optimal", "uniform"]
 

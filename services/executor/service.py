@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Service
 from lap_common.core.trajectory import Trajectory
-from lap_common.runtime import NoReplyError, RemoteError, RequestError, Service
+from lap_common.robot.iiwa14 import JOINT_SPEED, VELOCITY_MARGIN, implausible_state
 from services.executor import scaling
-from services.robot_sim.model import JOINT_RANGE
 
 log = logging.getLogger("lap.executor")
 
@@ -34,13 +34,9 @@ PLAN_RATE_HZ = 50.0
 #: The trajectory sent to the robot, Hz.
 EXEC_RATE_HZ = 500.0
 RESULT_MARGIN_S = 30.0
-#: robot-sim refuses a trajectory whose joints would move faster than this fraction of
-#: the datasheet speeds (its ControlConfig.velocity_margin); plans stay 2 % below it.
-ROBOT_SPEED_FRACTION = 0.9
-#: A robot state farther than this from the base, or with a joint this far beyond its
-#: range (rad), is refused (forged or corrupt: it would seed the IK wrongly).
-ENVELOPE_M = 1.5
-JOINT_RANGE_SLACK_RAD = 0.1
+#: The robot refuses a trajectory whose joints would move faster than this fraction of
+#: the datasheet speeds; plans stay 2 % below it.
+ROBOT_SPEED_FRACTION = VELOCITY_MARGIN
 
 
 @dataclass(frozen=True)
@@ -76,7 +72,7 @@ def plan(
     s = np.linspace(0.0, path.duration_s, n)
     y = np.column_stack([np.interp(s, path.t, path.y[:, j]) for j in range(path.dims)])
     q = scaling.joint_path(y, seed, ik)
-    vmax = scaling.JOINT_SPEED * min(1.0, 0.98 * robot_speed / margin)
+    vmax = JOINT_SPEED * min(1.0, 0.98 * robot_speed / margin)
     sc = scaling.time_scale(s, q, margin=margin, method=method, speed=speed, vmax=vmax)
     yt = sc.resample(y, s, EXEC_RATE_HZ)
     t = np.linspace(0.0, sc.duration_s, yt.shape[0])
@@ -117,16 +113,10 @@ class Executor:
         return t is not None and t.is_alive()
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
-        q = np.array(st.q)
-        over = np.abs(q) > JOINT_RANGE + JOINT_RANGE_SLACK_RAD
-        if over.any():
-            j = int(np.argmax(over))
-            raise ValueError(f"robot state refused: joint A{j + 1} at {q[j]:.3g} rad is beyond "
-                             f"its range (±{JOINT_RANGE[j]:.2f} rad)")  # fmt: skip
-        if float(np.linalg.norm(st.ee_position)) > ENVELOPE_M:
-            raise ValueError(f"robot state refused: the tool at {st.ee_position} m is outside "
-                             "the robot's workspace")  # fmt: skip
-        self._q_now = q
+        why = implausible_state(np.array(st.q), np.array(st.ee_position))
+        if why is not None:
+            raise ValueError(f"robot state refused: {why}")
+        self._q_now = np.array(st.q)
 
     def _on_robot_alive(self, _name: str, alive: bool) -> None:  # zenoh thread: never block
         if alive:
@@ -287,7 +277,7 @@ class Executor:
         except OSError as exc:
             log.warning("no Rerun recording: %s", exc)
             return
-        from lap_common import recording as r
+        from lap_common.bus import recording as r
 
         r.log_trajectory(rec, f"{p.skill} T", p.trajectory)
         text = (

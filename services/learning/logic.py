@@ -11,12 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from lap_common.bus.messages import RobotState, Splice, VersionInfo, VersionMetrics
 from lap_common.core import adaptation
 from lap_common.core.approximators import BSplineLS
 from lap_common.core.dmp import DMP, Rollout, learn
 from lap_common.core.trajectory import Trajectory, resample_uniform
-from lap_common.messages import RobotState, Splice, VersionInfo, VersionMetrics
-from services.robot_sim.model import JOINT_RANGE
+from lap_common.robot.iiwa14 import ENVELOPE_M
+from lap_common.robot.iiwa14 import implausible_state as _implausible
 
 FloatArray = NDArray[np.float64]
 
@@ -25,12 +26,6 @@ class LearningError(ValueError):
     """The data cannot be learned from (too short, NaN, no correction found, ...)."""
 
 
-#: Nothing the arm does lies farther than this from its base, m (the iiwa 14 reaches
-#: about 1.2 m with the tool): a point beyond is a unit error (mm for m) or a forgery.
-ENVELOPE_M = 1.5
-#: A robot state may be this far outside a joint's range, rad (a forged or corrupt state
-#: beyond it is refused).
-JOINT_RANGE_SLACK_RAD = 0.1
 #: The shortest demonstration or correction, s.
 MIN_DURATION_S = 0.1
 
@@ -60,13 +55,7 @@ def check_path(traj: Trajectory, what: str) -> None:
 def implausible_state(st: RobotState) -> str | None:
     """Why a robot state cannot be the robot's (joints beyond their ranges, the tool
     outside the workspace), or None."""
-    for j, (q, limit) in enumerate(zip(st.q, JOINT_RANGE, strict=True)):
-        if abs(q) > limit + JOINT_RANGE_SLACK_RAD:
-            return f"joint A{j + 1} at {q:.3g} rad is beyond its range (±{limit:.2f} rad)"
-    x, y, z = st.ee_position
-    if x * x + y * y + z * z > ENVELOPE_M * ENVELOPE_M:
-        return f"the tool at ({x:.3g}, {y:.3g}, {z:.3g}) m is outside the robot's workspace"
-    return None
+    return _implausible(np.asarray(st.q, dtype=float), np.asarray(st.ee_position, dtype=float))
 
 
 @dataclass(frozen=True)

@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Service
 from lap_common.core.trajectory import Trajectory
-from lap_common.runtime import NoReplyError, RemoteError, RequestError, Service
 from services.learning import logic
 from services.learning.store import SkillStore, StoreError
 
@@ -511,7 +511,7 @@ class Learning:
         rec = self._rec()
         if rec is None:
             return
-        from lap_common import recording as r
+        from lap_common.bus import recording as r
 
         r.log_trajectory(rec, f"{name} D1", demo)
         r.log_trajectory(rec, f"{name} L{version}", traj)
@@ -525,7 +525,7 @@ class Learning:
         rec = self._rec()
         if rec is None:
             return
-        from lap_common import recording as r
+        from lap_common.bus import recording as r
 
         info = adapted.info
         n = info.version

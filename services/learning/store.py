@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lap_common.bus.messages import SkillInfo, Splice, VersionInfo
 from lap_common.core.dmp import DMP
 from lap_common.core.serialize import dmp_from_arrays, dmp_to_arrays
 from lap_common.core.trajectory import Trajectory
-from lap_common.messages import SkillInfo, Splice, VersionInfo
 
 log = logging.getLogger("lap.learning.store")
 

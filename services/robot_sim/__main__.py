@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 
-from lap_common.runtime import Service, configure_logging
+from lap_common.bus.runtime import Service, configure_logging
 
 log = logging.getLogger("lap.robot_sim")
 

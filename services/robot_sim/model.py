@@ -21,24 +21,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-DEG = np.pi / 180.0
-
-#: Joint ranges, rad (datasheet: ±170, ±120, ±170, ±120, ±170, ±120, ±175 °).
-JOINT_RANGE = np.array([170, 120, 170, 120, 170, 120, 175], dtype=float) * DEG
-#: Maximum joint speeds, rad/s (datasheet: 85, 85, 100, 75, 130, 135, 135 °/s).
-JOINT_SPEED = np.array([85, 85, 100, 75, 130, 135, 135], dtype=float) * DEG
-#: Maximum joint torques, N·m (datasheet).
-JOINT_TORQUE = np.array([320, 320, 176, 176, 110, 40, 40], dtype=float)
-#: Joint axes in their link frames.
-AXES = np.array(
-    [[0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1]], dtype=float
+from lap_common.robot.iiwa14 import (
+    AXES,
+    FLANGE_OFFSET,
+    HOLDER_LENGTH_M,
+    JOINT_OFFSETS,
+    JOINT_RANGE,
+    JOINT_SPEED,
+    JOINT_TORQUE,
 )
-#: Height of each joint above the previous one along the straight arm, m. A2 is
-#: 0.36 above the base, A4 0.42 above A2, A6 0.40 above A4, the flange 0.126
-#: above A6 (datasheet); A1, A3, A5, A7 sit between (their place does not change
-#: the kinematics, their axes being collinear with the links).
-JOINT_OFFSETS = np.array([0.1575, 0.2025, 0.2045, 0.2155, 0.1845, 0.2155, 0.081])
-FLANGE_OFFSET = 0.045  # A7 → flange, m (0.081 + 0.045 = 0.126)
+
+#: Where the robot's figures come from (one place: the robot layer).
+__all__ = [
+    "AXES", "FLANGE_OFFSET", "JOINT_OFFSETS", "JOINT_RANGE", "JOINT_SPEED", "JOINT_TORQUE",
+    "ModelSpec", "PenSpec", "PlateSpec", "forward_kinematics", "mjcf",
+]  # fmt: skip
 #: Link masses, kg (the base, 5 kg, is fixed).
 LINK_MASS = np.array([4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3])
 LINK_RADIUS = np.array([0.07, 0.07, 0.06, 0.06, 0.05, 0.05, 0.04])
@@ -57,7 +54,7 @@ class PenSpec:
     damping_n_s_m : of the slide, N·s/m; mass_kg : of the marker
     """
 
-    holder_length_m: float = 0.12
+    holder_length_m: float = HOLDER_LENGTH_M
     stiffness_n_m: float = 800.0
     travel_m: float = 0.012
     damping_n_s_m: float = 15.0
@@ -186,7 +183,8 @@ def forward_kinematics(
     T = np.eye(4)
     for i in range(7):
         T = T @ _translate(JOINT_OFFSETS[i]) @ _rotate(AXES[i], float(q[i]))
-    return T @ _translate(FLANGE_OFFSET + holder_length_m)
+    out: np.ndarray = T @ _translate(FLANGE_OFFSET + holder_length_m)
+    return out
 
 
 def _translate(z: float) -> np.ndarray:

@@ -20,11 +20,11 @@ from typing import Any
 
 import mujoco
 import numpy as np
+import rerun as rr
 
-from lap_common import keys, recording
-from lap_common import messages as msgs
-from lap_common.core.trajectory import Trajectory
-from lap_common.messages import (
+from lap_common.bus import keys, recording
+from lap_common.bus import messages as msgs
+from lap_common.bus.messages import (
     ExecuteReply,
     ExecuteRequest,
     ExecutionResult,
@@ -41,7 +41,8 @@ from lap_common.messages import (
     StopRequest,
     TrajectoryMsg,
 )
-from lap_common.runtime import RequestError, Service
+from lap_common.bus.runtime import RequestError, Service
+from lap_common.core.trajectory import Trajectory
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
 from services.robot_sim.scenarios import CorrectingHand
 from services.robot_sim.sim import (
@@ -134,7 +135,7 @@ class RobotSim:
         self._commands: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
         self._seq = 0
         self._state = svc.publisher(keys.ROBOT_STATE, RobotState)
-        self._rec = None
+        self._rec: rr.RecordingStream | None = None
         self._rerun_buf: list[tuple[float, np.ndarray, np.ndarray, float, bool]] = []
         svc.queryable(keys.ROBOT_MODE, ModeRequest, self.on_mode)
         svc.queryable(keys.ROBOT_EXECUTE, ExecuteRequest, self.on_execute)
@@ -425,13 +426,13 @@ class RobotSim:
             seq=self._seq,
             stamp_s=time.time(),
             mode=MODE_NAMES[sim.mode],
-            q=tuple(float(v) for v in d.qpos[:7]),
-            dq=tuple(float(v) for v in d.qvel[:7]),
-            tau=tuple(float(v) for v in sim.last_tau),
-            ee_position=tuple(float(v) for v in d.site_xpos[sim.tcp_site]),
-            ee_orientation=tuple(float(v) for v in quat),
-            ee_velocity=tuple(float(v) for v in twist[:3]),
-            external_force=tuple(float(v) for v in force),
+            q=tuple(float(v) for v in d.qpos[:7]),  # type: ignore[arg-type]
+            dq=tuple(float(v) for v in d.qvel[:7]),  # type: ignore[arg-type]
+            tau=tuple(float(v) for v in sim.last_tau),  # type: ignore[arg-type]
+            ee_position=tuple(float(v) for v in d.site_xpos[sim.tcp_site]),  # type: ignore[arg-type]
+            ee_orientation=tuple(float(v) for v in quat),  # type: ignore[arg-type]
+            ee_velocity=tuple(float(v) for v in twist[:3]),  # type: ignore[arg-type]
+            external_force=tuple(float(v) for v in force),  # type: ignore[arg-type]
             pen_force=sim.pen_force(),
             sim_time_s=sim.time,
             execution_id=None if ref is None else ref.execution_id,

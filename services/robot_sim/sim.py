@@ -32,7 +32,8 @@ import mujoco
 import numpy as np
 
 from lap_common.core.dmp import min_jerk
-from services.robot_sim.model import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE, ModelSpec, mjcf
+from lap_common.robot.iiwa14 import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE
+from services.robot_sim.model import ModelSpec, mjcf
 
 #: The tool pointing down (TCP frame axes as columns): the arm's own orientation
 #: when it reaches forward over the plate with A1 = A3 = A5 = A7 = 0.
@@ -565,10 +566,10 @@ class Simulator:
             qq.append(qs[kk + 1])
             near = np.abs(np.asarray(qq)) > JOINT_RANGE - 0.02
             if near.any():
-                i, j = (int(v) for v in np.argwhere(near)[0])
+                ii, j = (int(v) for v in np.argwhere(near)[0])
                 raise TrajectoryRejected(
                     f"joint A{j + 1} would reach its range (±{math.degrees(JOINT_RANGE[j]):.0f}°) "
-                    f"at {tt[i]:.3f} s"
+                    f"at {tt[ii]:.3f} s"
                 )
             dt = np.diff(tt)
             keep = dt > 1e-9

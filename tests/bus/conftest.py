@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common.supervisor import Router
-from lap_common.zenoh_config import client_config
+from lap_common.bus.zenoh_config import client_config
+from lap_common.tools.supervisor import Router
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -12,10 +12,10 @@ import sys
 
 import numpy as np
 
-from lap_common import recording
+from lap_common.bus import recording
+from lap_common.bus.messages import ModeReply, ModeRequest, RobotMode
+from lap_common.bus.runtime import Service, configure_logging
 from lap_common.core.trajectory import Trajectory
-from lap_common.messages import ModeReply, ModeRequest, RobotMode
-from lap_common.runtime import Service, configure_logging
 
 log = logging.getLogger("echo")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
-from lap_common import messages as m
+from lap_common.bus import messages as m
 from lap_common.core.trajectory import Trajectory
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from lap_common.bench import bus
+from lap_common.tools.bench import bus
 
 
 @pytest.mark.slow

@@ -16,14 +16,14 @@ from typing import Any
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
-from lap_common.cli import main
-from lap_common.cli import schemas as schemas_cli
-from lap_common.cli.status import collect
-from lap_common.runtime import request
-from lap_common.supervisor import Router, free_port, port_open
-from lap_common.zenoh_config import client_config, endpoint
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import request
+from lap_common.bus.zenoh_config import client_config, endpoint
+from lap_common.tools.cli import main
+from lap_common.tools.cli import schemas as schemas_cli
+from lap_common.tools.cli.status import collect
+from lap_common.tools.supervisor import Router, free_port, port_open
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -156,7 +156,7 @@ def test_lap_up_supervises_and_stops_cleanly(
     port = free_port()
     ep = endpoint(port)
     up = Proc(
-        [sys.executable, "-m", "lap_common.cli", "up", "--port", str(port), "--session",
+        [sys.executable, "-m", "lap_common.tools.cli", "up", "--port", str(port), "--session",
          "test-up", "--extra", "echo=tests.bus.echo_service", "--only", "echo"],
         lap_env,
     )  # fmt: skip
@@ -223,7 +223,7 @@ def test_router_holds_its_liveliness_token(router: Router, session: zenoh.Sessio
 def test_children_die_with_a_killed_lap_up(lap_env: dict[str, str], started: list[int]) -> None:
     port = free_port()
     up = Proc(
-        [sys.executable, "-m", "lap_common.cli", "up", "--port", str(port),
+        [sys.executable, "-m", "lap_common.tools.cli", "up", "--port", str(port),
          "--extra", "echo=tests.bus.echo_service", "--only", "echo"],
         lap_env,
     )  # fmt: skip
@@ -249,11 +249,11 @@ def test_children_die_with_a_killed_lap_up(lap_env: dict[str, str], started: lis
 def test_the_service_registry_is_sound() -> None:
     import importlib.util
 
-    import services
+    from lap_common.bus import registry
 
-    names = [s.name for s in services.SERVICES]
+    names = [s.name for s in registry.SERVICES]
     assert len(names) == len(set(names)), "duplicate service names"
-    for entry in services.SERVICES:
+    for entry in registry.SERVICES:
         keys.alive(entry.name)  # a valid key chunk
         assert entry.name != "router"
         assert importlib.util.find_spec(entry.module) is not None, entry.module

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common import zenoh_config as zc
-from lap_common.supervisor import free_port
+from lap_common.bus import zenoh_config as zc
+from lap_common.tools.supervisor import free_port
 
 
 def test_defaults_are_a_loopback_client_without_scouting() -> None:

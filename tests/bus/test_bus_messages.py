@@ -11,8 +11,8 @@ import pytest
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
 from lap_common.core.trajectory import Trajectory
 from tests.bus.examples import examples, trajectory
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common import recording
+from lap_common.bus import recording
 from lap_common.core.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parents[2]
@@ -94,7 +94,7 @@ def test_session_ids() -> None:
 
 def test_live_streaming_to_a_viewer(tmp_path: Path) -> None:
     """``--rerun-connect``: the same data goes to the file and to a (headless) viewer."""
-    from lap_common.supervisor import free_port, spawn, stop, wait_for_port
+    from lap_common.tools.supervisor import free_port, spawn, stop, wait_for_port
 
     rerun_bin = Path(sys.executable).parent / "rerun"
     if not rerun_bin.exists():

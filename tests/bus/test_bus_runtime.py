@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
-from lap_common.runtime import NoReplyError, RemoteError, RequestError, Service, request
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Service, request
 from tests.bus.examples import examples, trajectory
 
 MODE = "lap/test/rt/mode"
@@ -153,11 +153,11 @@ def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Se
 def test_a_flood_of_bad_samples_is_counted_in_full_but_logged_sparingly(
     service: Service, session: zenoh.Session, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from lap_common.runtime import WARNINGS_PER_S
+    from lap_common.bus.runtime import WARNINGS_PER_S
 
     before = service.counters.get("rejected", STATE)
     pub = session.declare_publisher(STATE)
-    with caplog.at_level(logging.WARNING, logger="lap_common.runtime"):
+    with caplog.at_level(logging.WARNING, logger="lap_common.bus.runtime"):
         try:
             for i in range(200):
                 pub.put(f"garbage {i}".encode())
@@ -297,7 +297,7 @@ def test_service_recording_is_opened_on_use_and_finalised(
 ) -> None:
     from pathlib import Path
 
-    from lap_common import recording
+    from lap_common.bus import recording
 
     monkeypatch.setenv("LAP_SESSION", "svc-rec")
     with Service("rec-test", config=cfg) as svc:

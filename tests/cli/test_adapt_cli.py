@@ -15,7 +15,7 @@ from lap_common.core.trajectory import read_trajectory
 
 def lap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "lap_common.cli", *args],
+        [sys.executable, "-m", "lap_common.tools.cli", *args],
         capture_output=True,
         text=True,
         timeout=120,

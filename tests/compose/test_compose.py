@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lap_common.cli import build_parser
-from services import SERVICES
+from lap_common.bus.registry import SERVICES
+from lap_common.tools.cli import build_parser
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -112,7 +112,7 @@ def test_secure_override_gives_every_service_its_own_user(
     compose: dict,  # type: ignore[type-arg]
     secure: dict,  # type: ignore[type-arg]
 ) -> None:
-    from lap_common.security import CONTAINER_SECRETS_DIR, OPERATOR, ROLES
+    from lap_common.bus.security import CONTAINER_SECRETS_DIR, OPERATOR, ROLES
 
     for name in compose["services"]:
         if name == "zenohd":
@@ -129,7 +129,7 @@ def test_secure_override_gives_every_service_its_own_user(
 def test_secure_zenohd_reads_the_generated_config_without_rest(
     secure: dict,  # type: ignore[type-arg]
 ) -> None:
-    from lap_common.security import CONTAINER_SECRETS_DIR, DICTIONARY_FILE, ZENOHD_CONFIG_FILE
+    from lap_common.bus.security import CONTAINER_SECRETS_DIR, DICTIONARY_FILE, ZENOHD_CONFIG_FILE
 
     router = secure["services"]["zenohd"]
     conf = f"{CONTAINER_SECRETS_DIR}/{ZENOHD_CONFIG_FILE}"
@@ -150,8 +150,8 @@ def test_secure_init_writes_what_compose_mounts(
 
     import zenoh
 
-    from lap_common.cli import main
-    from lap_common.security import CONTAINER_SECRETS_DIR
+    from lap_common.bus.security import CONTAINER_SECRETS_DIR
+    from lap_common.tools.cli import main
 
     out = tmp_path / "secrets"
     assert main(["secure", "init", "--out", str(out)]) == 0
@@ -190,7 +190,7 @@ def test_credentials_are_never_in_the_image_or_the_repository() -> None:
 def test_secure_override_is_accepted_by_docker(tmp_path: Path) -> None:
     import os
 
-    from lap_common.cli import main
+    from lap_common.tools.cli import main
 
     assert main(["secure", "init", "--out", str(tmp_path)]) == 0
     files = ["-f", str(REPO / "compose.yaml"), "-f", str(REPO / "compose.secure.yaml")]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lap_common.recording import read_rrd
+from lap_common.bus.recording import read_rrd
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -25,7 +25,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:  # ty
         [
             sys.executable,
             "-m",
-            "lap_common.cli",
+            "lap_common.tools.cli",
             "demo",
             "--trials",
             "1",

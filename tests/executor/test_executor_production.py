@@ -9,10 +9,10 @@ from collections.abc import Iterator
 
 import pytest
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import RemoteError, request
 from lap_common.core.examples import EightSpec, eight_demo
-from lap_common.runtime import RemoteError, request
 from tests.learning.stack import Collector, Stack, stack
 
 

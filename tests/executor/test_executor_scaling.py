@@ -7,6 +7,7 @@ import pytest
 
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
+from lap_common.robot.iiwa14 import JOINT_SPEED
 from services.executor import scaling
 from services.executor.service import plan, tracking_error_mm
 
@@ -36,7 +37,7 @@ def test_optimal_scaling_is_faster_and_within_limits() -> None:
     assert opt.duration_s <= uni.duration_s * 1.0001
     assert opt.speedup > 1.2 * uni.speedup
     qd = np.gradient(q, opt.t, axis=0)
-    assert (np.abs(qd) / scaling.JOINT_SPEED).max() <= 0.8 * 1.01
+    assert (np.abs(qd) / JOINT_SPEED).max() <= 0.8 * 1.01
 
 
 def test_a_requested_speed_is_capped_at_the_limits() -> None:

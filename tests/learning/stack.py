@@ -17,12 +17,12 @@ from typing import Any
 
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import request
+from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
-from lap_common.runtime import request
-from lap_common.supervisor import Router, clean_env, router_process
-from lap_common.zenoh_config import client_config
+from lap_common.tools.supervisor import Router, clean_env, router_process
 
 REPO = Path(__file__).resolve().parents[2]
 

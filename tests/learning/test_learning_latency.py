@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
 from tests.learning.stack import Collector, operator, stack

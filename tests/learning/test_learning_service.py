@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.recording import entity, read_rrd
+from lap_common.bus.runtime import RemoteError
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
 from lap_common.core.trajectory import Trajectory
-from lap_common.recording import entity, read_rrd
-from lap_common.runtime import RemoteError
 from tests.learning.stack import Collector, Stack, operator, stack
 
 V = m.VoiceCommand
@@ -210,7 +210,7 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     assert imp.skills[0].versions == conf.skills[0].versions
     with pytest.raises(RemoteError, match="exists"):
         st.learning(m.ImportSkillRequest(archive=exp.archive, skill="eight-copy"))
-    lap = [sys.executable, "-m", "lap_common.cli", "skills", "--connect", st.router.endpoint]
+    lap = [sys.executable, "-m", "lap_common.tools.cli", "skills", "--connect", st.router.endpoint]
     out = subprocess.run([*lap, "--json"], capture_output=True, text=True, timeout=60, check=True)
     data = json.loads(out.stdout)
     names = [s["name"] for s in data["skills"]]

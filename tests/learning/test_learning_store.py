@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lap_common.bus.messages import Splice
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
-from lap_common.messages import Splice
 from services.learning import logic
 from services.learning.store import SkillStore, StoreError, atomic_write
 

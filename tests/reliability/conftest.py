@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common.supervisor import Up, clean_env, lap_up_process
-from lap_common.zenoh_config import client_config
+from lap_common.bus.zenoh_config import client_config
+from lap_common.tools.supervisor import Up, clean_env, lap_up_process
 
 
 @pytest.fixture(scope="module")

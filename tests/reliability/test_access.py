@@ -5,7 +5,7 @@ credentials generated into a temporary directory. Every role gets two sessions, 
 acts (puts, queries) and one that watches (subscribes, serves, holds tokens): a session's
 own subscribers and queryables see its own traffic locally, without the router, so the
 two sides of every check are different sessions. The expected outcome of each flow is
-what :data:`lap_common.security.GRANTS` says; ``test_policy_is_the_issue_s`` pins the
+what :data:`lap_common.bus.security.GRANTS` says; ``test_policy_is_the_issue_s`` pins the
 policy itself to the issue's words.
 """
 
@@ -26,12 +26,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common import keys, security
-from lap_common import messages as m
-from lap_common.runtime import NoReplyError, request
-from lap_common.security import OPERATOR, ROLES, Secrets
-from lap_common.supervisor import free_port, lap_command, spawn, stop, wait_for_port
-from lap_common.zenoh_config import ConfigError, client_config, endpoint, router_config
+from lap_common.bus import keys, security
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import NoReplyError, request
+from lap_common.bus.security import OPERATOR, ROLES, Secrets
+from lap_common.bus.zenoh_config import ConfigError, client_config, endpoint, router_config
+from lap_common.tools.supervisor import free_port, lap_command, spawn, stop, wait_for_port
 
 #: Time for declarations to reach the router and the other sessions, s.
 SETTLE_S = 0.5
@@ -589,7 +589,7 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(tmp_path: Path) ->
 
 
 def test_the_service_roles_are_the_services_lap_up_starts() -> None:
-    from services import SERVICES
+    from lap_common.bus.registry import SERVICES
 
     assert tuple(s.name for s in SERVICES) == security.SERVICE_ROLES
     assert {g.key for g in security.GRANTS} == {s.key for s in keys.KEYS}

@@ -8,13 +8,13 @@ import sys
 
 import pytest
 
-from lap_common.supervisor import clean_env
+from lap_common.tools.supervisor import clean_env
 
 
 @pytest.mark.slow
 def test_lap_bench_reliability_prints_the_figures() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "lap_common.cli", "bench", "reliability", "--quick", "--json"],
+        [sys.executable, "-m", "lap_common.tools.cli", "bench", "reliability", "--quick", "--json"],
         env=clean_env(),
         capture_output=True,
         timeout=900,

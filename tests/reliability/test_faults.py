@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
-from lap_common.reliability import SERVICE_NAMES, faults
-from lap_common.runtime import request
-from lap_common.supervisor import Up
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import request
+from lap_common.tools.reliability import SERVICE_NAMES, faults
+from lap_common.tools.supervisor import Up
 
 #: The issue's bound on reconnection after a router restart, s.
 RECONNECT_BOUND_S = 5.0

@@ -21,19 +21,19 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import RemoteError, request
 from lap_common.core.examples import EightSpec, eight_demo
-from lap_common.reliability import fuzz
-from lap_common.runtime import RemoteError, request
-from lap_common.supervisor import Up
+from lap_common.tools.reliability import fuzz
+from lap_common.tools.supervisor import Up
 
 FAST_PER_KEY = 20
 #: Growth of a service's resident memory over the last of several passes of bad input.
 RSS_WARM_LIMIT = 50 << 20
 #: ... and over the first pass (warm-up: buffers, caches, the allocators' high water).
 RSS_COLD_LIMIT = 256 << 20
-#: Acceptances that are right by design (each documented in lap_common.reliability.fuzz).
+#: Acceptances that are right by design (each documented in lap_common.tools.reliability.fuzz).
 JUSTIFIED = {
     ("lap/robot/stop", "empty"),
     ("lap/status/<service>", "empty"),

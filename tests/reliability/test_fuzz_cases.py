@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from lap_common import keys
-from lap_common import messages as m
-from lap_common.reliability import fuzz
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.tools.reliability import fuzz
 
 TARGETS = fuzz.targets()
 

@@ -18,7 +18,7 @@ import pytest
 
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
-from lap_common.reliability import fuzz
+from lap_common.tools.reliability import fuzz
 from services.executor import scaling
 from services.executor.service import ROBOT_SPEED_FRACTION, plan
 from services.robot_sim.model import JOINT_RANGE, JOINT_SPEED
@@ -169,7 +169,7 @@ def test_production_plans_stay_below_what_the_robot_accepts(sim: Simulator) -> N
         assert p.scaling.within_limits
         sim.check_trajectory(p.trajectory.t, p.trajectory.y)  # accepted
         q = scaling.joint_path(p.trajectory.y[::5], seed, _ik(sim))
-        qd = np.abs(np.gradient(q, p.trajectory.t[::5], axis=0)) / scaling.JOINT_SPEED
+        qd = np.abs(np.gradient(q, p.trajectory.t[::5], axis=0)) / JOINT_SPEED
         assert qd.max() <= min(margin, ROBOT_SPEED_FRACTION) * 1.02, margin
 
 
@@ -215,7 +215,7 @@ def test_learning_refuses_paths_the_robot_could_not_have_made() -> None:
 
 
 def test_forged_robot_states_are_implausible() -> None:
-    from lap_common import messages as m
+    from lap_common.bus import messages as m
     from services.learning import logic
 
     good = fuzz._state()

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common.reliability import load
-from lap_common.supervisor import Up
+from lap_common.bus import keys
+from lap_common.tools.reliability import load
+from lap_common.tools.supervisor import Up
 
 #: The issue's bound on memory growth over consecutive adaptation cycles.
 GROWTH_BOUND = 0.10

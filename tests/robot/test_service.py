@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from lap_common import keys
-from lap_common import messages as m
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import RemoteError, request
+from lap_common.bus.zenoh_config import client_config
 from lap_common.core.examples import EightSpec, eight_demo
-from lap_common.runtime import RemoteError, request
-from lap_common.supervisor import Router, spawn, stop, wait_for_token
-from lap_common.zenoh_config import client_config
+from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -413,7 +413,7 @@ def test_zz_the_recording_holds_the_robot(
 ) -> None:
     """Last in the module: stops the service and reads its .rrd back."""
     assert stop(robot, timeout=20) == 0
-    from lap_common.recording import read_rrd
+    from lap_common.bus.recording import read_rrd
 
     data = read_rrd(sorted(robot.recordings.glob("*.rrd")))  # type: ignore[attr-defined]
     for axis in "xyz":

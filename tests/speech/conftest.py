@@ -11,11 +11,18 @@ from pathlib import Path
 
 import pytest
 
-from lap_common import keys
-from lap_common.speech import synth
-from lap_common.speech.audio import write_wav
-from lap_common.speech.recognizer import Engine, engine_for
-from lap_common.supervisor import Router, clean_env, router_process, spawn, stop, wait_for_token
+from lap_common.bus import keys
+from lap_common.tools.speech import synth
+from lap_common.tools.supervisor import (
+    Router,
+    clean_env,
+    router_process,
+    spawn,
+    stop,
+    wait_for_token,
+)
+from services.speech.audio import write_wav
+from services.speech.recognizer import Engine, engine_for
 
 if not synth.have_espeak():
     if os.environ.get("CI"):

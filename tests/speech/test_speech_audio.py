@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common.cli import main
-from lap_common.speech.audio import AudioError, read_wav, write_wav
+from lap_common.tools.cli import main
+from services.speech.audio import AudioError, read_wav, write_wav
 
 
 def _wav(

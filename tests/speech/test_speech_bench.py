@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from lap_common.supervisor import lap_command
+from lap_common.tools.supervisor import lap_command
 
 
 @pytest.mark.slow

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from lap_common.cli import main
-from lap_common.messages import VoiceCommand
-from lap_common.speech.model import ModelError, check_vocabulary, resolve_model
-from lap_common.speech.packs import (
+from lap_common.bus.messages import VoiceCommand
+from lap_common.tools.cli import main
+from services.speech.model import ModelError, check_vocabulary, resolve_model
+from services.speech.packs import (
     PACKS_DIR,
     LanguagePack,
     PackError,

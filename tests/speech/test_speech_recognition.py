@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common.cli import main
-from lap_common.messages import VoiceCommand
-from lap_common.speech import synth
-from lap_common.speech.audio import Audio, AudioError, resample
-from lap_common.speech.corpus import NON_COMMANDS_EN, NON_COMMANDS_KO
-from lap_common.speech.recognizer import Engine
+from lap_common.bus.messages import VoiceCommand
+from lap_common.tools.cli import main
+from lap_common.tools.speech import synth
+from lap_common.tools.speech.corpus import NON_COMMANDS_EN, NON_COMMANDS_KO
+from services.speech.audio import Audio, AudioError, resample
+from services.speech.recognizer import Engine
 
 
 def _commands(engine: Engine, a: Audio) -> list[str]:
@@ -75,7 +75,7 @@ def test_lap_transcribe_json(wav, capsys: pytest.CaptureFixture[str]) -> None:  
     halt = wav("비상 정지", name="halt.wav")
     other = wav("안녕하세요 오늘 날씨가 좋네요", name="hello.wav")
     two = Path(str(halt).replace("halt.wav", "two.wav"))
-    from lap_common.speech.audio import read_wav, write_wav
+    from services.speech.audio import read_wav, write_wav
 
     a, b = read_wav(halt), read_wav(wav("위치 모드", name="pos.wav"))
     write_wav(two, np.concatenate([a.pcm, synth.silence(0.8, 22050), b.pcm]), 22050)

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from lap_common import keys, recording
-from lap_common import messages as m
-from lap_common.runtime import request
-from lap_common.speech import synth
-from lap_common.speech.audio import write_wav
-from lap_common.speech.mic import AudioPublisher, stream_pcm
-from lap_common.supervisor import lap_command
-from lap_common.zenoh_config import client_config
+from lap_common.bus import keys, recording
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import request
+from lap_common.bus.zenoh_config import client_config
+from lap_common.tools.speech import synth
+from lap_common.tools.speech.mic import AudioPublisher, stream_pcm
+from lap_common.tools.supervisor import lap_command
+from services.speech.audio import write_wav
 
 
 @pytest.fixture

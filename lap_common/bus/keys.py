@@ -1,0 +1,204 @@
+"""Every Zenoh key-expression LAP uses, defined once, with its kind, message and QoS.
+
+The table :data:`KEYS` is the single source of truth: the runtime takes the
+quality of service of a stream from it, ``docs/backbone.md`` lists it, and a
+test checks that every message type it names exists in :mod:`lap_common.bus.messages`.
+
+Kinds: ``pubsub`` (a stream: put / subscribe), ``query`` (a command: a
+queryable that always replies, with a result or an error), ``liveliness``
+(a token held while a service runs).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+import zenoh
+
+ROOT = "lap"
+
+# -------------------------------------------------------------- robot
+#: Robot state stream, 1 kHz (joint positions, end-effector pose, mode).
+ROBOT_STATE = "lap/robot/state"
+#: Switch control mode (position / impedance / free-drive).
+ROBOT_MODE = "lap/robot/mode"
+#: Start executing a trajectory; the reply says where the result will be published.
+ROBOT_EXECUTE = "lap/robot/execute"
+#: Stop the current motion now.
+ROBOT_STOP = "lap/robot/stop"
+#: Start / stop recording the end effector (teaching a demonstration in free-drive).
+ROBOT_RECORD = "lap/robot/record"
+#: All execution results (subscribe to this to see every one).
+ROBOT_EXECUTION_ALL = "lap/robot/execution/*"
+#: The operator's wrench on the end effector (simulated hand, or a force sensor).
+OPERATOR_WRENCH = "lap/operator/wrench"
+#: Give the simulated operator in robot-sim a path to teach or to correct toward.
+OPERATOR_SCRIPT = "lap/operator/script"
+# -------------------------------------------------------------- speech
+#: All audio sources.
+AUDIO_ALL = "lap/audio/*"
+#: Recognised voice commands.
+SPEECH_COMMAND = "lap/speech/command"
+# -------------------------------------------------------------- learning / production
+#: Learning (phases 1-2): learn, adapt, get, list.
+LEARNING_COMMAND = "lap/learning/command"
+#: Learning events (a new skill version exists).
+LEARNING_EVENT = "lap/learning/event"
+#: Production (phase 3): run a skill feed-forward, or halt.
+PRODUCTION_COMMAND = "lap/production/command"
+# -------------------------------------------------------------- services
+#: Liveliness tokens of all services.
+ALIVE_ALL = "lap/alive/*"
+#: Status queryables of all services.
+STATUS_ALL = "lap/status/*"
+# -------------------------------------------------------------- benchmarks
+BENCH_ROOT = "lap/bench"
+
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+
+
+def _chunk(kind: str, value: str) -> str:
+    """Validate one key chunk (no ``/``, no wildcards, no ``$``): it is a name, not a pattern."""
+    if not _NAME.match(value):
+        raise ValueError(
+            f"{kind} {value!r} is not a valid name (letters, digits, _ . -, at most 64, "
+            "not starting with . or -)"
+        )
+    return value
+
+
+def robot_execution(execution_id: str) -> str:
+    """Where the result of execution ``execution_id`` is published."""
+    return f"lap/robot/execution/{_chunk('execution id', execution_id)}"
+
+
+def audio(source: str) -> str:
+    """The audio stream of one source (a microphone, a WAV file player, …)."""
+    return f"lap/audio/{_chunk('audio source', source)}"
+
+
+def alive(service: str) -> str:
+    """The liveliness token a running service holds."""
+    return f"lap/alive/{_chunk('service name', service)}"
+
+
+def status(service: str) -> str:
+    """The queryable that answers with a service's :class:`~lap_common.bus.messages.StatusInfo`."""
+    return f"lap/status/{_chunk('service name', service)}"
+
+
+def bench(name: str) -> str:
+    return f"{BENCH_ROOT}/{_chunk('bench key', name)}"
+
+
+def last_chunk(key: str) -> str:
+    """``lap/alive/robot-sim`` → ``robot-sim``."""
+    return str(key).rsplit("/", 1)[-1]
+
+
+# -------------------------------------------------------------- QoS
+
+Kind = Literal["pubsub", "query", "liveliness"]
+
+
+@dataclass(frozen=True)
+class QoS:
+    """Quality of service of one stream or command, and how a receiver queues it."""
+
+    congestion: zenoh.CongestionControl
+    priority: zenoh.Priority
+    express: bool
+    #: Largest payload a receiver accepts, bytes; bigger is rejected unparsed.
+    max_bytes: int
+    #: Items a receiver queues before its handler runs; beyond, a sample is dropped
+    #: (counted) or a query answered ``busy``.
+    queue: int = 1024
+    #: Bytes a receiver queues at most (bounded memory whatever the senders do).
+    queue_bytes: int = 64 << 20
+
+
+#: Commands and control: never dropped (the producer waits), high priority; a burst of
+#: 10,000 small commands is queued whole.
+CONTROL = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.INTERACTIVE_HIGH, True, 1 << 20, 1 << 16
+)
+#: Commands that carry trajectories (60 s at 1 kHz is about 2 MB of JSON).
+BULK_COMMAND = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, False, 64 << 20, 1 << 14, 512 << 20
+)
+#: Emergency stop: highest user priority.
+STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10, 1 << 14)
+#: Telemetry: may drop under congestion, so a slow subscriber never stalls the producer.
+TELEMETRY = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW, True, 64 << 10)
+#: Audio: may drop, bulk priority.
+AUDIO = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA, False, 4 << 20)
+#: Results and events: reliable, not urgent.
+RESULT = QoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 64 << 20, 1 << 14, 512 << 20
+)
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """One row of the key-expression table."""
+
+    key: str
+    kind: Kind
+    #: Message class name in lap_common.bus.messages (request → reply for queries).
+    message: str
+    reply: str | None
+    producer: str
+    consumers: str
+    qos: QoS
+    doc: str
+
+
+KEYS: tuple[KeySpec, ...] = (
+    KeySpec(ROBOT_STATE, "pubsub", "RobotState", None, "robot-sim",
+            "learning, executor, lap status, Rerun", TELEMETRY, "robot state at 1 kHz"),
+    KeySpec(ROBOT_MODE, "query", "ModeRequest", "ModeReply", "learning, executor",
+            "robot-sim", CONTROL, "switch position / impedance / free-drive"),
+    KeySpec(ROBOT_EXECUTE, "query", "ExecuteRequest", "ExecuteReply", "learning, executor",
+            "robot-sim", BULK_COMMAND, "execute a trajectory; reply names the result key"),
+    KeySpec("lap/robot/execution/<id>", "pubsub", "ExecutionResult", None, "robot-sim",
+            "learning, executor", RESULT, "what was executed (with impedance flags)"),
+    KeySpec(ROBOT_STOP, "query", "StopRequest", "StopReply", "executor, learning, clients",
+            "robot-sim", STOP, "stop the current motion"),
+    KeySpec(ROBOT_RECORD, "query", "RecordRequest", "RecordReply", "learning",
+            "robot-sim", CONTROL, "start / stop recording the end effector (teaching)"),
+    KeySpec(OPERATOR_WRENCH, "pubsub", "OperatorWrench", None, "operator (sim or sensor)",
+            "robot-sim", TELEMETRY, "force/torque the operator applies to the end effector"),
+    KeySpec(OPERATOR_SCRIPT, "query", "OperatorScript", "OperatorScriptReply", "lap demo, clients",
+            "robot-sim", BULK_COMMAND, "the simulated operator: teach or correct a path"),
+    KeySpec("lap/audio/<source>", "pubsub", "AudioChunk", None, "microphone / WAV player",
+            "speech", AUDIO, "PCM audio, int16"),
+    KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
+            "learning, executor", CONTROL, "a recognised voice command"),
+    KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply", "clients, executor",
+            "learning", BULK_COMMAND, "teach / run / correct / accept / undo / get / list skills"),
+    KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",
+            "executor, clients, Rerun", RESULT, "a version was created / state changed / rejected"),
+    KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",
+            "clients, lap CLI, learning", "executor", BULK_COMMAND,
+            "run a skill in production, halt, status"),
+    KeySpec("lap/alive/<service>", "liveliness", "-", None, "every service",
+            "lap status, lap up", CONTROL, "held while the service runs"),
+    KeySpec("lap/status/<service>", "query", "StatusRequest", "StatusInfo", "every service",
+            "lap status", CONTROL, "name, version, pid, uptime, counters"),
+)  # fmt: skip
+
+
+def spec_for(key: str) -> KeySpec | None:
+    """The table row a concrete key belongs to (``lap/audio/mic`` → ``lap/audio/<source>``)."""
+    for spec in KEYS:
+        pattern = re.sub(r"<[a-z]+>", "[^/]+", spec.key)
+        if re.fullmatch(pattern, key):
+            return spec
+    return None
+
+
+def qos_for(key: str, default: QoS = CONTROL) -> QoS:
+    spec = spec_for(key)
+    return spec.qos if spec is not None else default

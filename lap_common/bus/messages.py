@@ -1,0 +1,986 @@
+"""Every message LAP sends over Zenoh: pydantic v2 models, one place for all.
+
+Conventions
+-----------
+- Models are frozen, reject unknown fields, reject NaN and infinity, and carry
+  ``schema_version`` (a message with another version is rejected, naming the field).
+- Units are SI: metres, seconds, radians, newtons, newton-metres.
+- Payloads are JSON (UTF-8) with the Zenoh encoding ``application/json;<schema id>``
+  (see :func:`encoding_of`), so a client in any language can build them from the JSON
+  Schemas in ``schemas/``.
+- Large arrays (trajectories, audio) are not JSON lists: an :class:`Float64Array` /
+  :class:`Int16Array` / :class:`BoolArray` object holds the raw little-endian bytes
+  in base64 plus its shape. A 60 s, 1 kHz, 3-D trajectory is about 2 MB and
+  encodes or decodes in a few milliseconds.
+"""
+
+from __future__ import annotations
+
+import binascii
+import enum
+import math
+import re
+from functools import cached_property
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, cast
+
+import numpy as np
+import pybase64
+import zenoh
+from numpy.typing import NDArray
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    RootModel,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from lap_common.core.trajectory import Trajectory, TrajectoryError
+
+#: The version every model in this module carries; bump it on an incompatible change.
+SCHEMA_VERSION = 1
+
+_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=False)
+
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")]
+Vec3 = Annotated[tuple[float, float, float], Field(description="x, y, z")]
+Quaternion = Annotated[
+    tuple[float, float, float, float], Field(description="unit quaternion w, x, y, z")
+]
+Joints7 = Annotated[
+    tuple[float, float, float, float, float, float, float], Field(description="joints 1..7")
+]
+
+# Physical sanity bounds: far beyond any LAP robot, sensor or hand, so that a value past
+# them is an encoding or unit error (or a forgery), refused by the schema.
+#: Positions, m (the robot reaches about 1 m; 100 m is no position of a robot cell).
+MAX_ABS_POSITION_M = 100.0
+#: Joint angles, rad (two turns either way: any revolute joint).
+MAX_JOINT_ANGLE_RAD = 4 * math.pi
+#: Joint speeds, rad/s, and torques, N·m.
+MAX_JOINT_SPEED_RAD_S = 100.0
+MAX_JOINT_TORQUE_NM = 1e5
+#: Speeds, m/s, and estimated forces, N.
+MAX_SPEED_M_S = 100.0
+MAX_FORCE_N = 1e6
+#: What a hand (or a haptic device) may push the tool with: N, N·m.
+MAX_WRENCH_FORCE_N = 1000.0
+MAX_WRENCH_TORQUE_NM = 200.0
+#: Sequence counters fit a signed 64-bit integer (every language's integers).
+MAX_SEQ = 2**63 - 1
+#: UNIX times, s (up to the year 5138).
+MAX_STAMP_S = 1e11
+#: Trajectories: samples, position columns, duration (s).
+MAX_SAMPLES = 500_000
+MAX_DIMS = 16
+MAX_DURATION_S = 3600.0
+
+Stamp = Annotated[float, Field(ge=0.0, le=MAX_STAMP_S)]
+Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+_Pos = Annotated[float, Field(ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
+_Angle = Annotated[float, Field(ge=-MAX_JOINT_ANGLE_RAD, le=MAX_JOINT_ANGLE_RAD)]
+_JointSpeed = Annotated[float, Field(ge=-MAX_JOINT_SPEED_RAD_S, le=MAX_JOINT_SPEED_RAD_S)]
+_Torque = Annotated[float, Field(ge=-MAX_JOINT_TORQUE_NM, le=MAX_JOINT_TORQUE_NM)]
+_Speed = Annotated[float, Field(ge=-MAX_SPEED_M_S, le=MAX_SPEED_M_S)]
+_Force = Annotated[float, Field(ge=-MAX_FORCE_N, le=MAX_FORCE_N)]
+_HandForce = Annotated[float, Field(ge=-MAX_WRENCH_FORCE_N, le=MAX_WRENCH_FORCE_N)]
+_HandTorque = Annotated[float, Field(ge=-MAX_WRENCH_TORQUE_NM, le=MAX_WRENCH_TORQUE_NM)]
+Position3 = Annotated[tuple[_Pos, _Pos, _Pos], Field(description="x, y, z")]
+JointAngles7 = Annotated[
+    tuple[_Angle, _Angle, _Angle, _Angle, _Angle, _Angle, _Angle], Field(description="joints 1..7")
+]
+JointSpeeds7 = Annotated[
+    tuple[_JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed, _JointSpeed,
+          _JointSpeed], Field(description="joints 1..7")
+]  # fmt: skip
+JointTorques7 = Annotated[
+    tuple[_Torque, _Torque, _Torque, _Torque, _Torque, _Torque, _Torque],
+    Field(description="joints 1..7"),
+]
+Velocity3 = Annotated[tuple[_Speed, _Speed, _Speed], Field(description="x, y, z")]
+Force3 = Annotated[tuple[_Force, _Force, _Force], Field(description="x, y, z")]
+HandForce3 = Annotated[tuple[_HandForce, _HandForce, _HandForce], Field(description="x, y, z")]
+HandTorque3 = Annotated[tuple[_HandTorque, _HandTorque, _HandTorque], Field(description="x, y, z")]
+
+
+class Message(BaseModel):
+    """Base of every LAP message."""
+
+    model_config = _CONFIG
+
+    schema_version: Literal[1] = Field(
+        default=1, description="message schema version; receivers reject others"
+    )
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_not_bool(cls, v: Any) -> Any:
+        if isinstance(v, bool):  # True == 1 in Python: refuse it explicitly
+            raise ValueError(f"schema_version must be the number 1, got {v!r}")
+        return v
+
+    @classmethod
+    def model_validate_json(
+        cls, json_data: str | bytes | bytearray, *, strict: bool | None = None, **kwargs: Any
+    ) -> Self:
+        """Validate JSON strictly by default, as the JSON Schemas say: a number is no
+        string, ``true`` is no number (building models in Python stays lax)."""
+        return super().model_validate_json(
+            json_data, strict=True if strict is None else strict, **kwargs
+        )
+
+    def to_bytes(self) -> bytes:
+        return encode(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Self:
+        """Decode; raises :class:`pydantic.ValidationError` naming the first bad field."""
+        return cls.model_validate_json(data)
+
+
+# ============================================================== arrays
+
+_DTYPES = {"<f8": np.float64, "<i2": np.int16, "|u1": np.uint8}
+
+
+class _EncodedArray(BaseModel):
+    """An n-dimensional array as base64 of its little-endian bytes, C order."""
+
+    model_config = _CONFIG
+    DTYPE: ClassVar[str] = "<f8"
+
+    dtype: str = Field(description="numpy dtype string: <f8 float64, <i2 int16, |u1 uint8")
+    shape: tuple[Annotated[int, Field(ge=0)], ...] = Field(max_length=4)
+    data: str = Field(description="base64 (RFC 4648, with padding) of the raw bytes")
+
+    @field_validator("dtype")
+    @classmethod
+    def _dtype(cls, v: str) -> str:
+        if v != cls.DTYPE:
+            raise ValueError(f"expected dtype {cls.DTYPE!r}, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        arr = self._decode()
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+            raise ValueError(f"element {list(idx)} is {arr[idx]!r}, not a finite number")
+        self.__dict__["array"] = arr  # fills the cached_property below
+        return self
+
+    def _decode(self) -> NDArray[Any]:
+        try:
+            raw = pybase64.b64decode(self.data, validate=True)
+        except binascii.Error as exc:
+            raise ValueError(f"data is not valid base64 ({exc})") from None
+        dtype = np.dtype(_DTYPES[self.dtype])
+        expected = math.prod(self.shape) * dtype.itemsize
+        if len(raw) != expected:
+            raise ValueError(
+                f"data has {len(raw)} bytes; shape {list(self.shape)} of {self.dtype} "
+                f"needs {expected}"
+            )
+        return np.frombuffer(raw, dtype=dtype).reshape(self.shape)
+
+    def __eq__(self, other: object) -> bool:
+        # Fields only: the cached decoded array is not compared (numpy has no bool ==).
+        if not isinstance(other, _EncodedArray):
+            return NotImplemented
+        return (type(self), self.dtype, self.shape, self.data) == (
+            type(other),
+            other.dtype,
+            other.shape,
+            other.data,
+        )
+
+    def __hash__(self) -> int:
+        return hash((type(self), self.dtype, self.shape, self.data))
+
+    @cached_property
+    def array(self) -> NDArray[Any]:
+        """The decoded array (read-only view of the payload bytes)."""
+        return self._decode()
+
+    @classmethod
+    def encode(cls, arr: NDArray[Any] | list[Any]) -> Self:
+        """Encode a numpy array (converted to this class's dtype); NaN/inf raise ValueError."""
+        a = np.ascontiguousarray(arr, dtype=_DTYPES[cls.DTYPE])
+        if a.ndim > 4:
+            raise ValueError(f"at most 4 dimensions, got {a.ndim}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+            raise ValueError(f"element {list(idx)} is {a[idx]!r}, not a finite number")
+        data = pybase64.b64encode(a.data if a.flags.c_contiguous else a.tobytes()).decode("ascii")
+        # Built from a checked array: skip re-decoding what was just encoded.
+        out = cast(Self, cls.model_construct(dtype=cls.DTYPE, shape=tuple(a.shape), data=data))
+        a = a.copy() if a.base is not None or a is arr else a
+        a.setflags(write=False)
+        out.__dict__["array"] = a
+        return out
+
+
+class Float64Array(_EncodedArray):
+    """float64 array (base64 of little-endian IEEE 754 doubles). NaN and inf are rejected."""
+
+    DTYPE: ClassVar[str] = "<f8"
+    dtype: Literal["<f8"] = "<f8"
+
+
+class Int16Array(_EncodedArray):
+    """int16 array (base64 of little-endian int16), e.g. PCM audio samples."""
+
+    DTYPE: ClassVar[str] = "<i2"
+    dtype: Literal["<i2"] = "<i2"
+
+
+class BoolArray(_EncodedArray):
+    """Boolean array as uint8 0/1 (base64)."""
+
+    DTYPE: ClassVar[str] = "|u1"
+    dtype: Literal["|u1"] = "|u1"
+
+    @model_validator(mode="after")
+    def _zero_one(self) -> Self:
+        if (self.array > 1).any():
+            raise ValueError("boolean array holds a value other than 0 and 1")
+        return self
+
+
+# ============================================================== trajectories
+
+
+class TrajectoryMsg(BaseModel):
+    """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags.
+
+    Converts to and from :class:`lap_common.core.trajectory.Trajectory`, which
+    validates it (strictly increasing time from 0, at least 20 samples, finite values);
+    at most :data:`MAX_SAMPLES` samples, :data:`MAX_DIMS` columns, :data:`MAX_DURATION_S`
+    seconds, positions within ±:data:`MAX_ABS_POSITION_M` m.
+    """
+
+    model_config = _CONFIG
+
+    t: Float64Array = Field(description="sample times, s, shape (n,)")
+    y: Float64Array = Field(description="positions, m, shape (n, d)")
+    impedance: BoolArray | None = Field(
+        default=None, description="1 where the sample was recorded in impedance mode, shape (n,)"
+    )
+
+    @model_validator(mode="after")
+    def _valid(self) -> Self:
+        try:
+            self.trajectory  # noqa: B018  (validates and caches)
+        except TrajectoryError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, TrajectoryMsg):
+            return NotImplemented
+        return (self.t, self.y, self.impedance) == (other.t, other.y, other.impedance)
+
+    def __hash__(self) -> int:
+        return hash((self.t, self.y, self.impedance))
+
+    @cached_property
+    def trajectory(self) -> Trajectory:
+        imp = None if self.impedance is None else self.impedance.array.astype(bool)
+        t, y = self.t.array, self.y.array
+        if t.ndim == 1 and t.shape[0] > MAX_SAMPLES:
+            raise TrajectoryError(f"{t.shape[0]} samples; at most {MAX_SAMPLES} (the limit)")
+        if y.ndim == 2 and y.shape[1] > MAX_DIMS:
+            raise TrajectoryError(f"{y.shape[1]} position columns; at most {MAX_DIMS}")
+        if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
+            raise TrajectoryError(f"time must start at 0 s, starts at {t[0]!r} s")
+        traj = Trajectory(t, y, imp)
+        if traj.duration_s > MAX_DURATION_S:
+            raise TrajectoryError(
+                f"duration {traj.duration_s:g} s; at most {MAX_DURATION_S:g} s (the limit)"
+            )
+        far = np.abs(y) > MAX_ABS_POSITION_M
+        if far.any():
+            row, col = (int(v) for v in np.argwhere(far)[0])
+            raise TrajectoryError(
+                f"position {float(y[row, col]):g} m (sample {row}, column {col}) is beyond "
+                f"±{MAX_ABS_POSITION_M:g} m: not metres?"
+            )
+        return traj
+
+    @classmethod
+    def from_trajectory(cls, traj: Trajectory) -> TrajectoryMsg:
+        if traj.t[0] != 0.0:
+            raise ValueError(f"time must start at 0 s, starts at {traj.t[0]!r} s")
+        # ``traj`` is already validated; skip decoding what is being encoded.
+        out = cls.model_construct(
+            t=Float64Array.encode(traj.t),
+            y=Float64Array.encode(traj.y),
+            impedance=None if traj.impedance is None else BoolArray.encode(traj.impedance),
+        )
+        out.__dict__["trajectory"] = traj
+        return out
+
+
+# ============================================================== robot
+
+
+class RobotMode(enum.StrEnum):
+    POSITION = "position"
+    IMPEDANCE = "impedance"
+    FREE_DRIVE = "free_drive"
+
+
+class RobotState(Message):
+    """One sample of the robot state stream (1 kHz)."""
+
+    seq: Seq = Field(description="sample counter, +1 per sample; a gap is a lost sample")
+    stamp_s: Stamp = Field(description="UNIX time the sample was taken, s")
+    mode: RobotMode
+    q: JointAngles7 = Field(description="joint positions, rad")
+    dq: JointSpeeds7 = Field(description="joint velocities, rad/s")
+    tau: JointTorques7 = Field(description="measured joint torques, N·m")
+    ee_position: Position3 = Field(
+        description="end-effector (pen tip) position in the base frame, m"
+    )
+    ee_orientation: Quaternion
+    ee_velocity: Velocity3 = Field(description="end-effector linear velocity, m/s")
+    external_force: Force3 = Field(description="estimated external force at the tip, N")
+    pen_force: float = Field(
+        default=0.0, ge=0.0, le=MAX_FORCE_N, description="marker contact force, N"
+    )
+    sim_time_s: float = Field(
+        default=0.0, ge=0.0, le=MAX_STAMP_S, description="the robot's own clock, s"
+    )
+    execution_id: Name | None = Field(default=None, description="execution in progress, if any")
+    progress: float = Field(default=0.0, ge=0.0, le=1.0, description="of that execution, 0..1")
+
+    @field_validator("ee_orientation")
+    @classmethod
+    def _unit(cls, v: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        norm = math.sqrt(sum(c * c for c in v))
+        if not 0.99 <= norm <= 1.01:
+            raise ValueError(f"not a unit quaternion (norm {norm:.3g})")
+        return v
+
+
+#: Cartesian stiffness a robot like the iiwa accepts: N/m, N·m/rad.
+MAX_STIFFNESS_N_M = 5000.0
+MAX_ROT_STIFFNESS_NM_RAD = 300.0
+_TransStiffness = Annotated[float, Field(le=MAX_STIFFNESS_N_M)]
+_RotStiffness = Annotated[float, Field(le=MAX_ROT_STIFFNESS_NM_RAD)]
+
+
+class Stiffness(BaseModel):
+    model_config = _CONFIG
+    translational: tuple[_TransStiffness, _TransStiffness, _TransStiffness] = Field(
+        description="N/m along x, y, z"
+    )
+    rotational: tuple[_RotStiffness, _RotStiffness, _RotStiffness] = Field(
+        description="N·m/rad about x, y, z"
+    )
+    damping_ratio: float = Field(default=0.7, gt=0.0, le=2.0)
+
+    @field_validator("translational", "rotational")
+    @classmethod
+    def _non_negative(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if min(v) < 0.0:
+            raise ValueError("stiffness must be >= 0")
+        return v
+
+
+class ModeRequest(Message):
+    """Switch the control mode; the current execution (if any) continues in the new mode."""
+
+    mode: RobotMode
+    stiffness: Stiffness | None = Field(default=None, description="impedance mode only")
+    speed_scale: float | None = Field(
+        default=None, gt=0.0, le=1.0, description="slow down the execution, e.g. 0.5"
+    )
+
+
+class ModeReply(Message):
+    mode: RobotMode
+    previous: RobotMode
+
+
+class ExecuteRequest(Message):
+    """Execute a trajectory (Cartesian pen-tip positions in the base frame)."""
+
+    execution_id: Name
+    trajectory: TrajectoryMsg
+    mode: RobotMode = RobotMode.POSITION
+    speed_scale: float = Field(default=1.0, gt=0.0, le=10.0, description="1 = as sampled")
+    owner: Name | None = Field(
+        default=None,
+        description="the service commanding this motion: if its liveliness token "
+        "lap/alive/<owner> vanishes (crash, lost connection), the robot stops and holds",
+    )
+
+
+class ExecuteReply(Message):
+    execution_id: Name
+    result_key: str = Field(description="where the ExecutionResult will be published")
+    expected_duration_s: float = Field(ge=0.0)
+
+
+class ExecutionResult(Message):
+    """What the robot executed, as recorded (impedance flags mark corrections)."""
+
+    execution_id: Name
+    status: Literal["completed", "stopped", "failed"]
+    message: str = ""
+    executed: TrajectoryMsg | None = None
+
+
+class StopRequest(Message):
+    reason: str = Field(default="", max_length=500)
+
+
+class StopReply(Message):
+    stopped: bool = Field(description="false when nothing was executing")
+    execution_id: Name | None = None
+
+
+class RecordRequest(Message):
+    """Start or stop recording the end effector (500 Hz, with impedance flags)."""
+
+    action: Literal["start", "stop"]
+
+
+class RecordReply(Message):
+    recording: TrajectoryMsg | None = Field(default=None, description="on stop: what was recorded")
+    samples: int = Field(ge=0)
+
+
+class OperatorScript(Message):
+    """What robot-sim's simulated operator should do (headless runs, the demo).
+
+    ``teach``: pull the tool along ``path`` starting ``start_in_s`` from now (robot
+    time), e.g. in free-drive while a demonstration is recorded. ``correct``: while
+    the robot is in impedance mode, push toward ``path`` at the executing
+    trajectory's progress (``path`` on that trajectory's clock). ``place``: put the tool
+    at ``path``'s first point (robot-sim moves there in position mode, as a hand guiding
+    the arm would; the result is published as an execution ``script_id``). ``cancel``:
+    let go.
+    """
+
+    script_id: Name
+    kind: Literal["teach", "correct", "place", "cancel"]
+    path: TrajectoryMsg | None = Field(default=None, description="teach / correct: the target")
+    start_in_s: float = Field(default=1.5, ge=0.0, le=60.0, description="teach: lead time, s")
+    seed: int = Field(default=0, ge=0, description="the tremor's seed")
+    max_force_n: float = Field(default=40.0, gt=0.0, le=200.0)
+    delay_s: float = Field(default=0.15, ge=0.0, le=1.0, description="reaction time, s")
+
+    @model_validator(mode="after")
+    def _path(self) -> Self:
+        if self.kind != "cancel" and self.path is None:
+            raise ValueError(f"a {self.kind} script needs a path")
+        return self
+
+
+class OperatorScriptReply(Message):
+    script_id: Name
+    starts_at_s: float = Field(description="robot time the operator engages, s")
+    ends_at_s: float | None = Field(default=None, description="teach: robot time it lets go, s")
+
+
+class OperatorWrench(Message):
+    """Force/torque the operator applies at the end effector, base frame."""
+
+    seq: Seq
+    stamp_s: Stamp
+    force: HandForce3 = Field(description="N")
+    torque: HandTorque3 = Field(default=(0.0, 0.0, 0.0), description="N·m")
+
+
+# ============================================================== speech
+
+
+class AudioChunk(Message):
+    """A chunk of PCM audio; samples interleaved when channels > 1."""
+
+    source: Name
+    seq: Seq
+    stamp_s: Stamp
+    sample_rate_hz: int = Field(gt=0, le=192_000)
+    channels: int = Field(default=1, ge=1, le=8)
+    pcm: Int16Array
+
+    @model_validator(mode="after")
+    def _frames(self) -> Self:
+        if self.pcm.array.ndim != 1 or self.pcm.array.shape[0] % self.channels:
+            raise ValueError(
+                f"pcm must be one-dimensional with a multiple of {self.channels} samples"
+            )
+        return self
+
+
+class VoiceCommand(enum.StrEnum):
+    """The voice commands (language packs map phrases to them: services/speech/packs)."""
+
+    IMPEDANCE = "impedance"  # start correcting: impedance mode, keep executing
+    POSITION = "position"  # stop correcting: back to position mode
+    RECORD = "record"  # start teaching a demonstration
+    STOP_RECORD = "stop-record"  # end the demonstration
+    ACCEPT = "accept"  # keep the adaptation
+    UNDO = "undo"  # drop the adaptation
+    PRODUCE = "produce"  # run the skill in production
+    HALT = "halt"  # emergency stop
+
+
+class SpeechCommand(Message):
+    """A recognised voice command (published by the speech service)."""
+
+    command: VoiceCommand
+    phrase: str = Field(max_length=500, description="the pack phrase that was recognised")
+    confidence: float = Field(ge=0.0, le=1.0, description="lowest per-word confidence")
+    language: Annotated[str, Field(pattern=r"^[a-z]{2,3}(-[A-Za-z0-9]{1,8})?$")]
+    t_start_s: float = Field(ge=0.0, description="utterance start in the source's audio, s")
+    t_end_s: float = Field(ge=0.0, description="utterance end in the source's audio, s")
+    source: Name
+    stamp_s: Stamp = Field(description="UNIX time the command was recognised, s")
+    early: bool = Field(
+        default=False, description="fired from a partial result before the utterance ended"
+    )
+
+    @model_validator(mode="after")
+    def _span(self) -> Self:
+        if self.t_end_s < self.t_start_s:
+            raise ValueError("t_end_s must be >= t_start_s")
+        return self
+
+
+# ============================================================== learning
+
+
+class Splice(enum.StrEnum):
+    SMOOTH = "smooth"
+    HARD = "hard"
+
+
+#: Kernels of a DMP: its fit solves a dense system of this size (1000: 8 MB, ~0.1 s).
+MAX_KERNELS = 1000
+
+
+class LearnRequest(Message):
+    """Phase 1 from a trajectory given in the request: D1 → L1 (a new skill, or a new L1)."""
+
+    command: Literal["learn"] = "learn"
+    skill: Name
+    demonstration: TrajectoryMsg
+    n_kernels: int | None = Field(default=None, ge=2, le=MAX_KERNELS)
+    splice: Splice = Field(default=Splice.SMOOTH, description="the skill's splice setting")
+
+
+class AdaptRequest(Message):
+    """Phase 2 offline: a correction run D2 given in the request → L(n+1) of the current one."""
+
+    command: Literal["adapt"] = "adapt"
+    skill: Name
+    correction: TrajectoryMsg
+    splice: Splice | None = Field(default=None, description="default: the skill's setting")
+    region: tuple[float, float] | None = Field(default=None, description="T0, T1 in s")
+
+    @field_validator("region")
+    @classmethod
+    def _region(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not 0.0 <= v[0] < v[1]:
+            raise ValueError("region must be T0,T1 with 0 <= T0 < T1")
+        return v
+
+
+class GetSkillRequest(Message):
+    command: Literal["get"] = "get"
+    skill: Name
+    version: int | None = Field(default=None, ge=1, description="default: the current one")
+
+
+class ListSkillsRequest(Message):
+    command: Literal["list"] = "list"
+
+
+class RecordCommand(Message):
+    """Phase 1 on the robot: free-drive and record (the voice command ``record``)."""
+
+    command: Literal["record"] = "record"
+    skill: Name | None = Field(default=None, description="default: the active skill, or 'skill'")
+    n_kernels: int | None = Field(default=None, ge=2, le=MAX_KERNELS)
+
+
+class RunRequest(Message):
+    """Phase 2 on the robot: execute the skill's current version in position mode."""
+
+    command: Literal["run"] = "run"
+    skill: Name | None = Field(default=None, description="default: the active skill")
+    correction_speed: float = Field(
+        default=0.5, gt=0.0, le=1.0, description="speed in impedance mode, fraction"
+    )
+
+
+class ActionRequest(Message):
+    """A workflow step, the same as the voice command of that name (``redo`` and ``abort``
+    are queries only)."""
+
+    command: Literal["stop-record", "impedance", "position", "accept", "undo", "redo", "abort"]
+    skill: Name | None = Field(default=None, description="default: the active skill")
+
+
+class ConfigureRequest(Message):
+    """Per-skill settings."""
+
+    command: Literal["configure"] = "configure"
+    skill: Name
+    splice: Splice | None = None
+
+
+class DeleteSkillRequest(Message):
+    command: Literal["delete"] = "delete"
+    skill: Name
+
+
+class ExportSkillRequest(Message):
+    command: Literal["export"] = "export"
+    skill: Name
+
+
+class ImportSkillRequest(Message):
+    """Import an archive made by ``export`` (optionally under another name)."""
+
+    command: Literal["import"] = "import"
+    archive: str = Field(description="base64 of the zip archive that export returned")
+    skill: Name | None = Field(default=None, description="default: the archive's name")
+    replace: bool = False
+
+
+LearningRequest = Annotated[
+    LearnRequest
+    | AdaptRequest
+    | GetSkillRequest
+    | ListSkillsRequest
+    | RecordCommand
+    | RunRequest
+    | ActionRequest
+    | ConfigureRequest
+    | DeleteSkillRequest
+    | ExportSkillRequest
+    | ImportSkillRequest,
+    Field(discriminator="command"),
+]
+
+
+class LearningCommand(RootModel[LearningRequest]):
+    """A learning command; ``command`` selects the kind."""
+
+    model_config = ConfigDict(frozen=True)
+
+    @classmethod
+    def model_validate_json(
+        cls, json_data: str | bytes | bytearray, *, strict: bool | None = None, **kwargs: Any
+    ) -> Self:
+        """Strict by default, like :meth:`Message.model_validate_json`."""
+        return super().model_validate_json(
+            json_data, strict=True if strict is None else strict, **kwargs
+        )
+
+    def to_bytes(self) -> bytes:
+        return encode(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> LearningCommand:
+        return cls.model_validate_json(data)
+
+
+class VersionMetrics(BaseModel):
+    """Figures of one version; mm² per axis as in the paper's Tables 1-2 (vs the aligned D2)."""
+
+    model_config = _CONFIG
+    mse_before_full_mm2: tuple[float, ...] = ()
+    mse_before_segment_mm2: tuple[float, ...] = ()
+    mse_after_full_mm2: tuple[float, ...] = ()
+    mse_after_segment_mm2: tuple[float, ...] = ()
+    outside_rms_mm: float | None = Field(default=None, description="L(n+1) vs L(n) outside")
+    outside_max_mm: float | None = None
+    fit_rmse_mm: float | None = Field(default=None, description="L1 vs D1 (learning)")
+    compute_ms: float | None = Field(default=None, description="learning / adaptation time")
+
+
+class VersionInfo(BaseModel):
+    """One version L(n) of a skill, with its provenance."""
+
+    model_config = _CONFIG
+    version: int = Field(ge=1)
+    created_s: float = Field(description="UNIX time")
+    parent: int | None = Field(default=None, description="the version it adapts")
+    demonstration: str = Field(description="id of D1 (learned) or of the D2 it was adapted to")
+    splice: Splice | None = Field(default=None, description="None for a learned L1")
+    segment: tuple[float, float] | None = Field(default=None, description="corrected, s")
+    window: tuple[float, float] | None = Field(default=None, description="re-learned, s")
+    duration_s: float = Field(ge=0.0)
+    accepted: bool = False
+    metrics: VersionMetrics = VersionMetrics()
+
+
+class SkillInfo(BaseModel):
+    model_config = _CONFIG
+    skill: Name
+    version: int = Field(ge=1, description="the current version")
+    duration_s: float = Field(ge=0.0)
+    created_s: float = Field(description="UNIX time")
+    splice: Splice = Splice.SMOOTH
+    versions: tuple[VersionInfo, ...] = ()
+
+
+class MsePerAxis(BaseModel):
+    model_config = _CONFIG
+    label: str = Field(description="e.g. 'L1 vs D2', 'L2 vs D2 (segment)'")
+    axes: tuple[str, ...]
+    mse_m2: tuple[Annotated[float, Field(ge=0.0)], ...]
+
+
+LearningState = Literal["idle", "recording", "running", "correcting", "finishing"]
+
+
+class LearningReply(Message):
+    skills: tuple[SkillInfo, ...] = Field(description="the skill(s) concerned")
+    trajectory: TrajectoryMsg | None = Field(default=None, description="for get / learn / adapt")
+    mse: tuple[MsePerAxis, ...] = ()
+    state: LearningState = "idle"
+    message: str = ""
+    archive: str | None = Field(default=None, description="export: base64 zip archive")
+
+
+class LearningEvent(Message):
+    skill: SkillInfo | None = None
+    kind: Literal[
+        "learned",
+        "adapted",
+        "accepted",
+        "undone",
+        "redone",
+        "deleted",
+        "imported",
+        "state",
+        "rejected",
+    ]
+    state: LearningState = "idle"
+    version: VersionInfo | None = None
+    message: str = Field(default="", description="what happened; for rejected: why")
+    command: str | None = Field(default=None, description="the command (voice or query)")
+    stamp_s: Stamp = Field(default=0.0, description="UNIX time of the event")
+
+
+# ============================================================== production
+
+
+class ProductionCommand(Message):
+    """Phase 3: ``run`` a skill feed-forward, ``halt`` (stop the robot now), or ``status``
+    (the cycles of the latest runs)."""
+
+    command: Literal["run", "halt", "status"] = "run"
+    skill: Name | None = Field(default=None, description="required for run")
+    version: int | None = Field(default=None, ge=1, description="default: the current one")
+    cycles: int = Field(default=1, ge=1, le=10_000)
+    speed: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=10.0,
+        description="speed-up over the demonstration; default: the fastest within limits",
+    )
+    margin: float = Field(default=0.8, gt=0.0, le=1.0, description="fraction of the limits")
+    scaling: Literal["optimal", "uniform"] = "optimal"
+    optimize_speed: bool = Field(default=True, description="false: the demonstration's timing")
+
+    @model_validator(mode="after")
+    def _skill(self) -> Self:
+        if self.command == "run" and self.skill is None:
+            raise ValueError("skill: required for run")
+        return self
+
+
+class ProductionEvent(Message):
+    """One production cycle done (or stopped): what the robot did against T."""
+
+    execution_id: Name
+    skill: Name
+    version: int = Field(ge=1)
+    cycle: int = Field(ge=1)
+    cycles: int = Field(ge=1)
+    status: Literal["completed", "stopped", "failed"]
+    cycle_time_s: float = Field(ge=0.0)
+    speedup: float = Field(gt=0.0)
+    binding: str = ""
+    tracking_rms_mm: float | None = Field(default=None, ge=0.0)
+    tracking_max_mm: float | None = Field(default=None, ge=0.0)
+    within_limits: bool = True
+    message: str = ""
+
+
+class ProductionReply(Message):
+    execution_id: Name
+    result_key: str
+    duration_s: float = Field(ge=0.0, description="cycle time, s")
+    speedup: float = Field(gt=0.0, description="vs the demonstration's timing")
+    skill: Name | None = None
+    version: int | None = None
+    cycles: int = 1
+    binding: str = Field(default="", description="the limit that binds, e.g. 'A4 velocity'")
+    peak_velocity_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
+    peak_acceleration_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
+    within_limits: bool = True
+    halted: bool = Field(default=False, description="halt: the robot was moving")
+    running: bool = Field(default=False, description="a production run is in progress")
+    events: tuple[ProductionEvent, ...] = Field(default=(), description="status: latest cycles")
+
+
+# ============================================================== replies / services
+
+
+class ErrorCode(enum.StrEnum):
+    INVALID_PAYLOAD = "invalid_payload"  # not JSON, wrong schema, NaN, wrong version
+    OVERSIZED = "oversized"
+    INVALID_REQUEST = "invalid_request"  # well-formed but unacceptable (limits, workspace)
+    UNKNOWN_COMMAND = "unknown_command"
+    BUSY = "busy"
+    NOT_FOUND = "not_found"
+    INTERNAL = "internal"
+
+
+class ErrorReply(Message):
+    """The payload of every error reply (Zenoh ``reply_err``)."""
+
+    code: ErrorCode
+    message: str = Field(description="names the problem, e.g. the field and why")
+    field: str | None = Field(default=None, description="dotted path of the bad field, if any")
+    key: str = Field(description="the key-expression that was queried")
+
+
+class StatusRequest(Message):
+    """Empty request (the status queryable also accepts an empty payload)."""
+
+
+class StatusInfo(Message):
+    name: Name
+    version: str
+    pid: int = Field(ge=0)
+    host: str
+    started_s: float = Field(description="UNIX time the service started")
+    uptime_s: float = Field(ge=0.0)
+    session: str | None = Field(default=None, description="LAP_SESSION")
+    counters: dict[str, int] = Field(
+        description="received, rejected, handled, errors, dropped, per key as <key>:<counter>"
+    )
+    rss_bytes: int | None = Field(default=None, ge=0, description="resident memory now, bytes")
+    peak_rss_bytes: int | None = Field(
+        default=None, ge=0, description="largest resident memory so far, bytes"
+    )
+
+
+# ============================================================== registry
+
+#: Every message model whose JSON Schema is written to ``schemas/``.
+MODELS: tuple[type[BaseModel], ...] = (
+    RobotState,
+    ModeRequest,
+    ModeReply,
+    ExecuteRequest,
+    ExecuteReply,
+    ExecutionResult,
+    StopRequest,
+    StopReply,
+    RecordRequest,
+    RecordReply,
+    OperatorScript,
+    OperatorScriptReply,
+    OperatorWrench,
+    AudioChunk,
+    SpeechCommand,
+    LearnRequest,
+    AdaptRequest,
+    GetSkillRequest,
+    ListSkillsRequest,
+    RecordCommand,
+    RunRequest,
+    ActionRequest,
+    ConfigureRequest,
+    DeleteSkillRequest,
+    ExportSkillRequest,
+    ImportSkillRequest,
+    LearningCommand,
+    LearningReply,
+    LearningEvent,
+    ProductionCommand,
+    ProductionReply,
+    ProductionEvent,
+    ErrorReply,
+    StatusRequest,
+    StatusInfo,
+)
+
+BY_NAME: dict[str, type[BaseModel]] = {m.__name__: m for m in MODELS}
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def schema_id(model: type[BaseModel]) -> str:
+    """``lap.RobotState/1``: names the JSON Schema in ``schemas/`` and the Zenoh encoding."""
+    return f"lap.{model.__name__}/{SCHEMA_VERSION}"
+
+
+def encoding_of(model: type[BaseModel]) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(schema_id(model))
+
+
+def encode(msg: BaseModel) -> bytes:
+    """UTF-8 JSON bytes, serialised straight to bytes (no intermediate str)."""
+    return msg.__pydantic_serializer__.to_json(msg)
+
+
+def decode(model: type[M], data: bytes) -> M:
+    """Validate ``data`` into ``model``; raises :class:`pydantic.ValidationError`."""
+    return model.model_validate_json(data)
+
+
+def describe_error(exc: ValidationError) -> tuple[str, str | None]:
+    """One line naming the first (and how many more) problems, and the dotted field path."""
+    errors = exc.errors(include_url=False)
+    if not errors:
+        return str(exc), None
+    first = errors[0]
+    loc = [str(p) for p in first.get("loc", ()) if not _is_union_tag(p)]
+    path = ".".join(loc) or None
+    msg = str(first.get("msg", "invalid"))
+    inp = first.get("input")
+    got = ""
+    if first.get("type") == "literal_error" and not isinstance(inp, dict | list):
+        got = f", got {inp!r}"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    where = f"{path}: " if path else ""
+    return f"{where}{msg}{got}{more}", path
+
+
+_TAG = re.compile(r"^[a-z]+$")
+
+
+def _is_union_tag(part: object) -> bool:
+    # A discriminated union inserts the tag (e.g. "learn") into the location.
+    return isinstance(part, str) and part in _TAGS
+
+
+_TAGS = {
+    "learn", "adapt", "get", "list", "record", "run", "stop-record", "impedance", "position",
+    "accept", "undo", "redo", "abort", "configure", "delete", "export", "import",
+}  # fmt: skip
+
+
+def json_schema(model: type[BaseModel]) -> dict[str, Any]:
+    schema = TypeAdapter(model).json_schema(mode="validation")
+    out: dict[str, Any] = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": schema_id(model),
+    }
+    out.update(schema)
+    return out

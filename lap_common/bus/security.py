@@ -1,0 +1,459 @@
+"""Access control for the Zenoh backbone: roles, the router's ACL, credentials.
+
+Pure pieces, no Zenoh session: the router configuration builder
+(:func:`lap_common.bus.zenoh_config.router_config` with ``secure=True``) and ``lap up
+--secure`` / ``lap secure`` use them.
+
+Roles
+    One Zenoh user per service (``robot-sim``, ``speech``, ``learning``, ``executor``)
+    and ``operator`` for the human's clients (the ``lap`` command line, ``lap demo``,
+    ``lap mic``). The router authenticates each session with user/password
+    (``transport/auth/usrpwd``, a dictionary file of ``user:password`` lines) and the
+    ACL (``access_control``, default *deny*) grants each user only its flows.
+
+The table
+    :data:`GRANTS` says, for every row of :data:`lap_common.bus.keys.KEYS`, which roles
+    *start* its traffic (pubsub: put; query: query; liveliness: hold the token) and
+    which roles *take* it (pubsub: subscribe; query: serve; liveliness: observe).
+    The key, its kind and its wildcard form come from ``keys.KEYS``; a key added
+    there without a grant here fails at import.
+
+Credentials
+    :func:`init_secrets` writes a dictionary file and one password file per role
+    (random, :mod:`secrets`) into a directory (default ``$LAP_DATA_DIR/secrets``),
+    directory mode 0700, files 0600; :func:`read_secret` and :func:`read_dictionary`
+    refuse a file that group or others can read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import secrets
+import stat
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from lap_common.bus import keys
+
+OPERATOR = "operator"
+#: The Zenoh users: one per service, in ``registry.SERVICES`` order, then the operator.
+SERVICE_ROLES: tuple[str, ...] = ("robot-sim", "speech", "learning", "executor")
+ROLES: tuple[str, ...] = (*SERVICE_ROLES, OPERATOR)
+#: Marker in :data:`GRANTS`: every role.
+EVERYONE = "*"
+#: Marker in :data:`GRANTS`: each role for the key with its own name (``lap/alive/<role>``).
+SELF = "<self>"
+
+
+@dataclass(frozen=True)
+class Grant:
+    """Who may use one key of :data:`lap_common.bus.keys.KEYS`.
+
+    ``starts``: pubsub → put; query → send the query; liveliness → hold the token.
+    ``takes``: pubsub → subscribe (and receive); query → serve (declare the queryable,
+    receive the query, reply); liveliness → observe (liveliness get and subscriber).
+    Both hold role names, :data:`EVERYONE` or :data:`SELF`.
+    """
+
+    key: str
+    starts: tuple[str, ...]
+    takes: tuple[str, ...]
+
+    @property
+    def spec(self) -> keys.KeySpec:
+        for spec in keys.KEYS:
+            if spec.key == self.key:
+                return spec
+        raise KeyError(f"{self.key} is not in lap_common.bus.keys.KEYS")
+
+    @property
+    def pattern(self) -> str:
+        """The key as a Zenoh key-expression: ``lap/audio/<source>`` → ``lap/audio/*``."""
+        return key_pattern(self.key)
+
+
+def key_pattern(key: str) -> str:
+    """``lap/robot/execution/<id>`` → ``lap/robot/execution/*`` (placeholders are one chunk)."""
+    return re.sub(r"<[a-z_]+>", "*", key)
+
+
+_ROBOT_COMMANDERS = ("learning", "executor")
+
+#: The policy, one row per key of :data:`lap_common.bus.keys.KEYS`.
+GRANTS: tuple[Grant, ...] = (
+    Grant(keys.ROBOT_STATE, ("robot-sim",), ("learning", "executor", OPERATOR)),
+    Grant(keys.ROBOT_MODE, _ROBOT_COMMANDERS, ("robot-sim",)),
+    Grant(keys.ROBOT_EXECUTE, _ROBOT_COMMANDERS, ("robot-sim",)),
+    Grant("lap/robot/execution/<id>", ("robot-sim",), ("learning", "executor", OPERATOR)),
+    # safety: anyone authenticated may stop the robot
+    Grant(keys.ROBOT_STOP, (EVERYONE,), ("robot-sim",)),
+    Grant(keys.ROBOT_RECORD, _ROBOT_COMMANDERS, ("robot-sim",)),
+    Grant(keys.OPERATOR_WRENCH, (OPERATOR,), ("robot-sim",)),
+    Grant(keys.OPERATOR_SCRIPT, (OPERATOR,), ("robot-sim",)),
+    Grant("lap/audio/<source>", (OPERATOR,), ("speech",)),
+    Grant(keys.SPEECH_COMMAND, ("speech",), ("learning", "executor", "robot-sim", OPERATOR)),
+    # the executor asks learning for the version it produces
+    Grant(keys.LEARNING_COMMAND, (OPERATOR, "executor"), ("learning",)),
+    Grant(keys.LEARNING_EVENT, ("learning",), ("executor", OPERATOR)),
+    # learning forwards the voice command "produce" to the executor
+    Grant(keys.PRODUCTION_COMMAND, (OPERATOR, "learning"), ("executor",)),
+    # presence is public to every authenticated role: robot-sim stops a motion whose
+    # commander goes away, the executor watches robot-sim
+    Grant("lap/alive/<service>", (SELF,), (EVERYONE,)),
+    Grant("lap/status/<service>", (OPERATOR,), (SELF,)),
+)
+
+#: Roles that may subscribe to everything under ``lap/**`` (monitoring, recording).
+WATCHERS: tuple[str, ...] = (OPERATOR,)
+#: Every stream is under ``lap/``: what a watcher subscribes to.
+ALL_KEYS = f"{keys.ROOT}/**"
+
+_missing = {s.key for s in keys.KEYS} - {g.key for g in GRANTS}
+_extra = {g.key for g in GRANTS} - {s.key for s in keys.KEYS}
+if _missing or _extra:  # pragma: no cover - a programming error, caught by any import
+    raise RuntimeError(
+        f"lap_common.bus.security.GRANTS and keys.KEYS disagree: no grant for {sorted(_missing)}, "
+        f"grants for unknown keys {sorted(_extra)}"
+    )
+
+
+# ------------------------------------------------------------------ per-role capabilities
+
+
+def _names(who: tuple[str, ...], role: str) -> bool:
+    return role in who or EVERYONE in who or SELF in who
+
+
+def _concrete(grant: Grant, who: tuple[str, ...], role: str) -> str:
+    """The key-expression ``role`` uses for ``grant``: its own key for :data:`SELF`."""
+    if SELF in who and role not in who and EVERYONE not in who:
+        return grant.pattern.replace("*", role)
+    return grant.pattern
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What one role may do, as key-expressions (sorted, no duplicates)."""
+
+    role: str
+    publish: tuple[str, ...]
+    subscribe: tuple[str, ...]
+    query: tuple[str, ...]
+    #: Queryables it may declare and answer on.
+    serve: tuple[str, ...]
+    #: The (wildcard) queries it may receive: what it serves, as the querier may spell it.
+    serve_patterns: tuple[str, ...]
+    tokens: tuple[str, ...]
+    observe: tuple[str, ...]
+
+
+def capabilities(role: str) -> Capabilities:
+    """Read :data:`GRANTS` (and :data:`WATCHERS`) for one role."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r} (roles: {', '.join(ROLES)})")
+    sets: dict[str, set[str]] = {
+        k: set()
+        for k in ("publish", "subscribe", "query", "serve", "serve_patterns", "tokens", "observe")
+    }
+    for g in GRANTS:
+        kind = g.spec.kind
+        starts, takes = _names(g.starts, role), _names(g.takes, role)
+        if kind == "pubsub":
+            if starts:
+                sets["publish"].add(_concrete(g, g.starts, role))
+            if takes:
+                sets["subscribe"].add(_concrete(g, g.takes, role))
+        elif kind == "query":
+            if starts:
+                sets["query"].add(_concrete(g, g.starts, role))
+            if takes:
+                sets["serve"].add(_concrete(g, g.takes, role))
+                sets["serve_patterns"].add(g.pattern)
+        else:  # liveliness
+            if starts:
+                sets["tokens"].add(_concrete(g, g.starts, role))
+            if takes:
+                sets["observe"].add(_concrete(g, g.takes, role))
+    if role in WATCHERS:
+        sets["subscribe"] = {ALL_KEYS}
+    return Capabilities(role, **{k: tuple(sorted(v)) for k, v in sets.items()})
+
+
+# ------------------------------------------------------------------ the ACL document
+
+Flow = Literal["ingress", "egress"]
+
+
+def _rule(
+    rule_id: str, flows: Iterable[Flow], messages: Iterable[str], exprs: Iterable[str]
+) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": list(flows),
+        "messages": list(messages),
+        "key_exprs": sorted(set(exprs)),
+    }
+
+
+def role_rules(role: str) -> list[dict[str, Any]]:
+    """The ``access_control`` rules of one role (ids ``<role>/<what>``).
+
+    Ingress is what the role's session sends the router, egress what the router sends
+    it. A put crosses the publisher's ingress and the subscriber's egress; a query the
+    querier's ingress and the queryable's egress, its reply the other way round. Two
+    more are needed for the flows to work at all, found by experiment (zenoh 1.10):
+
+    - a *declared publisher* sends nothing until the router tells it of a matching
+      subscriber, so every role receives subscriber (and queryable) declarations on
+      ``lap/**``, egress; they reveal who listens, never data;
+    - a rule matches when its key-expression *includes* the message's: a query on
+      ``lap/status/*`` reaches a service's queryable only if the service may receive
+      ``lap/status/*``, hence ``serve_patterns``.
+    """
+    c = capabilities(role)
+    rules: list[dict[str, Any]] = []
+
+    def add(
+        what: str, flows: tuple[Flow, ...], messages: tuple[str, ...], exprs: tuple[str, ...]
+    ) -> None:
+        if exprs:
+            rules.append(_rule(f"{role}/{what}", flows, messages, exprs))
+
+    add("publish", ("ingress",), ("put",), c.publish)
+    add("subscribe", ("ingress",), ("declare_subscriber",), c.subscribe)
+    add("receive", ("egress",), ("put",), c.subscribe)
+    add("query", ("ingress",), ("query",), c.query)
+    add("receive-replies", ("egress",), ("reply",), c.query)
+    add("serve", ("ingress",), ("declare_queryable", "reply"), c.serve)
+    add("receive-queries", ("egress",), ("query",), c.serve_patterns)
+    add("token", ("ingress",), ("liveliness_token",), c.tokens)
+    add("observe", ("ingress",), ("liveliness_query", "declare_liveliness_subscriber"), c.observe)
+    add("receive-tokens", ("egress",), ("liveliness_token",), c.observe)
+    add("declarations", ("egress",), ("declare_subscriber", "declare_queryable"), (ALL_KEYS,))
+    return rules
+
+
+def acl_config(roles: Iterable[str] = ROLES) -> dict[str, Any]:
+    """The router's ``access_control`` section: default deny, one subject per role.
+
+    A session's subject is its authenticated user name (``usernames``), so a role is
+    exactly a Zenoh user. Anything not granted (another user, another key, ``delete``,
+    the admin space ``@/**``) is denied.
+    """
+    roles = tuple(roles)
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [r for role in roles for r in role_rules(role)],
+        "subjects": [{"id": role, "usernames": [role]} for role in roles],
+        "policies": [
+            {"id": role, "rules": [r["id"] for r in role_rules(role)], "subjects": [role]}
+            for role in roles
+        ],
+    }
+
+
+def policy_table() -> list[dict[str, Any]]:
+    """The policy as rows (role, what it may do): for ``lap secure policy`` and the docs."""
+    return [
+        {
+            "role": c.role,
+            "publish": list(c.publish),
+            "subscribe": list(c.subscribe),
+            "query": list(c.query),
+            "serve": list(c.serve),
+            "liveliness": list(c.tokens),
+            "observe": list(c.observe),
+        }
+        for c in map(capabilities, ROLES)
+    ]
+
+
+# ------------------------------------------------------------------ credentials
+
+#: The router's dictionary file (``user:password`` lines) in a secrets directory.
+DICTIONARY_FILE = "users.txt"
+#: The zenohd configuration ``lap secure init`` writes beside it (for compose).
+ZENOHD_CONFIG_FILE = "zenohd.json5"
+#: Where compose.secure.yaml mounts the secrets directory's files in the containers.
+CONTAINER_SECRETS_DIR = "/run/lap-secrets"
+#: Entropy of a generated password: 32 bytes, URL-safe base64 (never ``:`` or a newline).
+PASSWORD_BYTES = 32
+
+
+class SecretsError(ValueError):
+    """A credentials file or directory is missing, malformed or not private."""
+
+
+def password_file(directory: str | Path, role: str) -> Path:
+    """``<directory>/<role>.password``."""
+    keys.alive(role)  # a valid name: no "/" or ".." sneaks into the path
+    return Path(directory) / f"{role}.password"
+
+
+def default_secrets_dir(env: Mapping[str, str] | None = None) -> Path:
+    """``LAP_SECRETS_DIR``, else ``$LAP_DATA_DIR/secrets`` (``LAP_DATA_DIR`` default ``data``)."""
+    env = os.environ if env is None else env
+    explicit = env.get("LAP_SECRETS_DIR")
+    if explicit:
+        return Path(explicit)
+    return Path(env.get("LAP_DATA_DIR") or "data") / "secrets"
+
+
+def new_password() -> str:
+    """A random password (:func:`secrets.token_urlsafe`, 32 bytes of entropy)."""
+    return secrets.token_urlsafe(PASSWORD_BYTES)
+
+
+def check_private(path: str | Path) -> None:
+    """Refuse ``path`` if group or others may read, write or enter it (mode & 0o077)."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise SecretsError(f"{p} does not exist") from None
+    except OSError as exc:
+        raise SecretsError(f"{p}: {exc.strerror}") from None
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        want = "700" if stat.S_ISDIR(st.st_mode) else "600"
+        raise SecretsError(
+            f"{p} is accessible by group or others (mode {mode:04o}); "
+            f"credentials must be private: chmod {want} {p}"
+        )
+
+
+def read_secret(path: str | Path) -> str:
+    """The password in ``path`` (one line), after :func:`check_private`."""
+    p = Path(path)
+    check_private(p)
+    try:
+        text = p.read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise SecretsError(f"{p}: {exc.strerror}") from None
+    if not text or "\n" in text:
+        raise SecretsError(f"{p}: expected one line with the password")
+    return text
+
+
+def read_dictionary(path: str | Path) -> dict[str, str]:
+    """Parse a ``user:password`` dictionary file (private; blank lines ignored)."""
+    p = Path(path)
+    check_private(p)
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except OSError as exc:
+        raise SecretsError(f"{p}: {exc.strerror}") from None
+    users: dict[str, str] = {}
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise SecretsError(f"{p} line {n}: expected user:password")
+        users[user] = password
+    if not users:
+        raise SecretsError(f"{p}: no user:password line")
+    return users
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically, created with mode 0600 (never wider)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o600)  # in case the umask was stricter than needed: exactly 0600
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def make_private_dir(directory: Path) -> None:
+    """Create ``directory`` (and parents) with mode 0700; refuse an existing open one."""
+    if directory.exists():
+        if not directory.is_dir():
+            raise SecretsError(f"{directory} is not a directory")
+        check_private(directory)
+        return
+    try:
+        directory.mkdir(mode=0o700, parents=True)
+        os.chmod(directory, 0o700)
+    except OSError as exc:
+        raise SecretsError(f"cannot create {directory}: {exc.strerror}") from None
+
+
+@dataclass(frozen=True)
+class Secrets:
+    """A secrets directory: the router's dictionary and one password file per role."""
+
+    directory: Path
+    roles: tuple[str, ...] = ROLES
+
+    @property
+    def dictionary(self) -> Path:
+        return self.directory / DICTIONARY_FILE
+
+    def password_file(self, role: str) -> Path:
+        return password_file(self.directory, role)
+
+    def client_env(self, role: str) -> dict[str, str]:
+        """The environment a process of ``role`` authenticates with."""
+        return {
+            "LAP_ZENOH_USER": role,
+            "LAP_ZENOH_PASSWORD_FILE": str(self.password_file(role).resolve()),
+        }
+
+    def check(self) -> None:
+        """Every file there and private, every role in the dictionary with its password."""
+        check_private(self.directory)
+        users = read_dictionary(self.dictionary)
+        for role in self.roles:
+            pw = read_secret(self.password_file(role))
+            if users.get(role) != pw:
+                raise SecretsError(
+                    f"{self.password_file(role)} does not match {role} in {self.dictionary} "
+                    "(run `lap secure init --rotate`)"
+                )
+
+
+def init_secrets(
+    directory: str | Path, roles: Iterable[str] = ROLES, *, rotate: bool = False
+) -> Secrets:
+    """Make ``directory`` a complete secrets directory; keep what is already valid.
+
+    A role whose password file is missing (or every role with ``rotate``) gets a new
+    random password; the dictionary is rewritten from the password files. Existing
+    files must be private (0600, directory 0700) or :class:`SecretsError` is raised.
+    """
+    d = Path(directory)
+    roles = tuple(roles)
+    make_private_dir(d)
+    passwords: dict[str, str] = {}
+    for role in roles:
+        f = password_file(d, role)
+        if f.exists() and not rotate:
+            passwords[role] = read_secret(f)
+        else:
+            passwords[role] = new_password()
+            write_private(f, passwords[role] + "\n")
+    dictionary = d / DICTIONARY_FILE
+    text = "".join(f"{role}:{passwords[role]}\n" for role in roles)
+    current = dictionary.read_text(encoding="utf-8") if dictionary.exists() else None
+    if current is not None:
+        check_private(dictionary)
+    if current != text:
+        write_private(dictionary, text)
+    s = Secrets(d, roles)
+    s.check()
+    return s

@@ -1,1 +1,0 @@
-"""Voice commands: language packs, the Vosk command recogniser, audio in, the service."""

@@ -1,0 +1,170 @@
+"""``lap bench robot``: the simulated robot's figures (JSON under ``"robot"``).
+
+rtf_unpaced
+    simulated seconds per wall second of the running service (controller,
+    1 kHz physics, 250 Hz state publishing through a real router) while it
+    executes the eight as fast as possible.
+tracking_rms_mm
+    TCP against the reference on the paper's eight (20 s) in position mode.
+pen_contact_fraction
+    samples of that run with the marker drawing on the plate.
+operator_reach_fraction
+    median fraction of the way from the reference to its target that the
+    simulated operator (at most 40 N) gets the TCP in impedance mode, over a
+    correction of the eight's lower loop.
+mode_switch_jump_mm
+    largest TCP displacement within 0.3 s of a switch between the modes, at
+    a hold with the marker on the plate (position ↔ impedance) and in the air
+    (free-drive).
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import request
+from lap_common.bus.zenoh_config import client_config
+from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+from lap_common.tools.supervisor import clean_env, router_process, spawn, stop, wait_for_token
+from services.robot_sim.scenarios import correct
+from services.robot_sim.sim import Mode, Simulator
+
+EIGHT = EightSpec(duration_s=20.0)
+
+
+def tracking_and_contact() -> dict[str, float]:
+    sim = Simulator()
+    demo = eight_demo(EIGHT)
+    ref = sim.execute(demo.t, demo.y, "bench")
+    err, drawing = [], []
+    while not sim.finished:
+        sim.step(2)
+        if ref.s > ref.approach_s:
+            err.append(float(np.linalg.norm(sim.tcp_position() - sim.reference_point()[0])))
+            drawing.append(sim.pen_drawing())
+    return {
+        "tracking_rms_mm": float(np.sqrt(np.mean(np.square(err)))) * 1000.0,
+        "tracking_max_mm": float(np.max(err)) * 1000.0,
+        "pen_contact_fraction": float(np.mean(drawing)),
+    }
+
+
+def operator_reach() -> float:
+    sim = Simulator()
+    demo = eight_demo(EIGHT)
+    _, intended = eight_correction(EIGHT, CorrectionSpec())
+
+    def wanted(s: float) -> np.ndarray:
+        return np.array([np.interp(s, intended.t, intended.y[:, j]) for j in range(3)])
+
+    run = correct(sim, demo.t, demo.y, wanted, (10.4, 16.4))
+    return float(np.median(run.reach))
+
+
+def switch_jump() -> float:
+    worst = 0.0
+    for height, modes in (
+        (0.10, [Mode.IMPEDANCE, Mode.POSITION]),
+        (0.15, [Mode.IMPEDANCE, Mode.FREEDRIVE, Mode.POSITION]),
+    ):
+        sim = Simulator(start_tcp=np.array([0.55, 0.0, height]))
+        sim.step(500)
+        for mode in modes:
+            x0 = sim.tcp_position()
+            sim.set_mode(mode)
+            for _ in range(300):
+                sim.step(1)
+                worst = max(worst, float(np.linalg.norm(sim.tcp_position() - x0)))
+    return worst * 1000.0
+
+
+def rtf_unpaced() -> dict[str, float]:
+    """robot-sim as its own process (``--fast``) on a router; the figure from its state stream."""
+    env = clean_env()
+    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
+    with router_process(env=env) as router:
+        child_env = {
+            "LAP_ZENOH_CONNECT": router.endpoint,
+            "LAP_SESSION": "bench-robot",
+            "LAP_RECORDINGS_DIR": tempfile.mkdtemp(prefix="lap-bench-robot-"),
+        }
+        proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast"], child_env)
+        try:
+            wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
+            with zenoh.open(client_config([router.endpoint], env={})) as client:
+                states: list[tuple[float, float]] = []
+                done: list[float] = []
+                sub = client.declare_subscriber(
+                    keys.ROBOT_STATE,
+                    lambda s: states.append(
+                        (time.monotonic(), m.decode(m.RobotState, s.payload.to_bytes()).sim_time_s)
+                    ),
+                )
+                res = client.declare_subscriber(
+                    keys.robot_execution("rtf"), lambda s: done.append(time.monotonic())
+                )
+                req = m.ExecuteRequest(
+                    execution_id="rtf", trajectory=m.TrajectoryMsg.from_trajectory(demo)
+                )
+                request(client, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=60)
+                t0 = time.monotonic()
+                while not done and time.monotonic() - t0 < 120:
+                    time.sleep(0.01)
+                res.undeclare()  # type: ignore[no-untyped-call]
+                sub.undeclare()  # type: ignore[no-untyped-call]
+        finally:
+            stop(proc)
+    run = [s for s in states if t0 <= s[0] <= (done[0] if done else np.inf)]
+    (w0, s0), (w1, s1) = run[0], run[-1]
+    return {"rtf_unpaced": (s1 - s0) / (w1 - w0), "states_received": float(len(run))}
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    del quick  # every figure is one run
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {}
+    out.update(rtf_unpaced())
+    out.update(tracking_and_contact())
+    out["operator_reach_fraction"] = operator_reach()
+    out["mode_switch_jump_mm"] = switch_jump()
+    out["goals"] = {
+        "rtf_unpaced": ">= 5",
+        "tracking_rms_mm": "<= 0.5",
+        "pen_contact_fraction": ">= 0.99",
+        "operator_reach_fraction": ">= 0.9",
+        "mode_switch_jump_mm": "<= 1",
+    }
+    out["wall_s"] = time.perf_counter() - t0
+    return {"robot": out}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    r = result["robot"]
+    rows = [
+        (
+            "rtf_unpaced",
+            f"{r['rtf_unpaced']:.1f}",
+            "eight 20 s, service + router, as fast as possible",
+        ),
+        ("tracking_rms_mm", f"{r['tracking_rms_mm']:.3f}", f"max {r['tracking_max_mm']:.3f} mm"),
+        ("pen_contact_fraction", f"{r['pen_contact_fraction']:.4f}", "marker drawing on the plate"),
+        (
+            "operator_reach_fraction",
+            f"{r['operator_reach_fraction']:.3f}",
+            "impedance mode, <= 40 N",
+        ),
+        ("mode_switch_jump_mm", f"{r['mode_switch_jump_mm']:.3f}", "within 0.3 s of a switch"),
+    ]
+    lines = ["robot-sim (MuJoCo iiwa 14, 1 kHz)", f"{'figure':26}{'value':>10}  {'goal':8}  note"]
+    for name, value, note in rows:
+        lines.append(f"{name:26}{value:>10}  {r['goals'][name]:8}  {note}")
+    lines.append(f"wall time {r['wall_s']:.0f} s")
+    return "\n".join(lines)

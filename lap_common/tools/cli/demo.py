@@ -1,0 +1,179 @@
+"""``lap demo``: the paper's eight-figure experiment end to end through the live services."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+
+
+def register(sub: SubParsers) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the paper's eight-figure experiment through the live services",
+        description=(
+            "Starts the router and the services (or uses running ones, if LAP_ZENOH_CONNECT "
+            "names a router where they all are), then per trial: the simulated operator "
+            "teaches a wrong eight, corrects it by voice and hand, and production runs it. "
+            "Prints the paper's Tables 1-2 and writes DIR/report.json and the recordings."
+        ),
+    )
+    p.add_argument("--trials", type=int, default=5, metavar="N", help="default 5")
+    p.add_argument("--splice", choices=("smooth", "hard", "both"), default="both")
+    p.add_argument(
+        "--task",
+        choices=("eight", "pick-place"),
+        default="eight",
+        help="the eight (default) or the paper's pick-and-place, where the height varies",
+    )
+    p.add_argument("--out", default="out/demo", metavar="DIR", help="default out/demo")
+    p.add_argument("--realtime", action="store_true", help="run the robot 1:1 with the clock")
+    p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lap_common.bus.runtime import RemoteError
+    from lap_common.tools.demo.run import PAPER, Demo, DemoError
+    from lap_common.tools.demo.stack import services
+
+    if not 1 <= args.trials <= 50:
+        raise CommandError(f"--trials {args.trials}: between 1 and 50")
+    splices = ("smooth", "hard") if args.splice == "both" else (args.splice,)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.monotonic()
+
+    def say(text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    say(f"lap demo: {args.task}, {args.trials} trials, splice {args.splice}, output {out}")
+    trials = []
+    try:
+        with services(out, realtime=args.realtime, viewer=args.viewer) as stack:
+            say(f"services up on {stack.endpoint} ({', '.join(stack.started) or 'running'})")
+            demo = Demo(stack.endpoint, say, out)
+            try:
+                for seed in range(1, args.trials + 1):
+                    trials.append(demo.trial(seed, splices, args.task))
+            finally:
+                demo.close()
+            recordings = stack.recordings
+    except (DemoError, RemoteError, TimeoutError) as exc:
+        raise CommandError(str(exc)) from None
+    copied = _collect_recordings(recordings, out)
+    report = _report(trials, splices, PAPER, time.monotonic() - t_start)
+    (out / "report.json").write_text(_dumps(report))
+    if args.json:
+        print_json(report)
+    else:
+        print(format_report(report))
+        print(f"\nreport: {out / 'report.json'}")
+        if copied:
+            print(f"recordings: rerun {out}/*.rrd")
+    return 0
+
+
+def _collect_recordings(src: Path, dst: Path) -> list[Path]:
+    """Copy the session's .rrd files next to the report (one recording: same id)."""
+    out = []
+    for rrd in sorted(src.glob("*.rrd")) if src.is_dir() else []:
+        target = dst / rrd.name
+        if rrd.resolve() != target.resolve():
+            shutil.copy2(rrd, target)
+        out.append(target)
+    return out
+
+
+def _mean(rows: list[list[float]]) -> list[float]:
+    if not rows:
+        return []
+    n = min(len(r) for r in rows)
+    return [sum(r[i] for r in rows) / len(rows) for i in range(n)]
+
+
+def _report(
+    trials: list[Any], splices: tuple[str, ...], paper: Any, wall_s: float
+) -> dict[str, Any]:
+    rows = []
+    for tr in trials:
+        for splice in splices:
+            a = tr.adaptations.get(splice)
+            if a is None:
+                continue
+            rows.append(
+                {
+                    "seed": tr.seed,
+                    "splice": splice,
+                    "mse_mm2": a["mse_mm2"],
+                    "outside_rms_mm": a["outside_rms_mm"],
+                    "commands": tr.commands,
+                    "production": tr.production,
+                    "live": tr.live,
+                }
+            )
+    mean: dict[str, Any] = {}
+    for splice in splices:
+        mine = [r for r in rows if r["splice"] == splice]
+        mean[splice] = {
+            "mse_mm2": {
+                which: {
+                    part: _mean([r["mse_mm2"][which][part] for r in mine])
+                    for part in ("full", "segment")
+                }
+                for which in ("L1_vs_D2", "L2_vs_D2")
+            },
+            "outside_rms_mm": _mean([[r["outside_rms_mm"] or 0.0] for r in mine])[:1] or [0.0],
+        }
+        mean[splice]["outside_rms_mm"] = mean[splice]["outside_rms_mm"][0]
+    return {"trials": rows, "mean": mean, "paper": paper, "wall_s": wall_s}
+
+
+def _dumps(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, indent=1)
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = []
+    for title, part in (
+        ("Table 1. MSE, whole trajectory (mm²)", "full"),
+        ("Table 2. MSE in the adapted segment (mm²)", "segment"),
+    ):
+        lines += ["", title, f"{'':10}{'splice':8}{'trial':>6}{'X':>10}{'Y':>10}{'Z':>10}"]
+        for which, label in (("L1_vs_D2", "L1 vs D2"), ("L2_vs_D2", "L2 vs D2")):
+            for splice, mean in r["mean"].items():
+                for row in r["trials"]:
+                    if row["splice"] != splice:
+                        continue
+                    v = row["mse_mm2"][which][part]
+                    lines.append(
+                        f"{label:10}{splice:8}{row['seed']:>6}" + "".join(f"{x:10.3f}" for x in v)
+                    )
+                v = mean["mse_mm2"][which][part]
+                lines.append(f"{label:10}{splice:8}{'mean':>6}" + "".join(f"{x:10.3f}" for x in v))
+            p = r["paper"][which][part]
+            lines.append(f"{label:10}{'paper':8}{'mean':>6}" + "".join(f"{x:10.1f}" for x in p))
+    lines.append("")
+    for splice, mean in r["mean"].items():
+        lines.append(
+            f"outside the segment, L2 from L1 ({splice}): {mean['outside_rms_mm']:.4f} mm RMS"
+        )
+    prods = [row["production"] for row in r["trials"] if row["splice"] == next(iter(r["mean"]))]
+    for i, pr in enumerate(prods, 1):
+        if pr:
+            lines.append(
+                f"production, trial {i}: {pr['speedup']:.2f}x the demonstration, "
+                f"cycle {pr['cycle_time_s']:.2f} s, "
+                f"tracking {pr['tracking_rms_mm'] or 0:.3f} mm RMS, "
+                f"binding {pr['binding'] or '-'}"
+            )
+    lines.append(f"wall time {r['wall_s']:.0f} s")
+    return "\n".join(lines)

@@ -1,0 +1,114 @@
+"""``lap status``: the live services, from their liveliness tokens and status queryables."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import zenoh
+from pydantic import ValidationError
+
+from lap_common.bus import keys
+from lap_common.bus.messages import StatusInfo, StatusRequest, encode, encoding_of
+from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
+from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+
+
+def register(sub: SubParsers) -> None:
+    p = sub.add_parser(
+        "status",
+        help="list the live services: name, version, pid, uptime, counters",
+        description=(
+            "Asks the router for the liveliness tokens lap/alive/* and each service's "
+            'lap/status/<name>. JSON: {"services": [{"name", "version", "pid", ...}]}.'
+        ),
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--connect", metavar="ENDPOINT", help="router endpoint (default from env)")
+    p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="default: 2 s")
+    p.set_defaults(handler=run)
+
+
+def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
+    """One entry per live service (liveliness), with its status if it answered."""
+    alive = sorted(
+        keys.last_chunk(str(r.ok.key_expr))
+        for r in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout)
+        if r.ok is not None
+    )
+    infos: dict[str, StatusInfo] = {}
+    replies = session.get(
+        keys.STATUS_ALL,
+        payload=encode(StatusRequest()),
+        encoding=encoding_of(StatusRequest),
+        timeout=timeout,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            info = StatusInfo.model_validate_json(r.ok.payload.to_bytes())
+        except ValidationError:
+            continue
+        infos[info.name] = info
+    # A service that answers its status is alive, even if the liveliness query missed its
+    # token (zenoh 1.10.2 can miss a token declared a few milliseconds earlier).
+    out = []
+    for name in sorted(set(alive) | set(infos)):
+        found = infos.get(name)
+        if found is None:
+            out.append({"name": name, "version": None, "pid": None, "status": "no reply"})
+        else:
+            row: dict[str, Any] = {"status": "ok"}
+            row.update(found.model_dump(mode="json", exclude={"schema_version"}))
+            out.append(row)
+    return out
+
+
+def _uptime(s: float) -> str:
+    s = int(s)
+    return (
+        f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s"
+        if s >= 3600
+        else f"{s // 60}m{s % 60:02d}s"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        connect = [args.connect] if args.connect else connect_endpoints()
+        cfg = client_config(connect)
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError:
+        raise CommandError(
+            f"cannot reach the Zenoh router at {', '.join(connect)} (start it with `lap up` "
+            "or `lap router`)"
+        ) from None
+    try:
+        t0 = time.monotonic()
+        services = collect(session, args.timeout)
+        elapsed = time.monotonic() - t0
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+    if args.json:
+        print_json({"router": connect, "services": services, "query_s": round(elapsed, 4)})
+        return 0
+    if not services:
+        print(f"no live services (router {', '.join(connect)})")
+        return 0
+    print(f"{'NAME':<16} {'VERSION':<9} {'PID':>7} {'UPTIME':>10} {'RECEIVED':>9} "
+          f"{'REJECTED':>9} {'ERRORS':>7}")  # fmt: skip
+    for s in services:
+        c = s.get("counters") or {}
+        up = _uptime(s["uptime_s"]) if s.get("uptime_s") is not None else "-"
+        print(
+            f"{s['name']:<16} {s['version'] or '-':<9} {s['pid'] or '-':>7} {up:>10} "
+            f"{c.get('received', 0):>9} {c.get('rejected', 0):>9} {c.get('errors', 0):>7}"
+        )
+    return 0

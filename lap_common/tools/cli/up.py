@@ -1,0 +1,187 @@
+"""``lap up``: the router and every service, supervised, until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+
+from lap_common.bus import registry, security
+from lap_common.bus.zenoh_config import DEFAULT_PORT, endpoint
+from lap_common.tools.cli.common import CommandError, SubParsers
+from lap_common.tools.supervisor import Child, lap_command, port_open, wait_for_port
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: SubParsers) -> None:
+    p = sub.add_parser(
+        "up",
+        help="start the router and every service; restart crashes; Ctrl-C stops all",
+        description=(
+            "Starts `lap router` on 127.0.0.1:PORT, then every service in the registry, "
+            "each in its own process group with LAP_SESSION, LAP_ZENOH_CONNECT, LAP_DATA_DIR "
+            "and LAP_RECORDINGS_DIR set. A service that exits is restarted with exponential "
+            "back-off (0.5 s doubling to 30 s). Ctrl-C (or SIGTERM) stops the services, then "
+            "the router (SIGINT, SIGKILL after 5 s). --secure: the router requires a user and "
+            "password and applies LAP's access control; each service runs as its own user "
+            "(credentials generated into $LAP_DATA_DIR/secrets on first use, mode 0600)."
+        ),
+    )
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"default: {DEFAULT_PORT}")
+    p.add_argument(
+        "--no-router", action="store_true", help="use a router that already runs (e.g. zenohd)"
+    )
+    p.add_argument("--session", help="session id (default: LAP_SESSION or a new one)")
+    p.add_argument("--rerun-connect", metavar="URL", help="also stream recordings to a viewer")
+    p.add_argument(
+        "--only", action="append", metavar="NAME", help="start only these services (repeatable)"
+    )
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="NAME=MODULE",
+        help="also supervise `python -m MODULE` as NAME (development, tests)",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="user/password authentication and access control: the router admits only the "
+        "roles' users, each service runs as its own user (credentials generated on first use)",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="with --secure: the credentials directory (default LAP_SECRETS_DIR, else "
+        "$LAP_DATA_DIR/secrets)",
+    )
+    p.set_defaults(handler=run)
+
+
+def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
+    entries = [(s.name, s.module, list(s.args)) for s in registry.SERVICES]
+    for item in args.extra:
+        name, sep, module = item.partition("=")
+        if not sep or not name or not module:
+            raise CommandError(f"--extra {item!r}: expected NAME=MODULE")
+        entries.append((name, module, []))
+    if args.only:
+        unknown = set(args.only) - {e[0] for e in entries}
+        if unknown:
+            known = ", ".join(e[0] for e in entries) or "none"
+            raise CommandError(f"--only: unknown service {sorted(unknown)[0]!r} (known: {known})")
+        entries = [e for e in entries if e[0] in args.only]
+    return [
+        Child(name, [sys.executable, "-m", module, *a], dict(env)) for name, module, a in entries
+    ]
+
+
+def _secure(children: list[Child], secrets: security.Secrets) -> None:
+    """Each child authenticates as the role of its name (an unknown name: as the operator)."""
+    # A password in the environment would win over the children's password files.
+    os.environ.pop("LAP_ZENOH_PASSWORD", None)
+    for child in children:
+        role = child.name if child.name in secrets.roles else security.OPERATOR
+        child.env.update(secrets.client_env(role))
+
+
+def run(args: argparse.Namespace) -> int:
+    from lap_common.bus import recording  # rerun is a heavy import: only for this command
+
+    if not args.verbose:
+        logging.getLogger().setLevel(logging.INFO)
+    if not 0 < args.port < 65536:
+        raise CommandError(f"--port {args.port}: not a TCP port")
+    session = args.session or os.environ.get("LAP_SESSION") or recording.new_session_id()
+    try:
+        recording.check_session_id(session)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    rec_root = recording.recordings_root()
+    data_dir = Path(os.environ.get("LAP_DATA_DIR", "data"))
+    try:
+        (rec_root / session).mkdir(parents=True, exist_ok=True)
+        data_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CommandError(f"cannot create {exc.filename}: {exc.strerror}") from None
+    env = {
+        "LAP_SESSION": session,
+        "LAP_ZENOH_CONNECT": endpoint(args.port),
+        "LAP_RECORDINGS_DIR": str(rec_root.resolve()),
+        "LAP_DATA_DIR": str(data_dir.resolve()),
+    }
+    if args.rerun_connect:
+        env["LAP_RERUN_CONNECT"] = args.rerun_connect
+    if args.secrets and not args.secure:
+        raise CommandError("--secrets needs --secure")
+    children = _children(args, env)
+    secrets: security.Secrets | None = None
+    if args.secure:
+        secrets_dir = (
+            Path(args.secrets)
+            if args.secrets
+            else security.default_secrets_dir({**os.environ, "LAP_DATA_DIR": str(data_dir)})
+        )
+        try:
+            secrets = security.init_secrets(secrets_dir)
+        except security.SecretsError as exc:
+            raise CommandError(f"credentials: {exc}") from None
+        _secure(children, secrets)
+
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _on_signal)
+
+    router: Child | None = None
+    if not args.no_router:
+        if port_open(args.port):
+            raise CommandError(
+                f"127.0.0.1:{args.port} is in use (another router?); use --port or --no-router"
+            )
+        argv = lap_command("router", "--listen", endpoint(args.port))
+        if secrets is not None:
+            argv += ["--secure", "--dictionary", str(secrets.dictionary.resolve())]
+        router = Child("router", argv, env)
+    print(f"session {session}", flush=True)
+    print(f"recordings {rec_root / session}", flush=True)
+    print(f"zenoh {endpoint(args.port)}", flush=True)
+    if secrets is not None:
+        where = secrets.directory.resolve()
+        print(f"secure: user/password + access control; credentials in {where}", flush=True)
+        op = secrets.client_env(security.OPERATOR)
+        print("  operator clients: export " + " ".join(f"{k}={v}" for k, v in op.items()))
+    try:
+        if router is not None:
+            router.start()
+            try:
+                wait_for_port(args.port, proc=router.proc)
+            except (RuntimeError, TimeoutError) as exc:
+                raise CommandError(f"the router did not start: {exc}") from None
+        for child in children:
+            child.start()
+        names = ", ".join(c.name for c in children) or "no services yet"
+        print(f"up: router + {names}; Ctrl-C stops everything", flush=True)
+        while not stop.wait(0.2):
+            now = time.monotonic()
+            if router is not None:
+                router.check(now)
+            for child in children:
+                child.check(now)
+    finally:
+        for child in reversed(children):
+            child.stop()
+        if router is not None:
+            router.stop()
+        print("down", flush=True)
+    return 0

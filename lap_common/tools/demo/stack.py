@@ -1,0 +1,87 @@
+"""The services a demo needs: use running ones, or start them for the duration of the demo."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from lap_common.bus import keys
+from lap_common.bus.registry import SERVICES
+from lap_common.bus.zenoh_config import client_config, credentials_env
+from lap_common.tools.supervisor import (
+    clean_env,
+    free_port,
+    router_process,
+    spawn,
+    stop,
+    wait_for_token,
+)
+
+log = logging.getLogger("lap.demo")
+
+
+@dataclass
+class Stack:
+    """Where the services are: the router endpoint and the session's recordings."""
+
+    endpoint: str
+    session: str
+    recordings: Path
+    started: list[str] = field(default_factory=list)
+
+
+def _alive(endpoint: str, name: str) -> bool:
+    with zenoh.open(client_config([endpoint], env=credentials_env())) as s:
+        return any(r.ok is not None for r in s.liveliness().get(keys.alive(name), timeout=1.0))
+
+
+@contextlib.contextmanager
+def services(
+    out: Path, *, realtime: bool, viewer: bool, session: str | None = None
+) -> Iterator[Stack]:
+    """Use the services on ``LAP_ZENOH_CONNECT`` if they are all up, else start them.
+
+    Started services write their recordings into ``out`` and their data into
+    ``out/data``, and are stopped at the end, whatever happens.
+    """
+    connect = os.environ.get("LAP_ZENOH_CONNECT")
+    if connect:
+        endpoint = connect.split(",")[0]
+        if all(_alive(endpoint, entry.name) for entry in SERVICES):
+            log.info("using the running services on %s", endpoint)
+            yield Stack(endpoint, os.environ.get("LAP_SESSION", ""), out)
+            return
+    session = session or time.strftime("demo-%Y%m%dT%H%M%S")
+    env_base = clean_env()
+    with router_process(free_port(), env=env_base) as router:
+        env = {
+            "LAP_ZENOH_CONNECT": router.endpoint,
+            "LAP_SESSION": session,
+            "LAP_RECORDINGS_DIR": str(out / "recordings"),
+            "LAP_DATA_DIR": str(out / "data"),
+        }
+        procs = []
+        stack = Stack(router.endpoint, session, out / "recordings" / session)
+        try:
+            for entry in SERVICES:  # what lap up starts, in its order
+                name, extra = entry.name, list(entry.args)
+                if name == "robot-sim":
+                    extra += [] if realtime else ["--fast"]
+                    extra += ["--viewer"] if viewer else []
+                proc = spawn([sys.executable, "-m", entry.module, *extra], env)
+                procs.append(proc)
+                wait_for_token(router.endpoint, keys.alive(name), timeout=90.0, proc=proc)
+                stack.started.append(name)
+                log.info("started %s (pid %d)", name, proc.pid)
+            yield stack
+        finally:
+            for proc in reversed(procs):
+                stop(proc)

@@ -1,0 +1,381 @@
+"""The command recogniser: a grammar-restricted Vosk ``KaldiRecognizer`` plus the defence
+against false commands. The service, ``lap transcribe`` and ``lap bench speech`` all use it.
+
+A grammar forces any speech onto grammar words, so non-command speech would come out as
+command words. The defence (measured in docs/speech.md, ``lap bench speech``):
+
+1. the grammar holds the model's out-of-vocabulary word (``[unk]`` / ``<UNK>``) and the
+   pack's filler words next to the phrases, so other speech has somewhere else to go;
+2. **whole-utterance exact match**: an utterance is a command only if everything said is
+   exactly one phrase of the pack (Vosk's grammar is a bigram model over the phrases,
+   so word salad such as "위치 모드 수정 모드" decodes too, and is refused);
+3. every word of the phrase has a confidence of at least the pack's ``min_confidence``.
+
+Endpointing, tuned for short commands: an energy voice-activity detector with an adaptive
+noise floor ends an utterance after ``endpoint_silence_s`` of trailing silence (Vosk 0.3.45
+has no API to shorten its own 0.5 s rule; its endpoint remains the fallback, e.g. in
+noise). ``halt`` fires early, from the partial result, as soon as the partial equals a
+halt phrase for ``early_steps`` consecutive steps (partials carry no confidence).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lap_common.bus.messages import VoiceCommand
+from services.speech.audio import Pcm, check_rate
+from services.speech.model import (
+    ModelInfo,
+    check_vocabulary,
+    load_model,
+    resolve_model,
+    unknown_word,
+)
+from services.speech.packs import LanguagePack, normalise
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How utterances are turned into commands (the defaults are the measured choice)."""
+
+    #: Lowest per-word confidence; None: the pack's ``min_confidence``.
+    min_confidence: float | None = None
+    #: The whole utterance must be exactly one phrase (else: a phrase anywhere in it).
+    exact_match: bool = True
+    #: Put the model's out-of-vocabulary word into the grammar.
+    unknown_word: bool = True
+    #: ... this many times (its weight against the phrases in the grammar's bigram model).
+    unknown_weight: int = 1
+    #: Put the pack's filler words into the grammar.
+    fillers: bool = False
+    #: Each phrase enters the grammar this many times: Vosk estimates a bigram model from
+    #: the grammar's entries, so this weighs the phrases against the fillers.
+    phrase_weight: int = 1
+    #: Use only the first ``max_fillers`` of the pack's fillers (None: all).
+    max_fillers: int | None = None
+    #: A phrase word drawn out over more than this per syllable was not said as that word
+    #: (non-command speech forced onto a phrase stretches it); None: no check.
+    max_s_per_syllable: float | None = 0.45
+    #: Fire halt from partial results.
+    early_halt: bool = False
+    early_steps: int = 2
+    #: ... and only after this much trailing silence, s (0: while still speaking).
+    early_silence_s: float = 0.1
+    #: Trailing silence that ends an utterance, s.
+    endpoint_silence_s: float = 0.2
+    #: Audio is fed to Vosk in steps of this length, s.
+    step_s: float = 0.05
+    #: Energy VAD: a frame is speech when this many dB above the noise floor ...
+    vad_margin_db: float = 9.0
+    #: ... and above this absolute level, dBFS.
+    vad_min_dbfs: float = -50.0
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A recognised command; times are seconds in the stream's audio."""
+
+    command: VoiceCommand
+    phrase: str
+    confidence: float
+    t_start: float
+    t_end: float
+    early: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``lap transcribe --json`` entry."""
+        return {
+            "command": self.command.value,
+            "phrase": self.phrase,
+            "confidence": round(self.confidence, 4),
+            "t_start": round(self.t_start, 3),
+            "t_end": round(self.t_end, 3),
+        }
+
+
+@dataclass(frozen=True)
+class Utterance:
+    """One final Vosk result and what became of it (for logs and the benchmark)."""
+
+    text: str
+    words: tuple[tuple[str, float, float, float], ...]  # word, conf, start, end
+    detection: Detection | None
+    reason: str  # "command", "early halt confirmed", or why it was refused
+
+
+class Engine:
+    """A model and a language pack: the grammar, and streams that recognise commands."""
+
+    def __init__(
+        self,
+        pack: LanguagePack,
+        *,
+        info: ModelInfo | None = None,
+        settings: Settings | None = None,
+        model: Any = None,
+    ):
+        self.pack = pack
+        self.info = info if info is not None else resolve_model(pack)
+        self.model = model if model is not None else load_model(self.info)
+        check_vocabulary(self.model, pack, self.info)
+        self.settings = settings or Settings()
+        self.unknown = unknown_word(self.model)
+        entries = list(pack.phrase_to_command) * max(1, self.settings.phrase_weight)
+        if self.settings.fillers:
+            entries += pack.fillers[: self.settings.max_fillers]
+        if self.settings.unknown_word and self.unknown is not None:
+            entries += [self.unknown] * max(1, self.settings.unknown_weight)
+        self.grammar = json.dumps(entries, ensure_ascii=False)
+        self.min_confidence = (
+            pack.min_confidence
+            if self.settings.min_confidence is None
+            else self.settings.min_confidence
+        )
+        self.halt_phrases = frozenset(pack.commands[VoiceCommand.HALT])
+
+    def with_settings(self, settings: Settings) -> Engine:
+        """The same model and pack with other settings (the benchmark's defence study)."""
+        return Engine(self.pack, info=self.info, settings=settings, model=self.model)
+
+    def stream(self, sample_rate_hz: int) -> CommandStream:
+        return CommandStream(self, sample_rate_hz)
+
+    def transcribe(self, pcm: Pcm, sample_rate_hz: int) -> list[Detection]:
+        """All commands in a whole recording (what ``lap transcribe`` does per file)."""
+        s = self.stream(sample_rate_hz)
+        return s.feed(pcm) + s.flush()
+
+    def decide(self, words: list[tuple[str, float, float, float]]) -> tuple[Detection | None, str]:
+        """A final result → a command, or None and why not."""
+        text = normalise(" ".join(w for w, *_ in words))
+        if not text:
+            return None, "empty"
+        table = self.pack.phrase_to_command
+        tokens = text.split()
+        span: tuple[int, int] | None = None
+        if text in table:
+            span = (0, len(tokens))
+        elif not self.settings.exact_match:
+            for phrase in table:
+                n = len(phrase.split())
+                for i in range(len(tokens) - n + 1):
+                    if " ".join(tokens[i : i + n]) == phrase:
+                        span = (i, i + n)
+                        break
+                if span:
+                    break
+        if span is None:
+            return None, "not exactly one command phrase"
+        chosen = words[span[0] : span[1]]
+        phrase = " ".join(tokens[span[0] : span[1]])
+        conf = min(c for _, c, _, _ in chosen)
+        if conf < self.min_confidence:
+            return None, f"confidence {conf:.2f} < {self.min_confidence:.2f}"
+        limit = self.settings.max_s_per_syllable
+        if limit is not None:
+            for w, _, t0, t1 in chosen:
+                rate = (t1 - t0) / syllables(w)
+                if rate > limit:
+                    return None, f"{w!r} lasts {rate:.2f} s per syllable > {limit:.2f}"
+        det = Detection(table[phrase], phrase, conf, chosen[0][2], chosen[-1][3])
+        return det, "command"
+
+
+def syllables(word: str) -> int:
+    """Syllables of a word: Hangul blocks, else groups of vowels (at least 1)."""
+    hangul = sum(1 for ch in word if "\uac00" <= ch <= "\ud7a3")
+    if hangul:
+        return hangul
+    return max(1, len(re.findall(r"[aeiouy]+", word.lower())))
+
+
+@dataclass
+class _Vad:
+    rate: int
+    margin_db: float
+    min_dbfs: float
+    floor_db: float = -70.0
+    frame: int = 0
+    rest: Pcm = field(default_factory=lambda: np.zeros(0, np.int16))
+
+    def __post_init__(self) -> None:
+        self.frame = max(1, self.rate // 100)  # 10 ms
+
+    def voiced(self, pcm: Pcm) -> np.ndarray:
+        """Per 10 ms frame of ``pcm`` (with the remainder of the previous call): speech?"""
+        x = np.concatenate([self.rest, pcm]) if len(self.rest) else pcm
+        n = len(x) // self.frame
+        self.rest = x[n * self.frame :].copy()
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        f = x[: n * self.frame].astype(np.float64).reshape(n, self.frame) / 32768.0
+        e = 10.0 * np.log10(np.mean(f * f, axis=1) + 1e-12)
+        out = np.empty(n, dtype=bool)
+        for i, ei in enumerate(e):
+            out[i] = ei > max(self.floor_db + self.margin_db, self.min_dbfs)
+            if ei < self.floor_db:
+                self.floor_db = 0.7 * self.floor_db + 0.3 * ei  # falls fast
+            else:
+                self.floor_db += 0.002 * (ei - self.floor_db)  # rises slowly (~5 s)
+        return out
+
+
+class CommandStream:
+    """One audio stream (a file, a microphone, a Zenoh source) through the recogniser."""
+
+    MAX_LOG = 100
+
+    def __init__(self, engine: Engine, sample_rate_hz: int):
+        import vosk
+
+        check_rate(sample_rate_hz, "audio stream")
+        self.engine = engine
+        self.rate = sample_rate_hz
+        self.rec = vosk.KaldiRecognizer(engine.model, float(sample_rate_hz), engine.grammar)
+        self.rec.SetWords(True)
+        s = engine.settings
+        self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
+        self._step = max(1, round(s.step_s * sample_rate_hz))
+        self._endpoint = round(s.endpoint_silence_s * sample_rate_hz)
+        self._pending = np.zeros(0, np.int16)
+        self.samples = 0  # fed to Vosk so far
+        self._speech = 0  # voiced samples in the current utterance
+        self._speech_start = 0
+        self._last_voiced = 0
+        self._early: Detection | None = None
+        self._stable = 0
+        self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
+
+    @property
+    def time_s(self) -> float:
+        return self.samples / self.rate
+
+    @property
+    def in_utterance(self) -> bool:
+        return self._speech > 0
+
+    def feed(self, pcm: Pcm) -> list[Detection]:
+        """Mono int16 samples at the stream's rate → the commands completed by them."""
+        if pcm.dtype != np.int16 or pcm.ndim != 1:
+            raise ValueError(f"expected mono int16 samples, got {pcm.dtype} {pcm.shape}")
+        x = np.concatenate([self._pending, pcm]) if len(self._pending) else pcm
+        out: list[Detection] = []
+        i = 0
+        while len(x) - i >= self._step:
+            out += self._piece(x[i : i + self._step])
+            i += self._step
+        self._pending = x[i:].copy()
+        return out
+
+    def flush(self) -> list[Detection]:
+        """End of input: decode what is left (the stream can go on afterwards)."""
+        out: list[Detection] = []
+        if len(self._pending):
+            out += self._piece(self._pending)
+            self._pending = np.zeros(0, np.int16)
+        out += self._final(self.rec.FinalResult())
+        return out
+
+    def idle_flush(self) -> list[Detection]:
+        """The source went quiet mid-utterance (no more chunks): finish the utterance."""
+        return self.flush() if self._speech else []
+
+    # ------------------------------------------------------------------ internals
+
+    def _piece(self, piece: Pcm) -> list[Detection]:
+        s = self.engine.settings
+        voiced = self._vad.voiced(piece)
+        start = self.samples
+        endpoint = bool(self.rec.AcceptWaveform(piece.tobytes()))
+        self.samples += len(piece)
+        if voiced.any():
+            last = int(np.flatnonzero(voiced)[-1])
+            if self._speech == 0:
+                self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
+            self._speech += int(voiced.sum()) * self._vad.frame
+            self._last_voiced = start + (last + 1) * self._vad.frame
+        out: list[Detection] = []
+        if endpoint:
+            return self._final(self.rec.Result())
+        if self._speech and s.early_halt and self._early is None:
+            out += self._check_partial()
+        min_speech = int(0.1 * self.rate)
+        if self._speech >= min_speech and self.samples - self._last_voiced >= self._endpoint:
+            out += self._final(self.rec.FinalResult())
+        return out
+
+    def _check_partial(self) -> list[Detection]:
+        partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
+        if partial in self.engine.halt_phrases:
+            self._stable += 1
+        else:
+            self._stable = 0
+        s = self.engine.settings
+        if (
+            self._stable < s.early_steps
+            or self.samples - self._last_voiced < s.early_silence_s * self.rate
+        ):
+            return []
+        det = Detection(
+            VoiceCommand.HALT,
+            partial,
+            1.0,  # a partial result has no confidence; its stability is what is checked
+            self._speech_start / self.rate,
+            self.samples / self.rate,
+            early=True,
+        )
+        self._early = det
+        return [det]
+
+    def _final(self, raw: str) -> list[Detection]:
+        res = json.loads(raw)
+        words = [
+            (str(w["word"]), float(w["conf"]), float(w["start"]), float(w["end"]))
+            for w in res.get("result", ())
+        ]
+        early, self._early = self._early, None
+        self._speech = 0
+        self._stable = 0
+        if not words:
+            return []
+        det, reason = self.engine.decide(words)
+        text = " ".join(w for w, *_ in words)
+        if early is not None:
+            confirmed = det is not None and det.command is VoiceCommand.HALT
+            reason = "early halt confirmed" if confirmed else f"after an early halt: {reason}"
+            if not confirmed:
+                log.warning("early halt not confirmed by the final result %r", text)
+            self.utterances.append(Utterance(text, tuple(words), None, reason))
+            return []
+        if det is not None:
+            self.utterances.append(Utterance(text, tuple(words), det, reason))
+            return [det]
+        self.utterances.append(Utterance(text, tuple(words), None, reason))
+        log.debug("not a command: %r (%s)", text, reason)
+        return []
+
+
+def engine_for(language: str, settings: Settings | None = None) -> Engine:
+    """The pack for ``language``, its model resolved and loaded (once per process)."""
+    from services.speech.packs import load_pack
+
+    return Engine(load_pack(language), settings=settings)
+
+
+__all__ = [
+    "CommandStream",
+    "Detection",
+    "Engine",
+    "Settings",
+    "Utterance",
+    "engine_for",
+]

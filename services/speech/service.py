@@ -1,0 +1,287 @@
+"""The speech service: audio in (Zenoh streams, a WAV file, a microphone), commands out.
+
+``python -m services.speech [--lang ko] [--wav FILE] [--mic [--device D]]``
+
+- Subscribes to ``lap/audio/*`` (every source gets its own recogniser stream; the model
+  is loaded once and shared). A chunk that is not a valid :class:`AudioChunk`, is not
+  mono, has a rate outside 16..48 kHz or names another source than its key is rejected and
+  counted (``rejected``); the service keeps running. A sequence gap is counted (``lost``).
+- Publishes every command on ``lap/speech/command`` (:class:`SpeechCommand`) and logs it
+  to the session's Rerun recording (``commands`` text log; a marker per command on
+  ``speech/<source>`` over the ``audio`` and ``wall_time`` timelines).
+- A source that stops sending mid-utterance has its utterance finished after
+  ``IDLE_FLUSH_S`` (a ticker thread); a source silent for ``FORGET_S`` is forgotten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lap_common.bus import keys, recording
+from lap_common.bus.messages import AudioChunk, SpeechCommand
+from lap_common.bus.runtime import Service, TypedPublisher, configure_logging
+from services.speech.audio import AudioError, Pcm, check_channels, check_rate, read_wav
+from services.speech.packs import chosen_language
+from services.speech.recognizer import CommandStream, Detection, Engine, engine_for
+
+log = logging.getLogger("speech")
+
+NAME = "speech"
+IDLE_FLUSH_S = 0.4
+FORGET_S = 60.0
+MAX_SOURCES = 32
+
+
+@dataclass
+class _Source:
+    stream: CommandStream
+    last_seq: int
+    last_rx: float
+
+
+class SpeechEngine:
+    """Streams per source, publishing what they recognise. Thread-safe."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        publish: Any,  # Callable[[SpeechCommand], None]
+        *,
+        rec: Any = None,  # rr.RecordingStream | None
+        counters: Any = None,  # lap_common.bus.runtime.Counters | None
+    ):
+        self.engine = engine
+        self._publish = publish
+        self._rec = rec
+        self._counters = counters
+        self._lock = threading.Lock()
+        self._sources: dict[str, _Source] = {}
+
+    # -------------------------------------------------------------- input
+
+    def on_chunk(self, msg: AudioChunk, key: str) -> None:
+        """A chunk from ``lap/audio/<source>`` (subscriber worker thread)."""
+        source = keys.last_chunk(key)
+        if msg.source != source:
+            raise AudioError(f"chunk names source {msg.source!r} but came on {key}")
+        check_channels(msg.channels, key)
+        check_rate(msg.sample_rate_hz, key)
+        self.feed(source, msg.pcm.array, msg.sample_rate_hz, msg.seq)
+
+    def feed(self, source: str, pcm: Pcm, rate: int, seq: int | None = None) -> list[Detection]:
+        now = time.monotonic()
+        with self._lock:
+            src = self._sources.get(source)
+            dets: list[Detection] = []
+            if src is not None and seq is not None and seq == src.last_seq:
+                raise AudioError(f"{source}: chunk seq {seq} repeated")
+            if src is not None and src.stream.rate != rate:
+                log.warning(
+                    "%s: sample rate changed %d -> %d Hz: new stream", source, src.stream.rate, rate
+                )
+                dets += src.stream.flush()
+                src = None
+            elif src is not None and seq is not None and seq < src.last_seq:
+                log.warning(
+                    "%s: seq went back %d -> %d (source restarted): new stream",
+                    source,
+                    src.last_seq,
+                    seq,
+                )
+                dets += src.stream.flush()
+                src = None
+            if src is None:
+                if len(self._sources) >= MAX_SOURCES:
+                    self._forget(now, force=True)
+                src = _Source(self.engine.stream(rate), -1 if seq is None else seq - 1, now)
+                self._sources[source] = src
+                log.info("new audio source %s (%d Hz)", source, rate)
+            if seq is not None:
+                if seq > src.last_seq + 1 and self._counters is not None:
+                    self._counters.inc(keys.audio(source), "lost", seq - src.last_seq - 1)
+                src.last_seq = seq
+            src.last_rx = now
+            dets += src.stream.feed(np.asarray(pcm, dtype=np.int16))
+            for det in dets:
+                self._emit(det, source)
+        return dets
+
+    def finish(self, source: str) -> list[Detection]:
+        """The source ended (end of a WAV file): decode what is left."""
+        with self._lock:
+            src = self._sources.pop(source, None)
+            dets = src.stream.flush() if src is not None else []
+            for det in dets:
+                self._emit(det, source)
+        return dets
+
+    def tick(self) -> None:
+        """Finish utterances of sources that went quiet; forget long-silent sources."""
+        now = time.monotonic()
+        with self._lock:
+            for source, src in self._sources.items():
+                if src.stream.in_utterance and now - src.last_rx >= IDLE_FLUSH_S:
+                    for det in src.stream.idle_flush():
+                        self._emit(det, source)
+            self._forget(now)
+
+    def _forget(self, now: float, force: bool = False) -> None:
+        old = [s for s, src in self._sources.items() if now - src.last_rx >= FORGET_S]
+        if force and not old and self._sources:
+            old = [min(self._sources, key=lambda s: self._sources[s].last_rx)]
+        for s in old:
+            del self._sources[s]
+            log.info("forgot audio source %s", s)
+
+    # -------------------------------------------------------------- output
+
+    def _emit(self, det: Detection, source: str) -> None:
+        stamp = time.time()
+        msg = SpeechCommand(
+            command=det.command,
+            phrase=det.phrase,
+            confidence=min(1.0, max(0.0, det.confidence)),
+            language=self.engine.pack.language,
+            t_start_s=max(0.0, det.t_start),
+            t_end_s=max(det.t_end, det.t_start, 0.0),
+            source=source,
+            stamp_s=stamp,
+            early=det.early,
+        )
+        self._publish(msg)
+        log.info(
+            "command %s (%r, confidence %.2f) from %s at %.2f-%.2f s",
+            det.command.value,
+            det.phrase,
+            det.confidence,
+            source,
+            det.t_start,
+            det.t_end,
+        )
+        if self._rec is not None:
+            import rerun as rr
+
+            self._rec.set_time("wall_time", timestamp=stamp)
+            self._rec.set_time("audio", duration=det.t_end)
+            recording.log_command(
+                self._rec,
+                f"voice: {det.command.value} ({det.phrase!r}, {det.confidence:.2f}, {source})",
+            )
+            self._rec.log(recording.entity("speech", source), rr.Scalars([det.confidence]))
+
+
+# ------------------------------------------------------------------ local sources
+
+
+def play_wav(engine: SpeechEngine, path: Path, source: str = "wav", realtime: bool = True) -> None:
+    """Feed a WAV file as source ``source`` (paced in real time unless ``realtime=False``)."""
+    audio = read_wav(path)
+    step = max(1, audio.sample_rate_hz // 20)
+    t0 = time.monotonic()
+    for i in range(0, len(audio.pcm), step):
+        engine.feed(source, audio.pcm[i : i + step], audio.sample_rate_hz)
+        if realtime:
+            delay = t0 + (i + step) / audio.sample_rate_hz - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    engine.finish(source)
+
+
+def run_mic(engine: SpeechEngine, stop: threading.Event, device: str | None, rate: int) -> None:
+    """The microphone as source ``mic`` until ``stop`` (sounddevice, imported lazily)."""
+    from lap_common.tools.speech.mic import open_input
+
+    q: queue.SimpleQueue[Pcm] = queue.SimpleQueue()
+    with open_input(q.put, device=device, rate=rate):
+        while not stop.is_set():
+            try:
+                block = q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            engine.feed("mic", block, rate)
+
+
+# ------------------------------------------------------------------ main
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m services.speech", description=__doc__)
+    p.add_argument("--lang", default=None, help="language pack (default LAP_SPEECH_LANG or ko)")
+    p.add_argument("--wav", type=Path, help="also recognise this WAV file (source 'wav')")
+    p.add_argument(
+        "--mic", action="store_true", help="also listen to the microphone (source 'mic')"
+    )
+    p.add_argument("--device", default=None, help="sounddevice input device (name or index)")
+    p.add_argument("--rate", type=int, default=16000, help="microphone sample rate, Hz")
+    p.add_argument("--no-recording", action="store_true", help="no Rerun recording")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+
+    args = parse_args(argv)
+    configure_logging(NAME)
+    lang = chosen_language(args.lang)
+    engine = engine_for(lang)  # loads the model once, before going on the bus
+    log.info(
+        "language %s, model %s (%s), grammar %s",
+        lang,
+        engine.info.path,
+        engine.info.origin,
+        engine.grammar,
+    )
+    rec = None if args.no_recording else recording.open_recording(NAME)
+    try:
+        with Service(NAME) as svc:
+            pub: TypedPublisher[SpeechCommand] = svc.publisher(keys.SPEECH_COMMAND, SpeechCommand)
+            speech = SpeechEngine(engine, pub.put, rec=rec, counters=svc.counters)
+            svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)
+            stop = threading.Event()
+            threads = [threading.Thread(target=_ticker, args=(svc, speech), daemon=True)]
+            if args.wav is not None:
+                threads.append(threading.Thread(target=_wav, args=(speech, args.wav), daemon=True))
+            if args.mic:
+                threads.append(
+                    threading.Thread(
+                        target=_mic, args=(speech, stop, args.device, args.rate), daemon=True
+                    )
+                )
+            for t in threads:
+                t.start()
+            svc.run()
+            stop.set()
+    finally:
+        if rec is not None:
+            recording.close_recording(rec)
+    return 0
+
+
+def _mic(speech: SpeechEngine, stop: threading.Event, device: str | None, rate: int) -> None:
+    from lap_common.tools.speech.mic import MicError
+
+    try:
+        run_mic(speech, stop, device, rate)
+    except MicError as exc:
+        log.error("microphone: %s", exc)
+
+
+def _ticker(svc: Service, speech: SpeechEngine) -> None:
+    while not svc.stopping:
+        time.sleep(0.05)
+        speech.tick()
+
+
+def _wav(speech: SpeechEngine, path: Path) -> None:
+    try:
+        play_wav(speech, path)
+    except AudioError as exc:
+        log.error("%s", exc)
