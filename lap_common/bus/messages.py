@@ -413,10 +413,16 @@ class ExecuteRequest(Message):
     trajectory: TrajectoryMsg
     mode: RobotMode = RobotMode.POSITION
     speed_scale: float = Field(default=1.0, gt=0.0, le=10.0, description="1 = as sampled")
-    owner: Name | None = Field(
-        default=None,
-        description="the service commanding this motion: if its liveliness token "
-        "lap/alive/<owner> vanishes (crash, lost connection), the robot stops and holds",
+    owner: Name = Field(
+        description="who commands this motion: lap/alive/<owner> must be alive when the "
+        "motion starts, and if it vanishes (crash, lost connection) the robot stops and "
+        "holds, or cancels the motion if it has not started"
+    )
+    preempt: bool = Field(
+        default=False,
+        description="replace the owner's own running motion (decelerated within the stop's "
+        "limits first); without it, an execute while another motion is accepted is refused "
+        "as busy",
     )
 
 
@@ -430,8 +436,12 @@ class ExecutionResult(Message):
     """What the robot executed, as recorded (impedance flags mark corrections)."""
 
     execution_id: Name
-    status: Literal["completed", "stopped", "failed"]
-    message: str = ""
+    status: Literal["completed", "stopped", "cancelled", "failed"] = Field(
+        description="completed: reached the end; stopped: halted on the way (stop, halt, "
+        "pre-emption, owner gone, mode change); cancelled: accepted but never started; "
+        "failed: could not be carried out"
+    )
+    message: str = Field(default="", description="why, when not completed")
     executed: TrajectoryMsg | None = None
 
 
@@ -440,8 +450,11 @@ class StopRequest(Message):
 
 
 class StopReply(Message):
-    stopped: bool = Field(description="false when nothing was executing")
-    execution_id: Name | None = None
+    stopped: bool = Field(description="false when nothing was executing or accepted")
+    execution_id: Name | None = Field(default=None, description="the motion that was running")
+    cancelled: tuple[Name, ...] = Field(
+        default=(), description="accepted motions cancelled before they started"
+    )
 
 
 class RecordRequest(Message):

@@ -59,7 +59,7 @@ def examples() -> dict[type[BaseModel], BaseModel]:
             speed_scale=0.5,
         ),
         m.ModeReply(mode=m.RobotMode.IMPEDANCE, previous=m.RobotMode.POSITION),
-        m.ExecuteRequest(execution_id="run-1", trajectory=tm, speed_scale=0.8),
+        m.ExecuteRequest(execution_id="run-1", trajectory=tm, speed_scale=0.8, owner="learning"),
         m.ExecuteReply(
             execution_id="run-1", result_key="lap/robot/execution/run-1", expected_duration_s=0.2
         ),

@@ -92,7 +92,9 @@ def test_large_trajectory_is_compact_and_fast() -> None:
     traj = Trajectory(t, np.stack([t, t, t], axis=1))
     t0 = time.perf_counter()
     data = m.encode(
-        m.ExecuteRequest(execution_id="big", trajectory=m.TrajectoryMsg.from_trajectory(traj))
+        m.ExecuteRequest(
+            execution_id="big", trajectory=m.TrajectoryMsg.from_trajectory(traj), owner="test"
+        )
     )
     back = m.ExecuteRequest.from_bytes(data).trajectory.trajectory
     elapsed = time.perf_counter() - t0

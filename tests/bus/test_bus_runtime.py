@@ -67,7 +67,9 @@ def test_valid_command_gets_a_reply(service: Service, session: zenoh.Session) ->
     reply = request(session, MODE, m.ModeRequest(mode=m.RobotMode.IMPEDANCE), m.ModeReply)
     assert reply == m.ModeReply(mode=m.RobotMode.IMPEDANCE, previous=m.RobotMode.POSITION)
     traj = trajectory(300)
-    req = m.ExecuteRequest(execution_id="t-1", trajectory=m.TrajectoryMsg.from_trajectory(traj))
+    req = m.ExecuteRequest(
+        execution_id="t-1", trajectory=m.TrajectoryMsg.from_trajectory(traj), owner="test"
+    )
     rep = request(session, EXEC, req, m.ExecuteReply)
     assert rep.result_key == "lap/robot/execution/t-1"
     assert rep.expected_duration_s == pytest.approx(traj.duration_s)

@@ -249,7 +249,9 @@ def _trajectories(session: zenoh.Session, repeat: int) -> dict[str, Any]:
     for i in range(repeat + 2):
         t0 = time.perf_counter()
         req = m.ExecuteRequest(
-            execution_id=f"bench-{i}", trajectory=m.TrajectoryMsg.from_trajectory(traj)
+            execution_id=f"bench-{i}",
+            trajectory=m.TrajectoryMsg.from_trajectory(traj),
+            owner="bench",
         )
         data = m.encode(req)
         t1 = time.perf_counter()

@@ -112,7 +112,9 @@ def rtf_unpaced() -> dict[str, float]:
                     keys.robot_execution("rtf"), lambda s: done.append(time.monotonic())
                 )
                 req = m.ExecuteRequest(
-                    execution_id="rtf", trajectory=m.TrajectoryMsg.from_trajectory(demo)
+                    execution_id="rtf",
+                    trajectory=m.TrajectoryMsg.from_trajectory(demo),
+                    owner="bench",
                 )
                 request(client, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=60)
                 t0 = time.monotonic()

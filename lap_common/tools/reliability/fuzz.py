@@ -100,6 +100,8 @@ FAMILIES: tuple[str, ...] = (
 _POSTURE = (0.0, 0.6, 0.0, -1.3, 0.0, 1.25, 0.0)
 #: Above the plate centre, where robot-sim starts (m).
 _HOME = (0.55, 0.0, 0.132)
+#: The owner the fuzzer's execute requests name (the fuzzing client holds its token).
+FUZZ_OWNER = "fuzz"
 
 
 # ================================================================== targets
@@ -284,7 +286,11 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
         stiff = m.Stiffness(translational=(300.0,) * 3, rotational=(30.0,) * 3)
         return [m.ModeRequest(mode=m.RobotMode.IMPEDANCE, stiffness=stiff, speed_scale=0.5)]
     if n == keys.ROBOT_EXECUTE:
-        return [m.ExecuteRequest(execution_id=f"{tag}-run", trajectory=tm, speed_scale=1.0)]
+        return [
+            m.ExecuteRequest(
+                execution_id=f"{tag}-run", trajectory=tm, speed_scale=1.0, owner=FUZZ_OWNER
+            )
+        ]
     if n == keys.ROBOT_STOP:
         return [m.StopRequest(reason=f"{tag}: stop")]
     if n == keys.ROBOT_RECORD:
@@ -847,10 +853,11 @@ def _semantic_cases(target: Target, tag: str) -> list[FuzzCase]:
     elif n == keys.ROBOT_EXECUTE:
         tm = _traj_msg()
         add("the eight at 10x (too fast for the joints)",
-            m.ExecuteRequest(execution_id=f"{tag}-fast", trajectory=tm, speed_scale=10.0),
+            m.ExecuteRequest(execution_id=f"{tag}-fast", trajectory=tm, speed_scale=10.0,
+                             owner=FUZZ_OWNER),
             "would move", "limit")  # fmt: skip
         add("the eight slowed 10^6x (lasts 4 months)",
-            {**_doc(m.ExecuteRequest(execution_id=f"{tag}-slow", trajectory=tm)),
+            {**_doc(m.ExecuteRequest(execution_id=f"{tag}-slow", trajectory=tm, owner=FUZZ_OWNER)),
              "speed_scale": 1e-5}, "speed", "long", "duration")  # fmt: skip
     elif n == keys.ROBOT_RECORD:
         add("stop while not recording", m.RecordRequest(action="stop"), "recording")
