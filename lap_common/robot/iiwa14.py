@@ -38,6 +38,9 @@ RANGE_CONTROL_MARGIN_RAD = 0.05
 RANGE_PLAUSIBLE_SLACK_RAD = 0.1
 #: A reported tool position farther than this from the base is implausible, m.
 ENVELOPE_M = 1.5
+#: The longest motion the robot executes in one request (after speed scaling), s: a work
+#: cycle (5 minutes). A longer one is refused before any motion; split it into cycles.
+MAX_EXECUTION_S = 300.0
 
 #: Joint axes in their link frames.
 AXES: FloatArray = np.array(
@@ -54,6 +57,11 @@ FLANGE_OFFSET = 0.045
 SHOULDER: FloatArray = np.array([0.0, 0.0, 0.36])
 #: A2→A6 at full stretch, m (datasheet 0.42 + 0.40).
 REACH = 0.82
+#: The workspace LAP uses: the wrist point (A6) at most REACH - REACH_MARGIN_M from the
+#: shoulder (short of the stretched arm's singularity), m ...
+REACH_MARGIN_M = 0.02
+#: ... and at least this far from it (closer, the arm folds onto its own base column), m.
+MIN_REACH_M = 0.2
 #: A6 → flange, m: the wrist point is this far behind the flange along the tool axis.
 WRIST_TO_FLANGE_M = 0.126
 

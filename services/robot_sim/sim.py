@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import enum
 import math
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -32,28 +31,19 @@ import mujoco
 import numpy as np
 
 from lap_common.core.dmp import min_jerk
-from lap_common.robot.iiwa14 import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE
+from lap_common.robot import kinematics
+from lap_common.robot.checks import MAX_EXECUTION_S as MAX_EXECUTION_S  # re-exported
+from lap_common.robot.checks import TrajectoryRejected as TrajectoryRejected  # re-exported
+from lap_common.robot.checks import check_path
+from lap_common.robot.iiwa14 import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE, TOOL_DOWN
 from services.robot_sim.model import ModelSpec, mjcf
 
-#: The tool pointing down (TCP frame axes as columns): the arm's own orientation
-#: when it reaches forward over the plate with A1 = A3 = A5 = A7 = 0.
-TOOL_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
-SHOULDER = np.array([0.0, 0.0, 0.36])
-#: A2→A6 at full stretch, m (datasheet 0.42 + 0.40).
-REACH = 0.82
 #: Free-drive: stiffness of the null-space posture spring, N·m/rad.
 FREEDRIVE_NULL_STIFFNESS = 10.0
 #: The marker draws while its tip is at most this far above the plate, m.
 DRAWING_GAP_M = 1e-4
 #: After approaching a trajectory's first point the robot waits this long, s.
 APPROACH_DWELL_S = 0.3
-#: The longest trajectory the robot executes (after speed scaling), s.
-MAX_EXECUTION_S = 900.0
-#: The most points the IK check of a trajectory visits (every 20 ms up to 10 minutes).
-MAX_CHECK_POINTS = 30_000
-#: Samples farther than this from the polyline of a trajectory's 20 ms check points are
-#: checked themselves (m): detail below it is left to the controller's speed clamp.
-CHECK_DETAIL_M = 5e-4
 #: A recording keeps at most this long (the first 15 minutes), s: bounded memory.
 MAX_RECORDING_S = 900.0
 
@@ -65,10 +55,6 @@ class Mode(enum.StrEnum):
     POSITION = "position"
     IMPEDANCE = "impedance"
     FREEDRIVE = "freedrive"
-
-
-class TrajectoryRejected(ValueError):  # noqa: N818 - reads as what happened
-    """A trajectory the robot must not execute; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -200,8 +186,6 @@ class Simulator:
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.spec))
         self.data = mujoco.MjData(self.model)
         self.kin = mujoco.MjData(self.model)  # kinematics of the commanded joints
-        self._check_data = mujoco.MjData(self.model)  # for validating trajectories
-        self._check_lock = threading.Lock()  # _check_data is used by one check at a time
         #: (t, y) check_trajectory returned last: execute() need not check them again
         self._checked: tuple[np.ndarray, np.ndarray] | None = None
         self.dt = float(self.model.opt.timestep)
@@ -261,22 +245,17 @@ class Simulator:
         self._blend_from = None
 
     def inverse_kinematics(
-        self,
-        target: np.ndarray,
-        seed: np.ndarray,
-        iterations: int = 300,
-        data: mujoco.MjData | None = None,
+        self, target: np.ndarray, seed: np.ndarray, iterations: int = 300
     ) -> np.ndarray:
-        """Joint angles (7,) putting the TCP at ``target`` with the tool down (damped LS)."""
-        q = seed.copy()
-        for _ in range(iterations):
-            x, R, J = self._kinematics(q, data)
-            err = np.concatenate([target - x, _orientation_error(R, TOOL_DOWN)])
-            if np.linalg.norm(err) < 1e-7:
-                break
-            q = q + _dls(J, err, 1e-3) + 0.05 * _nullspace(J) @ (self.posture - q)
-            q = np.clip(q, -JOINT_RANGE + 0.01, JOINT_RANGE - 0.01)
-        return q
+        """Joint angles (7,) putting the TCP at ``target`` with the tool down (damped LS,
+        null-space pull to the posture): :func:`lap_common.robot.kinematics.inverse_kinematics`."""
+        return kinematics.inverse_kinematics(
+            target,
+            seed,
+            iterations,
+            posture=self.posture,
+            holder_length_m=self.spec.pen.holder_length_m,
+        )
 
     def _kinematics(
         self, q: np.ndarray, data: mujoco.MjData | None = None
@@ -422,169 +401,27 @@ class Simulator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Validate a TCP path; returns (t from 0, y). Raises :class:`TrajectoryRejected`.
 
-        Before any motion, every point must be in the reachable workspace (above the
-        table, within reach, away from the base), the duration within
-        :data:`MAX_EXECUTION_S`, and the IK along the path within the joint ranges and
-        ``velocity_margin`` of the joint speeds: on points every 20 ms and on every sample
-        that leaves their polyline by more than :data:`CHECK_DETAIL_M` (so that a fast
-        wiggle between the checked points is refused too). ``approach``: the straight
-        approach from the tool to the first point must stay in the workspace as well (not
-        for a path the tool is not sent along, e.g. an operator script's).
-
-        Safe to call from another thread than the one stepping (it uses its
-        own MuJoCo data); ``q_start`` seeds the IK (default: the arm's joints).
+        The robot layer's :func:`lap_common.robot.checks.check_path` with this robot's
+        tool, posture and velocity margin: the workspace, the duration (at most
+        :data:`MAX_EXECUTION_S`), the approach from the tool to the first point (with
+        ``approach``; not for a path the tool is not sent along, e.g. an operator
+        script's), and the joint path at every sample within the ranges and speeds.
+        Pure numpy: safe from any thread; ``q_start`` seeds the IK (default: the arm's
+        joints).
         """
-        t = np.asarray(t, dtype=float)
-        y = np.asarray(y, dtype=float)
-        if y.ndim != 2 or y.shape[1] != 3 or t.shape != (y.shape[0],):
-            raise TrajectoryRejected(f"expected t (n,) and y (n, 3), got {t.shape} and {y.shape}")
-        if t.size < 2:
-            raise TrajectoryRejected(f"too short: {t.size} samples")
-        if not (np.isfinite(t).all() and np.isfinite(y).all()):
-            raise TrajectoryRejected("NaN or infinite value in the trajectory")
-        if not (np.isfinite(speed_scale) and 0 < speed_scale <= 10):
-            raise TrajectoryRejected(f"speed scale must be in (0, 10], got {speed_scale}")
-        if np.any(np.diff(t) <= 0):
-            i = int(np.argmax(np.diff(t) <= 0)) + 1
-            raise TrajectoryRejected(f"time does not increase at sample {i} ({t[i]} s)")
-        t = (t - t[0]) / speed_scale
-        if t[-1] < 0.05:
-            raise TrajectoryRejected(f"too short: {t[-1]:.3f} s")
-        if t[-1] > MAX_EXECUTION_S:
-            raise TrajectoryRejected(
-                f"too long: {t[-1]:.6g} s at speed scale {speed_scale:g}; the robot executes "
-                f"at most {MAX_EXECUTION_S:.0f} s"
-            )
-        bad = self._outside(y)
-        if bad is not None:
-            raise TrajectoryRejected(
-                f"point {bad} ({', '.join(f'{v:.3f}' for v in y[bad])}) m at {t[bad]:.3f} s is "
-                "outside the reachable workspace"
-            )
         seed = self.data.qpos[:7].copy() if q_start is None else np.asarray(q_start, float)
-        with self._check_lock:
-            if approach:
-                self._check_approach(y[0], seed)
-            self._check_joint_motion(t, y, seed)
-        self._checked = (t, y)
-        return t, y
-
-    def _outside(self, y: np.ndarray) -> int | None:
-        """Index of the first point outside the reachable workspace, or None."""
-        wrist = y + np.array([0.0, 0.0, self.spec.pen.holder_length_m + 0.126])
-        with np.errstate(over="ignore", invalid="ignore"):
-            reach = np.linalg.norm(wrist - SHOULDER, axis=1)
-        ok = (reach <= REACH - 0.02) & (y[:, 2] >= 0.0) & (reach >= 0.2)
-        bad = np.flatnonzero(~ok)
-        return int(bad[0]) if bad.size else None
-
-    def _check_approach(self, first: np.ndarray, seed: np.ndarray) -> None:
-        """The straight approach from the tool (at joints ``seed``) to ``first``.
-
-        Both ends are in reach and above the table, and so is the line between them (those
-        regions are convex); what it can cross is the column around the robot's base.
-        """
-        here = self._kinematics(seed, self._check_data)[0]
-        gap = float(np.linalg.norm(first - here))
-        if gap <= 1e-4:
-            return
-        s = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap / 0.01)) + 1))[:, None]
-        line = here + s * (first - here)
-        wrist = line + np.array([0.0, 0.0, self.spec.pen.holder_length_m + 0.126])
-        inside = np.linalg.norm(wrist - SHOULDER, axis=1) < 0.2
-        # (a tool already there, e.g. after free-drive, may leave; not come back in)
-        entering = np.flatnonzero(inside & (np.cumsum(~inside) > 0))
-        if entering.size:
-            p = line[int(entering[0])]
-            raise TrajectoryRejected(
-                f"the approach from the tool ({', '.join(f'{v:.3f}' for v in here)}) m to the "
-                f"first point passes outside the reachable workspace, through the robot's "
-                f"base at ({', '.join(f'{v:.3f}' for v in p)}) m"
-            )
-
-    def _check_joint_motion(self, t: np.ndarray, y: np.ndarray, seed: np.ndarray) -> None:
-        """Run the IK along the path; reject if a joint range or speed limit would be exceeded."""
-        data = self._check_data
-        # every 20 ms is fine for smooth motion (samples off that polyline: see _check_between)
-        n = int(min(t.size, max(50, t[-1] * 50), MAX_CHECK_POINTS))
-        ts = np.linspace(0.0, t[-1], n)
-        ys = np.column_stack([np.interp(ts, t, y[:, j]) for j in range(3)])
-        q = self.inverse_kinematics(ys[0], seed, data=data)
-        if np.linalg.norm(self._kinematics(q, data)[0] - ys[0]) > 1e-4:
-            # the arm is far from its posture (e.g. after free-drive): start from the posture
-            q = self.inverse_kinematics(ys[0], self.posture.copy(), data=data)
-        qs = np.empty((n, 7))
-        qs[0] = q
-        for k in range(1, n):
-            q = self.inverse_kinematics(ys[k], q, iterations=20, data=data)
-            qs[k] = q
-        x_err = max(
-            float(np.linalg.norm(self._kinematics(qs[k], data)[0] - ys[k])) for k in range(0, n, 5)
+        checked = check_path(
+            t,
+            y,
+            speed_scale,
+            seed,
+            approach=approach,
+            holder_length_m=self.spec.pen.holder_length_m,
+            posture=self.posture,
+            velocity_margin=self.control.velocity_margin,
         )
-        if x_err > 0.002:
-            raise TrajectoryRejected(
-                f"the path cannot be followed with the tool pointing down (IK error "
-                f"{x_err * 1000:.1f} mm)"
-            )
-        near = np.abs(qs) > JOINT_RANGE - 0.02
-        if near.any():
-            k, j = (int(v) for v in np.argwhere(near)[0])
-            raise TrajectoryRejected(
-                f"joint A{j + 1} would reach its range (±{math.degrees(JOINT_RANGE[j]):.0f}°) "
-                f"at {ts[k]:.3f} s"
-            )
-        speed = np.abs(np.diff(qs, axis=0)) / np.diff(ts)[:, None]
-        self._check_speed(speed, ts[:-1])
-        if t.size > n:
-            self._check_between(t, y, ts, ys, qs)
-
-    def _check_between(
-        self, t: np.ndarray, y: np.ndarray, ts: np.ndarray, ys: np.ndarray, qs: np.ndarray
-    ) -> None:
-        """Where samples leave the checked polyline (a wiggle between the 20 ms points), run
-        the IK on those samples themselves and check their joint speeds."""
-        data = self._check_data
-        line = np.column_stack([np.interp(t, ts, ys[:, j]) for j in range(3)])
-        off = np.linalg.norm(y - line, axis=1) > CHECK_DETAIL_M
-        if not off.any():
-            return
-        k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 2)
-        rough = np.unique(k[off])
-        if np.isin(k, rough).sum() > MAX_CHECK_POINTS:
-            raise TrajectoryRejected(
-                f"the path has detail finer than its 20 ms points (over {CHECK_DETAIL_M * 1e3:g} "
-                f"mm) at {rough.size} places, too many to check; smooth or resample it"
-            )
-        for kk in rough:  # in time order: the first violation is reported
-            idx = np.flatnonzero((t >= ts[kk]) & (t <= ts[kk + 1]))
-            tt = np.concatenate([[ts[kk]], t[idx], [ts[kk + 1]]])
-            q = qs[kk]
-            qq = [q]
-            for i in idx:
-                q = self.inverse_kinematics(y[i], q, iterations=20, data=data)
-                qq.append(q)
-            qq.append(qs[kk + 1])
-            near = np.abs(np.asarray(qq)) > JOINT_RANGE - 0.02
-            if near.any():
-                ii, j = (int(v) for v in np.argwhere(near)[0])
-                raise TrajectoryRejected(
-                    f"joint A{j + 1} would reach its range (±{math.degrees(JOINT_RANGE[j]):.0f}°) "
-                    f"at {tt[ii]:.3f} s"
-                )
-            dt = np.diff(tt)
-            keep = dt > 1e-9
-            speed = np.abs(np.diff(np.asarray(qq), axis=0))[keep] / dt[keep][:, None]
-            self._check_speed(speed, tt[:-1][keep])
-
-    def _check_speed(self, speed: np.ndarray, at: np.ndarray) -> None:
-        over = speed > JOINT_SPEED * self.control.velocity_margin
-        if over.any():
-            k, j = (int(v) for v in np.argwhere(over)[0])
-            raise TrajectoryRejected(
-                f"joint A{j + 1} would move at {math.degrees(speed[k, j]):.0f}°/s at "
-                f"{at[k]:.3f} s, over {self.control.velocity_margin:.0%} of its limit "
-                f"({math.degrees(JOINT_SPEED[j]):.0f}°/s); slow the trajectory down"
-            )
+        self._checked = (checked.t, checked.y)
+        return checked.t, checked.y
 
     def start_recording(self) -> None:
         """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`, at
@@ -777,12 +614,6 @@ class Simulator:
 
 _I6 = np.eye(6)
 _I7 = np.eye(7)
-
-
-def _dls(J: np.ndarray, v: np.ndarray, damping: float) -> np.ndarray:
-    """Damped least squares J^T (J J^T + λ² I)^-1 v: bounded near singularities."""
-    out: np.ndarray = J.T @ np.linalg.solve(J @ J.T + damping * _I6, v)
-    return out
 
 
 def _nullspace(J: np.ndarray) -> np.ndarray:

@@ -99,16 +99,18 @@ def test_too_fast_too_long_and_a_hidden_wiggle_are_refused(sim: Simulator) -> No
 def test_execute_checks_what_it_was_not_given_checked(sim: Simulator) -> None:
     """A request handler checks (seconds of IK) and execute() reuses it: the 1 kHz stepping
     thread never runs the IK for a checked trajectory; unchecked ones are checked there."""
+    from services.robot_sim import sim as sim_module
+
     demo = _eight()
     calls = 0
-    real = sim._check_joint_motion
+    real = sim_module.check_path
 
-    def counting(*args: object) -> None:
+    def counting(*args: object, **kwargs: object) -> object:
         nonlocal calls
         calls += 1
-        real(*args)  # type: ignore[arg-type]
+        return real(*args, **kwargs)  # type: ignore[arg-type]
 
-    sim._check_joint_motion = counting  # type: ignore[method-assign]
+    sim_module.check_path = counting  # type: ignore[assignment]
     try:
         t, y = sim.check_trajectory(demo.t, demo.y)
         assert calls == 1
@@ -122,7 +124,7 @@ def test_execute_checks_what_it_was_not_given_checked(sim: Simulator) -> None:
         with pytest.raises(TrajectoryRejected, match="workspace"):
             sim.execute(demo.t, bad, "far")
     finally:
-        del sim._check_joint_motion  # type: ignore[attr-defined]
+        sim_module.check_path = real
         sim.reset()
 
 
