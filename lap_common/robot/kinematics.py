@@ -72,6 +72,8 @@ PATH_DAMPING = 1e-10
 #: A sample of the path has converged when its last step is below this, rad (the
 #: iterations converge tenfold per step near the solution: an error of 1e-7 rad).
 PATH_TOLERANCE_RAD = 1e-6
+#: ... and at a coarse sample (polished again with the finer ones), rad.
+COARSE_TOLERANCE_RAD = 1e-4
 #: Iterations of the path IK at most, per sample.
 PATH_ITERATIONS = 30
 #: The batched iterations run over this many samples at a time (the arrays stay in the
@@ -245,6 +247,61 @@ def _tool_down_error_t(X: FloatArray, Y: FloatArray, Z: FloatArray) -> FloatArra
 # ------------------------------------------------------------------- inverse kinematics
 
 
+_TOOL_DOWN_ROWS = [[float(v) for v in row] for row in TOOL_DOWN]
+
+
+def _error_and_jacobian(
+    q: FloatArray, goal: FloatArray, holder_length_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """One configuration in Python floats (a tenth of the time of numpy calls on arrays
+    of 3): the pose error (6,) to ``goal`` with the tool down and the Jacobian (6, 7)."""
+    px, py, pz = 0.0, 0.0, 0.0
+    X, Y, Z = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
+    origins: list[tuple[float, float, float]] = []
+    axes: list[tuple[float, float, float]] = []
+    for i, qi in enumerate(q.tolist()):
+        off = float(JOINT_OFFSETS[i])
+        px, py, pz = px + off * Z[0], py + off * Z[1], pz + off * Z[2]
+        origins.append((px, py, pz))
+        c, sn = math.cos(qi), _SIGN[i] * math.sin(qi)
+        if _Z_AXIS[i]:
+            axes.append((_SIGN[i] * Z[0], _SIGN[i] * Z[1], _SIGN[i] * Z[2]))
+            X, Y = [c * a + sn * b for a, b in zip(X, Y, strict=True)], [
+                c * b - sn * a for a, b in zip(X, Y, strict=True)
+            ]
+        else:
+            axes.append((_SIGN[i] * Y[0], _SIGN[i] * Y[1], _SIGN[i] * Y[2]))
+            X, Z = [c * a - sn * b for a, b in zip(X, Z, strict=True)], [
+                sn * a + c * b for a, b in zip(X, Z, strict=True)
+            ]
+    reach = FLANGE_OFFSET + holder_length_m
+    x = (px + reach * Z[0], py + reach * Z[1], pz + reach * Z[2])
+    J = np.empty((6, 7))
+    for i, ((ox, oy, oz), (ax, ay, az)) in enumerate(zip(origins, axes, strict=True)):
+        rx, ry, rz = x[0] - ox, x[1] - oy, x[2] - oz
+        J[:, i] = (ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx, ax, ay, az)
+    cols = (X, Y, Z)
+    T = _TOOL_DOWN_ROWS
+    E = [[sum(T[a][k] * cols[k][b] for k in range(3)) for b in range(3)] for a in range(3)]
+    vee = (
+        0.5 * (E[2][1] - E[1][2]),
+        0.5 * (E[0][2] - E[2][0]),
+        0.5 * (E[1][0] - E[0][1]),
+    )
+    err = np.empty(6)
+    err[:3] = (goal[0] - x[0], goal[1] - x[1], goal[2] - x[2])
+    sin = math.sqrt(vee[0] ** 2 + vee[1] ** 2 + vee[2] ** 2)
+    cos = max(-1.0, min(1.0, 0.5 * (E[0][0] + E[1][1] + E[2][2] - 1.0)))
+    if sin >= 1e-9:
+        scale = math.atan2(sin, cos) / sin
+        err[3:] = (vee[0] * scale, vee[1] * scale, vee[2] * scale)
+    elif cos > 0:
+        err[3:] = vee
+    else:  # half a turn
+        err[3:] = _orientation_error_t(np.array(E)[:, :, None])[:, 0]
+    return err, J
+
+
 def inverse_kinematics(
     target: FloatArray,
     seed: FloatArray,
@@ -285,11 +342,9 @@ def inverse_kinematics(
     posture = np.asarray(posture, dtype=float)
     hi = JOINT_RANGE - IK_RANGE_MARGIN_RAD
     for _ in range(iterations):
-        x, X, Y, Z, origins, axes = _chain(q[:, None], holder_length_m)
-        err = np.concatenate([goal - x[:, 0], _tool_down_error_t(X, Y, Z)[:, 0]])
+        err, J = _error_and_jacobian(q, goal, holder_length_m)
         if np.linalg.norm(err) < IK_TOLERANCE:
             break
-        J = _jacobian_t(x, origins, axes)[:, :, 0]
         JJt = J @ J.T
         step = J.T @ np.linalg.solve(JJt + IK_DAMPING * _I6, err)
         null = _I7 - J.T @ np.linalg.inv(JJt + NULL_DAMPING * _I6) @ J
@@ -328,13 +383,30 @@ def _cholesky_solve_t(A: FloatArray, b: FloatArray) -> FloatArray:
     return np.stack(w)
 
 
+def _least_distance_step(J: FloatArray, e: FloatArray, d: FloatArray) -> FloatArray:
+    """The step (7, m) ``d + J^T (J J^T)^-1 (e - J d)``: of all steps that remove the
+    linearised pose error ``e`` (6, m), the one ending nearest ``d`` (7, m) away. ``J``
+    (6, 7, m); samples last."""
+    rhs = e - np.einsum("ajn,jn->an", J, d)
+    A = np.einsum("ajn,bjn->abn", J, J)
+    A += PATH_DAMPING * _I6[:, :, None]
+    if J.shape[2] >= 16:
+        w = _cholesky_solve_t(A, rhs)
+    else:  # a few samples: LAPACK's call overhead is the smaller
+        w = np.linalg.solve(A.transpose(2, 0, 1), rhs.T[..., None])[..., 0].T
+    out: FloatArray = d + np.einsum("ajn,an->jn", J, w)
+    return out
+
+
 def _nearest_step(
     qt: FloatArray, yt: FloatArray, posture: FloatArray, holder_length_m: float
 ) -> tuple[FloatArray, FloatArray]:
     """One Gauss-Newton step toward the configuration nearest ``posture`` that puts the
     TCP at ``yt`` with the tool down: the least-distance solution of the linearised
-    constraint, ``q + d + J^T (J J^T)^-1 (e - J d)`` with ``d = posture - q``. Its fixed
-    points have ``e = 0`` and ``posture - q`` normal to the self-motion.
+    constraint (:func:`_least_distance_step` with ``d = posture - q``). Its fixed points
+    have ``e = 0`` and ``posture - q`` normal to the self-motion. A joint the step would
+    take out of its range is held at the bound and the others solve without it (so a
+    target reachable with that joint at its bound is still reached).
 
     Samples last: ``qt`` (7, m) rad, ``yt`` (3, m) m. Returns the new ``qt`` (the step
     limited to :data:`MAX_STEP_RAD`, clamped inside the ranges) and each sample's step
@@ -344,19 +416,56 @@ def _nearest_step(
     J = _jacobian_t(x, origins, axes)
     e = np.concatenate([yt - x, _tool_down_error_t(X, Y, Z)])
     d = posture[:, None] - qt
-    rhs = e - np.einsum("ajn,jn->an", J, d)
-    A = np.einsum("ajn,bjn->abn", J, J)
-    A += PATH_DAMPING * _I6[:, :, None]
-    if qt.shape[1] >= 16:
-        w = _cholesky_solve_t(A, rhs)
-    else:  # a few samples: LAPACK's call overhead is the smaller
-        w = np.linalg.solve(A.transpose(2, 0, 1), rhs.T[..., None])[..., 0].T
-    step = d + np.einsum("ajn,an->jn", J, w)
+    step = _least_distance_step(J, e, d)
+    hi = (JOINT_RANGE - IK_RANGE_MARGIN_RAD)[:, None]
+    out = np.abs(qt + step) > hi
+    hit = np.flatnonzero(out.any(axis=0))
+    if hit.size:
+        held = out[:, hit]
+        free = ~held
+        to_bound = (np.clip(qt[:, hit] + step[:, hit], -hi, hi) - qt[:, hit]) * held
+        Jh = J[:, :, hit]
+        eh = e[:, hit] - np.einsum("ajn,jn->an", Jh, to_bound)  # what the others must do
+        step[:, hit] = _least_distance_step(Jh * free[None], eh, d[:, hit] * free) * free
+        step[:, hit] += to_bound
     size = np.abs(step).max(axis=0)
     step *= MAX_STEP_RAD / np.maximum(size, MAX_STEP_RAD)
-    hi = (JOINT_RANGE - IK_RANGE_MARGIN_RAD)[:, None]
     q_new = np.clip(qt + step, -hi, hi)
     return q_new, np.abs(q_new - qt).max(axis=0)
+
+
+def _nearest_one(
+    q: FloatArray,
+    goal: FloatArray,
+    posture: FloatArray,
+    holder_length_m: float,
+    iterations: int,
+    tolerance_rad: float,
+) -> FloatArray:
+    """:func:`_nearest_step` iterated for one sample ``q`` (7,) to ``goal`` (3,), with the
+    kinematics in Python floats (the sequential part of :func:`joint_path`)."""
+    hi = JOINT_RANGE - IK_RANGE_MARGIN_RAD
+    for _ in range(iterations):
+        e, J = _error_and_jacobian(q, goal, holder_length_m)
+        d = posture - q
+        step = d + J.T @ np.linalg.solve(J @ J.T + PATH_DAMPING * _I6, e - J @ d)
+        out = np.abs(q + step) > hi
+        if out.any():  # hold those joints at the bound, the others solve without them
+            free = ~out
+            to_bound = (np.clip(q + step, -hi, hi) - q) * out
+            Jf, df = J * free, d * free
+            rhs = e - J @ to_bound - Jf @ df
+            step = (df + Jf.T @ np.linalg.solve(Jf @ Jf.T + PATH_DAMPING * _I6, rhs)) * free
+            step += to_bound
+        size = float(np.abs(step).max())
+        if size > MAX_STEP_RAD:
+            step *= MAX_STEP_RAD / size
+        q_new = np.clip(q + step, -hi, hi)
+        moved = float(np.abs(q_new - q).max())
+        q = q_new
+        if moved <= tolerance_rad:
+            break
+    return q
 
 
 def _nearest(
@@ -365,16 +474,17 @@ def _nearest(
     posture: FloatArray,
     holder_length_m: float,
     iterations: int = PATH_ITERATIONS,
+    tolerance_rad: float = PATH_TOLERANCE_RAD,
 ) -> FloatArray:
     """Iterate :func:`_nearest_step` on seeds ``qt`` (7, m) for targets ``yt`` (3, m)
-    until each one's step is below :data:`PATH_TOLERANCE_RAD` (or ``iterations`` ran)."""
+    until each one's step is below ``tolerance_rad`` (or ``iterations`` ran)."""
     qt = qt.copy()
     for start in range(0, qt.shape[1], CHUNK):
         active = np.arange(start, min(start + CHUNK, qt.shape[1]))
         for _ in range(iterations):
             q_new, size = _nearest_step(qt[:, active], yt[:, active], posture, holder_length_m)
             qt[:, active] = q_new
-            active = active[size > PATH_TOLERANCE_RAD]
+            active = active[size > tolerance_rad]
             if active.size == 0:
                 break
     return qt
@@ -468,22 +578,33 @@ def joint_path(
     qt = np.empty((7, n))
     done = np.zeros(n, dtype=bool)
 
-    def solve(idx: IntArray, seeds: FloatArray, iterations: int = PATH_ITERATIONS) -> None:
-        qt[:, idx] = _nearest(seeds, yt[:, idx], posture, holder_length_m, iterations)
+    def solve(
+        idx: IntArray,
+        seeds: FloatArray,
+        iterations: int = PATH_ITERATIONS,
+        tolerance_rad: float = PATH_TOLERANCE_RAD,
+    ) -> None:
+        qt[:, idx] = _nearest(
+            seeds, yt[:, idx], posture, holder_length_m, iterations, tolerance_rad
+        )
         done[idx] = True
 
-    def misses(idx: int) -> bool:
-        x, _, _, _, _, _ = _chain(qt[:, idx : idx + 1], holder_length_m)
-        return bool(np.linalg.norm(x[:, 0] - y[idx]) > 1e-4)
+    def solve_one(i: int, seed_q: FloatArray, iterations: int, tolerance_rad: float) -> bool:
+        """Solve sample ``i`` from ``seed_q``; False if it misses the sample."""
+        q = _nearest_one(seed_q, y[i], posture, holder_length_m, iterations, tolerance_rad)
+        qt[:, i] = q
+        done[i] = True
+        x, _ = forward_kinematics(q[None], holder_length_m)
+        return bool(np.linalg.norm(x[0] - y[i]) <= 1e-4)
 
-    solve(np.array([0]), seed[:, None], 100)
+    reached = solve_one(0, seed, 100, PATH_TOLERANCE_RAD)
     for start in (seed, posture):
-        if not misses(0):
+        if reached:
             break
         # far from the seed (Gauss-Newton's steps pulled toward the posture fail there):
         # the robust IK first, from the seed, else (e.g. after free-drive) the posture
         q0 = inverse_kinematics(y[0], start, posture=posture, holder_length_m=holder_length_m)
-        solve(np.array([0]), q0[:, None], 100)
+        reached = solve_one(0, q0, 100, PATH_TOLERANCE_RAD)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(y, axis=0), axis=1))])
     step = max(COARSE_STEP_M, float(arc[-1]) / MAX_COARSE)
     coarse = _marks(arc, step)
@@ -491,13 +612,11 @@ def joint_path(
         i, prev = int(coarse[k]), int(coarse[k - 1])
         # predicted from the last two (the path is smooth at this scale), then corrected
         guess = 2.0 * qt[:, prev] - qt[:, int(coarse[k - 2])] if k > 1 else qt[:, prev]
-        solve(np.array([i]), guess[:, None])
-        if misses(i):  # a poor guess: from the previous sample itself
-            solve(np.array([i]), qt[:, prev : prev + 1])
+        if not solve_one(i, guess, PATH_ITERATIONS, COARSE_TOLERANCE_RAD):
+            solve_one(i, qt[:, prev].copy(), PATH_ITERATIONS, COARSE_TOLERANCE_RAD)
     for spacing in (step / REFINE, 0.0):
-        todo = np.flatnonzero(~done)
-        if spacing > 0.0:
-            todo = np.intersect1d(todo, _marks(arc, spacing), assume_unique=True)
+        # the finer level includes the coarse samples (polished from where they are)
+        todo = _marks(arc, spacing) if spacing > 0.0 else np.flatnonzero(~done)
         if todo.size == 0:
             continue
         known = np.flatnonzero(done)

@@ -6,9 +6,8 @@ import argparse
 import logging
 import sys
 
-import numpy as np
-
 from lap_common.bus.runtime import Service, configure_logging
+from lap_common.robot.iiwa14 import HOME_POSTURE
 
 log = logging.getLogger("lap.executor")
 
@@ -23,15 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     configure_logging("executor", args.log_level)
     from services.executor.service import Executor
-    from services.robot_sim.sim import Simulator
 
-    sim = Simulator()  # its kinematic model only: the IK (tool pointing down)
-
-    def ik(target: np.ndarray, seed: np.ndarray, iterations: int) -> np.ndarray:
-        return sim.inverse_kinematics(target, seed, iterations=iterations)
-
+    # the robot layer's IK (no simulator): plans start from the home posture until the
+    # robot's state arrives
     with Service("executor") as svc:
-        Executor(svc, ik, sim.data.qpos[:7].copy())
+        Executor(svc, None, HOME_POSTURE.copy())
         svc.run()
     return 0
 

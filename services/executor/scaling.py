@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 
+from lap_common.robot import kinematics
 from lap_common.robot.iiwa14 import JOINT_ACCEL, JOINT_SPEED
 
 FloatArray = NDArray[np.float64]
@@ -71,11 +72,19 @@ class Scaling:
 def joint_path(
     y: FloatArray,
     seed: FloatArray,
-    ik: Callable[[FloatArray, FloatArray, int], FloatArray],
+    ik: Callable[[FloatArray, FloatArray, int], FloatArray] | None = None,
     iterations: int = 20,
 ) -> FloatArray:
-    """Joint angles (n, 7) along the Cartesian path ``y`` (n, 3): ``ik(target, seed,
-    iterations)``, the first point solved fully, the others warm-started."""
+    """Joint angles (n, 7) rad along the Cartesian path ``y`` (n, 3) m from ``seed`` (7,).
+
+    By default the robot layer's vectorised path IK
+    (:func:`lap_common.robot.kinematics.joint_path`: the configuration nearest the
+    home posture at every sample, the same joint path the robot's check finds). A robot
+    with an IK of its own passes it as ``ik(target, seed, iterations)``: the first point
+    is solved fully, the others one after the other, warm-started with ``iterations``.
+    """
+    if ik is None:
+        return kinematics.joint_path(y, seed)
     q = np.empty((y.shape[0], seed.shape[0]))
     prev = ik(y[0], np.asarray(seed, dtype=float), 300)
     q[0] = prev
