@@ -266,14 +266,16 @@ def _error_and_jacobian(
         c, sn = math.cos(qi), _SIGN[i] * math.sin(qi)
         if _Z_AXIS[i]:
             axes.append((_SIGN[i] * Z[0], _SIGN[i] * Z[1], _SIGN[i] * Z[2]))
-            X, Y = [c * a + sn * b for a, b in zip(X, Y, strict=True)], [
-                c * b - sn * a for a, b in zip(X, Y, strict=True)
-            ]
+            X, Y = (
+                [c * a + sn * b for a, b in zip(X, Y, strict=True)],
+                [c * b - sn * a for a, b in zip(X, Y, strict=True)],
+            )
         else:
             axes.append((_SIGN[i] * Y[0], _SIGN[i] * Y[1], _SIGN[i] * Y[2]))
-            X, Z = [c * a - sn * b for a, b in zip(X, Z, strict=True)], [
-                sn * a + c * b for a, b in zip(X, Z, strict=True)
-            ]
+            X, Z = (
+                [c * a - sn * b for a, b in zip(X, Z, strict=True)],
+                [sn * a + c * b for a, b in zip(X, Z, strict=True)],
+            )
     reach = FLANGE_OFFSET + holder_length_m
     x = (px + reach * Z[0], py + reach * Z[1], pz + reach * Z[2])
     J = np.empty((6, 7))

@@ -14,6 +14,7 @@ import pytest
 
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.robot import checks, kinematics
+from lap_common.robot.checks import TrajectoryRejected, check_approach, check_path
 from lap_common.robot.iiwa14 import (
     HOLDER_LENGTH_M,
     HOME_POSTURE,
@@ -24,7 +25,6 @@ from lap_common.robot.iiwa14 import (
     VELOCITY_MARGIN,
     WRIST_TO_FLANGE_M,
 )
-from lap_common.robot.checks import TrajectoryRejected, check_approach, check_path
 from lap_common.tools.reliability import fuzz
 
 START = np.array([0.55, 0.0, 0.132])  # robot-sim's start: over the plate's centre
@@ -164,7 +164,7 @@ def _sampled_approach_enters(here: np.ndarray, first: np.ndarray) -> tuple[bool,
     close does it come to the ball's surface (m, for borderline cases)."""
     n = max(2, int(np.ceil(np.linalg.norm(first - here) / 0.001)) + 1)
     line = here + np.linspace(0.0, 1.0, n)[:, None] * (first - here)
-    wrist = line + [0.0, 0.0, HOLDER_LENGTH_M + WRIST_TO_FLANGE_M]
+    wrist = line + np.array([0.0, 0.0, HOLDER_LENGTH_M + WRIST_TO_FLANGE_M])
     dist = np.linalg.norm(wrist - SHOULDER, axis=1)
     inside = dist < MIN_REACH_M
     entering = bool((inside & (np.cumsum(~inside) > 0)).any())
@@ -178,28 +178,26 @@ def test_the_closed_form_approach_agrees_with_sampling_the_line() -> None:
         here = rng.uniform([-0.7, -0.7, 0.0], [0.7, 0.7, 0.5])
         first = rng.uniform([-0.7, -0.7, 0.0], [0.7, 0.7, 0.5])
         if checks.outside_workspace(first[None]) is not None:
-            with pytest.raises(TrajectoryRejected, match="first point .* outside the reachable"):
+            with pytest.raises(TrajectoryRejected, match=r"first point .* outside the reachable"):
                 check_approach(here, first)
             continue
         entering, margin = _sampled_approach_enters(here, first)
         if margin < 2e-3:
             continue  # grazing the ball: sampling decides by where its samples fall
-        try:
+        if entering:
+            with pytest.raises(TrajectoryRejected, match="through the robot's base"):
+                check_approach(here, first)
+        else:
             check_approach(here, first)
-            refused = False
-        except TrajectoryRejected as exc:
-            assert "through the robot's base" in str(exc)
-            refused = True
-        assert refused == entering, (here, first)
         seen[entering] += 1
     assert min(seen.values()) > 50  # both kinds were met
 
 
 def test_the_approach_may_leave_the_base_column_not_enter_it() -> None:
     up = np.array([0.0, 0.0, HOLDER_LENGTH_M + WRIST_TO_FLANGE_M])
-    inside = SHOULDER - up + [0.05, 0.0, 0.0]  # wrist 5 cm from the shoulder
+    inside = SHOULDER - up + np.array([0.05, 0.0, 0.0])  # wrist 5 cm from the shoulder
     check_approach(inside, np.array([0.55, 0.0, 0.132]))  # leaving: fine
-    check_approach(START, START + [1e-5, 0.0, 0.0])  # already there: no approach
+    check_approach(START, START + np.array([1e-5, 0.0, 0.0]))  # already there: no approach
     with pytest.raises(TrajectoryRejected, match=r"through the robot's base at \(0.\d+"):
         check_approach(START, np.array([-0.45, 0.05, 0.132]))
     with pytest.raises(TrajectoryRejected, match="NaN"):

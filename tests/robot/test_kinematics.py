@@ -194,7 +194,7 @@ def test_the_path_ik_follows_the_branch_it_starts_on() -> None:
     behind = np.array([-0.5, 0.0, 0.15])
     flipped = kin.inverse_kinematics(behind, kin.inverse_kinematics(y[0], HOME_POSTURE))
     assert np.linalg.norm(kin.forward_kinematics(flipped[None])[0][0] - behind) < 1e-4
-    line = np.linspace(behind, behind + [0.0, 0.1, 0.0], 500)
+    line = np.linspace(behind, behind + np.array([0.0, 0.1, 0.0]), 500)
     q_line = kin.joint_path(line, flipped)
     assert np.linalg.norm(kin.forward_kinematics(q_line)[0] - line, axis=1).max() < 1e-6
     assert np.sign(q_line[:, 3]).tolist() == [np.sign(flipped[3])] * 500
