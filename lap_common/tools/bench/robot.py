@@ -16,6 +16,10 @@ mode_switch_jump_mm
     largest TCP displacement within 0.3 s of a switch between the modes, at
     a hold with the marker on the plate (position ↔ impedance) and in the air
     (free-drive).
+check_ms_20s
+    median wall time of the robot layer's trajectory check (``check_path``: workspace,
+    approach, the joint path at every sample, ranges, speeds) of the 20 s eight at
+    500 Hz (10 001 samples), in process, ms.
 """
 
 from __future__ import annotations
@@ -33,6 +37,9 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+from lap_common.robot.checks import check_path
+from lap_common.robot.iiwa14 import HOME_POSTURE
+from lap_common.robot.kinematics import inverse_kinematics
 from lap_common.tools.supervisor import clean_env, router_process, spawn, stop, wait_for_token
 from services.robot_sim.scenarios import correct
 from services.robot_sim.sim import Mode, Simulator
@@ -86,6 +93,19 @@ def switch_jump() -> float:
     return worst * 1000.0
 
 
+def check_ms_20s(repeats: int = 7) -> float:
+    """Median wall time of ``check_path`` on the 20 s eight at 500 Hz, ms (after a warm-up)."""
+    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=500.0))
+    seed = inverse_kinematics(np.array([0.55, 0.0, 0.132]), HOME_POSTURE)  # robot-sim's start
+    check_path(demo.t, demo.y, 1.0, seed)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        check_path(demo.t, demo.y, 1.0, seed)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1000.0
+
+
 def rtf_unpaced() -> dict[str, float]:
     """robot-sim as its own process (``--fast``) on a router; the figure from its state stream."""
     env = clean_env()
@@ -137,12 +157,14 @@ def run(quick: bool = False) -> dict[str, Any]:
     out.update(tracking_and_contact())
     out["operator_reach_fraction"] = operator_reach()
     out["mode_switch_jump_mm"] = switch_jump()
+    out["check_ms_20s"] = check_ms_20s()
     out["goals"] = {
         "rtf_unpaced": ">= 5",
         "tracking_rms_mm": "<= 0.5",
         "pen_contact_fraction": ">= 0.99",
         "operator_reach_fraction": ">= 0.9",
         "mode_switch_jump_mm": "<= 1",
+        "check_ms_20s": "<= 100",
     }
     out["wall_s"] = time.perf_counter() - t0
     return {"robot": out}
@@ -164,6 +186,7 @@ def format_table(result: dict[str, Any]) -> str:
             "impedance mode, <= 40 N",
         ),
         ("mode_switch_jump_mm", f"{r['mode_switch_jump_mm']:.3f}", "within 0.3 s of a switch"),
+        ("check_ms_20s", f"{r['check_ms_20s']:.1f}", "check_path, eight 20 s at 500 Hz"),
     ]
     lines = ["robot-sim (MuJoCo iiwa 14, 1 kHz)", f"{'figure':26}{'value':>10}  {'goal':8}  note"]
     for name, value, note in rows:
