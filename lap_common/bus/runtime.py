@@ -18,6 +18,7 @@ subscribers and publishers:
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import queue
@@ -26,6 +27,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from types import FrameType, TracebackType
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
@@ -54,7 +56,14 @@ WARNINGS_PER_S = 5
 
 
 class RequestError(ValueError):
-    """Raised by a handler: the request is well-formed but cannot be done (an error reply)."""
+    """A refusal: the request (or sample) is well-formed but cannot be done.
+
+    The one typed domain error the runtime maps to an error reply with :attr:`code` and
+    :attr:`field` (a sample handler raising it counts the sample as ``rejected``). Any
+    other exception from a handler, ``ValueError`` included, is a bug: its traceback is
+    logged and the query is answered ``internal``. Services turn their own domain errors
+    into it (or subclass it), never by matching message text.
+    """
 
     def __init__(
         self, message: str, *, code: ErrorCode = ErrorCode.INVALID_REQUEST, field: str | None = None
@@ -405,7 +414,7 @@ class Service:
         self,
         key: str,
         request: type[Req],
-        handler: Callable[[Req], BaseModel],
+        handler: Callable[[Req], BaseModel | Future[Any]],
         *,
         max_bytes: int | None = None,
         allow_empty: bool = False,
@@ -413,8 +422,13 @@ class Service:
     ) -> None:
         """Serve ``key``: each query is validated into ``request`` and answered by ``handler``.
 
-        The handler returns the reply model, or raises :class:`RequestError` / ``ValueError``
-        (an error reply naming the problem). It runs in this queryable's worker thread.
+        The handler returns the reply model, or raises :class:`RequestError` (an error
+        reply naming the problem). It runs in this queryable's worker thread. Work that
+        takes long (a trajectory check, planning) must not hold that worker: the handler
+        then returns a :class:`~concurrent.futures.Future` of the reply and completes it
+        from another thread; the worker goes on to the next query at once and the reply
+        (or the error the future holds, mapped like a raised one) is sent when the future
+        is done. A future that is cancelled is answered ``busy``.
         """
         qos = keys.qos_for(key)
         limit = max_bytes if max_bytes is not None else qos.max_bytes
@@ -477,30 +491,49 @@ class Service:
         key: str,
         q: _BoundedQueue,
         request: type[Req],
-        handler: Callable[[Req], BaseModel],
+        handler: Callable[[Req], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
     ) -> None:
         for query in _items(q):
-            with query:
-                self._answer(key, query, request, handler, limit, allow_empty)
+            deferred = self._answer(key, query, request, handler, limit, allow_empty)
+            if deferred is None:
+                query.drop()  # the final reply
+                continue
+            # the query stays open (the callback holds it) until its future is done
+            deferred.add_done_callback(functools.partial(self._finish, key, query))
+
+    def _finish(self, key: str, query: zenoh.Query, fut: Future[BaseModel]) -> None:
+        """Answer a deferred query (in whichever thread completed its future)."""
+        try:
+            if fut.cancelled():
+                self._reject(query, key, ErrorCode.BUSY, "the request was cancelled")
+                return
+            exc = fut.exception()
+            if exc is None:
+                self._send(key, query, fut.result())
+            else:
+                self._fail(key, query, exc)
+        finally:
+            query.drop()  # type: ignore[no-untyped-call]
 
     def _answer(
         self,
         key: str,
         query: zenoh.Query,
         request: type[Req],
-        handler: Callable[[Req], BaseModel],
+        handler: Callable[[Req], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
-    ) -> None:
+    ) -> Future[BaseModel] | None:
+        """Validate and handle one query; the future of a deferred reply, else None."""
         self.counters.inc(key, "received")
         payload = query.payload
         size = 0 if payload is None else len(payload)
         if size > limit:  # refused before copying it out of Zenoh's buffer
             self._reject(query, key, ErrorCode.OVERSIZED, f"payload of {size} bytes; the "
                          f"limit on {key} is {limit}")  # fmt: skip
-            return
+            return None
         data = payload.to_bytes() if payload is not None else b""
         if not data and allow_empty:
             data = b"{}"
@@ -510,27 +543,35 @@ class Service:
             text, path = msgs.describe_error(exc)
             self._reject(query, key, ErrorCode.INVALID_PAYLOAD,
                          f"invalid {request.__name__}: {text}", path)  # fmt: skip
-            return
+            return None
         try:
             reply = handler(req)
-        except RequestError as exc:
-            self._reject(query, key, exc.code, str(exc), exc.field)
-            return
-        except ValueError as exc:
-            self._reject(query, key, ErrorCode.INVALID_REQUEST, str(exc))
-            return
-        except Exception:  # a bug in the handler: reply, log the traceback, keep serving
-            log.exception("%s: handler for %s failed", self.name, key)
-            self.counters.inc(key, "errors")
-            _reply_error(query, key, ErrorCode.INTERNAL, f"{self.name} failed to handle the "
-                         "request (see its log)")  # fmt: skip
-            return
+        except Exception as exc:  # noqa: BLE001 - mapped: a refusal, or a bug (traceback logged)
+            self._fail(key, query, exc)
+            return None
+        if isinstance(reply, Future):
+            return reply
+        self._send(key, query, reply)
+        return None
+
+    def _send(self, key: str, query: zenoh.Query, reply: BaseModel) -> None:
         try:
             query.reply(key, msgs.encode(reply), encoding=msgs.encoding_of(type(reply)))
         except zenoh.ZError as exc:
             log.warning("%s: could not reply on %s: %s", self.name, key, exc)
             return
         self.counters.inc(key, "handled")
+
+    def _fail(self, key: str, query: zenoh.Query, exc: BaseException) -> None:
+        """Answer a handler's exception: a :class:`RequestError` with its code; anything
+        else is a bug, logged with its traceback and answered ``internal``."""
+        if isinstance(exc, RequestError):
+            self._reject(query, key, exc.code, str(exc), exc.field)
+            return
+        log.error("%s: handler for %s failed", self.name, key, exc_info=exc)
+        self.counters.inc(key, "errors")
+        _reply_error(query, key, ErrorCode.INTERNAL, f"{self.name} failed to handle the "
+                     "request (a bug; see its log)")  # fmt: skip
 
     def _warn(self, key: str, fmt: str, *args: Any) -> None:
         """A warning about bad input on ``key``, at most :data:`WARNINGS_PER_S` per second
@@ -589,7 +630,7 @@ class Service:
                 continue
             try:
                 handler(msg, sample_key)
-            except ValueError as exc:
+            except RequestError as exc:
                 self.counters.inc(key, "rejected")
                 self._warn(key, "%s: rejected sample on %s: %s", self.name, sample_key, exc)
                 continue

@@ -115,7 +115,7 @@ class Executor:
     def on_state(self, st: m.RobotState, _key: str) -> None:
         why = implausible_state(np.array(st.q), np.array(st.ee_position))
         if why is not None:
-            raise ValueError(f"robot state refused: {why}")
+            raise RequestError(f"robot state refused: {why}")
         self._q_now = np.array(st.q)
 
     def _on_robot_alive(self, _name: str, alive: bool) -> None:  # zenoh thread: never block

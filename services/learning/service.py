@@ -115,14 +115,14 @@ class Learning:
     def on_state(self, st: m.RobotState, _key: str) -> None:
         why = logic.implausible_state(st)
         if why is not None:
-            raise ValueError(f"robot state refused: {why}")  # counted as rejected
+            raise RequestError(f"robot state refused: {why}")  # counted as rejected
         run = self.run
         if run is None or st.execution_id != run.execution_id:
             return
         with self._samples_lock:
             last = run.samples.t[-1] if run.samples.t else None
             if last is not None and st.sim_time_s > last + MAX_STATE_GAP_S:
-                raise ValueError(f"robot state refused: robot time {st.sim_time_s:.6g} s is "
+                raise RequestError(f"robot state refused: robot time {st.sim_time_s:.6g} s is "
                                  f"{st.sim_time_s - last:.3g} s after the run's previous "
                                  "state")  # fmt: skip
             run.samples.append(

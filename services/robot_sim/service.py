@@ -267,7 +267,10 @@ class RobotSim:
 
     def on_script(self, req: OperatorScript) -> OperatorScriptReply:
         """Give the simulated operator a path to teach or to correct toward (or cancel)."""
-        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        try:
+            config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        except ValueError as exc:
+            raise RequestError(str(exc)) from None
         path = None if req.path is None else req.path.trajectory
         if path is not None and path.dims != 3:
             raise RequestError(f"the path must be 3-D, got {path.dims} columns", field="path")

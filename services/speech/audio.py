@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from lap_common.bus.runtime import RequestError
+
 #: Below the model's 16 kHz, upsampled speech lacks the 4-8 kHz band the model uses:
 #: measured at 8 kHz, "녹화 시작" (record) came out as "녹화 종료" (stop-record). Refused.
 MIN_RATE_HZ = 16000
@@ -26,7 +28,7 @@ MAX_WAV_S = 3600.0
 Pcm = NDArray[np.int16]
 
 
-class AudioError(ValueError):
+class AudioError(RequestError):
     """Audio the recogniser cannot use; the message names the problem."""
 
 

@@ -31,9 +31,11 @@ def service(cfg: zenoh.Config) -> Iterator[Service]:
         if req.mode is m.RobotMode.FREE_DRIVE:
             raise RequestError("free-drive is not allowed while executing", field="mode")
         if req.speed_scale == 0.25:
-            raise ValueError("speed_scale 0.25 is outside the robot's limits")
+            raise RequestError("speed_scale 0.25 is outside the robot's limits")
         if req.speed_scale == 0.125:
             raise ZeroDivisionError("a bug")  # the runtime must survive this
+        if req.speed_scale == 0.375:
+            np.zeros(3) @ np.zeros(4)  # numpy's shape error: a bug, not the client's fault
         return m.ModeReply(mode=req.mode, previous=m.RobotMode.POSITION)
 
     def on_exec(req: m.ExecuteRequest) -> m.ExecuteReply:
@@ -45,7 +47,9 @@ def service(cfg: zenoh.Config) -> Iterator[Service]:
 
     def on_state(msg: m.RobotState, key: str) -> None:
         if msg.seq == 13:
-            raise ValueError("unlucky sample")
+            raise RequestError("unlucky sample")
+        if msg.seq == 14:
+            raise ValueError("a bug in the handler")  # not a refusal: counted as an error
         received.append(msg)
 
     with svc:
@@ -90,6 +94,7 @@ GARBAGE: list[tuple[str, bytes | None, str, str | None]] = [
     ("refused", b'{"mode": "free_drive"}', "invalid_request", "mode"),
     ("out of limits", b'{"mode": "position", "speed_scale": 0.25}', "invalid_request", None),
     ("handler bug", b'{"mode": "position", "speed_scale": 0.125}', "internal", None),
+    ("numpy bug", b'{"mode": "position", "speed_scale": 0.375}', "internal", None),
 ]  # fmt: skip
 
 
@@ -139,7 +144,8 @@ def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Se
     try:
         pub.put(b"garbage")
         pub.put(b'{"schema_version": 2}')
-        pub.put(m.encode(state.model_copy(update={"seq": 13})))  # handler raises ValueError
+        pub.put(m.encode(state.model_copy(update={"seq": 13})))  # handler refuses it
+        pub.put(m.encode(state.model_copy(update={"seq": 14})))  # handler has a bug
         pub.put(m.encode(state))
         deadline = time.monotonic() + 5.0
         while not service.received and time.monotonic() < deadline:  # type: ignore[attr-defined]
@@ -147,9 +153,72 @@ def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Se
     finally:
         pub.undeclare()
     assert service.received == [state]  # type: ignore[attr-defined]
-    assert service.counters.get("received", STATE) == 4
+    assert service.counters.get("received", STATE) == 5
     assert service.counters.get("rejected", STATE) == 3
+    assert service.counters.get("errors", STATE) == 1
     assert service.counters.get("handled", STATE) == 1
+
+
+def test_deferred_replies_free_the_worker(cfg: zenoh.Config, session: zenoh.Session) -> None:
+    """A handler returning a Future does not hold its queryable's worker: a second query
+    on the same key is answered while the first one's work goes on, and the first is
+    answered (reply or mapped error) when its future completes."""
+    from concurrent.futures import Future
+
+    key = "lap/test/rt/deferred"
+    release = threading.Event()
+    pending: list[Future[m.ModeReply]] = []
+
+    def work(fut: Future[m.ModeReply], req: m.ModeRequest) -> None:
+        release.wait(10.0)
+        if req.speed_scale == 0.5:
+            fut.set_exception(RequestError("refused later", field="speed_scale"))
+        elif req.speed_scale == 0.75:
+            fut.set_exception(KeyError("a bug later"))
+        else:
+            fut.set_result(m.ModeReply(mode=req.mode, previous=m.RobotMode.POSITION))
+
+    def on_mode(req: m.ModeRequest) -> m.ModeReply | Future[m.ModeReply]:
+        if req.speed_scale is None:  # answered at once
+            return m.ModeReply(mode=req.mode, previous=m.RobotMode.IMPEDANCE)
+        fut: Future[m.ModeReply] = Future()
+        pending.append(fut)
+        threading.Thread(target=work, args=(fut, req), daemon=True).start()
+        return fut
+
+    svc = Service("rt-deferred", config=cfg)
+    results: dict[float, object] = {}
+
+    def ask(scale: float) -> None:
+        req = m.ModeRequest(mode=m.RobotMode.IMPEDANCE, speed_scale=scale)
+        try:
+            results[scale] = request(session, key, req, m.ModeReply, timeout=20.0)
+        except RemoteError as exc:
+            results[scale] = exc.reply
+
+    with svc:
+        svc.queryable(key, m.ModeRequest, on_mode)
+        time.sleep(0.2)
+        askers = [threading.Thread(target=ask, args=(s,)) for s in (0.25, 0.5, 0.75)]
+        for a in askers:
+            a.start()
+        deadline = time.monotonic() + 10.0
+        while len(pending) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(pending) == 3  # all three reached the handler: none waits for another
+        quick = request(session, key, m.ModeRequest(mode=m.RobotMode.POSITION), m.ModeReply)
+        assert quick.previous is m.RobotMode.IMPEDANCE  # served while three are pending
+        release.set()
+        for a in askers:
+            a.join(20.0)
+        assert isinstance(results[0.25], m.ModeReply)
+        refused = results[0.5]
+        assert isinstance(refused, m.ErrorReply)
+        assert refused.code is m.ErrorCode.INVALID_REQUEST and refused.field == "speed_scale"
+        bug = results[0.75]
+        assert isinstance(bug, m.ErrorReply) and bug.code is m.ErrorCode.INTERNAL
+        assert svc.counters.get("handled", key) == 2
+        assert svc.counters.get("errors", key) == 1
 
 
 def test_a_flood_of_bad_samples_is_counted_in_full_but_logged_sparingly(
