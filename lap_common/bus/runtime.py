@@ -410,6 +410,20 @@ class Service:
         self._add(_Entity(key, pub.undeclare))
         return pub
 
+    def put(self, key: str, msg: BaseModel) -> None:
+        """Publish one message on a key of its own (e.g. ``lap/robot/execution/<id>``),
+        with the QoS the key table gives that key."""
+        qos = keys.qos_for(key)
+        self.session.put(
+            key,
+            msgs.encode(msg),
+            encoding=msgs.encoding_of(type(msg)),
+            congestion_control=qos.congestion,
+            priority=qos.priority,
+            express=qos.express,
+        )
+        self.counters.inc(key, "published")
+
     def queryable(
         self,
         key: str,
