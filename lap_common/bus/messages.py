@@ -19,7 +19,6 @@ from __future__ import annotations
 import binascii
 import enum
 import math
-import re
 from functools import cached_property
 from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, cast
 
@@ -46,12 +45,8 @@ SCHEMA_VERSION = 1
 _CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=False)
 
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")]
-Vec3 = Annotated[tuple[float, float, float], Field(description="x, y, z")]
 Quaternion = Annotated[
     tuple[float, float, float, float], Field(description="unit quaternion w, x, y, z")
-]
-Joints7 = Annotated[
-    tuple[float, float, float, float, float, float, float], Field(description="joints 1..7")
 ]
 
 # Physical sanity bounds: far beyond any LAP robot, sensor or hand, so that a value past
@@ -973,9 +968,6 @@ def describe_error(exc: ValidationError) -> tuple[str, str | None]:
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     where = f"{path}: " if path else ""
     return f"{where}{msg}{got}{more}", path
-
-
-_TAG = re.compile(r"^[a-z]+$")
 
 
 def _is_union_tag(part: object) -> bool:

@@ -271,9 +271,6 @@ class RecordingData:
     def entities(self) -> list[str]:
         return sorted(self._rows)
 
-    def components(self, entity: str) -> list[str]:
-        return sorted(self._rows.get(_norm(entity), {}))
-
     def _chunks(
         self, entity: str, component: str
     ) -> list[tuple[dict[str, NDArray[Any]], list[Any]]]:

@@ -226,10 +226,6 @@ class TypedPublisher(Generic[MsgT]):
         self._pub.put(msgs.encode(msg))
         self._service.counters.inc(self.key, "published")
 
-    def put_bytes(self, data: bytes) -> None:
-        """Publish pre-encoded bytes (benchmarks, and forwarding what was already validated)."""
-        self._pub.put(data)
-
     def undeclare(self) -> None:
         self._pub.undeclare()  # type: ignore[no-untyped-call]
 

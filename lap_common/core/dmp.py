@@ -313,11 +313,6 @@ class DMP:
     def dims(self) -> int:
         return int(self.y0.shape[0])
 
-    @property
-    def n_samples(self) -> int:
-        """Samples of the default rollout (the demonstration's count)."""
-        return round(self.duration_s / self.dt_s) + 1
-
     def forcing_term(self, u: FloatArray) -> FloatArray:
         """Forcing term over normalised time ``u`` (phase ``exp(-alpha_x u)``), (n, d)."""
         return self.forcing(u, self.params)

@@ -10,7 +10,6 @@ unknown grammar words.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import unicodedata
@@ -154,8 +153,3 @@ def load_pack(language: str) -> LanguagePack:
             return load_pack_file(path)
     have = ", ".join(available_languages()) or "none"
     raise PackError(f"no language pack for {language!r} (available: {have})")
-
-
-def dump_pack(pack: LanguagePack) -> str:
-    """The pack as JSON text (what ``lap commands --lang X`` shows in full)."""
-    return json.dumps(pack.model_dump(mode="json"), ensure_ascii=False, indent=2)
