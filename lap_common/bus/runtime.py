@@ -664,6 +664,74 @@ class Service:
         return request(self.session, key, msg, reply, timeout=timeout)
 
 
+class Subscription(Generic[MsgT]):
+    """A client's typed subscription: Zenoh's callback only hands the sample to a bounded
+    queue; a worker thread decodes it and calls ``handler(msg, key)``.
+
+    For tools that are no service (the demo, benches, reliability scenarios): the same
+    rule as :meth:`Service.subscribe` — a Zenoh callback never decodes, blocks or raises.
+    A sample that does not decode is counted in :attr:`rejected` and skipped. Close it
+    (or use it as a context manager) before closing the session.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        message: type[MsgT],
+        handler: Callable[[MsgT, str], None],
+        *,
+        queue_size: int | None = None,
+    ) -> None:
+        qos = keys.qos_for(key)
+        self.key = key
+        self.rejected = 0
+        self.dropped = 0
+        self._q = _BoundedQueue(queue_size or qos.queue, qos.queue_bytes)
+        self._message = message
+        self._handler = handler
+        self._limit = qos.max_bytes
+        self._worker = threading.Thread(target=self._work, name=f"sub:{key}", daemon=True)
+        self._worker.start()
+        self._sub = session.declare_subscriber(key, _direct(self._offer))
+
+    def _offer(self, sample: zenoh.Sample) -> None:  # zenoh thread: never block, never raise
+        if not self._q.offer(sample, len(sample.payload)):
+            self.dropped += 1
+
+    def _work(self) -> None:
+        for sample in _items(self._q):
+            if len(sample.payload) > self._limit:
+                self.rejected += 1
+                continue
+            try:
+                msg = self._message.model_validate_json(sample.payload.to_bytes())
+            except ValidationError as exc:
+                self.rejected += 1
+                log.warning(
+                    "rejected sample on %s: %s", sample.key_expr, msgs.describe_error(exc)[0]
+                )
+                continue
+            try:
+                self._handler(msg, str(sample.key_expr))
+            except RequestError as exc:
+                self.rejected += 1
+                log.warning("rejected sample on %s: %s", sample.key_expr, exc)
+            except Exception:  # a bug in the handler: log the traceback, keep receiving
+                log.exception("handler for %s failed", sample.key_expr)
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        self._q.put(_STOP)
+        self._worker.join(timeout=5.0)
+
+    def __enter__(self) -> Subscription[MsgT]:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def request(
     session: zenoh.Session,
     key: str,

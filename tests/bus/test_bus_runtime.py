@@ -376,3 +376,28 @@ def test_service_recording_is_opened_on_use_and_finalised(
         assert svc.recording is svc.recording
     path = Path(str(clean_env)) / "recordings" / "svc-rec" / "rec-test.rrd"
     assert recording.read_rrd([path]).texts() == ["hello"]
+
+
+def test_a_client_subscription_decodes_off_the_zenoh_thread(session: zenoh.Session) -> None:
+    from lap_common.bus.runtime import Subscription
+
+    key = "lap/test/rt/client-sub"
+    got: list[tuple[str, threading.Thread]] = []
+    state = examples()[m.RobotState]
+
+    def handler(msg: m.RobotState, k: str) -> None:
+        if msg.seq == 7:
+            raise KeyError("a bug in the handler")  # logged; the worker goes on
+        got.append((k, threading.current_thread()))
+
+    with Subscription(session, key, m.RobotState, handler) as sub:
+        time.sleep(0.1)
+        session.put(key, b"garbage")
+        session.put(key, m.encode(state.model_copy(update={"seq": 7})))
+        session.put(key, m.encode(state))
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert [k for k, _ in got] == [key]
+    assert got[0][1].name == f"sub:{key}"  # decoded and handled in the subscription's worker
+    assert sub.rejected == 1

@@ -31,7 +31,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import request
+from lap_common.bus.runtime import Subscription, request
 from lap_common.bus.zenoh_config import client_config, credentials_env
 from lap_common.core.dmp import min_jerk
 from lap_common.core.examples import (
@@ -143,35 +143,36 @@ class Demo:
         self.results: dict[str, m.ExecutionResult] = {}
         self._state: m.RobotState | None = None
         self._lock = threading.Lock()
-        self._subs = [
-            self.session.declare_subscriber(keys.LEARNING_EVENT, self._on_event),
-            self.session.declare_subscriber(keys.SPEECH_COMMAND, self._on_command),
-            self.session.declare_subscriber(keys.ROBOT_STATE, self._on_state),
-            self.session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on_result),
+        # Zenoh's callbacks only hand samples over; workers decode them
+        self._subs: list[Subscription[Any]] = [
+            Subscription(self.session, keys.LEARNING_EVENT, m.LearningEvent, self._on_event),
+            Subscription(self.session, keys.SPEECH_COMMAND, m.SpeechCommand, self._on_command),
+            Subscription(self.session, keys.ROBOT_STATE, m.RobotState, self._on_state),
+            Subscription(
+                self.session, keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self._on_result
+            ),
         ]
 
     def close(self) -> None:
         for sub in self._subs:
-            sub.undeclare()  # type: ignore[no-untyped-call]
+            sub.close()
         self.audio.undeclare()
         self.session.close()  # type: ignore[no-untyped-call]
 
     # ------------------------------------------------------------ streams
 
-    def _on_event(self, sample: zenoh.Sample) -> None:
-        self.events.put(m.decode(m.LearningEvent, sample.payload.to_bytes()))
+    def _on_event(self, ev: m.LearningEvent, _key: str) -> None:
+        self.events.put(ev)
 
-    def _on_command(self, sample: zenoh.Sample) -> None:
+    def _on_command(self, cmd: m.SpeechCommand, _key: str) -> None:
         with self._lock:
-            self.heard.append(m.decode(m.SpeechCommand, sample.payload.to_bytes()))
+            self.heard.append(cmd)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        st = m.decode(m.RobotState, sample.payload.to_bytes())
+    def _on_state(self, st: m.RobotState, _key: str) -> None:
         with self._lock:
             self._state = st
 
-    def _on_result(self, sample: zenoh.Sample) -> None:
-        res = m.decode(m.ExecutionResult, sample.payload.to_bytes())
+    def _on_result(self, res: m.ExecutionResult, _key: str) -> None:
         with self._lock:
             self.results[res.execution_id] = res
 
