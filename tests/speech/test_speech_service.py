@@ -40,16 +40,41 @@ def bus(speech_service) -> Iterator[tuple[zenoh.Session, queue.SimpleQueue[m.Spe
         session.close()
 
 
-def _drain(q: queue.SimpleQueue[m.SpeechCommand], wait_s: float) -> list[m.SpeechCommand]:
-    out, deadline = [], time.monotonic() + wait_s
+def _counters(session: zenoh.Session) -> dict[str, int]:
+    return request(session, keys.status("speech"), None, m.StatusInfo, timeout=5.0).counters
+
+
+def _settled(session: zenoh.Session, timeout: float = 60.0) -> dict[str, int]:
+    """The speech service's counters once it has taken every audio chunk it received
+    and the count stopped growing (not a fixed sleep: the machine may be loaded)."""
+    deadline = time.monotonic() + timeout
+    last: dict[str, int] = {}
+    key = keys.AUDIO_ALL
     while time.monotonic() < deadline:
+        c = _counters(session)
+        done = sum(c.get(f"{key}:{w}", 0) for w in ("handled", "rejected", "errors", "dropped"))
+        if done >= c.get(f"{key}:received", 0) and c == last:
+            return c
+        last = c
+        time.sleep(0.1)
+    raise AssertionError(f"the speech service did not settle within {timeout:g} s: {last}")
+
+
+def _drain(
+    q: queue.SimpleQueue[m.SpeechCommand], expect: int, timeout: float = 60.0
+) -> list[m.SpeechCommand]:
+    """The commands published: waits for ``expect`` of them (at most ``timeout``), then
+    half a second more for any that should not be there."""
+    out: list[m.SpeechCommand] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < expect and time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            out.append(q.get(timeout=0.05))
+    quiet = time.monotonic() + 0.5
+    while time.monotonic() < quiet:
         with contextlib.suppress(queue.Empty):
             out.append(q.get(timeout=0.05))
     return out
-
-
-def _counters(session: zenoh.Session) -> dict[str, int]:
-    return request(session, keys.status("speech"), None, m.StatusInfo, timeout=5.0).counters
 
 
 def test_commands_over_zenoh_and_nothing_else(bus, speech_service) -> None:  # type: ignore[no-untyped-def]
@@ -64,7 +89,7 @@ def test_commands_over_zenoh_and_nothing_else(bus, speech_service) -> None:  # t
     pcm = np.concatenate([p.pcm for p in parts])
     t0 = time.time()
     stream_pcm(pub, pcm, rate, realtime=False)  # the service needs no pacing
-    cmds = _drain(got, 2.0)
+    cmds = _drain(got, 2)
     assert [(c.command, c.phrase) for c in cmds] == [
         (m.VoiceCommand.HALT, "비상 정지"),
         (m.VoiceCommand.RECORD, "녹화 시작"),
@@ -82,7 +107,7 @@ def test_an_unfinished_utterance_is_flushed_when_the_source_goes_quiet(bus) -> N
     pub = AudioPublisher(session, "t2")
     a = synth.synthesize("위치 모드", "ko")  # no trailing silence: the stream just stops
     stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
-    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.POSITION]
+    assert [c.command for c in _drain(got, 1)] == [m.VoiceCommand.POSITION]
 
 
 def test_bad_chunks_are_rejected_and_counted_and_the_service_keeps_running(bus) -> None:  # type: ignore[no-untyped-def]
@@ -110,35 +135,33 @@ def test_bad_chunks_are_rejected_and_counted_and_the_service_keeps_running(bus) 
     ]
     for data in bad:
         pub.put_raw(data)
-    time.sleep(0.5)
-    after = _counters(session)
+    after = _settled(session)
     key = keys.AUDIO_ALL
     assert after.get(f"{key}:rejected", 0) - before.get(f"{key}:rejected", 0) == len(bad)
     # Still serving: a command on the same source right after the garbage.
     a = synth.speak("취소 해")
     stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
-    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.UNDO]
+    assert [c.command for c in _drain(got, 1)] == [m.VoiceCommand.UNDO]
     # A sequence gap is counted as lost audio (the recogniser goes on).
     pub.seq += 5
     pub.put(np.zeros(1600, np.int16), a.sample_rate_hz)
-    time.sleep(0.3)
-    assert _counters(session).get(f"{keys.audio('t3')}:lost", 0) >= 1
+    assert _settled(session).get(f"{keys.audio('t3')}:lost", 0) >= 1
     # A repeated seq is rejected; a seq going back means the source restarted: new stream.
-    rejected = _counters(session).get(f"{keys.AUDIO_ALL}:rejected", 0)
+    rejected = _settled(session).get(f"{keys.AUDIO_ALL}:rejected", 0)
     pub.seq -= 1
     pub.put(np.zeros(1600, np.int16), a.sample_rate_hz)
-    time.sleep(0.3)
-    assert _counters(session).get(f"{keys.AUDIO_ALL}:rejected", 0) == rejected + 1
+    assert _settled(session).get(f"{keys.AUDIO_ALL}:rejected", 0) == rejected + 1
     pub.seq = 0
     stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
-    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.UNDO]
+    assert [c.command for c in _drain(got, 1)] == [m.VoiceCommand.UNDO]
 
 
 def test_noise_on_the_stream_gives_no_command(bus) -> None:  # type: ignore[no-untyped-def]
     session, got = bus
     pub = AudioPublisher(session, "t4")
     stream_pcm(pub, synth.noise(4.0, 16000, -20.0, seed=5, kind="babble"), 16000, realtime=False)
-    assert _drain(got, 1.0) == []
+    _settled(session)
+    assert _drain(got, 0) == []
 
 
 def test_lap_mic_publishes_a_wav_file(bus, speech_service, speech_dir) -> None:  # type: ignore[no-untyped-def]
@@ -168,7 +191,7 @@ def test_lap_mic_publishes_a_wav_file(bus, speech_service, speech_dir) -> None: 
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["key"] == "lap/audio/cli" and summary["chunks"] > 10
-    cmds = _drain(got, 1.5)
+    cmds = _drain(got, 1)
     assert [(c.command, c.source) for c in cmds] == [(m.VoiceCommand.PRODUCE, "cli")]
 
 
@@ -199,7 +222,7 @@ def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  
     pub = AudioPublisher(session, "t5")
     a = synth.speak("멈춰 멈춰")
     stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
-    assert [c.command for c in _drain(got, 1.5)] == [m.VoiceCommand.HALT]
+    assert [c.command for c in _drain(got, 1)] == [m.VoiceCommand.HALT]
     path = speech_service.recordings / speech_service.session_id / "speech.rrd"
     deadline = time.monotonic() + 10
     texts: list[str] = []
