@@ -52,11 +52,12 @@ def _settled(session: zenoh.Session, timeout: float = 60.0) -> dict[str, int]:
     key = keys.AUDIO_ALL
     while time.monotonic() < deadline:
         c = _counters(session)
+        audio = {k: v for k, v in c.items() if k.startswith("lap/audio/")}
         done = sum(c.get(f"{key}:{w}", 0) for w in ("handled", "rejected", "errors", "dropped"))
-        if done >= c.get(f"{key}:received", 0) and c == last:
+        if done >= c.get(f"{key}:received", 0) and audio == last:
             return c
-        last = c
-        time.sleep(0.1)
+        last = audio
+        time.sleep(0.2)
     raise AssertionError(f"the speech service did not settle within {timeout:g} s: {last}")
 
 
