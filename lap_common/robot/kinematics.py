@@ -59,7 +59,7 @@ IK_TOLERANCE = 1e-7
 #: The path IK solves one after the other samples this far apart along the path, m ...
 COARSE_STEP_M = 0.05
 #: ... at most this many (a very long or jagged path: farther apart).
-MAX_COARSE = 2000
+MAX_COARSE = 1000
 #: Then, batched, samples this many times closer (seeded from the coarse solutions);
 #: then all the others (seeded from those).
 REFINE = 10
