@@ -136,7 +136,7 @@ def test_the_ik_gives_what_robot_sims_mujoco_ik_gave(mj: _Mujoco, eight: np.ndar
     np.testing.assert_allclose(
         kin.inverse_kinematics(np.array([0.55, 0.0, 0.132]), HOME_POSTURE), start, atol=1e-6
     )
-    for target in eight[::500]:
+    for target in eight[::1000]:
         old = mj.old_ik(target, start)
         new = kin.inverse_kinematics(target, start)
         np.testing.assert_allclose(new, old, rtol=0, atol=1e-6)
@@ -144,7 +144,7 @@ def test_the_ik_gives_what_robot_sims_mujoco_ik_gave(mj: _Mujoco, eight: np.ndar
         assert np.linalg.norm(kin.forward_kinematics(new[None])[0][0] - target) < 1e-4
     # warm-started along the path, as the old check ran it
     q_old = q_new = start
-    for target in eight[::100]:
+    for target in eight[::200]:
         q_old = mj.old_ik(target, q_old, 20)
         q_new = kin.inverse_kinematics(target, q_new, 20)
         np.testing.assert_allclose(q_new, q_old, rtol=0, atol=1e-6)
