@@ -46,8 +46,10 @@ SPEECH_COMMAND = "lap/speech/command"
 LEARNING_COMMAND = "lap/learning/command"
 #: Learning events (a new skill version exists).
 LEARNING_EVENT = "lap/learning/event"
-#: Production (phase 3): run a skill feed-forward, or halt.
+#: Production (phase 3): run a skill feed-forward, halt, status (answered at once).
 PRODUCTION_COMMAND = "lap/production/command"
+#: Production progress and results: a run's plan, each cycle, its end (ProductionEvent).
+PRODUCTION_EVENT = "lap/production/event"
 # -------------------------------------------------------------- services
 #: Liveliness tokens of all services.
 ALIVE_ALL = "lap/alive/*"
@@ -182,7 +184,9 @@ KEYS: tuple[KeySpec, ...] = (
             "executor, clients, Rerun", RESULT, "a version was created / state changed / rejected"),
     KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",
             "clients, lap CLI, learning", "executor", BULK_COMMAND,
-            "run a skill in production, halt, status"),
+            "run a skill in production (answered at once), halt, status"),
+    KeySpec(PRODUCTION_EVENT, "pubsub", "ProductionEvent", None, "executor",
+            "lap demo, clients, Rerun", RESULT, "a run's plan, each cycle, its end or failure"),
     KeySpec("lap/alive/<service>", "liveliness", "-", None, "every service",
             "lap status, lap up", CONTROL, "held while the service runs"),
     KeySpec("lap/status/<service>", "query", "StatusRequest", "StatusInfo", "every service",

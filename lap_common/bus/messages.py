@@ -789,9 +789,21 @@ class LearningEvent(Message):
 # ============================================================== production
 
 
+#: A production run's state: ``idle`` (none yet), ``planning`` (fetching the skill and
+#: planning T), ``running`` (cycles under way, or about to start), and the end states
+#: ``completed`` (every cycle), ``stopped`` (halted during a cycle), ``cancelled`` (halted
+#: before the robot moved: while planning or waiting to start), ``failed`` (refused or
+#: could not be carried out; ``code`` and ``message`` say why).
+ProductionState = Literal["idle", "planning", "running", "completed", "stopped", "cancelled",
+                          "failed"]  # fmt: skip
+
+
 class ProductionCommand(Message):
-    """Phase 3: ``run`` a skill feed-forward, ``halt`` (stop the robot now), or ``status``
-    (the cycles of the latest runs)."""
+    """Phase 3: ``run`` a skill feed-forward, ``halt`` (stop the robot now and cancel a run
+    still being planned), or ``status`` (the latest run).
+
+    ``run`` is answered at once (state ``planning``); the plan, every cycle and the end of
+    the run are published as :class:`ProductionEvent` on ``lap/production/event``."""
 
     command: Literal["run", "halt", "status"] = "run"
     skill: Name | None = Field(default=None, description="required for run")
@@ -801,11 +813,20 @@ class ProductionCommand(Message):
         default=None,
         gt=0.0,
         le=10.0,
-        description="speed-up over the demonstration; default: the fastest within limits",
+        description="the speed-up over the demonstration's timing: each cycle takes the "
+        "demonstration's duration / speed. With scaling optimal it is reached exactly by the "
+        "time-optimal law with the path speed capped (never a slower cycle than asked); with "
+        "uniform every time is divided by speed. A speed the limits cannot reach is refused "
+        "(a failed event naming the binding limit and the fastest speed-up). Default: the "
+        "fastest within the limits",
     )
     margin: float = Field(default=0.8, gt=0.0, le=1.0, description="fraction of the limits")
-    scaling: Literal["optimal", "uniform"] = "optimal"
-    optimize_speed: bool = Field(default=True, description="false: the demonstration's timing")
+    scaling: Literal["optimal", "uniform"] = Field(
+        default="optimal", description="the time law: time-optimal along the path, or uniform"
+    )
+    optimize_speed: bool = Field(
+        default=True, description="false: the demonstration's own timing (speed 1, uniform)"
+    )
 
     @model_validator(mode="after")
     def _skill(self) -> Self:
@@ -815,38 +836,75 @@ class ProductionCommand(Message):
 
 
 class ProductionEvent(Message):
-    """One production cycle done (or stopped): what the robot did against T."""
+    """A production run's progress on ``lap/production/event``: ``planned`` (T is ready: its
+    figures), ``cycle`` (one cycle ended: what the robot did against T), ``finished`` (the
+    run ended: its state and why)."""
 
-    execution_id: Name
+    run_id: Name
+    kind: Literal["planned", "cycle", "finished"]
+    state: ProductionState = Field(description="the run's state after this event")
     skill: Name
-    version: int = Field(ge=1)
-    cycle: int = Field(ge=1)
-    cycles: int = Field(ge=1)
-    status: Literal["completed", "stopped", "failed"]
-    cycle_time_s: float = Field(ge=0.0)
-    speedup: float = Field(gt=0.0)
-    binding: str = ""
+    version: int | None = Field(default=None, ge=1, description="None if it never got one")
+    cycles: int = Field(ge=1, description="cycles asked for")
+    cycles_done: int = Field(default=0, ge=0, description="cycles completed so far")
+    # planned (repeated on every later event once known)
+    cycle_time_s: float | None = Field(default=None, ge=0.0)
+    speedup: float | None = Field(default=None, gt=0.0, description="vs the demonstration")
+    max_speedup: float | None = Field(
+        default=None, gt=0.0, description="the fastest the limits allow with this time law"
+    )
+    scaling: Literal["optimal", "uniform"] | None = None
+    binding: str = Field(default="", description="the limit that binds, e.g. 'A4 velocity'")
+    peak_velocity_ratio: float | None = Field(default=None, ge=0.0, description="of the limit")
+    peak_acceleration_ratio: float | None = Field(default=None, ge=0.0)
+    within_limits: bool | None = None
+    # cycle
+    cycle: int | None = Field(default=None, ge=1)
+    execution_id: Name | None = Field(default=None, description="the robot's execution")
+    status: Literal["completed", "stopped", "cancelled", "failed"] | None = Field(
+        default=None, description="the cycle's result"
+    )
     tracking_rms_mm: float | None = Field(default=None, ge=0.0)
     tracking_max_mm: float | None = Field(default=None, ge=0.0)
-    within_limits: bool = True
+    # failed / stopped / cancelled
+    code: ErrorCode | None = Field(
+        default=None,
+        description="failed: why it was refused (not_found: no such skill or version; "
+        "invalid_request: a speed out of reach, limits; busy: another owner's motion runs); "
+        "None when a service did not answer or the robot went away",
+    )
     message: str = ""
+    stamp_s: Stamp = Field(default=0.0, description="UNIX time of the event")
 
 
 class ProductionReply(Message):
-    execution_id: Name
-    result_key: str
-    duration_s: float = Field(ge=0.0, description="cycle time, s")
-    speedup: float = Field(gt=0.0, description="vs the demonstration's timing")
+    """``run``: accepted (state ``planning``, the run id); ``halt``: what it stopped or
+    cancelled; ``status``: the latest run (its plan once planned, the latest events)."""
+
+    run_id: Name | None = Field(default=None, description="the run concerned (None: none yet)")
+    state: ProductionState = "idle"
+    execution_id: Name | None = Field(
+        default=None, description="the robot execution running (halt: the one stopped)"
+    )
     skill: Name | None = None
     version: int | None = None
     cycles: int = 1
+    cycles_done: int = 0
+    duration_s: float | None = Field(default=None, ge=0.0, description="cycle time, s")
+    speedup: float | None = Field(default=None, gt=0.0, description="vs the demonstration")
+    max_speedup: float | None = Field(default=None, gt=0.0)
     binding: str = Field(default="", description="the limit that binds, e.g. 'A4 velocity'")
-    peak_velocity_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
-    peak_acceleration_ratio: float = Field(default=0.0, ge=0.0, description="of the limit")
-    within_limits: bool = True
-    halted: bool = Field(default=False, description="halt: the robot was moving")
-    running: bool = Field(default=False, description="a production run is in progress")
-    events: tuple[ProductionEvent, ...] = Field(default=(), description="status: latest cycles")
+    peak_velocity_ratio: float | None = Field(default=None, ge=0.0, description="of the limit")
+    peak_acceleration_ratio: float | None = Field(default=None, ge=0.0)
+    within_limits: bool | None = None
+    halted: bool = Field(
+        default=False,
+        description="halt: something was stopped or cancelled (a moving robot, "
+        "a run being planned or waiting to start)",
+    )
+    running: bool = Field(default=False, description="a production run is planning or running")
+    message: str = Field(default="", description="e.g. 'cancelled while planning'")
+    events: tuple[ProductionEvent, ...] = Field(default=(), description="status: latest events")
 
 
 # ============================================================== replies / services

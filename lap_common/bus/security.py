@@ -101,6 +101,7 @@ GRANTS: tuple[Grant, ...] = (
     Grant(keys.LEARNING_EVENT, ("learning",), ("executor", OPERATOR)),
     # learning forwards the voice command "produce" to the executor
     Grant(keys.PRODUCTION_COMMAND, (OPERATOR, "learning"), ("executor",)),
+    Grant(keys.PRODUCTION_EVENT, ("executor",), (OPERATOR,)),
     # presence is public to every authenticated role: robot-sim stops a motion whose
     # commander goes away, the executor watches robot-sim
     Grant("lap/alive/<service>", (SELF,), (EVERYONE,)),

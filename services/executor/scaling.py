@@ -14,12 +14,19 @@ timing ``s(t)`` gives joint velocities ``q' ṡ`` and accelerations ``q' s̈ + q
   than the uniform scaling, and checked afterwards by finite differences; a small
   safety factor is applied if the discretisation overshoots.
 
+A requested ``speed`` is the speed-up over the path's own timing (duration
+``s_end / speed``). It is never lowered silently: ``uniform`` divides every time by it;
+``optimal`` caps the time-optimal profile's ṡ at the level that gives exactly that
+duration (within the limits wherever the uncapped profile is); a speed beyond the
+fastest the law allows raises :class:`SpeedOutOfReachError` naming the binding limit.
+
 The limits are the robot layer's (:mod:`lap_common.robot.iiwa14`): the datasheet speeds
 and the project's chosen accelerations.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -41,7 +48,9 @@ class Scaling:
     """A time law ``s(t)`` for a path and its figures.
 
     s : (n,) path parameter (original times), t : (n,) new times (t[0] = 0);
-    speedup = s[-1] / t[-1]; binding = the limit that binds, e.g. ``'A4 velocity'``;
+    speedup = s[-1] / t[-1]; max_speedup = the fastest the limits allow with this law;
+    binding = the limit that binds, e.g. ``'A4 velocity'`` (``'requested speed (...)'``
+    when a speed was asked);
     peak_velocity / peak_acceleration = the largest |q̇|/V and |q̈|/A (not margin-scaled);
     within_limits = both peaks <= margin (+0.5 %).
     """
@@ -51,6 +60,7 @@ class Scaling:
     method: Method
     margin: float
     speedup: float
+    max_speedup: float
     binding: str
     peak_velocity: float
     peak_acceleration: float
@@ -135,10 +145,11 @@ def _sdd_bounds(q1: FloatArray, q2: FloatArray, x: float, amax: FloatArray) -> t
     return lo, hi
 
 
-def optimal_times(
+def optimal_speeds(
     s: FloatArray, q1: FloatArray, q2: FloatArray, vmax: FloatArray, amax: FloatArray
 ) -> FloatArray:
-    """Time-optimal times (n,) along the grid ``s`` within V and A (forward-backward)."""
+    """Time-optimal path speeds ṡ (n,) along the grid ``s`` within V and A, rest to rest
+    (forward-backward integration of x = ṡ²)."""
     n = s.size
     with np.errstate(divide="ignore", invalid="ignore"):
         xv = np.where(np.abs(q1) > 1e-12, (vmax / np.abs(q1)) ** 2, np.inf).min(axis=1)
@@ -159,9 +170,88 @@ def optimal_times(
         _, hi = _sdd_bounds(q1[i], q2[i], x[i], amax)
         reach = x[i] + 2.0 * ds[i] * max(hi, 0.0)
         x[i + 1] = min(x[i + 1], reach)
-    v = np.sqrt(np.maximum(x, 0.0))
-    dt = 2.0 * ds / np.maximum(v[:-1] + v[1:], 1e-12)
+    v: FloatArray = np.sqrt(np.maximum(x, 0.0))
+    return v
+
+
+def times_of(s: FloatArray, v: FloatArray) -> FloatArray:
+    """Times (n,) of the grid ``s`` (n,) passed at path speeds ``v`` (n,) (trapezoidal in
+    1/ṡ, exact for a piecewise constant s̈)."""
+    dt = 2.0 * np.diff(s) / np.maximum(v[:-1] + v[1:], 1e-12)
     return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def optimal_times(
+    s: FloatArray, q1: FloatArray, q2: FloatArray, vmax: FloatArray, amax: FloatArray
+) -> FloatArray:
+    """Time-optimal times (n,) along the grid ``s`` within V and A (forward-backward)."""
+    return times_of(s, optimal_speeds(s, q1, q2, vmax, amax))
+
+
+def capped_speeds(s: FloatArray, v: FloatArray, duration_s: float) -> FloatArray:
+    """The speeds ``min(v, c)`` whose duration is ``duration_s`` (>= that of ``v``).
+
+    Capping a time-optimal profile keeps it within the limits (where the cap holds, s̈ = 0
+    and |q̈| = |q''| ṡ² <= |q''| x_max <= A; elsewhere it is the optimal profile), and the
+    duration falls continuously and monotonically as c grows, so c is found by bisection.
+    """
+    if times_of(s, v)[-1] >= duration_s:
+        return v
+    lo, hi = 0.0, float(v.max())
+    for _ in range(100):
+        c = 0.5 * (lo + hi)
+        if times_of(s, np.minimum(v, c))[-1] > duration_s:
+            lo = c
+        else:
+            hi = c
+    return np.minimum(v, hi)
+
+
+def _capped(
+    s: FloatArray,
+    q: FloatArray,
+    q1: FloatArray,
+    q2: FloatArray,
+    v: FloatArray,
+    speed: float,
+    k: float,
+    factor: float,
+    margin: float,
+    V: FloatArray,
+    A: FloatArray,
+    vmax: FloatArray,
+    amax: FloatArray,
+) -> FloatArray:
+    """Times of the optimal profile ``v`` capped to last ``s[-1] / speed``, checked by finite
+    differences like the optimal one: where a cap's corner lies next to a steep stretch
+    (the stop at the end) the discrete check can overshoot a little; the profile is then
+    tightened (at most 5 times), else the uniform law at ``speed`` when it allows it."""
+    duration = float(s[-1] / speed)
+    t = times_of(s, capped_speeds(s, v, duration))
+    for _ in range(5):
+        pv, pa, _, _ = measure(t, q, vmax, amax)
+        over = max(pv / margin, pa / margin)
+        if over <= 1.005:
+            return t
+        factor /= over * 1.01
+        v = optimal_speeds(s, q1, q2, factor * V, factor * A)
+        if times_of(s, v)[-1] > duration:
+            break
+        t = times_of(s, capped_speeds(s, v, duration))
+    return s / speed if speed <= k else t
+
+
+class SpeedOutOfReachError(ValueError):
+    """A requested speed-up the limits do not allow (names the binding limit)."""
+
+    def __init__(self, asked: float, fastest: float, binding: str, method: Method, margin: float):
+        super().__init__(
+            f"speed {asked:g}x cannot be reached within {margin:g} of the limits ({method} "
+            f"scaling): the fastest is {fastest:.2f}x, {binding} binds"
+        )
+        self.asked = asked
+        self.fastest = fastest
+        self.binding = binding
 
 
 def time_scale(
@@ -174,29 +264,32 @@ def time_scale(
     vmax: FloatArray = JOINT_SPEED,
     amax: FloatArray = JOINT_ACCEL,
 ) -> Scaling:
-    """The fastest timing of the joint path ``q`` (n, 7) at ``s`` (n,) within margin·limits.
+    """A timing of the joint path ``q`` (n, 7) at ``s`` (n, path time, s) within margin·limits.
 
-    ``speed`` asks for a uniform speed-up instead (capped at the fastest uniform one).
+    ``speed`` None: the fastest with the law ``method``. Else the speed-up asked over the
+    path's own timing (duration ``(s[-1] - s[0]) / speed``): ``uniform``: ``s = speed·t``;
+    ``optimal``: the time-optimal profile with ṡ capped so that the duration is exactly
+    that. Raises :class:`SpeedOutOfReachError` when the law cannot reach ``speed`` within the
+    limits (a requested speed is never silently lowered).
     """
     if not 0.0 < margin <= 1.0:
         raise ValueError(f"margin must be in (0, 1], got {margin}")
+    if speed is not None and not (math.isfinite(speed) and speed > 0.0):
+        raise ValueError(f"speed must be a positive speed-up, got {speed}")
     s = np.asarray(s, dtype=float) - float(s[0])
     q1, q2 = derivatives(s, q)
     V, A = margin * vmax, margin * amax
     k, binding = uniform_factor(q1, q2, V, A)
-    if speed is not None or method == "uniform":
-        chosen = k if speed is None else min(speed, k)
-        if speed is not None and chosen < speed:
-            binding = f"{binding} (asked {speed:g}x, capped)"
-        elif speed is not None:
-            binding = "requested speed"
-        t = s / chosen
+    if method == "uniform":
         used: Method = "uniform"
+        fastest, fastest_binding = k, binding
+        t = s / (k if speed is None else speed)
     else:
         used = "optimal"
         factor = 1.0
         for _ in range(5):
-            t = optimal_times(s, q1, q2, factor * V, factor * A)
+            v = optimal_speeds(s, q1, q2, factor * V, factor * A)
+            t = times_of(s, v)
             pv, pa, _, _ = measure(t, q, vmax, amax)
             over = max(pv / margin, pa / margin)
             if over <= 1.005:
@@ -205,16 +298,28 @@ def time_scale(
         if t[-1] > s[-1] / k:  # never slower than the uniform scaling
             t = s / k
             used = "uniform"
-    pv, pa, jv, ja = measure(t, q, vmax, amax)
-    if used == "optimal":
-        binding = f"A{jv + 1} velocity" if pv >= pa else f"A{ja + 1} acceleration"
+        fastest = float(s[-1] / t[-1])
+        pv, pa, jv, ja = measure(t, q, vmax, amax)
+        if used == "optimal":
+            fastest_binding = f"A{jv + 1} velocity" if pv >= pa else f"A{ja + 1} acceleration"
+        else:
+            fastest_binding = binding
+        if speed is not None and speed <= fastest * (1.0 + 1e-9):
+            t = s / speed if used == "uniform" else _capped(s, q, q1, q2, v, speed, k, factor,
+                                                            margin, V, A, vmax, amax)  # fmt: skip
+    if speed is not None and speed > fastest * (1.0 + 1e-9):
+        raise SpeedOutOfReachError(speed, fastest, fastest_binding, method, margin)
+    pv, pa, _, _ = measure(t, q, vmax, amax)
     return Scaling(
         s=s,
         t=t,
         method=used,
         margin=margin,
         speedup=float(s[-1] / t[-1]),
-        binding=binding,
+        max_speedup=fastest,
+        binding=fastest_binding
+        if speed is None
+        else f"requested speed ({fastest_binding} allows {fastest:.2f}x)",
         peak_velocity=pv,
         peak_acceleration=pa,
         within_limits=bool(pv <= margin * 1.005 and pa <= margin * 1.005),

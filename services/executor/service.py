@@ -1,24 +1,32 @@
 """The production executor on the Zenoh backbone (phase 3).
 
-``run``: fetch the skill's version from the learning service, plan the fastest
-timing within the joint limits (:mod:`services.executor.scaling`), and execute it
-feed-forward in position mode for the requested number of cycles (in a thread: the
-reply comes at once with the plan; ``status`` returns the cycles done). ``halt``
-(query or voice command) stops the robot at once; it needs neither the learning
-service nor a run in progress.
+``run`` is answered at once (``accepted``: the run id, state ``planning``); the
+executor's own thread then fetches the skill's version from the learning service, plans
+the fastest timing within the joint limits (:mod:`services.executor.scaling`; or the
+requested speed-up, never less) and executes it feed-forward in position mode for the
+requested number of cycles. The plan, every cycle and the end of the run (or why it
+failed: a typed code and a message) are published on ``lap/production/event``;
+``status`` answers at any time with the latest run. ``halt`` (query or voice command)
+always wins: it cancels a run still being planned or waiting to start, and stops the
+robot at once; it needs neither the learning service nor a run in progress.
+
+Zenoh callbacks only hand items over: execution results arrive through one subscription
+on ``lap/robot/execution/*`` (decoded in the runtime's worker) and are dispatched by
+execution id to the cycle waiting for them. The executor never pre-empts another owner's
+motion: a robot that answers ``busy`` fails the cycle with a message naming it.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
@@ -33,7 +41,14 @@ log = logging.getLogger("lap.executor")
 PLAN_RATE_HZ = 50.0
 #: The trajectory sent to the robot, Hz.
 EXEC_RATE_HZ = 500.0
+#: How long a cycle waits for its result beyond 20x the motion's expected duration, s.
 RESULT_MARGIN_S = 30.0
+#: Timeout of the query to the learning service for the skill's trajectory, s.
+FETCH_TIMEOUT_S = 30.0
+#: Timeout of an execute query (the robot checks the trajectory before it replies), s.
+EXECUTE_TIMEOUT_S = 30.0
+#: The robot driver whose liveliness the executor watches.
+ROBOT = "robot-sim"
 #: The robot refuses a trajectory whose joints would move faster than this fraction of
 #: the datasheet speeds; plans stay 2 % below it.
 ROBOT_SPEED_FRACTION = VELOCITY_MARGIN
@@ -62,6 +77,9 @@ def plan(
 ) -> Plan:
     """Plan T for ``path`` (pure but for the IK callable).
 
+    ``speed`` (the speed-up over the path's own timing) with ``method`` as in
+    :func:`scaling.time_scale`: reached exactly, or :class:`scaling.SpeedOutOfReachError`.
+
     The joint limits are checked on the path sampled at :data:`PLAN_RATE_HZ` of its own
     time, and T is made from those very samples (linear between them), so that nothing
     between them (a wiggle the samples miss) runs faster than planned. The joint speeds
@@ -88,29 +106,77 @@ def tracking_error_mm(executed: Trajectory, target: Trajectory) -> tuple[float, 
     return float(np.sqrt(np.mean(err**2)) * 1000.0), float(err.max() * 1000.0)
 
 
+#: States in which a run holds the executor (a new ``run`` is refused as busy).
+ACTIVE: frozenset[m.ProductionState] = frozenset({"planning", "running"})
+
+
+@dataclass
+class _Run:
+    """One production run's bookkeeping (guarded by the executor's lock)."""
+
+    run_id: str
+    cmd: m.ProductionCommand
+    skill: str
+    state: m.ProductionState = "planning"
+    version: int | None = None
+    plan: Plan | None = None
+    cycles_done: int = 0
+    execution_id: str | None = None
+    message: str = ""
+    #: set by halt: nothing more is sent to the robot for this run
+    cancel: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def active(self) -> bool:
+        return self.state in ACTIVE
+
+
+class _CancelledError(Exception):
+    """The run was halted while it was being prepared (internal control flow)."""
+
+
 class Executor:
-    def __init__(self, svc: Service, ik: Any, seed: np.ndarray) -> None:
+    """Phase 3 on the bus: ``svc`` is a :class:`Service` (or anything with its API, e.g.
+    the in-process fake bus's), ``ik(target (3,) m, seed (7,) rad, iterations) -> q (7,)``
+    the robot's inverse kinematics, ``seed`` (7,) rad its posture when no state came yet."""
+
+    def __init__(
+        self,
+        svc: Service,
+        ik: Any,
+        seed: np.ndarray,
+        *,
+        result_margin_s: float = RESULT_MARGIN_S,
+        robot: str = ROBOT,
+    ) -> None:
         self.svc = svc
         self.ik = ik
         self.seed = seed
+        self.result_margin_s = result_margin_s
         self._lock = threading.Lock()
-        self._halt = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._run: _Run | None = None
+        self._runs = 0
         self._events: deque[m.ProductionEvent] = deque(maxlen=100)
         self._q_now: np.ndarray | None = None
-        self._runs = 0
-        self._halted_at = -1.0
-        svc.queryable(keys.PRODUCTION_COMMAND, m.ProductionCommand, self.on_command)
-        svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
-        svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state)
-        #: set while robot-sim's liveliness token is gone (a cycle in progress fails at once)
+        #: execution id -> the queue of the cycle waiting for its result
+        self._waiting: dict[str, queue.SimpleQueue[m.ExecutionResult]] = {}
+        #: set while the robot's liveliness token is gone (a cycle in progress fails at once)
         self._robot_lost = threading.Event()
-        svc.watch_alive(keys.alive("robot-sim"), self._on_robot_alive)
+        self._robot = robot
+        # everything a run needs is declared before the command queryable serves a run
+        self._pub = svc.publisher(keys.PRODUCTION_EVENT, m.ProductionEvent)
+        svc.subscribe(keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self.on_result)
+        svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state)
+        svc.watch_alive(keys.alive(robot), self._on_robot_alive)
+        svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
+        svc.queryable(keys.PRODUCTION_COMMAND, m.ProductionCommand, self.on_command)
 
     @property
     def running(self) -> bool:
-        t = self._thread
-        return t is not None and t.is_alive()
+        with self._lock:
+            return self._run is not None and self._run.active
+
+    # ---------------------------------------------------------------- streams (workers)
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
         why = implausible_state(np.array(st.q), np.array(st.ee_position))
@@ -118,39 +184,115 @@ class Executor:
             raise ValueError(f"robot state refused: {why}")
         self._q_now = np.array(st.q)
 
+    def on_result(self, res: m.ExecutionResult, key: str) -> None:
+        """Every execution result (decoded by the runtime's worker): to the cycle that
+        waits for it, if any (other owners' results are not ours)."""
+        if keys.last_chunk(key) != res.execution_id:
+            raise ValueError(f"the result on {key} names execution {res.execution_id!r}")
+        with self._lock:
+            waiting = self._waiting.get(res.execution_id)
+        if waiting is not None:
+            waiting.put(res)
+
     def _on_robot_alive(self, _name: str, alive: bool) -> None:  # zenoh thread: never block
         if alive:
             self._robot_lost.clear()
         else:
-            log.warning("robot-sim went away")
+            log.warning("%s went away", self._robot)
             self._robot_lost.set()
 
     def on_speech(self, cmd: m.SpeechCommand, _key: str) -> None:
         if cmd.command == m.VoiceCommand.HALT:
             self.halt("voice command halt")
 
+    # ---------------------------------------------------------------- commands
+
     def on_command(self, cmd: m.ProductionCommand) -> m.ProductionReply:
         if cmd.command == "halt":
             return self.halt("halt query")
         if cmd.command == "status":
-            return m.ProductionReply(execution_id="status", result_key="", duration_s=0.0,
-                                     speedup=1.0, running=self.running,
-                                     events=tuple(self._events))  # fmt: skip
+            return self.status()
         return self.start(cmd)
 
+    def status(self, **extra: Any) -> m.ProductionReply:
+        """The latest run (its plan once planned) and the latest events."""
+        with self._lock:
+            run = self._run
+            events = tuple(self._events)
+            if run is None:
+                return m.ProductionReply(events=events, **extra)
+            fig = _figures(run)
+            return m.ProductionReply(
+                run_id=run.run_id,
+                state=run.state,
+                execution_id=run.execution_id,
+                skill=run.skill,
+                version=run.version,
+                cycles=run.cmd.cycles,
+                cycles_done=run.cycles_done,
+                duration_s=fig.get("cycle_time_s"),
+                speedup=fig.get("speedup"),
+                max_speedup=fig.get("max_speedup"),
+                binding=fig.get("binding", ""),
+                peak_velocity_ratio=fig.get("peak_velocity_ratio"),
+                peak_acceleration_ratio=fig.get("peak_acceleration_ratio"),
+                within_limits=fig.get("within_limits"),
+                running=run.active,
+                events=events,
+                **extra,
+            )
+
+    def start(self, cmd: m.ProductionCommand) -> m.ProductionReply:
+        """Accept a run at once (state ``planning``); the work goes on in its own thread."""
+        if cmd.skill is None:  # the message's validator makes this unreachable
+            raise RequestError("skill: required for run", field="skill")
+        with self._lock:
+            if self._run is not None and self._run.active:
+                r = self._run
+                raise RequestError(f"a production run is in progress (run {r.run_id} of skill "
+                                   f"{r.skill!r}, {r.state}); halt it first",
+                                   code=m.ErrorCode.BUSY)  # fmt: skip
+            self._runs += 1
+            run = _Run(f"prod-{cmd.skill}-{int(time.time())}-{self._runs}", cmd, cmd.skill)
+            self._run = run
+        threading.Thread(target=self._work, args=(run,), name=f"executor:{run.run_id}",
+                         daemon=True).start()  # fmt: skip
+        log.info("production %s of %s accepted: planning", run.run_id, cmd.skill)
+        return self.status(message=f"accepted: run {run.run_id} is planning; its plan and "
+                           f"cycles follow on {keys.PRODUCTION_EVENT}")  # fmt: skip
+
     def halt(self, reason: str) -> m.ProductionReply:
-        self._halted_at = time.monotonic()
-        self._halt.set()
+        """Cancel the run (if one is planning or waiting to start, it never moves the robot)
+        and stop the robot, whatever it is doing."""
+        with self._lock:
+            run = self._run
+            was = run.state if run is not None else None
+            if run is not None and run.active:
+                run.cancel.set()
+                if run.state == "planning":
+                    run.state = "cancelled"
+                    run.message = f"cancelled while planning ({reason})"
+        if run is not None and was == "planning":
+            self._publish(run, "finished")
+            log.warning("halt (%s): run %s cancelled while planning", reason, run.run_id)
         try:
             stop = self.svc.request(keys.ROBOT_STOP, m.StopRequest(reason=reason), m.StopReply)
-        except RemoteError as exc:
-            raise RequestError(f"robot: {exc.reply.message}") from None
-        except NoReplyError:
-            raise RequestError("the robot does not answer (is robot-sim running?)") from None
+        except (RemoteError, NoReplyError) as exc:
+            why = exc.reply.message if isinstance(exc, RemoteError) else "it does not answer"
+            if was not in ACTIVE:
+                raise RequestError(f"halt: could not stop the robot: {why}") from None
+            log.error("halt (%s): could not stop the robot: %s", reason, why)
+            return self.status(halted=True, message=f"{run.message if run else ''}; the robot "
+                               f"could not be stopped: {why}")  # fmt: skip
         log.warning("halt (%s): robot was %s", reason, "moving" if stop.stopped else "still")
-        return m.ProductionReply(execution_id=stop.execution_id or "none", result_key="",
-                                 duration_s=0.0, speedup=1.0, halted=stop.stopped,
-                                 running=self.running)  # fmt: skip
+        if was == "planning":
+            text = "cancelled while planning"
+        elif was == "running":
+            text = "stopped the run" + (f" (execution {stop.execution_id})"
+                                        if stop.execution_id else " between cycles")  # fmt: skip
+        else:
+            text = "the robot was moving: stopped" if stop.stopped else "nothing was moving"
+        return self.status(halted=stop.stopped or was in ACTIVE, message=text)
 
     def _stop_robot(self, reason: str) -> None:
         try:
@@ -158,118 +300,192 @@ class Executor:
         except (RemoteError, NoReplyError) as exc:
             log.error("stopping the robot: %s", exc)
 
+    # ---------------------------------------------------------------- the run's thread
+
+    def _work(self, run: _Run) -> None:
+        try:
+            self._prepare(run)
+            self._cycles(run)
+        except _CancelledError:
+            log.info("run %s: halted before it started; nothing sent to the robot", run.run_id)
+        except RequestError as exc:
+            self._finish(run, "failed", str(exc), exc.code)
+        except Exception as exc:  # a bug: logged with its traceback, reported as internal
+            log.exception("run %s failed", run.run_id)
+            self._finish(run, "failed", f"internal error: {exc}", m.ErrorCode.INTERNAL)
+
+    def _prepare(self, run: _Run) -> None:
+        cmd = run.cmd
+        version, path = self._fetch(run.skill, cmd.version)
+        with self._lock:
+            run.version = version
+        seed = self._q_now if self._q_now is not None else self.seed
+        method: scaling.Method = cmd.scaling if cmd.optimize_speed else "uniform"
+        speed = cmd.speed if cmd.optimize_speed else 1.0
+        try:
+            p = plan(run.skill, version, path, self.ik, seed, margin=cmd.margin, method=method,
+                     speed=speed)  # fmt: skip
+        except scaling.SpeedOutOfReachError as exc:
+            if not cmd.optimize_speed:
+                raise RequestError(f"the demonstration's own timing exceeds the joint limits "
+                                   f"({exc.binding} binds; the fastest is {exc.fastest:.2f}x)",
+                                   field="optimize_speed") from None  # fmt: skip
+            raise RequestError(str(exc), field="speed") from None
+        sc = p.scaling
+        if not sc.within_limits:
+            raise RequestError(
+                f"no timing within the joint limits was found ({sc.binding}: "
+                f"peaks v {sc.peak_velocity:.2f}, a {sc.peak_acceleration:.2f})"
+            )
+        with self._lock:
+            if run.cancel.is_set():
+                raise _CancelledError
+            run.plan = p
+            run.state = "running"
+        log.info("production %s: %.2f s per cycle, %.2fx (fastest %.2fx), binding %s, %d "
+                 "cycle(s)", run.run_id, sc.duration_s, sc.speedup, sc.max_speedup, sc.binding,
+                 cmd.cycles)  # fmt: skip
+        self._publish(run, "planned")
+
     def _fetch(self, skill: str, version: int | None) -> tuple[int, Trajectory]:
         try:
             get = m.LearningCommand(m.GetSkillRequest(skill=skill, version=version))
-            rep = self.svc.request(keys.LEARNING_COMMAND, get, m.LearningReply, timeout=30)
+            rep = self.svc.request(keys.LEARNING_COMMAND, get, m.LearningReply,
+                                   timeout=FETCH_TIMEOUT_S)  # fmt: skip
         except RemoteError as exc:
             raise RequestError(f"skill: {exc.reply.message}", code=exc.reply.code,
                                field="skill") from None  # fmt: skip
         except NoReplyError:
             raise RequestError("the learning service does not answer") from None
-        if rep.trajectory is None:
+        if rep.trajectory is None or not rep.skills:
             raise RequestError(f"skill {skill!r} has no trajectory", field="skill")
         v = version if version is not None else rep.skills[0].version
         return v, rep.trajectory.trajectory
 
-    def start(self, cmd: m.ProductionCommand) -> m.ProductionReply:
-        if self.running:
-            raise RequestError("a production run is in progress; halt it first",
-                               code=m.ErrorCode.BUSY)  # fmt: skip
-        assert cmd.skill is not None
-        received = time.monotonic()
-        version, path = self._fetch(cmd.skill, cmd.version)
-        seed = self._q_now if self._q_now is not None else self.seed
-        if cmd.optimize_speed:
-            p = plan(cmd.skill, version, path, self.ik, seed, margin=cmd.margin,
-                     method=cmd.scaling, speed=cmd.speed)  # fmt: skip
-        else:
-            p = plan(cmd.skill, version, path, self.ik, seed, margin=cmd.margin, speed=1.0)
-        sc = p.scaling
-        if not sc.within_limits:
-            raise RequestError(f"the trajectory exceeds the joint limits at its own timing "
-                               f"({sc.binding}); slow it down")  # fmt: skip
-        if self._halted_at >= received:  # a halt came while planning: do not start
-            raise RequestError("halted while planning; not started")
-        self._runs += 1
-        run_id = f"prod-{cmd.skill}-v{version}-{int(time.time())}-{self._runs}"
-        self._halt.clear()
-        self._thread = threading.Thread(target=self._cycles, args=(p, run_id, cmd.cycles),
-                                        name="executor:run", daemon=True)  # fmt: skip
-        self._thread.start()
-        log.info("production %s: %.2f s per cycle, %.2fx, binding %s, %d cycle(s)",
-                 run_id, sc.duration_s, sc.speedup, sc.binding, cmd.cycles)  # fmt: skip
-        return m.ProductionReply(
-            execution_id=run_id,
-            result_key=keys.robot_execution(f"{run_id}-c1"),
-            duration_s=sc.duration_s,
-            speedup=sc.speedup,
-            skill=cmd.skill,
-            version=version,
-            cycles=cmd.cycles,
-            binding=sc.binding,
-            peak_velocity_ratio=sc.peak_velocity,
-            peak_acceleration_ratio=sc.peak_acceleration,
-            within_limits=sc.within_limits,
-            running=True,
-        )
-
-    def _cycles(self, p: Plan, run_id: str, cycles: int) -> None:
+    def _cycles(self, run: _Run) -> None:
+        p = run.plan
+        assert p is not None
         traj = m.TrajectoryMsg.from_trajectory(p.trajectory)
+        cycles = run.cmd.cycles
         for c in range(1, cycles + 1):
-            if self._halt.is_set():
-                break
-            ev = self._one_cycle(p, traj, f"{run_id}-c{c}", c, cycles)
-            self._events.append(ev)
-            log.info("cycle %d/%d %s: tracking RMS %s mm", c, cycles, ev.status,
-                     ev.tracking_rms_mm)  # fmt: skip
+            ev = self._one_cycle(run, p, traj, f"{run.run_id}-c{c}", c)
+            if ev is None:  # halted before this cycle was sent
+                self._finish(run, "stopped" if run.cycles_done else "cancelled",
+                             f"halted after {run.cycles_done} of {cycles} cycle(s)")  # fmt: skip
+                return
             self._rerun(p, ev)
             if ev.status != "completed":
-                break
+                state: m.ProductionState = (
+                    "failed" if ev.status == "failed" else
+                    "cancelled" if ev.status == "cancelled" and not run.cycles_done else "stopped"
+                )  # fmt: skip
+                self._finish(run, state, ev.message, ev.code)
+                return
+        self._finish(run, "completed", f"{cycles} cycle(s) completed")
 
     def _one_cycle(
-        self, p: Plan, traj: m.TrajectoryMsg, execution_id: str, c: int, cycles: int
-    ) -> m.ProductionEvent:
-        got: list[m.ExecutionResult] = []
-        done = threading.Event()
-
-        def on_result(sample: zenoh.Sample) -> None:  # zenoh thread: decode and hand over
-            try:
-                got.append(m.decode(m.ExecutionResult, sample.payload.to_bytes()))
-            except ValueError as exc:
-                log.warning("bad execution result: %s", exc)
-            done.set()
-
-        sub = self.svc.session.declare_subscriber(keys.robot_execution(execution_id), on_result)
-        base = {"execution_id": execution_id, "skill": p.skill, "version": p.version,
-                "cycle": c, "cycles": cycles, "cycle_time_s": p.scaling.duration_s,
-                "speedup": p.scaling.speedup, "binding": p.scaling.binding,
-                "within_limits": p.scaling.within_limits}  # fmt: skip
+        self, run: _Run, p: Plan, traj: m.TrajectoryMsg, execution_id: str, c: int
+    ) -> m.ProductionEvent | None:
+        """One cycle: execute T, wait for its result; the cycle's event (also published),
+        or None when the run was halted before anything was sent."""
+        results: queue.SimpleQueue[m.ExecutionResult] = queue.SimpleQueue()
+        with self._lock:
+            if run.cancel.is_set():
+                return None
+            self._waiting[execution_id] = results
+            run.execution_id = execution_id
         try:
+            req = m.ExecuteRequest(
+                execution_id=execution_id, trajectory=traj, owner=self.svc.name
+            )  # never pre-empts: preempt stays False
             try:
-                req = m.ExecuteRequest(execution_id=execution_id, trajectory=traj,
-                                       owner=self.svc.name)  # fmt: skip
-                rep = self.svc.request(keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
-            except (RemoteError, NoReplyError) as exc:
-                return m.ProductionEvent(status="failed", message=str(exc), **base)
-            if self._halt.is_set():  # a halt came while the robot was accepting the run
+                rep = self.svc.request(keys.ROBOT_EXECUTE, req, m.ExecuteReply,
+                                       timeout=EXECUTE_TIMEOUT_S)  # fmt: skip
+            except RemoteError as exc:
+                if exc.reply.code == m.ErrorCode.BUSY:
+                    why = (f"the robot is busy with another motion ({exc.reply.message}); "
+                           "production does not pre-empt another owner's motion")  # fmt: skip
+                else:
+                    why = f"the robot refused the cycle: {exc.reply.message}"
+                return self._cycle_event(run, c, execution_id, "failed", why, exc.reply.code)
+            except NoReplyError:
+                return self._cycle_event(run, c, execution_id, "failed",
+                                         f"{self._robot} does not answer")  # fmt: skip
+            if run.cancel.is_set():  # a halt came while the robot was accepting the cycle
                 self._stop_robot("halt during start")
-            deadline = time.monotonic() + rep.expected_duration_s * 20 + RESULT_MARGIN_S
-            while not done.wait(0.05):
+            deadline = time.monotonic() + rep.expected_duration_s * 20 + self.result_margin_s
+            while True:
+                try:
+                    res = results.get(timeout=0.05)
+                    break
+                except queue.Empty:
+                    pass
                 if self._robot_lost.is_set():
-                    return m.ProductionEvent(status="failed", message="robot-sim went away "
-                                             "during the cycle", **base)  # fmt: skip
+                    return self._cycle_event(
+                        run, c, execution_id, "failed", f"{self._robot} went away during the cycle"
+                    )
                 if time.monotonic() > deadline:
-                    return m.ProductionEvent(status="failed", message="no execution result",
-                                             **base)  # fmt: skip
+                    return self._cycle_event(
+                        run,
+                        c,
+                        execution_id,
+                        "failed",
+                        f"no execution result on {keys.robot_execution(execution_id)}",
+                    )
         finally:
-            sub.undeclare()  # type: ignore[no-untyped-call]
-        res = got[0]
+            with self._lock:
+                self._waiting.pop(execution_id, None)
         rms = mx = None
         if res.executed is not None and res.executed.trajectory.n >= 2:
             rms, mx = tracking_error_mm(res.executed.trajectory, p.trajectory)
-        return m.ProductionEvent(status=res.status, tracking_rms_mm=rms, tracking_max_mm=mx,
-                                 message=res.message, **base)  # fmt: skip
+        if res.status == "completed":
+            with self._lock:
+                run.cycles_done += 1
+        log.info("run %s cycle %d/%d %s: tracking RMS %s mm", run.run_id, c, run.cmd.cycles,
+                 res.status, rms)  # fmt: skip
+        return self._cycle_event(run, c, execution_id, res.status, res.message, None, rms, mx)
+
+    def _cycle_event(
+        self,
+        run: _Run,
+        c: int,
+        execution_id: str,
+        status: Any,
+        message: str,
+        code: m.ErrorCode | None = None,
+        rms: float | None = None,
+        mx: float | None = None,
+    ) -> m.ProductionEvent:
+        return self._publish(run, "cycle", cycle=c, execution_id=execution_id, status=status,
+                             message=message, code=code, tracking_rms_mm=rms,
+                             tracking_max_mm=mx)  # fmt: skip
+
+    def _finish(
+        self,
+        run: _Run,
+        state: m.ProductionState,
+        message: str,
+        code: m.ErrorCode | None = None,
+    ) -> None:
+        with self._lock:
+            if not run.active:  # already ended (halted while planning)
+                return
+            run.state = state
+            run.message = message
+        level = logging.WARNING if state == "failed" else logging.INFO
+        log.log(level, "run %s %s: %s", run.run_id, state, message)
+        self._publish(run, "finished", code=code, message=message)
+
+    def _publish(self, run: _Run, kind: Any, **fields: Any) -> m.ProductionEvent:
+        with self._lock:
+            fields.setdefault("message", run.message)
+            ev = m.ProductionEvent(run_id=run.run_id, kind=kind, state=run.state,
+                                   skill=run.skill, version=run.version, cycles=run.cmd.cycles,
+                                   cycles_done=run.cycles_done, stamp_s=time.time(),
+                                   **_figures(run), **fields)  # fmt: skip
+            self._events.append(ev)
+        self._pub.put(ev)
+        return ev
 
     def _rerun(self, p: Plan, ev: m.ProductionEvent) -> None:
         try:
@@ -286,3 +502,20 @@ class Executor:
         )
         r.log_command(rec, text)
         r.flush(rec)
+
+
+def _figures(run: _Run) -> dict[str, Any]:
+    """The plan's figures for an event or reply (empty before it is planned)."""
+    if run.plan is None:
+        return {}
+    sc = run.plan.scaling
+    return {
+        "cycle_time_s": sc.duration_s,
+        "speedup": sc.speedup,
+        "max_speedup": sc.max_speedup,
+        "scaling": sc.method,
+        "binding": sc.binding,
+        "peak_velocity_ratio": sc.peak_velocity,
+        "peak_acceleration_ratio": sc.peak_acceleration,
+        "within_limits": sc.within_limits,
+    }

@@ -439,9 +439,9 @@ class Learning:
             raise RequestError(f"produce: {exc.reply.message}") from None
         except NoReplyError:
             raise RequestError("produce: the executor does not answer") from None
+        # the executor answers at once; its plan and cycles follow on lap/production/event
         self._event("state", skill=name, command="produce",
-                    message=f"producing {name} L{reply.version}: {reply.speedup:.2f}x, "
-                    f"binding {reply.binding}")  # fmt: skip
+                    message=f"producing {name}: run {reply.run_id} {reply.state}")  # fmt: skip
 
     def halt(self, reason: str) -> m.LearningReply:
         """Stop the robot now and end whatever is in progress (nothing is stored)."""
