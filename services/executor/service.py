@@ -181,7 +181,7 @@ class Executor:
     def on_state(self, st: m.RobotState, _key: str) -> None:
         why = implausible_state(np.array(st.q), np.array(st.ee_position))
         if why is not None:
-            raise ValueError(f"robot state refused: {why}")
+            raise RequestError(f"robot state refused: {why}")
         self._q_now = np.array(st.q)
 
     def on_result(self, res: m.ExecutionResult, key: str) -> None:
