@@ -23,6 +23,7 @@ import queue
 import threading
 import time
 from collections import deque
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,8 +44,9 @@ PLAN_RATE_HZ = 50.0
 EXEC_RATE_HZ = 500.0
 #: How long a cycle waits for its result beyond 20x the motion's expected duration, s.
 RESULT_MARGIN_S = 30.0
-#: Timeout of the query to the learning service for the skill's trajectory, s.
-FETCH_TIMEOUT_S = 30.0
+#: Timeout of the query to the learning service for the skill's trajectory, s (the run's
+#: reply waits for it: below a client's usual 5 s).
+FETCH_TIMEOUT_S = 4.0
 #: Timeout of an execute query (the robot checks the trajectory before it replies), s.
 EXECUTE_TIMEOUT_S = 30.0
 #: The robot driver whose liveliness the executor watches.
@@ -188,7 +190,7 @@ class Executor:
         """Every execution result (decoded by the runtime's worker): to the cycle that
         waits for it, if any (other owners' results are not ours)."""
         if keys.last_chunk(key) != res.execution_id:
-            raise ValueError(f"the result on {key} names execution {res.execution_id!r}")
+            raise RequestError(f"the result on {key} names execution {res.execution_id!r}")
         with self._lock:
             waiting = self._waiting.get(res.execution_id)
         if waiting is not None:
@@ -207,7 +209,7 @@ class Executor:
 
     # ---------------------------------------------------------------- commands
 
-    def on_command(self, cmd: m.ProductionCommand) -> m.ProductionReply:
+    def on_command(self, cmd: m.ProductionCommand) -> m.ProductionReply | Future[m.ProductionReply]:
         if cmd.command == "halt":
             return self.halt("halt query")
         if cmd.command == "status":
@@ -242,8 +244,10 @@ class Executor:
                 **extra,
             )
 
-    def start(self, cmd: m.ProductionCommand) -> m.ProductionReply:
-        """Accept a run at once (state ``planning``); the work goes on in its own thread."""
+    def start(self, cmd: m.ProductionCommand) -> Future[m.ProductionReply]:
+        """Accept a run: the reply is deferred only until the skill's version is fetched
+        (an unknown skill or version is refused in it); planning and the cycles go on in
+        the run's own thread, the query worker is free at once (halt and status)."""
         if cmd.skill is None:  # the message's validator makes this unreachable
             raise RequestError("skill: required for run", field="skill")
         with self._lock:
@@ -255,11 +259,10 @@ class Executor:
             self._runs += 1
             run = _Run(f"prod-{cmd.skill}-{int(time.time())}-{self._runs}", cmd, cmd.skill)
             self._run = run
-        threading.Thread(target=self._work, args=(run,), name=f"executor:{run.run_id}",
+        reply: Future[m.ProductionReply] = Future()
+        threading.Thread(target=self._work, args=(run, reply), name=f"executor:{run.run_id}",
                          daemon=True).start()  # fmt: skip
-        log.info("production %s of %s accepted: planning", run.run_id, cmd.skill)
-        return self.status(message=f"accepted: run {run.run_id} is planning; its plan and "
-                           f"cycles follow on {keys.PRODUCTION_EVENT}")  # fmt: skip
+        return reply
 
     def halt(self, reason: str) -> m.ProductionReply:
         """Cancel the run (if one is planning or waiting to start, it never moves the robot)
@@ -302,9 +305,22 @@ class Executor:
 
     # ---------------------------------------------------------------- the run's thread
 
-    def _work(self, run: _Run) -> None:
+    def _work(self, run: _Run, reply: Future[m.ProductionReply]) -> None:
         try:
-            self._prepare(run)
+            try:
+                version, path = self._fetch(run.skill, run.cmd.version)
+            except RequestError as exc:
+                with self._lock:
+                    run.state, run.message = "failed", str(exc)
+                reply.set_exception(exc)  # refused in the reply: no event, nothing started
+                return
+            with self._lock:
+                run.version = version
+            log.info("production %s of %s L%d accepted: planning", run.run_id, run.skill, version)
+            reply.set_result(self.status(message=f"accepted: run {run.run_id} is planning; the "
+                                         f"plan and cycles follow on {keys.PRODUCTION_EVENT}"
+                                         if run.active else run.message))  # fmt: skip
+            self._plan(run, path)
             self._cycles(run)
         except _CancelledError:
             log.info("run %s: halted before it started; nothing sent to the robot", run.run_id)
@@ -312,19 +328,22 @@ class Executor:
             self._finish(run, "failed", str(exc), exc.code)
         except Exception as exc:  # a bug: logged with its traceback, reported as internal
             log.exception("run %s failed", run.run_id)
+            if not reply.done():
+                reply.set_exception(exc)
             self._finish(run, "failed", f"internal error: {exc}", m.ErrorCode.INTERNAL)
 
-    def _prepare(self, run: _Run) -> None:
+    def _plan(self, run: _Run, path: Trajectory) -> None:
         cmd = run.cmd
-        version, path = self._fetch(run.skill, cmd.version)
+        assert run.version is not None
         with self._lock:
-            run.version = version
+            if run.cancel.is_set():
+                raise _CancelledError
         seed = self._q_now if self._q_now is not None else self.seed
         method: scaling.Method = cmd.scaling if cmd.optimize_speed else "uniform"
         speed = cmd.speed if cmd.optimize_speed else 1.0
         try:
-            p = plan(run.skill, version, path, self.ik, seed, margin=cmd.margin, method=method,
-                     speed=speed)  # fmt: skip
+            p = plan(run.skill, run.version, path, self.ik, seed, margin=cmd.margin,
+                     method=method, speed=speed)  # fmt: skip
         except scaling.SpeedOutOfReachError as exc:
             if not cmd.optimize_speed:
                 raise RequestError(f"the demonstration's own timing exceeds the joint limits "
