@@ -1,10 +1,11 @@
 """The production executor on the Zenoh backbone (phase 3).
 
-``run`` is answered at once (``accepted``: the run id, state ``planning``); the
-executor's own thread then fetches the skill's version from the learning service, plans
-the fastest timing within the joint limits (:mod:`services.executor.scaling`; or the
-requested speed-up, never less) and executes it feed-forward in position mode for the
-requested number of cycles. The plan, every cycle and the end of the run (or why it
+``run`` is answered as soon as the skill's version is fetched from the learning service
+(a few ms; an unknown skill or version is refused in the reply): ``accepted``, the run id,
+state ``planning``. The reply is deferred (a Future), so the query worker is free at once
+for ``halt`` and ``status``. The run's own thread then plans the fastest timing within
+the joint limits (:mod:`services.executor.scaling`; or the requested speed-up, never
+less) and executes it feed-forward in position mode for the requested number of cycles. The plan, every cycle and the end of the run (or why it
 failed: a typed code and a message) are published on ``lap/production/event``;
 ``status`` answers at any time with the latest run. ``halt`` (query or voice command)
 always wins: it cancels a run still being planned or waiting to start, and stops the
@@ -311,7 +312,8 @@ class Executor:
                 version, path = self._fetch(run.skill, run.cmd.version)
             except RequestError as exc:
                 with self._lock:
-                    run.state, run.message = "failed", str(exc)
+                    if run.active:  # (a halt may have cancelled it meanwhile)
+                        run.state, run.message = "failed", str(exc)
                 reply.set_exception(exc)  # refused in the reply: no event, nothing started
                 return
             with self._lock:

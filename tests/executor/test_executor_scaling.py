@@ -40,15 +40,46 @@ def test_optimal_scaling_is_faster_and_within_limits() -> None:
     assert (np.abs(qd) / JOINT_SPEED).max() <= 0.8 * 1.01
 
 
-def test_a_requested_speed_is_capped_at_the_limits() -> None:
+def test_a_requested_speed_is_reached_exactly_or_refused_naming_the_limit() -> None:
     s, q = _path()
     uni = scaling.time_scale(s, q, method="uniform")
-    slow = scaling.time_scale(s, q, speed=1.5)
-    assert slow.speedup == pytest.approx(1.5) and slow.binding == "requested speed"
-    fast = scaling.time_scale(s, q, speed=1000.0)
-    assert fast.speedup == pytest.approx(uni.speedup) and "capped" in fast.binding
+    opt = scaling.time_scale(s, q)
+    assert opt.max_speedup == pytest.approx(opt.speedup)
+    # every speed up to the time-optimal one, beyond the uniform maximum too: never slower
+    for speed in (
+        0.5,
+        1.0,
+        1.5,
+        3.0,
+        uni.speedup,
+        0.5 * (uni.speedup + opt.speedup),
+        0.999 * opt.speedup,
+    ):
+        sc = scaling.time_scale(s, q, speed=speed)
+        assert sc.method == "optimal" and sc.within_limits, speed
+        assert sc.speedup == pytest.approx(speed, rel=1e-6)
+        assert sc.max_speedup == pytest.approx(opt.speedup)
+        assert sc.binding.startswith("requested speed")
+        qd = np.gradient(q, sc.t, axis=0)
+        assert (np.abs(qd) / JOINT_SPEED).max() <= 0.8 * 1.01
+    slow = scaling.time_scale(s, q, speed=1.5, method="uniform")
+    np.testing.assert_allclose(slow.t, s / 1.5)
+    with pytest.raises(scaling.SpeedOutOfReachError, match=r"fastest is .*A2 acceleration binds"):
+        scaling.time_scale(s, q, speed=opt.speedup * 1.01)
+    with pytest.raises(scaling.SpeedOutOfReachError, match="uniform scaling"):
+        scaling.time_scale(s, q, speed=uni.speedup * 1.01, method="uniform")
     with pytest.raises(ValueError, match="margin"):
         scaling.time_scale(s, q, margin=1.5)
+
+
+def test_capping_a_profile_gives_the_asked_duration() -> None:
+    s = np.linspace(0.0, 2.0, 201)
+    v = np.minimum(np.minimum(s, 2.0 - s) * 4.0, 3.0)  # triangle, flat top
+    base = scaling.times_of(s, v)[-1]
+    for duration in (base, 1.5 * base, 10 * base):
+        capped = scaling.capped_speeds(s, v, duration)
+        assert scaling.times_of(s, capped)[-1] == pytest.approx(duration, rel=1e-9)
+        assert (capped <= v + 1e-12).all()
 
 
 def test_the_eight_through_the_robots_ik() -> None:
