@@ -5,8 +5,9 @@
 state ``planning``. The reply is deferred (a Future), so the query worker is free at once
 for ``halt`` and ``status``. The run's own thread then plans the fastest timing within
 the joint limits (:mod:`services.executor.scaling`; or the requested speed-up, never
-less) and executes it feed-forward in position mode for the requested number of cycles. The plan, every cycle and the end of the run (or why it
-failed: a typed code and a message) are published on ``lap/production/event``;
+less) and executes it feed-forward in position mode for the requested number of cycles.
+The plan, every cycle and the end of the run (or why it failed: a typed code and a
+message) are published on ``lap/production/event``;
 ``status`` answers at any time with the latest run. ``halt`` (query or voice command)
 always wins: it cancels a run still being planned or waiting to start, and stops the
 robot at once; it needs neither the learning service nor a run in progress.

@@ -166,9 +166,10 @@ def test_teach_adapt_accept_produce_by_queries(
     got = st.learning(m.GetSkillRequest(skill="eight"))
     assert got.trajectory is not None and got.message == "L2"
     prod = st.production(skill="eight")
-    assert prod.version == 2 and prod.speedup >= 1.5 and prod.within_limits
+    assert prod.version == 2 and prod.state == "planning"  # the plan follows as an event
     done = _production_done(st)
-    ev = done.events[-1]
+    assert done.speedup is not None and done.speedup >= 1.5 and done.within_limits
+    ev = [e for e in done.events if e.kind == "cycle"][-1]
     assert ev.status == "completed" and ev.tracking_rms_mm is not None
     assert ev.tracking_rms_mm <= 1.0
 
@@ -294,5 +295,5 @@ def test_teach_adapt_accept_produce_by_voice(
     st.say(V.PRODUCE)
     events.wait(lambda e: e.kind == "state" and e.command == "produce", start=n)
     done = _production_done(st)
-    assert done.events[-1].version == adapted.version.version
-    assert done.events[-1].status == "completed"
+    assert done.version == adapted.version.version
+    assert done.state == "completed", done.message

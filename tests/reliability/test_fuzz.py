@@ -113,17 +113,18 @@ def test_a_production_run_at_margin_1_stays_within_what_the_robot_accepts(
     rep = request(client, keys.PRODUCTION_COMMAND,
                   m.ProductionCommand(skill="limits", margin=1.0), m.ProductionReply,
                   timeout=60)  # fmt: skip
-    assert rep.within_limits and rep.speedup > 1.0
-    assert rep.peak_velocity_ratio <= 1.0
     deadline = time.monotonic() + 120
-    while True:
+    while True:  # the reply comes before the plan; status has it (and the cycles) later
         status = request(client, keys.PRODUCTION_COMMAND, m.ProductionCommand(command="status"),
                          m.ProductionReply)  # fmt: skip
         if not status.running:
             break
         assert time.monotonic() < deadline, "production did not finish"
         time.sleep(0.2)
-    cycle = next(e for e in status.events if e.execution_id.startswith(rep.execution_id))
+    assert status.run_id == rep.run_id and status.state == "completed", status.message
+    assert status.within_limits and status.speedup is not None and status.speedup > 1.0
+    assert status.peak_velocity_ratio is not None and status.peak_velocity_ratio <= 1.0
+    cycle = next(e for e in status.events if e.run_id == rep.run_id and e.kind == "cycle")
     assert cycle.status == "completed", cycle.message
     # and a faster-than-limits request of the same path is refused before any motion
     traj = m.TrajectoryMsg.from_trajectory(demo)

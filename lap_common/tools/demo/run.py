@@ -141,6 +141,8 @@ class Demo:
         self.events: queue.Queue[m.LearningEvent] = queue.Queue()
         self.heard: list[m.SpeechCommand] = []
         self.results: dict[str, m.ExecutionResult] = {}
+        #: lap/production/event payloads, decoded by the thread that waits for them
+        self.production_events: queue.Queue[bytes] = queue.Queue()
         self._state: m.RobotState | None = None
         self._lock = threading.Lock()
         self._subs = [
@@ -148,6 +150,7 @@ class Demo:
             self.session.declare_subscriber(keys.SPEECH_COMMAND, self._on_command),
             self.session.declare_subscriber(keys.ROBOT_STATE, self._on_state),
             self.session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on_result),
+            self.session.declare_subscriber(keys.PRODUCTION_EVENT, self._on_production),
         ]
 
     def close(self) -> None:
@@ -174,6 +177,9 @@ class Demo:
         res = m.decode(m.ExecutionResult, sample.payload.to_bytes())
         with self._lock:
             self.results[res.execution_id] = res
+
+    def _on_production(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand off only
+        self.production_events.put(sample.payload.to_bytes())
 
     def robot_rate(self) -> float:
         """Robot seconds per wall second, measured over the last half second or so."""
@@ -385,27 +391,41 @@ class Demo:
         raise DemoError(f"no result of {execution} within {timeout} s")
 
     def _production(self, skill: str, timeout: float = 120.0) -> dict[str, Any]:
+        """Wait for the production run that "produce" started: its plan, then its first
+        cycle, on lap/production/event (the executor answers the run before it plans)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            status = request(
-                self.session,
-                keys.PRODUCTION_COMMAND,
-                m.ProductionCommand(command="status"),
-                m.ProductionReply,
-            )
-            done = [e for e in status.events if e.skill == skill and e.status != "failed"]
-            if done:
-                ev = done[-1]
+        planned: m.ProductionEvent | None = None
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                got = (f"run {planned.run_id} was planned ({planned.speedup:.2f}x) but no cycle "
+                       "ended" if planned is not None and planned.speedup is not None else
+                       "no plan either: is the executor running?")  # fmt: skip
+                raise DemoError(f"no production cycle of {skill} on {keys.PRODUCTION_EVENT} "
+                                f"within {timeout:g} s ({got})")  # fmt: skip
+            try:
+                data = self.production_events.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                continue
+            ev = m.decode(m.ProductionEvent, data)
+            if ev.skill != skill:
+                continue
+            if ev.kind == "planned":
+                planned = ev
+            elif ev.kind == "finished" and ev.state != "completed":  # before any cycle
+                raise DemoError(f"production of {skill} {ev.state}: {ev.message}")
+            elif ev.kind == "cycle":
+                if ev.status != "completed":
+                    raise DemoError(f"production cycle {ev.execution_id} {ev.status}: "
+                                    f"{ev.message}")  # fmt: skip
                 return {
                     "speedup": ev.speedup,
                     "cycle_time_s": ev.cycle_time_s,
                     "binding": ev.binding,
-                    "within_limits": status.within_limits,
+                    "within_limits": ev.within_limits,
                     "tracking_rms_mm": ev.tracking_rms_mm,
                     "status": ev.status,
                 }
-            time.sleep(0.1)
-        raise DemoError(f"no production cycle of {skill} within {timeout} s")
 
 
 def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) -> dict[str, Any]:
