@@ -52,13 +52,17 @@ def _of(events: Collector, run_id: str | None, kind: str) -> list[m.ProductionEv
 
 
 def test_the_eight_at_optimised_speed_within_the_limits(st: Stack, events: Collector) -> None:
+    t0, t0_unix = time.monotonic(), time.time()
     rep = st.production(skill="eight", cycles=2)
+    replied = time.monotonic()
     assert rep.state == "planning" and rep.running and rep.version == 1
     with pytest.raises(RemoteError, match="in progress"):
         st.production(skill="eight")
     done = _finished(events, rep.run_id)
     assert done.state == "completed", done.message
     (plan,) = _of(events, rep.run_id, "planned")
+    print(f"run answered in {(replied - t0) * 1000:.1f} ms (state {rep.state}); planned "
+          f"{plan.stamp_s - t0_unix:.2f} s after the request")  # fmt: skip
     print(
         f"eight 20 s: {plan.cycle_time_s:.2f} s per cycle, {plan.speedup:.2f}x, binding "
         f"{plan.binding}, peaks v {plan.peak_velocity_ratio:.2f} "
