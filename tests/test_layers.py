@@ -26,11 +26,8 @@ LAYERS = {
 }
 #: Known violations (importer, imported), each to be fixed and removed from here; the
 #: list is empty when the tree keeps its layers.
-ALLOWED: set[tuple[str, str]] = {
-    # ALLOW-LIST, FOR THE LEAD TO REMOVE: speech's microphone input (inside functions)
-    # lives in the tools layer; it belongs in services/speech (or the tools pass it in).
-    ("services.speech.service", "lap_common.tools.speech.mic"),
-}
+#: Known violations, each with the reason it must stay (none today).
+ALLOWED: set[tuple[str, str]] = set()
 
 
 def _module_name(path: Path) -> str:

@@ -198,7 +198,7 @@ def play_wav(engine: SpeechEngine, path: Path, source: str = "wav", realtime: bo
 
 def run_mic(engine: SpeechEngine, stop: threading.Event, device: str | None, rate: int) -> None:
     """The microphone as source ``mic`` until ``stop`` (sounddevice, imported lazily)."""
-    from lap_common.tools.speech.mic import open_input
+    from services.speech.mic import open_input
 
     q: queue.SimpleQueue[Pcm] = queue.SimpleQueue()
     with open_input(q.put, device=device, rate=rate):
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _mic(speech: SpeechEngine, stop: threading.Event, device: str | None, rate: int) -> None:
-    from lap_common.tools.speech.mic import MicError
+    from services.speech.mic import MicError
 
     try:
         run_mic(speech, stop, device, rate)

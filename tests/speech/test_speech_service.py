@@ -20,9 +20,9 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.tools.speech import synth
-from lap_common.tools.speech.mic import AudioPublisher, stream_pcm
 from lap_common.tools.supervisor import lap_command
 from services.speech.audio import write_wav
+from services.speech.mic import AudioPublisher, stream_pcm
 
 
 @pytest.fixture

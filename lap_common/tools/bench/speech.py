@@ -34,9 +34,9 @@ from lap_common.bus.messages import SpeechCommand
 from lap_common.bus.zenoh_config import client_config
 from lap_common.tools.speech import synth
 from lap_common.tools.speech.corpus import NON_COMMANDS_EN, NON_COMMANDS_KO
-from lap_common.tools.speech.mic import AudioPublisher, stream_pcm
 from lap_common.tools.supervisor import router_process, spawn, stop, wait_for_token
 from services.speech.audio import Audio, Pcm, resample
+from services.speech.mic import AudioPublisher, stream_pcm
 from services.speech.recognizer import Engine, Settings, engine_for
 
 GOAL_LATENCY_P95_MS = 300.0

@@ -39,14 +39,14 @@ def run(args: argparse.Namespace) -> int:
 
     from lap_common.bus import keys
     from lap_common.bus.zenoh_config import ConfigError, client_config
-    from lap_common.tools.speech.mic import (
+    from services.speech.audio import AudioError, check_rate, read_wav
+    from services.speech.mic import (
         AudioPublisher,
         MicError,
         list_devices,
         open_input,
         stream_pcm,
     )
-    from services.speech.audio import AudioError, check_rate, read_wav
 
     if args.list_devices:
         try:

@@ -45,7 +45,7 @@ from lap_common.core.examples import (
 )
 from lap_common.core.trajectory import Trajectory, write_trajectory
 from lap_common.tools.demo.clips import load_clip
-from lap_common.tools.speech.mic import AudioPublisher
+from services.speech.mic import AudioPublisher
 
 log = logging.getLogger("lap.demo")
 

@@ -1,1 +1,1 @@
-"""Speech tools: test audio synthesis (espeak-ng), corpora, and the microphone publisher."""
+"""Speech tools: test audio synthesis (espeak-ng) and corpora."""
