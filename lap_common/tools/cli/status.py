@@ -31,13 +31,22 @@ def register(sub: SubParsers) -> None:
 
 
 def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
-    """One entry per live service (liveliness), with its status if it answered."""
+    """One entry per live service (liveliness), with its status if it answered.
+
+    An entry belongs to the key its reply came on: ``lap/status/<name>`` speaks for
+    ``<name>`` only (the access control lets each service serve only its own key). A
+    reply whose ``name`` is not its key's is reported on that key's entry as
+    ``"status": "bad reply"`` (with ``claimed`` naming what it said) and never replaces
+    another service's entry; a key that answered with several different statuses is
+    reported as ``"conflicting replies"`` (their ``pids``).
+    """
     alive = sorted(
         keys.last_chunk(str(r.ok.key_expr))
         for r in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout)
         if r.ok is not None
     )
-    infos: dict[str, StatusInfo] = {}
+    got: dict[str, list[StatusInfo]] = {}
+    bad: dict[str, dict[str, Any]] = {}
     replies = session.get(
         keys.STATUS_ALL,
         payload=encode(StatusRequest()),
@@ -49,23 +58,49 @@ def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
     for r in replies:
         if r.ok is None:
             continue
+        name = _status_key_name(str(r.ok.key_expr))
+        if name is None:  # not a lap/status/<name> key: nobody's entry
+            continue
         try:
             info = StatusInfo.model_validate_json(r.ok.payload.to_bytes())
-        except ValidationError:
+        except ValidationError as exc:
+            bad.setdefault(name, {"problem": f"not a StatusInfo ({exc.error_count()} errors)"})
             continue
-        infos[info.name] = info
+        if info.name != name:
+            bad.setdefault(name, {"problem": "its name is not its key's", "claimed": []})
+            claimed = bad[name].setdefault("claimed", [])
+            if info.name not in claimed:
+                claimed.append(info.name)
+            continue
+        got.setdefault(name, []).append(info)
     # A service that answers its status is alive, even if the liveliness query missed its
     # token (zenoh 1.10.2 can miss a token declared a few milliseconds earlier).
     out = []
-    for name in sorted(set(alive) | set(infos)):
-        found = infos.get(name)
-        if found is None:
-            out.append({"name": name, "version": None, "pid": None, "status": "no reply"})
+    for name in sorted(set(alive) | set(got) | set(bad)):
+        infos = got.get(name, [])
+        distinct = {(i.pid, i.host, i.started_s) for i in infos}
+        if name in bad:
+            row: dict[str, Any] = {"name": name, "version": None, "pid": None,
+                                   "status": "bad reply", **bad[name]}  # fmt: skip
+        elif not infos:
+            row = {"name": name, "version": None, "pid": None, "status": "no reply"}
+        elif len(distinct) > 1:
+            row = {"name": name, "version": None, "pid": None, "status": "conflicting replies",
+                   "pids": sorted({i.pid for i in infos})}  # fmt: skip
         else:
-            row: dict[str, Any] = {"status": "ok"}
-            row.update(found.model_dump(mode="json", exclude={"schema_version"}))
-            out.append(row)
+            row = {"status": "ok"}
+            row.update(infos[0].model_dump(mode="json", exclude={"schema_version"}))
+        out.append(row)
     return out
+
+
+def _status_key_name(key: str) -> str | None:
+    """``lap/status/<name>`` → ``<name>``; anything else → None."""
+    prefix = keys.STATUS_ALL.removesuffix("*")
+    if not key.startswith(prefix):
+        return None
+    name = key[len(prefix) :]
+    return name if name and "/" not in name else None
 
 
 def _uptime(s: float) -> str:
@@ -75,6 +110,20 @@ def _uptime(s: float) -> str:
         if s >= 3600
         else f"{s // 60}m{s % 60:02d}s"
     )
+
+
+def _note(row: dict[str, Any]) -> str:
+    """What is wrong with an entry, for the table (nothing when it answered correctly)."""
+    status = row.get("status", "ok")
+    if status == "ok":
+        return ""
+    if status == "bad reply":
+        claimed = row.get("claimed")
+        what = f": claimed to be {', '.join(claimed)}" if claimed else f": {row.get('problem')}"
+        return f"  ({status}{what})"
+    if status == "conflicting replies":
+        return f"  ({status}: pids {', '.join(map(str, row.get('pids', [])))})"
+    return f"  ({status})"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,5 +159,6 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{s['name']:<16} {s['version'] or '-':<9} {s['pid'] or '-':>7} {up:>10} "
             f"{c.get('received', 0):>9} {c.get('rejected', 0):>9} {c.get('errors', 0):>7}"
+            + _note(s)
         )
     return 0
