@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import resource
 
 import zenoh
 
@@ -48,6 +49,37 @@ def register(sub: SubParsers) -> None:
     p.set_defaults(handler=run)
 
 
+#: Open files the router needs beyond its pending handshakes: sessions, logs, libraries.
+FILES_MARGIN = 1024
+
+
+def raise_open_files(accept_pending: int) -> int:
+    """Raise this process's soft RLIMIT_NOFILE to its hard limit; the soft limit now.
+
+    The router keeps up to ``accept_pending`` links in the handshake (config/zenoh-router
+    .json5); with fewer descriptors than that an idle flood exhausts them before the
+    pending bound, and accept() fails for everyone, logins included (issue 17, V5). A
+    warning says so when the hard limit is too low.
+    """
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard == resource.RLIM_INFINITY or soft < hard:
+        target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError) as exc:
+            log.warning("cannot raise the open-files limit from %d to %d: %s", soft, target, exc)
+    need = accept_pending + FILES_MARGIN
+    if soft < need:
+        log.warning(
+            "open-files limit %d < %d (transport/unicast/accept_pending %d + %d): an idle "
+            "connection flood can exhaust descriptors before the pending bound; raise it "
+            "(ulimit -n)",
+            soft, need, accept_pending, FILES_MARGIN,
+        )  # fmt: skip
+    return soft
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
@@ -60,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     listen = get_json(cfg, "listen/endpoints")
+    pending = get_json(cfg, "transport/unicast/accept_pending")
+    raise_open_files(int(pending) if isinstance(pending, int) else 0)
     service = Service("router", config=cfg)
     try:
         service.open()
