@@ -11,7 +11,15 @@
 # names). zenohd reads the generated configuration (the repository's router settings +
 # access control + the dictionary) and runs without its REST plugin, which would bypass
 # the access control.
+#
+# One role, one secret (issue 17, V6): every LAP container runs as a non-root user, the
+# owner of the secrets files (their mode is 0600), and sees only its own password file;
+# containers do not share a process namespace, so none can read another's password from
+# the other's memory or environment either. Set the owner before `up`:
+#   export LAP_UID=$(id -u) LAP_GID=$(id -g)      # the user that ran lap secure init
 name: lap
+
+x-lap-user: &lap-user "${LAP_UID:?set LAP_UID to the owner of the secrets files (id -u)}:${LAP_GID:?set LAP_GID (id -g)}"
 
 services:
   zenohd:
@@ -21,6 +29,7 @@ services:
       - ${LAP_SECRETS_DIR:?}/users.txt:/run/lap-secrets/users.txt:ro
 
   robot-sim:
+    user: *lap-user
     environment:
       LAP_ZENOH_USER: robot-sim
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/robot-sim.password
@@ -28,6 +37,7 @@ services:
       - ${LAP_SECRETS_DIR:?}/robot-sim.password:/run/lap-secrets/robot-sim.password:ro
 
   speech:
+    user: *lap-user
     environment:
       LAP_ZENOH_USER: speech
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/speech.password
@@ -35,6 +45,7 @@ services:
       - ${LAP_SECRETS_DIR:?}/speech.password:/run/lap-secrets/speech.password:ro
 
   learning:
+    user: *lap-user
     environment:
       LAP_ZENOH_USER: learning
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/learning.password
@@ -42,6 +53,7 @@ services:
       - ${LAP_SECRETS_DIR:?}/learning.password:/run/lap-secrets/learning.password:ro
 
   executor:
+    user: *lap-user
     environment:
       LAP_ZENOH_USER: executor
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/executor.password
@@ -49,6 +61,7 @@ services:
       - ${LAP_SECRETS_DIR:?}/executor.password:/run/lap-secrets/executor.password:ro
 
   demo:
+    user: *lap-user
     environment:
       LAP_ZENOH_USER: operator
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/operator.password

@@ -23,6 +23,14 @@ Credentials
     (random, :mod:`secrets`) into a directory (default ``$LAP_DATA_DIR/secrets``),
     directory mode 0700, files 0600; :func:`read_secret` and :func:`read_dictionary`
     refuse a file that group or others can read.
+
+One role, one secret (issue 17, V6)
+    ``lap up --secure`` never lets a service near the secrets directory: it reads each
+    service's password itself and hands it over on a pipe (:data:`PASSWORD_FD_VAR` names
+    the descriptor; :func:`read_password_fd` reads it once and closes it), and, run as
+    root, starts each service as its own system user :func:`os_user` (``lap-robot-sim``,
+    ...), which can read no file of the secrets directory (root's, mode 0700) and cannot
+    trace or read another service's memory (another user).
 """
 
 from __future__ import annotations
@@ -457,3 +465,56 @@ def init_secrets(
     s = Secrets(d, roles)
     s.check()
     return s
+
+
+# ------------------------------------------------------------------ one role, one secret
+
+#: The environment variable naming the descriptor a process reads its password from.
+PASSWORD_FD_VAR = "LAP_ZENOH_PASSWORD_FD"
+#: The group of every service user (``lap up --secure`` as root): it may write the
+#: session's recordings directory, nothing else.
+OS_GROUP = "lap"
+#: Longest password accepted on a descriptor, bytes (a generated one is 43).
+MAX_PASSWORD_BYTES = 4096
+
+_from_fd: dict[int, str] = {}
+
+
+def os_user(role: str) -> str:
+    """The system user a service of ``role`` runs as under ``lap up --secure`` as root."""
+    keys.alive(role)  # a valid name
+    return f"lap-{role}"
+
+
+def read_password_fd(fd: int | str) -> str:
+    """The password handed over on descriptor ``fd`` (one line), read once.
+
+    The descriptor is read to its end and closed; the password is kept in this process
+    only (never put into the environment), so later calls with the same number return it.
+    """
+    try:
+        n = int(fd)
+    except ValueError:
+        raise SecretsError(f"{PASSWORD_FD_VAR}={fd!r}: not a file descriptor number") from None
+    if n in _from_fd:
+        return _from_fd[n]
+    if n < 3:
+        raise SecretsError(f"{PASSWORD_FD_VAR}={n}: not a descriptor a password is handed on")
+    chunks: list[bytes] = []
+    size = 0
+    try:
+        while chunk := os.read(n, MAX_PASSWORD_BYTES + 1):
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > MAX_PASSWORD_BYTES:
+                raise SecretsError(f"{PASSWORD_FD_VAR}={n}: more than {MAX_PASSWORD_BYTES} bytes")
+    except OSError as exc:
+        raise SecretsError(f"{PASSWORD_FD_VAR}={n}: {exc.strerror}") from None
+    finally:
+        with contextlib.suppress(OSError):
+            os.close(n)
+    text = b"".join(chunks).decode("utf-8", errors="replace").strip()
+    if not text or "\n" in text:
+        raise SecretsError(f"{PASSWORD_FD_VAR}={n}: expected one line with the password")
+    _from_fd[n] = text
+    return text

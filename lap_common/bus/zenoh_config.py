@@ -6,7 +6,8 @@
 - Multicast scouting is always off (and gossip too: LAP has one router), whatever
   a configuration file says: traffic must not leave loopback unasked.
 - Optional user/password authentication: ``LAP_ZENOH_USER`` and
-  ``LAP_ZENOH_PASSWORD``, or ``LAP_ZENOH_PASSWORD_FILE`` (a file holding the password;
+  ``LAP_ZENOH_PASSWORD``, or ``LAP_ZENOH_PASSWORD_FD`` (a descriptor ``lap up --secure``
+  hands the password on), or ``LAP_ZENOH_PASSWORD_FILE`` (a file holding the password;
   refused unless private, mode 0600).
 - The router (``lap router``, and zenohd in compose) reads ``config/zenoh-router.json5``.
   ``router_config(secure=True)`` adds user/password authentication (a dictionary file:
@@ -101,7 +102,12 @@ def _tuning(cfg: zenoh.Config) -> None:
 
 
 #: The environment variables that carry a client's credentials.
-CREDENTIAL_VARS = ("LAP_ZENOH_USER", "LAP_ZENOH_PASSWORD", "LAP_ZENOH_PASSWORD_FILE")
+CREDENTIAL_VARS = (
+    "LAP_ZENOH_USER",
+    "LAP_ZENOH_PASSWORD",
+    "LAP_ZENOH_PASSWORD_FILE",
+    security.PASSWORD_FD_VAR,
+)
 
 
 def credentials_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -115,6 +121,12 @@ def _credentials(cfg: zenoh.Config, env: Mapping[str, str]) -> None:
     user = env.get("LAP_ZENOH_USER")
     password = env.get("LAP_ZENOH_PASSWORD")
     pw_file = env.get("LAP_ZENOH_PASSWORD_FILE")
+    pw_fd = env.get(security.PASSWORD_FD_VAR)
+    if pw_fd and password is None:  # handed over by lap up --secure (read once, kept)
+        try:
+            password = security.read_password_fd(pw_fd)
+        except security.SecretsError as exc:
+            raise ConfigError(str(exc)) from None
     if pw_file and password is None:
         try:  # must be private (0600): a password others can read is no password
             password = security.read_secret(pw_file)

@@ -7,10 +7,15 @@ free port), so that every one of them stops exactly the processes it started.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import grp
 import logging
 import os
+import pwd
+import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -20,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from lap_common.bus import keys
+from lap_common.bus import keys, security
 from lap_common.bus.zenoh_config import client_config, endpoint
 
 log = logging.getLogger(__name__)
@@ -59,6 +64,8 @@ def spawn(
     *,
     die_with_parent: bool = False,
     log_file: Path | None = None,
+    pass_fds: Sequence[int] = (),
+    user: OsUser | None = None,
 ) -> subprocess.Popen[bytes]:
     """Start ``argv`` in a new session (its own process group, pgid == pid).
 
@@ -67,29 +74,38 @@ def spawn(
     ``die_with_parent`` (Linux): the child gets SIGTERM if this process dies without
     stopping it (e.g. ``lap up`` killed with SIGKILL). Only for single-threaded parents:
     it runs code between fork and exec.
+
+    ``pass_fds``: descriptors the child inherits (a password pipe). ``user``: run the
+    child as this user, its group and :data:`~lap_common.bus.security.OS_GROUP` only
+    (needs root).
     """
     full_env = dict(os.environ)
     if env:
         full_env.update(env)
     preexec = _die_with_parent if die_with_parent and sys.platform == "linux" else None
-    if log_file is None:
-        return subprocess.Popen(
-            list(argv), env=full_env, start_new_session=True, preexec_fn=preexec
-        )
-    with open(log_file, "ab") as out:  # the child keeps its own descriptor
-        return subprocess.Popen(
+    # PR_SET_PDEATHSIG survives the change of user: Popen changes ids before preexec_fn.
+    uid = None if user is None else user.uid
+    gid = None if user is None else user.gid
+    groups = None if user is None else list(user.groups)
+    with contextlib.ExitStack() as stack:
+        out = None if log_file is None else stack.enter_context(open(log_file, "ab"))
+        return subprocess.Popen(  # the child keeps its own descriptor of the log
             list(argv),
             env=full_env,
             start_new_session=True,
             preexec_fn=preexec,
             stdout=out,
-            stderr=subprocess.STDOUT,
+            stderr=None if out is None else subprocess.STDOUT,
+            pass_fds=tuple(pass_fds),
+            user=uid,
+            group=gid,
+            extra_groups=groups,
         )
 
 
 def _die_with_parent() -> None:
-    import ctypes
-
+    # ctypes is imported at the top: after a change of user the child may not be able
+    # to read the standard library any more
     pr_set_pdeathsig = 1
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
 
@@ -242,11 +258,18 @@ def wait_for_token(
 
 @dataclass
 class Child:
-    """One supervised process: restarted with exponential back-off when it exits."""
+    """One supervised process: restarted with exponential back-off when it exits.
+
+    ``secret_file``: a password file (readable by this process, not by the child) whose
+    password the child gets on a pipe at every start (``LAP_ZENOH_PASSWORD_FD``), read
+    afresh each time. ``user``: the system user the child runs as (needs root).
+    """
 
     name: str
     argv: list[str]
     env: dict[str, str] = field(default_factory=dict)
+    secret_file: Path | None = None
+    user: OsUser | None = None
     proc: subprocess.Popen[bytes] | None = None
     started: float = 0.0
     restarts: int = 0
@@ -258,7 +281,14 @@ class Child:
     STABLE_S = 30.0
 
     def start(self) -> None:
-        self.proc = spawn(self.argv, self.env, die_with_parent=True)
+        if self.secret_file is None:
+            self.proc = spawn(self.argv, self.env, die_with_parent=True, user=self.user)
+        else:
+            with password_pipe(security.read_secret(self.secret_file)) as fd:
+                env = {**self.env, security.PASSWORD_FD_VAR: str(fd)}
+                self.proc = spawn(
+                    self.argv, env, die_with_parent=True, pass_fds=(fd,), user=self.user
+                )
         self.started = time.monotonic()
         log.info("started %s (pid %d): %s", self.name, self.proc.pid, " ".join(self.argv))
 
@@ -288,3 +318,168 @@ class Child:
             code = stop(self.proc)
             log.info("stopped %s (pid %d, exit %d)", self.name, self.proc.pid, code)
             self.proc = None
+
+
+# ------------------------------------------------------------------ one role, one secret
+
+
+@contextlib.contextmanager
+def password_pipe(password: str) -> Iterator[int]:
+    """A pipe holding ``password`` and its end of file: yields the read end to hand over.
+
+    The whole password is written before the child starts (a pipe buffers 64 KiB, a
+    password is 43 bytes) and our copy of the read end is closed when the block ends,
+    so only the child can read it, once.
+    """
+    r, w = os.pipe()
+    try:
+        os.write(w, (password + "\n").encode())
+    finally:
+        os.close(w)
+    try:
+        yield r
+    finally:
+        os.close(r)
+
+
+@dataclass(frozen=True)
+class OsUser:
+    """A system user a service runs as."""
+
+    name: str
+    uid: int
+    gid: int
+    #: Supplementary groups (``lap``).
+    groups: tuple[int, ...] = ()
+
+
+class UserSetupError(RuntimeError):
+    """The service users or their directories cannot be set up."""
+
+
+def _run(argv: list[str]) -> None:
+    exe = shutil.which(argv[0]) or shutil.which(argv[0], path="/usr/sbin:/sbin")
+    if exe is None:
+        raise UserSetupError(f"{argv[0]} not found: cannot create the service users")
+    out = subprocess.run([exe, *argv[1:]], capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise UserSetupError(f"{' '.join(argv)} failed: {out.stderr.strip() or out.returncode}")
+
+
+def ensure_group(name: str) -> int:
+    """The gid of system group ``name``, created (``groupadd --system``) if missing."""
+    try:
+        return grp.getgrnam(name).gr_gid
+    except KeyError:
+        _run(["groupadd", "--system", name])
+        log.info("created system group %s", name)
+        return grp.getgrnam(name).gr_gid
+
+
+def ensure_os_user(name: str, group: str = security.OS_GROUP) -> OsUser:
+    """System user ``name`` (own group, no home, no login shell), created if missing; its
+    supplementary group is ``group`` (created if missing)."""
+    extra = ensure_group(group)
+    try:
+        pw = pwd.getpwnam(name)
+    except KeyError:
+        nologin = next(
+            (p for p in ("/usr/sbin/nologin", "/sbin/nologin") if Path(p).exists()), "/bin/false"
+        )
+        _run(["useradd", "--system", "--user-group", "--no-create-home",
+              "--home-dir", "/nonexistent", "--shell", nologin, name])  # fmt: skip
+        log.info("created system user %s", name)
+        pw = pwd.getpwnam(name)
+    return OsUser(name, pw.pw_uid, pw.pw_gid, (extra,))
+
+
+def interpreter_paths() -> list[Path]:
+    """What a service user must be able to read to run a service: the interpreter, the
+    standard library, the installed packages (zenoh) and LAP itself."""
+    import lap_common
+
+    return [
+        Path(sys.executable).resolve(),
+        Path(os.__file__).resolve().parent,
+        Path(str(zenoh.__file__)).resolve().parent,
+        Path(lap_common.__file__).resolve().parent,
+    ]
+
+
+def service_users_possible() -> str | None:
+    """None if ``lap up --secure`` can run the services as their own users here, else why
+    not (not root; the interpreter or LAP unreadable by other users)."""
+    if os.geteuid() != 0:
+        return "not root"
+    for what in interpreter_paths():
+        blocked = _searchable_by_others(what)
+        if blocked is not None:
+            return f"{blocked} (on the way to {what}) is not searchable by others"
+    return None
+
+
+def _searchable_by_others(path: Path) -> Path | None:
+    """The first directory on the way to ``path`` that others cannot enter, or None."""
+    p = path.resolve()
+    for d in (*reversed(p.parents), p):
+        if d.exists() and not d.stat().st_mode & stat.S_IXOTH:
+            return d
+    return None
+
+
+def prepare_service_users(
+    roles: Sequence[str], data_dir: Path, recordings_dir: Path, *, python: bool = True
+) -> dict[str, OsUser]:
+    """Users and directories for services that each run as their own user (root only).
+
+    For each role: the user :func:`lap_common.bus.security.os_user` and its home
+    ``<data_dir>/home/<role>`` (0700, its own: caches). The learning service owns
+    ``<data_dir>/skills``; the session's ``recordings_dir`` is writable by the group
+    :data:`~lap_common.bus.security.OS_GROUP` (mode 1775: nobody removes another's
+    file). ``<data_dir>/secrets`` stays root's (0700): no service reads any file in it.
+    Raises :class:`UserSetupError` naming the directory the users cannot reach (with
+    ``python``, the default: also the interpreter and LAP, which the services run on).
+    """
+    if os.geteuid() != 0:
+        raise UserSetupError("separate service users need root")
+    for what in interpreter_paths() if python else []:
+        blocked = _searchable_by_others(what)
+        if blocked is not None:
+            raise UserSetupError(
+                f"the service users cannot run {sys.executable}: {blocked} (on the way to "
+                f"{what}) is not searchable by others (mode "
+                f"{stat.S_IMODE(blocked.stat().st_mode):04o}); install Python and LAP where "
+                "other users can read them, or run lap up --secure --same-user (no "
+                "separation between the services)"
+            )
+    for d in (data_dir, recordings_dir):
+        blocked = _searchable_by_others(d)
+        if blocked is not None:
+            raise UserSetupError(
+                f"the service users cannot reach {d}: {blocked} is not searchable by others "
+                f"(mode {stat.S_IMODE(blocked.stat().st_mode):04o}); chmod o+x {blocked}, use "
+                "another LAP_DATA_DIR / LAP_RECORDINGS_DIR, or run lap up --secure --same-user"
+            )
+    users = {role: ensure_os_user(security.os_user(role)) for role in roles}
+    lap_gid = ensure_group(security.OS_GROUP)
+    for role, u in users.items():
+        home = data_dir / "home" / role
+        home.mkdir(parents=True, exist_ok=True)
+        (data_dir / "home").chmod(0o755)
+        _chown_tree(home, u.uid, u.gid)
+        home.chmod(0o700)
+    if "learning" in users:
+        skills = data_dir / "skills"
+        skills.mkdir(parents=True, exist_ok=True)
+        _chown_tree(skills, users["learning"].uid, users["learning"].gid)
+    os.chown(recordings_dir, 0, lap_gid)
+    recordings_dir.chmod(0o1775)
+    return users
+
+
+def _chown_tree(root: Path, uid: int, gid: int) -> None:
+    """chown ``root`` and everything under it (symlinks themselves, never their targets)."""
+    os.chown(root, uid, gid, follow_symlinks=False)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in (*dirnames, *filenames):
+            os.chown(os.path.join(dirpath, name), uid, gid, follow_symlinks=False)

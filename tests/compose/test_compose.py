@@ -196,7 +196,12 @@ def test_secure_override_is_accepted_by_docker(tmp_path: Path) -> None:
     files = ["-f", str(REPO / "compose.yaml"), "-f", str(REPO / "compose.secure.yaml")]
     out = subprocess.run(
         ["docker", "compose", *files, "config", "--quiet"],
-        env={**os.environ, "LAP_SECRETS_DIR": str(tmp_path)},
+        env={
+            **os.environ,
+            "LAP_SECRETS_DIR": str(tmp_path),
+            "LAP_UID": str(os.getuid()),
+            "LAP_GID": str(os.getgid()),
+        },
         capture_output=True,
         text=True,
         check=False,

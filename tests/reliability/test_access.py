@@ -14,8 +14,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import pwd
+import shutil
 import stat
 import subprocess
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -31,7 +34,14 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, request
 from lap_common.bus.security import OPERATOR, ROLES, Secrets
 from lap_common.bus.zenoh_config import ConfigError, client_config, endpoint, router_config
-from lap_common.tools.supervisor import free_port, lap_command, spawn, stop, wait_for_port
+from lap_common.tools.supervisor import (
+    free_port,
+    lap_command,
+    service_users_possible,
+    spawn,
+    stop,
+    wait_for_port,
+)
 
 #: Time for declarations to reach the router and the other sessions, s.
 SETTLE_S = 0.5
@@ -492,9 +502,22 @@ def test_open_secrets_are_refused(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ the whole stack
 
 
+@pytest.fixture
+def reachable_tmp() -> Iterator[Path]:
+    """A temporary directory other users can enter (pytest's tmp_path is root's 0700):
+    where ``lap up --secure`` as root keeps the data its service users write."""
+    d = Path(tempfile.mkdtemp(prefix="lap-access-", dir="/tmp"))
+    d.chmod(0o755)
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 @pytest.mark.slow
-def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(tmp_path: Path) -> None:
+def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(reachable_tmp: Path) -> None:
     """``lap up --secure``: credentials generated, every service up as its own user."""
+    tmp_path = reachable_tmp
     port = free_port()
     ep = endpoint(port)
     data = tmp_path / "data"
@@ -505,7 +528,12 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(tmp_path: Path) ->
         "LAP_SIM_FAST": "1",
     }
     log = tmp_path / "lap-up.log"
-    proc = spawn(lap_command("up", "--secure", "--port", str(port)), env, log_file=log)
+    # as root, one system user per service, if those users can run Python here (not when
+    # it lives in root's home); test_attacks_secrets.py tests the separation itself
+    why_not = service_users_possible()
+    extra = [] if why_not is None else ["--same-user"]
+    argv = lap_command("up", "--secure", "--port", str(port), *extra)
+    proc = spawn(argv, env, log_file=log)
     try:
         wait_for_port(port, timeout=60, proc=proc)
         s = Secrets(data / "secrets")
@@ -526,6 +554,17 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(tmp_path: Path) ->
             assert services <= alive, (alive, log.read_text())
             info = request(op, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo)
             assert info.name == "robot-sim"
+            # V6: no service's environment holds a password or a password file
+            for name in services - {"router"}:
+                st = request(op, keys.status(name), m.StatusRequest(), m.StatusInfo)
+                environ = Path(f"/proc/{st.pid}/environ").read_bytes().split(b"\0")
+                names = {e.split(b"=", 1)[0].decode() for e in environ if e}
+                assert "LAP_ZENOH_PASSWORD" not in names, name
+                assert "LAP_ZENOH_PASSWORD_FILE" not in names, name
+                assert security.PASSWORD_FD_VAR in names, name
+                if why_not is None:  # each its own system user
+                    uid = Path(f"/proc/{st.pid}").stat().st_uid
+                    assert uid == pwd.getpwnam(security.os_user(name)).pw_uid, name
             skills = request(
                 op, keys.LEARNING_COMMAND, m.LearningCommand(m.ListSkillsRequest()), m.LearningReply
             )

@@ -13,9 +13,17 @@ from pathlib import Path
 from types import FrameType
 
 from lap_common.bus import registry, security
-from lap_common.bus.zenoh_config import DEFAULT_PORT, endpoint
+from lap_common.bus.zenoh_config import CREDENTIAL_VARS, DEFAULT_PORT, endpoint
 from lap_common.tools.cli.common import CommandError, SubParsers
-from lap_common.tools.supervisor import Child, lap_command, port_open, wait_for_port
+from lap_common.tools.supervisor import (
+    Child,
+    OsUser,
+    UserSetupError,
+    lap_command,
+    port_open,
+    prepare_service_users,
+    wait_for_port,
+)
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +38,10 @@ def register(sub: SubParsers) -> None:
             "and LAP_RECORDINGS_DIR set. A service that exits is restarted with exponential "
             "back-off (0.5 s doubling to 30 s). Ctrl-C (or SIGTERM) stops the services, then "
             "the router (SIGINT, SIGKILL after 5 s). --secure: the router requires a user and "
-            "password and applies LAP's access control; each service runs as its own user "
-            "(credentials generated into $LAP_DATA_DIR/secrets on first use, mode 0600)."
+            "password and applies LAP's access control; each service authenticates as its own "
+            "Zenoh user with only its own password, handed over on a pipe (credentials "
+            "generated into $LAP_DATA_DIR/secrets on first use, mode 0600); run as root, each "
+            "service also runs as its own system user (lap-<name>, created on demand)."
         ),
     )
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"default: {DEFAULT_PORT}")
@@ -55,6 +65,12 @@ def register(sub: SubParsers) -> None:
         action="store_true",
         help="user/password authentication and access control: the router admits only the "
         "roles' users, each service runs as its own user (credentials generated on first use)",
+    )
+    p.add_argument(
+        "--same-user",
+        action="store_true",
+        help="with --secure as root: run every service as root too (no separate users: a "
+        "compromised service could read every role's password)",
     )
     p.add_argument(
         "--secrets",
@@ -83,13 +99,35 @@ def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
     ]
 
 
-def _secure(children: list[Child], secrets: security.Secrets) -> None:
-    """Each child authenticates as the role of its name (an unknown name: as the operator)."""
-    # A password in the environment would win over the children's password files.
-    os.environ.pop("LAP_ZENOH_PASSWORD", None)
+def _role(child: Child, secrets: security.Secrets) -> str:
+    """A child's role: its name's (an unknown name, e.g. ``--extra``: the operator's)."""
+    return child.name if child.name in secrets.roles else security.OPERATOR
+
+
+def _secure(
+    children: list[Child],
+    secrets: security.Secrets,
+    users: dict[str, OsUser] | None = None,
+    homes: Path | None = None,
+) -> None:
+    """Each child authenticates as its role with only its own password (issue 17, V6).
+
+    The password goes to the child on a pipe at every start (``LAP_ZENOH_PASSWORD_FD``),
+    never as a path or a value in its environment. ``users`` (``lap up`` as root): each
+    child runs as its role's system user, with ``HOME`` under ``homes``; that user can
+    read no file of the secrets directory and no other service's memory.
+    """
+    # A password (file) in the environment would win over, or travel with, the pipe.
+    for var in CREDENTIAL_VARS:
+        os.environ.pop(var, None)
     for child in children:
-        role = child.name if child.name in secrets.roles else security.OPERATOR
-        child.env.update(secrets.client_env(role))
+        role = _role(child, secrets)
+        child.env["LAP_ZENOH_USER"] = role
+        child.secret_file = secrets.password_file(role)
+        if users is not None:
+            child.user = users[role]
+            if homes is not None:
+                child.env["HOME"] = str((homes / role).resolve())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         env["LAP_RERUN_CONNECT"] = args.rerun_connect
     if args.secrets and not args.secure:
         raise CommandError("--secrets needs --secure")
+    if args.same_user and not args.secure:
+        raise CommandError("--same-user needs --secure")
     children = _children(args, env)
     secrets: security.Secrets | None = None
     if args.secure:
@@ -133,7 +173,22 @@ def run(args: argparse.Namespace) -> int:
             secrets = security.init_secrets(secrets_dir)
         except security.SecretsError as exc:
             raise CommandError(f"credentials: {exc}") from None
-        _secure(children, secrets)
+        users: dict[str, OsUser] | None = None
+        if os.geteuid() == 0 and not args.same_user:
+            roles = sorted({_role(c, secrets) for c in children})
+            try:
+                users = prepare_service_users(roles, data_dir, rec_root / session)
+            except UserSetupError as exc:
+                raise CommandError(str(exc)) from None
+        elif not args.same_user:
+            log.warning(
+                "lap up --secure runs as uid %d, not root: every service runs as this one "
+                "user, so a compromised service could read the others' passwords (they get "
+                "them on a pipe, but the files are this user's); run as root for one system "
+                "user per service (docs/backbone.md#security)",
+                os.geteuid(),
+            )
+        _secure(children, secrets, users, data_dir / "home")
 
     stop = threading.Event()
 
