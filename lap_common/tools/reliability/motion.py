@@ -145,7 +145,7 @@ class Results:
     def __init__(self, session: zenoh.Session) -> None:
         self.got: dict[str, m.ExecutionResult] = {}
         self._cv = threading.Condition()
-        self._sub = session.declare_subscriber(keys.robot_execution("*"), self._on)
+        self._sub = session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
         try:
