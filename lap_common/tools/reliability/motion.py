@@ -32,6 +32,7 @@ import zenoh
 from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, RemoteError, request
+from lap_common.core.trajectory import Trajectory
 
 #: Samples of the robot state kept (at 250 Hz: 4 min).
 STATE_HISTORY = 60_000
@@ -190,7 +191,7 @@ def execute(
     """Send one execute; (outcome, message) as :func:`_outcome`."""
     req = m.ExecuteRequest(
         execution_id=execution_id,
-        trajectory=m.TrajectoryMsg(t=t, y=y),
+        trajectory=m.TrajectoryMsg.from_trajectory(Trajectory(t, y)),
         owner=owner,
         preempt=preempt,
     )
@@ -339,13 +340,15 @@ _OWNER = r"""
 import sys, time, numpy as np, zenoh
 from lap_common.bus import keys, messages as m
 from lap_common.bus.zenoh_config import client_config
+from lap_common.core.trajectory import Trajectory
 from lap_common.tools.reliability.motion import circle_path
 endpoint, owner, eid, path_s, x, y_, z = sys.argv[1:8]
 s = zenoh.open(client_config([endpoint], env={}))
 tok = s.liveliness().declare_token(keys.alive(owner))
 time.sleep(0.3)
 t, y = circle_path((float(x), float(y_), float(z)), float(path_s))
-req = m.ExecuteRequest(execution_id=eid, trajectory=m.TrajectoryMsg(t=t, y=y), owner=owner)
+traj = m.TrajectoryMsg.from_trajectory(Trajectory(t, y))
+req = m.ExecuteRequest(execution_id=eid, trajectory=traj, owner=owner)
 print("sending", flush=True)
 s.get(keys.ROBOT_EXECUTE, payload=m.encode(req), encoding=m.encoding_of(m.ExecuteRequest),
       timeout=600)
