@@ -200,6 +200,24 @@ def execute(
     )
 
 
+def executes_received(session: zenoh.Session, timeout: float = 2.0) -> int:
+    """How many ``lap/robot/execute`` queries robot-sim has taken up (its status counter)."""
+    st = request(session, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo,
+                 timeout=timeout)  # fmt: skip
+    return st.counters.get(f"{keys.ROBOT_EXECUTE}:received", 0)
+
+
+def wait_received(session: zenoh.Session, before: int, timeout: float = 30.0) -> bool:
+    """Until robot-sim has taken up more executes than ``before`` (True), or ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(NoReplyError, RemoteError):
+            if executes_received(session, timeout=0.5) > before:
+                return True
+        time.sleep(0.005)
+    return False
+
+
 # ------------------------------------------------------------------ paths
 
 
@@ -243,8 +261,10 @@ class StopCase:
     """One S1 case: a long motion, then a stop (or its owner's death) at ``after_s``."""
 
     name: str
-    #: The execute's outcome (``ok``: accepted and started; ``no reply``: the client gave up).
+    #: The execute's outcome (``ok``: accepted and started; ``no reply``: the client gave
+    #: up; an error code) and its message.
     execute: str
+    execute_message: str = ""
     #: StopReply, or for the owner's death None.
     stop_stopped: bool | None = None
     stop_execution_id: str | None = None
@@ -287,12 +307,13 @@ def s1_stop(
     *,
     path_s: float = 150.0,
     give_up_s: float = 5.0,
-    stop_after_s: float = 5.0,
+    stop_after_s: float | None = 5.0,
     watch_s: float = 15.0,
     name: str = "stop after the client gave up",
 ) -> StopCase:
     """An execute of a ``path_s`` path, the client giving up after ``give_up_s``; a stop
-    ``stop_after_s`` after the request; then ``watch_s`` of watching the robot."""
+    ``stop_after_s`` after the request (None: as soon as robot-sim has taken the request
+    up, while it is being checked); then ``watch_s`` of watching the robot."""
     owner = f"bench-s1-{os.getpid()}"
     eid = f"s1-{int(time.time() * 1000) % 10**9}"
     with watching(session) as watch, owner_token(session, owner):
@@ -307,9 +328,13 @@ def s1_stop(
                 ),
                 daemon=True,
             )
+            before = executes_received(session)
             t_req = time.monotonic()
             sender.start()
-            time.sleep(max(0.0, stop_after_s - (time.monotonic() - t_req)))
+            if stop_after_s is None:
+                wait_received(session, before)
+            else:
+                time.sleep(max(0.0, stop_after_s - (time.monotonic() - t_req)))
             t_stop = time.monotonic()
             reply = request(session, keys.ROBOT_STOP, m.StopRequest(reason="bench S1"), m.StopReply)
             res = results.wait(eid, 30.0)
@@ -324,6 +349,7 @@ def s1_stop(
     return StopCase(
         name=name,
         execute=box.get("r", ("no reply", ""))[0],
+        execute_message=box.get("r", ("", ""))[1],
         stop_stopped=reply.stopped,
         stop_execution_id=reply.execution_id,
         stop_cancelled=reply.cancelled,
@@ -361,18 +387,20 @@ def s1_owner_death(
     endpoint: str,
     *,
     path_s: float = 150.0,
-    kill_after_s: float = 2.0,
+    kill_after_s: float | None = 2.0,
     watch_s: float = 15.0,
     name: str = "owner killed -9",
 ) -> StopCase:
     """A process holding ``lap/alive/<owner>`` executes as that owner and is killed -9
-    ``kill_after_s`` after sending; then ``watch_s`` of watching the robot."""
+    ``kill_after_s`` after sending (None: as soon as robot-sim has taken the request up);
+    then ``watch_s`` of watching the robot."""
     owner = f"bench-owner-{os.getpid()}"
     eid = f"s1o-{int(time.time() * 1000) % 10**9}"
     with watching(session) as watch:
         results = Results(session)
         try:
             here = watch.idle().ee
+            before = executes_received(session)
             proc = subprocess.Popen(
                 [sys.executable, "-c", _OWNER, endpoint, owner, eid, str(path_s),
                  *(repr(v) for v in here)],
@@ -383,7 +411,10 @@ def s1_owner_death(
                 assert proc.stdout is not None
                 if b"sending" not in proc.stdout.readline():
                     raise RuntimeError("the owner process did not send its execute")
-                time.sleep(kill_after_s)
+                if kill_after_s is None:
+                    wait_received(session, before)
+                else:
+                    time.sleep(kill_after_s)
                 t_kill = time.monotonic()
                 os.killpg(proc.pid, signal.SIGKILL)
             finally:
