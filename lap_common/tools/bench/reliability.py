@@ -8,13 +8,22 @@ free port with its data in a temporary directory, and measures, in this order:
 2. load: 200 adaptation cycles offline (this process) and over Zenoh (the learning
    service), RSS growth after a warm-up; 10,000 voice commands and 10,000 status queries
    in a burst, commands lost; a slow subscriber on the robot's state, the robot's speed;
-3. faults: a commanding process killed -9 mid-motion (how fast the robot stops); kill -9
+3. motion (issue 17, S1/S2, :mod:`lap_common.tools.reliability.motion`): a stop and the
+   owner's death while a long motion is being checked or has been given up on (did
+   anything start or move afterwards); the approach planned from the state at motion
+   start (the reported arc attack, and a pre-empting variant);
+4. faults: a commanding process killed -9 mid-motion (how fast the robot stops); kill -9
    of each service (restart time); kill -9 of the learning service while it stores
-   versions (acknowledged versions lost); router restarts (reconnect time per service).
+   versions (acknowledged versions lost); router restarts (reconnect time per service);
+5. access (issue 17, V5, :mod:`lap_common.tools.reliability.logins`): on a separate
+   ``lap router --secure``, operator logins while idle unauthenticated TCP connections
+   hold the router (success rate, latency), below and beyond its documented bound.
 
 Goals (issue 8): no crash, every bad input answered with an error naming it, no
 acknowledged record lost, reconnection within 5 s, RSS growth at most 10 %, no command
-lost in a burst, a slow subscriber does not slow the robot.
+lost in a burst, a slow subscriber does not slow the robot. Issue 17: nothing moves
+after a stop or an owner's death; no approach nearer the base axis than 0.2 m; every
+login succeeds beside 300 idle connections (the reported attack) and below the bound.
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from lap_common.tools.reliability import SERVICE_NAMES, faults, fuzz, load
+from lap_common.tools.reliability import SERVICE_NAMES, faults, fuzz, load, logins, motion
 from lap_common.tools.supervisor import clean_env, lap_up_process
 
 RECONNECT_GOAL_S = 5.0
@@ -72,8 +81,10 @@ def run(quick: bool = False) -> dict[str, Any]:
         _say(f"starting lap up in {workdir}")
         with lap_up_process(workdir, env=env) as up, faults.client(up.endpoint) as session:
             out["fuzz"] = _fuzz(session, quick)
+            out["motion"] = _motion(session, up.endpoint, quick)
             out["load"] = _load(session, up.endpoint, quick)
             out["faults"] = _faults(session, up.endpoint, quick)
+        out["access"] = _access(workdir / "access", quick)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
     out["seconds"] = round(time.monotonic() - t0, 1)
@@ -94,6 +105,83 @@ def _fuzz(session: Any, quick: bool) -> dict[str, Any]:
         "seconds": round(rep.seconds, 1),
         "per_key": summary.get("keys", []),
         "services": summary.get("services", []),
+    }
+
+
+def _motion(session: Any, endpoint: str, quick: bool) -> dict[str, Any]:
+    """S1 and S2 of issue 17 (--quick: the two 'being checked' cases, a short watch)."""
+    watch = 3.0 if quick else 15.0
+    cases: list[tuple[str, Any]] = [
+        ("stop while the motion is checked",
+         lambda: motion.s1_stop(session, stop_after_s=None, watch_s=watch,
+                                name="stop while the motion is checked")),
+        ("owner killed -9 while its motion is checked",
+         lambda: motion.s1_owner_death(session, endpoint, kill_after_s=None, watch_s=watch,
+                                       name="owner killed -9 while its motion is checked")),
+    ]  # fmt: skip
+    if not quick:
+        cases += [
+            ("stop 5 s after the request (the client gave up)",
+             lambda: motion.s1_stop(session, watch_s=watch)),
+            ("owner killed -9 2 s after the request",
+             lambda: motion.s1_owner_death(session, endpoint, watch_s=watch)),
+        ]  # fmt: skip
+    s1 = []
+    for label, fn in cases:
+        _say(f"motion S1: {label}")
+        s1.append(_case(fn))
+    _say("motion S2: the arc, then B (approach from the state at motion start)")
+    try:
+        s2: dict[str, Any] = dataclasses.asdict(motion.s2_approach(session))
+        s2["ok"] = motion.ApproachRun(
+            [motion.ApproachCase(**c) for c in s2["cases"]], s2["arc_again"]
+        ).ok
+    except (TimeoutError, RuntimeError) as exc:
+        s2 = {"error": str(exc), "ok": False}
+    return {"s1": s1, "s2": s2}
+
+
+def _case(fn: Any) -> dict[str, Any]:
+    try:
+        c = fn()
+    except (TimeoutError, RuntimeError) as exc:
+        return {"error": str(exc), "ok": False}
+    out: dict[str, Any] = dataclasses.asdict(c)
+    out["ok"] = c.ok
+    out["moved_after_m"] = round(c.moved_after_m, 6)
+    if c.result_latency_s is not None:
+        out["result_latency_s"] = round(c.result_latency_s, 3)
+    return out
+
+
+def _access(workdir: Path, quick: bool) -> dict[str, Any]:
+    """V5: logins beside idle unauthenticated connections on a secure router."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    limits = logins.router_limits()
+    counts = [300] if quick else [300, 1500, limits["accept_pending"] + 500]
+    attempts = 5 if quick else 10
+    rows = []
+    with logins.secure_router(workdir) as router:
+        base = logins.logins(router.endpoint, router.env(), attempts, interval_s=0.3)
+        rows.append(_logins_row(0, base, None))
+        for n in counts:
+            _say(f"access V5: {attempts} logins beside {n} idle TCP connections")
+            with logins.idle_flood("127.0.0.1", router.port, n) as flood:
+                got = logins.logins(router.endpoint, router.env(), attempts, interval_s=0.5)
+            rows.append(_logins_row(n, got, flood))
+    return {"limits": limits, "login_timeout_s": 3.0, "runs": rows}
+
+
+def _logins_row(n: int, got: logins.Logins, flood: logins.Flood | None) -> dict[str, Any]:
+    return {
+        "idle_connections": n,
+        "held": None if flood is None else flood.min_open,
+        "refused_by_router": None if flood is None else flood.closed_by_router,
+        "attempts": got.attempts,
+        "succeeded": got.succeeded,
+        "success_rate": round(got.success_rate, 3),
+        "median_s": None if not got.latencies_s else round(got.median_s, 4),
+        "max_s": None if not got.latencies_s else round(got.max_s, 4),
     }
 
 
@@ -210,6 +298,7 @@ def format_table(res: dict[str, Any]) -> str:
          f"{ro['reconnect_p95_s']:.2f} / {ro['reconnect_max_s']:.2f} s over {ro['restarts']} "
          f"restarts; state resumed {ro['state_resumed']}", "<= 5 s"),
     ]  # fmt: skip
+    rows += _motion_rows(res["motion"]) + _access_rows(res["access"])
     width = max(len(r[0]) for r in rows)
     lines = [f"lap bench reliability{' --quick' if res['quick'] else ''} "
              f"({res['seconds']:.0f} s, {res['machine']['cpus']} cpus)", ""]  # fmt: skip
@@ -219,3 +308,46 @@ def format_table(res: dict[str, Any]) -> str:
     if fz["problems"]:
         lines += ["", "fuzz problems:"] + [f"  {p}" for p in fz["problems"][:20]]
     return "\n".join(lines)
+
+
+def _motion_rows(mo: dict[str, Any]) -> list[tuple[str, str, str]]:
+    rows = []
+    for c in mo["s1"]:
+        if "error" in c:
+            rows.append((f"S1 {c.get('name', '?')}", f"error: {c['error'][:50]}", "stops"))
+            continue
+        moved = "moved" if c["started_after"] or c["moved_after_m"] >= motion.STILL_M else "still"
+        rows.append((
+            f"S1 {c['name']}",
+            f"{c['result']}; then {moved} for {c['watched_s']:.0f} s "
+            f"({c['moved_after_m'] * 1000:.1f} mm)",
+            "cancelled/stopped, still",
+        ))  # fmt: skip
+    s2 = mo["s2"]
+    if "error" in s2:
+        rows.append(("S2 approach from the state at start", f"error: {s2['error'][:50]}", ""))
+        return rows
+    for c in s2["cases"]:
+        axis = "-" if c["min_axis_m"] != c["min_axis_m"] else f"{c['min_axis_m']:.3f} m"
+        rows.append((f"S2 {c['name']}", f"{c['outcome']}; nearest base axis {axis}",
+                     f">= {motion.BASE_CLEARANCE_M} m"))  # fmt: skip
+    rows.append(("S2 the arc once more afterwards", s2["arc_again"][:60], "ok"))
+    return rows
+
+
+def _access_rows(ac: dict[str, Any]) -> list[tuple[str, str, str]]:
+    lim = ac["limits"]
+    rows = []
+    for r in ac["runs"]:
+        lat = (
+            ""
+            if r["median_s"] is None
+            else (f", median {r['median_s'] * 1000:.0f} ms, max {r['max_s'] * 1000:.0f} ms")
+        )
+        goal = "all" if r["idle_connections"] < lim["accept_pending"] else "beyond the bound"
+        rows.append((
+            f"V5 logins beside {r['idle_connections']} idle TCP connections",
+            f"{r['succeeded']}/{r['attempts']}{lat}",
+            goal,
+        ))  # fmt: skip
+    return rows

@@ -508,7 +508,7 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
        path starting at the arc's start, same owner, no pre-emption (today: ``busy``).
     2. The same B once A has ended at 150 degrees: the straight approach back to 0
        degrees passes the base column, so B must be refused or planned around it.
-    3. A again; 4.5 s into it B with ``preempt``: its approach is planned from where A
+    3. A again; 2.5 s into it (moving fast) B with ``preempt``: its approach is planned from where A
        came to rest, not from where the robot was when B arrived.
     Between cases the tool goes back along the arc. The tool's distance to the base axis
     and its height are measured for each case; at the end A is sent once more.
@@ -520,7 +520,7 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
     cases: list[tuple[str, float | None, bool]] = [
         ("B 0.3 s into A, no pre-emption", 0.3, False),
         ("B after A ended at 150 deg", None, False),
-        ("B pre-empting A 4.5 s into it", 4.5, True),
+        ("B pre-empting A 2.5 s into it", 2.5, True),
     ]
     run = ApproachRun()
     with watching(session) as watch, owner_token(session, owner):
