@@ -2,7 +2,7 @@
 # as its own user, and every user gets only its flows (lap_common/bus/security.py).
 #
 #   lap secure init --out ./secrets        # once: dictionary, passwords, zenohd.json5 (0600)
-#   export LAP_SECRETS_DIR=$PWD/secrets
+#   export LAP_SECRETS_DIR=$PWD/secrets LAP_UID=$(id -u) LAP_GID=$(id -g)
 #   docker compose -f compose.yaml -f compose.secure.yaml up -d
 #   docker compose -f compose.yaml -f compose.secure.yaml run --rm demo
 #
