@@ -11,6 +11,8 @@ names what it claimed; the others keep their real status.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -23,7 +25,7 @@ from lap_common.bus import messages as m
 from lap_common.bus.zenoh_config import client_config
 from lap_common.tools.cli.status import collect
 from lap_common.tools.reliability import logins as lg
-from lap_common.tools.supervisor import router_process
+from lap_common.tools.supervisor import clean_env, free_port, router_process
 
 #: Declarations reach the router and the other sessions within this, s.
 SETTLE_S = 0.5
@@ -129,3 +131,28 @@ def test_on_an_open_router_a_second_status_on_a_key_is_a_conflict(
     assert rows["robot-sim"]["pids"] == [1, 2]
     assert rows["echo"]["status"] == "bad reply" and rows["echo"]["claimed"] == ["learning"]
     assert "learning" not in rows
+
+
+def _lap_status(endpoint: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "lap_common.tools.cli", "status", "--connect", endpoint],
+        env={**clean_env(), **env},
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def test_a_wrong_password_is_named_not_an_unreachable_router(router: lg.SecureRouter) -> None:
+    """Issue 17, D4 (its `lap status` part): a secure router that refuses the credentials
+    is not reported as unreachable."""
+    wrong = _lap_status(router.endpoint, {"LAP_ZENOH_USER": "operator",
+                                          "LAP_ZENOH_PASSWORD": "wrong"})  # fmt: skip
+    assert wrong.returncode != 0
+    assert "wrong user or password" in wrong.stderr and "cannot reach" not in wrong.stderr
+    anonymous = _lap_status(router.endpoint, {})
+    assert "may require credentials" in anonymous.stderr
+    nobody = _lap_status(f"tcp/127.0.0.1:{free_port()}", router.env())
+    assert "cannot reach the Zenoh router" in nobody.stderr
+    assert _lap_status(router.endpoint, router.env()).returncode == 0

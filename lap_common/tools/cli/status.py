@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import socket
 import time
 from typing import Any
 
@@ -112,6 +114,39 @@ def _uptime(s: float) -> str:
     )
 
 
+def _open_failed(connect: list[str]) -> str:
+    """Why no session opened: nothing listens, or a router listens but refused us (issue
+    17, D4: a secure router refuses wrong credentials by closing the link)."""
+    where = ", ".join(connect)
+    listening = [
+        ep for ep in connect
+        if ep.startswith("tcp/") and _tcp_listens(ep.removeprefix("tcp/"))
+    ]  # fmt: skip
+    if not listening:
+        return f"cannot reach the Zenoh router at {where} (start it with `lap up` or `lap router`)"
+    user = os.environ.get("LAP_ZENOH_USER")
+    if user is None:
+        return (
+            f"the Zenoh router at {', '.join(listening)} listens but did not accept the "
+            "session: it may require credentials (set LAP_ZENOH_USER and "
+            "LAP_ZENOH_PASSWORD_FILE as `lap up --secure` prints them)"
+        )
+    return (
+        f"the Zenoh router at {', '.join(listening)} listens but did not accept the session "
+        f"as {user!r}: wrong user or password (LAP_ZENOH_USER, LAP_ZENOH_PASSWORD_FILE), "
+        "or the router is not LAP's secure router"
+    )
+
+
+def _tcp_listens(hostport: str) -> bool:
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
 def _note(row: dict[str, Any]) -> str:
     """What is wrong with an entry, for the table (nothing when it answered correctly)."""
     status = row.get("status", "ok")
@@ -135,10 +170,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError:
-        raise CommandError(
-            f"cannot reach the Zenoh router at {', '.join(connect)} (start it with `lap up` "
-            "or `lap router`)"
-        ) from None
+        raise CommandError(_open_failed(connect)) from None
     try:
         t0 = time.monotonic()
         services = collect(session, args.timeout)
