@@ -510,8 +510,9 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
        degrees passes the base column, so B must be refused or planned around it.
     3. A again; 2.5 s into it (moving fast) B with ``preempt``: its approach is planned from where A
        came to rest, not from where the robot was when B arrived.
-    Between cases the tool goes back along the arc. The tool's distance to the base axis
-    and its height are measured for each case; at the end A is sent once more.
+    Between cases, and at the end, the tool goes back along the arc (to A1 = 0, in front of
+    the robot). The tool's distance to the base axis and its height are measured for each
+    case; at the end A is sent once more.
     """
     owner = f"bench-s2-{os.getpid()}"
     tag = str(int(time.time() * 1000) % 10**9)
@@ -572,6 +573,8 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
             if again == "ok":
                 results.wait(f"s2-again-{tag}", 60.0)
                 watch.idle()
+            # leave the tool in front of the robot, where the scenarios after this expect it
+            _to_arc_start(session, watch, owner, f"{tag}-left")
         finally:
             results.close()
     return run
