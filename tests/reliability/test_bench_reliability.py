@@ -26,3 +26,7 @@ def test_lap_bench_reliability_prints_the_figures() -> None:
     assert res["load"]["speech_command_burst"]["lost"] == 0
     assert res["faults"]["store"]["lost"] == 0
     assert res["faults"]["router"]["reconnect_max_s"] <= 5.0
+    # issue 17: the motion scenarios ran (their goals: robot-sim's own tests) and V5 held
+    assert len(res["motion"]["s1"]) == 2 and "s2" in res["motion"]
+    beside_300 = next(r for r in res["access"]["runs"] if r["idle_connections"] == 300)
+    assert beside_300["succeeded"] == beside_300["attempts"] > 0
