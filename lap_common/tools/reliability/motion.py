@@ -31,7 +31,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import NoReplyError, RemoteError, request
+from lap_common.bus.runtime import NoReplyError, RemoteError, Subscription, request
 from lap_common.core.trajectory import Trajectory
 
 #: Samples of the robot state kept (at 250 Hz: 4 min).
@@ -55,23 +55,19 @@ class Sample:
 
 
 class StateWatch:
-    """The robot's state stream, kept in memory (the callback only appends)."""
+    """The robot's state stream, kept in memory (decoded off Zenoh's thread)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self._samples: collections.deque[Sample] = collections.deque(maxlen=STATE_HISTORY)
-        self._sub = session.declare_subscriber(keys.ROBOT_STATE, self._on)
+        self._sub = Subscription(session, keys.ROBOT_STATE, m.RobotState, self._on)
 
-    def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            st = m.decode(m.RobotState, sample.payload.to_bytes())
-        except ValueError:
-            return
+    def _on(self, st: m.RobotState, _key: str) -> None:
         self._samples.append(
             Sample(time.monotonic(), st.sim_time_s, st.ee_position, st.execution_id)
         )
 
     def close(self) -> None:
-        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        self._sub.close()
 
     def since(self, wall_s: float) -> list[Sample]:
         return [s for s in list(self._samples) if s.wall_s >= wall_s]
@@ -146,13 +142,9 @@ class Results:
     def __init__(self, session: zenoh.Session) -> None:
         self.got: dict[str, m.ExecutionResult] = {}
         self._cv = threading.Condition()
-        self._sub = session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on)
+        self._sub = Subscription(session, keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self._on)
 
-    def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            res = m.decode(m.ExecutionResult, sample.payload.to_bytes())
-        except ValueError:
-            return
+    def _on(self, res: m.ExecutionResult, _key: str) -> None:
         with self._cv:
             self.got[res.execution_id] = res
             self._cv.notify_all()
@@ -163,7 +155,7 @@ class Results:
             return self.got.get(execution_id)
 
     def close(self) -> None:
-        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        self._sub.close()
 
 
 def _outcome(fn: object) -> tuple[str, str]:
