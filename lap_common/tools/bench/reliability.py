@@ -81,14 +81,24 @@ def run(quick: bool = False) -> dict[str, Any]:
         _say(f"starting lap up in {workdir}")
         with lap_up_process(workdir, env=env) as up, faults.client(up.endpoint) as session:
             out["fuzz"] = _fuzz(session, quick)
-            out["motion"] = _motion(session, up.endpoint, quick)
+            _section(out, "motion", lambda: _motion(session, up.endpoint, quick))
             out["load"] = _load(session, up.endpoint, quick)
-            out["faults"] = _faults(session, up.endpoint, quick)
-        out["access"] = _access(workdir / "access", quick)
+            _section(out, "faults", lambda: _faults(session, up.endpoint, quick))
+        _section(out, "access", lambda: _access(workdir / "access", quick))
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
     out["seconds"] = round(time.monotonic() - t0, 1)
     return out
+
+
+def _section(out: dict[str, Any], name: str, fn: Any) -> None:
+    """``out[name] = fn()``; a scenario that fails (a service too slow to answer on a
+    loaded machine, ...) is reported as ``{"error": ...}`` and the other sections still run."""
+    try:
+        out[name] = fn()
+    except (RuntimeError, TimeoutError, OSError) as exc:
+        _say(f"{name}: failed: {exc}")
+        out[name] = {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def _fuzz(session: Any, quick: bool) -> dict[str, Any]:
@@ -263,8 +273,6 @@ def format_table(res: dict[str, Any]) -> str:
     fz, ld, ft = res["fuzz"], res["load"], res["faults"]
     off, onl = ld["adapt_offline"], ld["adapt_over_zenoh"]
     sp, qb, slow = ld["speech_command_burst"], ld["status_query_burst"], ld["slow_subscriber"]
-    ro, st = ft["router"], ft["store"]
-    restart = ", ".join(f"{n} {max(v):.1f}" for n, v in ft["service_restart_s"].items())
     rows = [
         ("bad inputs tried", f"{fz['cases']} on {fz['keys']} keys", "every key"),
         ("crashes under fuzzing", f"{fz['crashes']}", "0"),
@@ -287,18 +295,8 @@ def format_table(res: dict[str, Any]) -> str:
          f"{slow['ratio']:.2f} x alone (rtf {slow['rtf_with_slow']:.1f} vs "
          f"{slow['rtf_alone']:.1f})",
          "not slowed"),
-        ("commander killed -9: robot stopped after",
-         f"{ft['owner_loss']['stop_latency_s'] * 1000:.0f} ms ({ft['owner_loss']['status']})",
-         "stops"),
-        ("kill -9 -> service back (max), s", restart, "restarted"),
-        ("learning killed -9 while storing",
-         f"{st['lost']} of {st['acknowledged']} acknowledged versions lost after {st['kills']} "
-         f"kills; consistent {st['consistent']}", "0 lost"),
-        ("router restart -> services back, p95 / max",
-         f"{ro['reconnect_p95_s']:.2f} / {ro['reconnect_max_s']:.2f} s over {ro['restarts']} "
-         f"restarts; state resumed {ro['state_resumed']}", "<= 5 s"),
     ]  # fmt: skip
-    rows += _motion_rows(res["motion"]) + _access_rows(res["access"])
+    rows += _fault_rows(ft) + _motion_rows(res["motion"]) + _access_rows(res["access"])
     width = max(len(r[0]) for r in rows)
     lines = [f"lap bench reliability{' --quick' if res['quick'] else ''} "
              f"({res['seconds']:.0f} s, {res['machine']['cpus']} cpus)", ""]  # fmt: skip
@@ -310,7 +308,32 @@ def format_table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _failed(name: str, section: dict[str, Any]) -> list[tuple[str, str, str]]:
+    return [(f"{name}: scenario failed", section["error"][:60], "")]
+
+
+def _fault_rows(ft: dict[str, Any]) -> list[tuple[str, str, str]]:
+    if "error" in ft:
+        return _failed("faults", ft)
+    ro, st = ft["router"], ft["store"]
+    restart = ", ".join(f"{n} {max(v):.1f}" for n, v in ft["service_restart_s"].items())
+    return [
+        ("commander killed -9: robot stopped after",
+         f"{ft['owner_loss']['stop_latency_s'] * 1000:.0f} ms ({ft['owner_loss']['status']})",
+         "stops"),
+        ("kill -9 -> service back (max), s", restart, "restarted"),
+        ("learning killed -9 while storing",
+         f"{st['lost']} of {st['acknowledged']} acknowledged versions lost after {st['kills']} "
+         f"kills; consistent {st['consistent']}", "0 lost"),
+        ("router restart -> services back, p95 / max",
+         f"{ro['reconnect_p95_s']:.2f} / {ro['reconnect_max_s']:.2f} s over {ro['restarts']} "
+         f"restarts; state resumed {ro['state_resumed']}", "<= 5 s"),
+    ]  # fmt: skip
+
+
 def _motion_rows(mo: dict[str, Any]) -> list[tuple[str, str, str]]:
+    if "error" in mo:
+        return _failed("motion", mo)
     rows = []
     for c in mo["s1"]:
         if "error" in c:
@@ -336,6 +359,8 @@ def _motion_rows(mo: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def _access_rows(ac: dict[str, Any]) -> list[tuple[str, str, str]]:
+    if "error" in ac:
+        return _failed("access", ac)
     lim = ac["limits"]
     rows = []
     for r in ac["runs"]:
