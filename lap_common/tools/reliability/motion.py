@@ -473,6 +473,15 @@ def _geometry(samples: list[Sample]) -> tuple[float, float]:
     return float(np.hypot(ee[:, 0], ee[:, 1]).min()), float(ee[:, 2].max())
 
 
+def _clear(session: zenoh.Session, watch: StateWatch) -> None:
+    """Nothing accepted, nothing moving: a stop (it cancels what is still being checked),
+    then wait for the robot to be idle."""
+    with contextlib.suppress(NoReplyError, RemoteError):
+        request(session, keys.ROBOT_STOP, m.StopRequest(reason="bench S2: between cases"),
+                m.StopReply)  # fmt: skip
+    watch.idle()
+
+
 def _to_arc_start(session: zenoh.Session, watch: StateWatch, owner: str, tag: str) -> str:
     """Bring the tool back to the arc's start, (0.55, 0, 0.132) m: along the arc itself
     when it is on it (the way around the base column), else with a 2 s hold there (the
@@ -543,7 +552,7 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
                             m.StopReply)  # fmt: skip
                     res = results.wait(b_id, 30.0)
                 results.wait(a_id, 60.0)
-                watch.idle()
+                _clear(session, watch)  # B may still be checked (refused late, "internal")
                 min_axis, max_z = _geometry(watch.since(t0))
                 run.cases.append(
                     ApproachCase(
@@ -556,6 +565,7 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
                         max_z,
                     )
                 )
+            _clear(session, watch)
             back = _to_arc_start(session, watch, owner, f"{tag}-end")
             again, msg = (
                 execute(session, f"s2-again-{tag}", arc_t, arc_y, owner)
@@ -566,6 +576,7 @@ def s2_approach(session: zenoh.Session, *, b_path_s: float = 120.0) -> ApproachR
                 results.wait(f"s2-again-{tag}", 60.0)
                 watch.idle()
             # leave the tool in front of the robot, where the scenarios after this expect it
+            _clear(session, watch)
             _to_arc_start(session, watch, owner, f"{tag}-left")
         finally:
             results.close()
