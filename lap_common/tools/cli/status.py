@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import socket
 import time
 from typing import Any
 
@@ -31,13 +33,22 @@ def register(sub: SubParsers) -> None:
 
 
 def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
-    """One entry per live service (liveliness), with its status if it answered."""
+    """One entry per live service (liveliness), with its status if it answered.
+
+    An entry belongs to the key its reply came on: ``lap/status/<name>`` speaks for
+    ``<name>`` only (the access control lets each service serve only its own key). A
+    reply whose ``name`` is not its key's is reported on that key's entry as
+    ``"status": "bad reply"`` (with ``claimed`` naming what it said) and never replaces
+    another service's entry; a key that answered with several different statuses is
+    reported as ``"conflicting replies"`` (their ``pids``).
+    """
     alive = sorted(
         keys.last_chunk(str(r.ok.key_expr))
         for r in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout)
         if r.ok is not None
     )
-    infos: dict[str, StatusInfo] = {}
+    got: dict[str, list[StatusInfo]] = {}
+    bad: dict[str, dict[str, Any]] = {}
     replies = session.get(
         keys.STATUS_ALL,
         payload=encode(StatusRequest()),
@@ -49,23 +60,49 @@ def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
     for r in replies:
         if r.ok is None:
             continue
+        name = _status_key_name(str(r.ok.key_expr))
+        if name is None:  # not a lap/status/<name> key: nobody's entry
+            continue
         try:
             info = StatusInfo.model_validate_json(r.ok.payload.to_bytes())
-        except ValidationError:
+        except ValidationError as exc:
+            bad.setdefault(name, {"problem": f"not a StatusInfo ({exc.error_count()} errors)"})
             continue
-        infos[info.name] = info
+        if info.name != name:
+            bad.setdefault(name, {"problem": "its name is not its key's", "claimed": []})
+            claimed = bad[name].setdefault("claimed", [])
+            if info.name not in claimed:
+                claimed.append(info.name)
+            continue
+        got.setdefault(name, []).append(info)
     # A service that answers its status is alive, even if the liveliness query missed its
     # token (zenoh 1.10.2 can miss a token declared a few milliseconds earlier).
     out = []
-    for name in sorted(set(alive) | set(infos)):
-        found = infos.get(name)
-        if found is None:
-            out.append({"name": name, "version": None, "pid": None, "status": "no reply"})
+    for name in sorted(set(alive) | set(got) | set(bad)):
+        infos = got.get(name, [])
+        distinct = {(i.pid, i.host, i.started_s) for i in infos}
+        if name in bad:
+            row: dict[str, Any] = {"name": name, "version": None, "pid": None,
+                                   "status": "bad reply", **bad[name]}  # fmt: skip
+        elif not infos:
+            row = {"name": name, "version": None, "pid": None, "status": "no reply"}
+        elif len(distinct) > 1:
+            row = {"name": name, "version": None, "pid": None, "status": "conflicting replies",
+                   "pids": sorted({i.pid for i in infos})}  # fmt: skip
         else:
-            row: dict[str, Any] = {"status": "ok"}
-            row.update(found.model_dump(mode="json", exclude={"schema_version"}))
-            out.append(row)
+            row = {"status": "ok"}
+            row.update(infos[0].model_dump(mode="json", exclude={"schema_version"}))
+        out.append(row)
     return out
+
+
+def _status_key_name(key: str) -> str | None:
+    """``lap/status/<name>`` → ``<name>``; anything else → None."""
+    prefix = keys.STATUS_ALL.removesuffix("*")
+    if not key.startswith(prefix):
+        return None
+    name = key[len(prefix) :]
+    return name if name and "/" not in name else None
 
 
 def _uptime(s: float) -> str:
@@ -77,6 +114,53 @@ def _uptime(s: float) -> str:
     )
 
 
+def _open_failed(connect: list[str]) -> str:
+    """Why no session opened: nothing listens, or a router listens but refused us (issue
+    17, D4: a secure router refuses wrong credentials by closing the link)."""
+    where = ", ".join(connect)
+    listening = [
+        ep for ep in connect
+        if ep.startswith("tcp/") and _tcp_listens(ep.removeprefix("tcp/"))
+    ]  # fmt: skip
+    if not listening:
+        return f"cannot reach the Zenoh router at {where} (start it with `lap up` or `lap router`)"
+    user = os.environ.get("LAP_ZENOH_USER")
+    if user is None:
+        return (
+            f"the Zenoh router at {', '.join(listening)} listens but did not accept the "
+            "session: it may require credentials (set LAP_ZENOH_USER and "
+            "LAP_ZENOH_PASSWORD_FILE as `lap up --secure` prints them)"
+        )
+    return (
+        f"the Zenoh router at {', '.join(listening)} listens but did not accept the session "
+        f"as {user!r}: wrong user or password (LAP_ZENOH_USER, LAP_ZENOH_PASSWORD_FILE), "
+        "or the router is not LAP's secure router"
+    )
+
+
+def _tcp_listens(hostport: str) -> bool:
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def _note(row: dict[str, Any]) -> str:
+    """What is wrong with an entry, for the table (nothing when it answered correctly)."""
+    status = row.get("status", "ok")
+    if status == "ok":
+        return ""
+    if status == "bad reply":
+        claimed = row.get("claimed")
+        what = f": claimed to be {', '.join(claimed)}" if claimed else f": {row.get('problem')}"
+        return f"  ({status}{what})"
+    if status == "conflicting replies":
+        return f"  ({status}: pids {', '.join(map(str, row.get('pids', [])))})"
+    return f"  ({status})"
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         connect = [args.connect] if args.connect else connect_endpoints()
@@ -86,10 +170,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError:
-        raise CommandError(
-            f"cannot reach the Zenoh router at {', '.join(connect)} (start it with `lap up` "
-            "or `lap router`)"
-        ) from None
+        raise CommandError(_open_failed(connect)) from None
     try:
         t0 = time.monotonic()
         services = collect(session, args.timeout)
@@ -110,5 +191,6 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{s['name']:<16} {s['version'] or '-':<9} {s['pid'] or '-':>7} {up:>10} "
             f"{c.get('received', 0):>9} {c.get('rejected', 0):>9} {c.get('errors', 0):>7}"
+            + _note(s)
         )
     return 0
