@@ -45,7 +45,21 @@ SCHEMA_VERSION = 1
 
 _CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=False)
 
-Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")]
+#: A name (service, skill, execution id, session, key chunk): letters, digits, ``_ . -``,
+#: at most 64 characters, not starting with ``.`` or ``-``. The one definition: every
+#: check of a name uses :data:`Name` (pydantic) or :func:`is_name` (a full match: Python's
+#: ``re.match("...$")`` would accept a trailing newline).
+NAME_CHARS = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}"
+_NAME_RE = re.compile(NAME_CHARS)
+# pydantic's (Rust) regex: ``$`` is the end of the text, never before a trailing newline
+Name = Annotated[str, Field(pattern=f"^{NAME_CHARS}$")]
+
+
+def is_name(value: object) -> bool:
+    """Whether ``value`` is a :data:`Name` (the whole string; ``"evil\\n"`` is not)."""
+    return isinstance(value, str) and _NAME_RE.fullmatch(value) is not None
+
+
 Vec3 = Annotated[tuple[float, float, float], Field(description="x, y, z")]
 Quaternion = Annotated[
     tuple[float, float, float, float], Field(description="unit quaternion w, x, y, z")
@@ -660,11 +674,20 @@ class ExportSkillRequest(Message):
     skill: Name
 
 
+#: The largest skill archive (the zip), bytes: ``export`` refuses to write a bigger one and
+#: ``import`` reads any it writes (``lap/learning/command`` accepts its base64 and the JSON
+#: around it). 96 versions of a 20 s skill with their demonstrations are about 68 MB.
+MAX_ARCHIVE_BYTES = 128 << 20
+
+
 class ImportSkillRequest(Message):
     """Import an archive made by ``export`` (optionally under another name)."""
 
     command: Literal["import"] = "import"
-    archive: str = Field(description="base64 of the zip archive that export returned")
+    archive: str = Field(
+        max_length=(MAX_ARCHIVE_BYTES + 2) // 3 * 4,
+        description="base64 of the zip archive that export returned",
+    )
     skill: Name | None = Field(default=None, description="default: the archive's name")
     replace: bool = False
 
@@ -757,8 +780,20 @@ class MsePerAxis(BaseModel):
 LearningState = Literal["idle", "recording", "running", "correcting", "finishing"]
 
 
+class DamagedSkill(BaseModel):
+    """A folder of the skill store that is not a usable skill: quarantined (never
+    overwritten, not listed as a skill) until it is repaired or deleted by hand."""
+
+    model_config = _CONFIG
+    folder: str = Field(max_length=300, description="its name under skills/ (repr if odd)")
+    problem: str = Field(max_length=2000, description="why it cannot be loaded")
+
+
 class LearningReply(Message):
     skills: tuple[SkillInfo, ...] = Field(description="the skill(s) concerned")
+    damaged: tuple[DamagedSkill, ...] = Field(
+        default=(), description="list: store folders quarantined (not loadable)"
+    )
     trajectory: TrajectoryMsg | None = Field(default=None, description="for get / learn / adapt")
     mse: tuple[MsePerAxis, ...] = ()
     state: LearningState = "idle"

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import secrets
 import time
 from collections import defaultdict
@@ -37,6 +36,7 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 from rerun.chunk import RrdReader
 
+from lap_common.bus.messages import is_name
 from lap_common.core.trajectory import AXES, Trajectory
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,6 @@ PHASE = "phase"
 ITERATION = "iteration"
 COMMANDS = "commands"
 
-_SESSION = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 FloatArray = NDArray[np.float64]
 
 
@@ -60,7 +59,7 @@ def new_session_id() -> str:
 
 
 def check_session_id(session: str) -> str:
-    if not _SESSION.match(session):
+    if not is_name(session):
         raise ValueError(
             f"session id {session!r}: use letters, digits, _ . - (at most 64 characters)"
         )

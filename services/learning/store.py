@@ -10,57 +10,164 @@ Every file is written to a temporary file in the same directory, fsync'ed, and
 renamed over the target (``os.replace``), then the directory is fsync'ed. A
 version's ``.npz`` is written before the index that names it, so the index never
 points at a missing file; a file the index does not name (a crash between the two)
-is ignored on load and overwritten later. An operation is acknowledged only after
+is ignored on load and overwritten later. A new skill is assembled in a hidden
+staging folder and renamed into place whole. An operation is acknowledged only after
 the index is on disk: killed at any moment, the store loses nothing acknowledged.
+
+The skill in memory changes only once its index is on disk: a failed write (disk full)
+leaves memory as the disk says. A folder that cannot be loaded (a damaged index, a name
+that is no skill name) is *quarantined*: reported by :meth:`SkillStore.damaged`, never
+listed as a skill, never written to (teaching or importing its name is refused) until it
+is deleted; it never stops the store from starting.
+
+Errors are typed (:class:`StoreError` and its subclasses, each with its error ``code``).
 """
 
 from __future__ import annotations
 
 import base64
+import binascii
 import contextlib
+import dataclasses
+import errno
 import io
 import json
 import logging
 import os
 import re
 import shutil
+import stat
 import tempfile
 import threading
 import time
 import zipfile
+import zlib
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
-from lap_common.bus.messages import SkillInfo, Splice, VersionInfo
+from lap_common.bus.messages import (
+    MAX_ARCHIVE_BYTES,
+    DamagedSkill,
+    ErrorCode,
+    SkillInfo,
+    Splice,
+    VersionInfo,
+    is_name,
+)
 from lap_common.core.dmp import DMP
 from lap_common.core.serialize import dmp_from_arrays, dmp_to_arrays
 from lap_common.core.trajectory import Trajectory
+from services.learning.errors import DomainError
 
 log = logging.getLogger("lap.learning.store")
 
 INDEX = "skill.json"
 FORMAT = 1
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 #: Samples of the forcing term stored with each version (over u in [0, 1]).
 FORCING_SAMPLES = 501
 #: Versions kept decoded in memory (the rest are read from disk when asked for), so that
 #: memory stays flat however many versions a skill accumulates.
 CACHE_VERSIONS = 16
 
-
-#: An archive to import holds at most this many files and bytes (uncompressed): an export
-#: of a skill with hundreds of versions is a few tens of MB; a zip bomb is refused unread.
+#: An archive to import holds at most this many files, this many bytes per file and in
+#: all (uncompressed; written to disk one file at a time): a zip bomb is refused unread.
+#: ``export`` checks its own archive against the same bounds and ``MAX_ARCHIVE_BYTES``.
 MAX_ARCHIVE_MEMBERS = 10_000
-MAX_ARCHIVE_BYTES = 256 << 20
+MAX_MEMBER_BYTES = 64 << 20
+MAX_UNPACKED_BYTES = 4 * MAX_ARCHIVE_BYTES
+#: The largest index (skill.json) read, bytes.
+MAX_INDEX_BYTES = 16 << 20
+#: The files of a skill folder (and of an archive): the index, versions, demonstrations.
+_MEMBER = re.compile(r"skill\.json|v[0-9]{4,6}\.npz|demos/d[0-9]{4,6}\.npz")
+#: Hidden folders the store makes (staging, trash): removed on start.
+_HIDDEN = (".new-", ".import-", ".deleted-")
 
 
-class StoreError(ValueError):
-    """A store operation that cannot be done (unknown skill or version, bad archive)."""
+# ================================================================ errors
+
+
+class StoreError(DomainError):
+    """A store operation that cannot be done; ``code`` is the reply's error code."""
+
+    code: ClassVar[ErrorCode] = ErrorCode.INVALID_REQUEST
+    field: ClassVar[str | None] = "skill"
+
+
+class NotFoundError(StoreError):
+    """No such skill, version or demonstration."""
+
+    code = ErrorCode.NOT_FOUND
+
+
+class SkillExistsError(StoreError):
+    """The skill exists (import without replace)."""
+
+
+class QuarantinedError(StoreError):
+    """The skill's folder is quarantined: it cannot be loaded, and is never overwritten."""
+
+
+class NothingToDoError(StoreError):
+    """Undo at L1, redo with nothing undone."""
+
+    field = "command"
+
+
+class MissingFileError(NotFoundError):
+    """A file the index names is not on disk."""
+
+    field = None
+
+
+class BadSkillFileError(StoreError):
+    """A version or demonstration file that is not one the store wrote."""
+
+    code = ErrorCode.INTERNAL
+    field = None
+
+
+class BadArchiveError(StoreError):
+    """An archive to import that is not one ``export`` wrote."""
+
+    field = "archive"
+
+    def __init__(self, why: str) -> None:
+        super().__init__(f"not a LAP archive: {why}")
+
+
+class TooBigError(StoreError):
+    """A skill too big to export (import would refuse the archive)."""
+
+
+class StorageError(StoreError):
+    """Writing failed on the service's side (disk full, read-only, permissions)."""
+
+    code = ErrorCode.INTERNAL
+    field = None
+
+
+@contextlib.contextmanager
+def _writing(what: str) -> Iterator[None]:
+    """OSError while writing ``what`` → :class:`StorageError` naming the problem."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise StorageError(f"disk full: cannot write {what} ({exc.strerror}); "
+                               "nothing was changed") from None  # fmt: skip
+        if exc.errno == errno.EROFS:
+            raise StorageError(f"the store is read-only: cannot write {what}") from None
+        raise StorageError(f"cannot write {what}: {exc.strerror or exc}") from None
+
+
+# ================================================================ files
 
 
 def data_dir() -> Path:
@@ -98,28 +205,64 @@ def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
     return buf.getvalue()
 
 
-def _load_npz(path: Path) -> dict[str, NDArray[Any]]:
+def _load_npz(path: Path | io.BytesIO) -> dict[str, NDArray[Any]]:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 
 
-@dataclass
+def _version_file(n: int) -> str:
+    return f"v{n:04d}.npz"
+
+
+def _decode_version(arrays: dict[str, NDArray[Any]]) -> tuple[DMP, Trajectory]:
+    """A version file's arrays → (DMP, rollout); raises (ValueError, KeyError) if not one."""
+    dmp = dmp_from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("dmp/")})
+    return dmp, Trajectory(arrays["traj/t"], arrays["traj/y"])
+
+
+def _demo_arrays(traj: Trajectory, kind: str) -> dict[str, NDArray[Any]]:
+    arrays: dict[str, NDArray[Any]] = {"t": traj.t, "y": traj.y}
+    if traj.impedance is not None:
+        arrays["impedance"] = traj.impedance.astype(np.uint8)
+    arrays["kind"] = np.frombuffer(kind.encode(), dtype=np.uint8).copy()
+    return arrays
+
+
+def _version_arrays(dmp: DMP, traj: Trajectory) -> dict[str, NDArray[Any]]:
+    arrays = {f"dmp/{k}": v for k, v in dmp_to_arrays(dmp).items()}
+    arrays["traj/t"] = traj.t
+    arrays["traj/y"] = traj.y
+    u = np.linspace(0.0, 1.0, FORCING_SAMPLES)
+    arrays["forcing/u"] = u
+    arrays["forcing/f"] = dmp.forcing_term(u)
+    return arrays
+
+
+# ================================================================ the index
+
+
+@dataclass(frozen=True)
 class Skill:
+    """One skill's index. Frozen: a change is a new Skill, swapped in once it is on disk."""
+
     name: str
     created_s: float
     splice: Splice = Splice.SMOOTH
     n_kernels: int | None = None
-    versions: list[VersionInfo] = field(default_factory=list)
+    versions: tuple[VersionInfo, ...] = ()
     current: int = 1
-    redo: list[int] = field(default_factory=list)
-    demos: list[str] = field(default_factory=list)
+    redo: tuple[int, ...] = ()
+    demos: tuple[str, ...] = ()
 
     def version(self, n: int | None = None) -> VersionInfo:
         n = self.current if n is None else n
         for v in self.versions:
             if v.version == n:
                 return v
-        raise StoreError(f"skill {self.name!r} has no version {n}")
+        raise NotFoundError(f"skill {self.name!r} has no version {n}")
+
+    def next_version(self) -> int:
+        return max((v.version for v in self.versions), default=0) + 1
 
     def info(self) -> SkillInfo:
         cur = self.version()
@@ -129,7 +272,7 @@ class Skill:
             duration_s=cur.duration_s,
             created_s=self.created_s,
             splice=self.splice,
-            versions=tuple(self.versions),
+            versions=self.versions,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -140,28 +283,67 @@ class Skill:
             "splice": self.splice.value,
             "n_kernels": self.n_kernels,
             "current": self.current,
-            "redo": self.redo,
-            "demos": self.demos,
+            "redo": list(self.redo),
+            "demos": list(self.demos),
             "versions": [v.model_dump(mode="json") for v in self.versions],
         }
 
+    def to_bytes(self) -> bytes:
+        return json.dumps(self.to_json(), indent=1).encode("utf-8")
+
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> Skill:
-        """Parse an index; raises ValueError (or KeyError, TypeError) when it is not one."""
-        if not isinstance(data, dict):
-            raise StoreError(f"a skill index is a JSON object, not {type(data).__name__}")
-        if data.get("format") != FORMAT:
-            raise StoreError(f"unsupported skill index format {data.get('format')!r}")
-        return cls(
-            name=str(data["name"]),
-            created_s=float(data["created_s"]),
-            splice=Splice(data.get("splice", "smooth")),
-            n_kernels=data.get("n_kernels"),
-            versions=[VersionInfo.model_validate(v) for v in data["versions"]],
-            current=int(data["current"]),
-            redo=[int(v) for v in data.get("redo", [])],
-            demos=[str(d) for d in data.get("demos", [])],
-        )
+    def from_bytes(cls, data: bytes) -> Skill:
+        """Parse and check an index; raises :class:`ValueError` naming the problem."""
+        if len(data) > MAX_INDEX_BYTES:
+            raise ValueError(f"{len(data)} bytes; at most {MAX_INDEX_BYTES}")
+        try:
+            obj = json.loads(data)
+        except RecursionError:
+            raise ValueError("nested too deeply to be an index") from None
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+            raise ValueError(f"not JSON ({exc})") from None
+        if not isinstance(obj, dict):
+            raise ValueError(f"a JSON object, not {type(obj).__name__}")
+        if obj.get("format") != FORMAT:
+            raise ValueError(f"unsupported format {obj.get('format')!r}")
+        try:
+            skill = cls(
+                name=str(obj["name"]),
+                created_s=float(obj["created_s"]),
+                splice=Splice(obj.get("splice", "smooth")),
+                n_kernels=None if obj.get("n_kernels") is None else int(obj["n_kernels"]),
+                versions=tuple(VersionInfo.model_validate(v) for v in obj["versions"]),
+                current=int(obj["current"]),
+                redo=tuple(int(v) for v in obj.get("redo", [])),
+                demos=tuple(str(d) for d in obj.get("demos", [])),
+            )
+        except KeyError as exc:
+            raise ValueError(f"no {exc.args[0]!r}") from None
+        except ValidationError as exc:
+            raise ValueError(f"a bad version ({exc.errors()[0]['msg']})") from None
+        except (TypeError, AttributeError) as exc:
+            raise ValueError(str(exc)) from None
+        _check_index(skill)
+        return skill
+
+
+def _check_index(skill: Skill) -> None:
+    """Every version the index points at (current, redo, parents) is in it, once."""
+    numbers = [v.version for v in skill.versions]
+    if not numbers:
+        raise ValueError("no versions")
+    if len(set(numbers)) != len(numbers):
+        raise ValueError("a version number appears twice")
+    for what, n in [
+        ("current", skill.current),
+        *(("redo", r) for r in skill.redo),
+        *(("parent", v.parent) for v in skill.versions if v.parent is not None),
+    ]:
+        if n not in numbers:
+            raise ValueError(f"{what} version {n} is not among the versions {sorted(numbers)}")
+    for d in skill.demos:
+        if not _MEMBER.fullmatch(f"demos/{d}.npz"):
+            raise ValueError(f"{d!r} is not a demonstration id")
 
 
 @dataclass(frozen=True)
@@ -169,6 +351,9 @@ class StoredVersion:
     info: VersionInfo
     dmp: DMP
     trajectory: Trajectory
+
+
+# ================================================================ the store
 
 
 class SkillStore:
@@ -179,6 +364,7 @@ class SkillStore:
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
         self._skills: dict[str, Skill] = {}
+        self._damaged: dict[str, str] = {}
         #: the versions used last (least recently used first), at most CACHE_VERSIONS
         self._cache: OrderedDict[tuple[str, int], StoredVersion] = OrderedDict()
         self.reload()
@@ -186,34 +372,72 @@ class SkillStore:
     # ------------------------------------------------------------ loading
 
     def reload(self) -> None:
+        """Load every skill folder; a folder that cannot be loaded is quarantined."""
         with self._lock:
             self._skills.clear()
+            self._damaged.clear()
             self._cache.clear()
             for d in sorted(self.root.iterdir()):
-                if d.name.startswith("."):  # an interrupted delete or import: finish it
+                if d.name.startswith(_HIDDEN):  # an interrupted create, import or delete
                     shutil.rmtree(d, ignore_errors=True)
                     continue
-                index = d / INDEX
-                if not d.is_dir() or not index.exists():
+                if d.name.startswith("."):
                     continue
-                for tmp in d.rglob(".*.tmp"):  # an atomic write interrupted by a crash
-                    tmp.unlink(missing_ok=True)
                 try:
-                    skill = Skill.from_json(json.loads(index.read_text("utf-8")))
-                except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-                    log.error("skipping %s: %s", index, exc)
-                    continue
-                self._skills[skill.name] = skill
-            log.info("store %s: %d skill(s)", self.root, len(self._skills))
+                    self._skills[d.name] = self._load(d)
+                except Exception as exc:  # noqa: BLE001 - whatever a folder holds: never fatal
+                    why = str(exc) or type(exc).__name__
+                    self._damaged[d.name] = why
+                    log.error("skill folder %r quarantined: %s", d.name, why)
+            log.info("store %s: %d skill(s), %d quarantined", self.root, len(self._skills),
+                     len(self._damaged))  # fmt: skip
+
+    @staticmethod
+    def _load(d: Path) -> Skill:
+        if not is_name(d.name):
+            raise ValueError("not a valid skill name (letters, digits, _ . -, at most 64, "
+                             "not starting with . or -): rename or delete the folder")  # fmt: skip
+        if not d.is_dir() or d.is_symlink():
+            raise ValueError("not a folder")
+        index = d / INDEX
+        if not index.is_file():
+            raise ValueError(f"{INDEX} is missing")
+        try:
+            skill = Skill.from_bytes(index.read_bytes())
+        except ValueError as exc:
+            raise ValueError(f"{INDEX}: {exc}") from None
+        if skill.name != d.name:
+            raise ValueError(f"{INDEX} names the skill {skill.name!r}, not its folder's")
+        for tmp in d.rglob(".*.tmp"):  # an atomic write interrupted by a crash
+            tmp.unlink(missing_ok=True)
+        return skill
 
     def _dir(self, name: str) -> Path:
-        if not _NAME.match(name):
+        if not is_name(name):
             raise StoreError(f"{name!r} is not a valid skill name")
         return self.root / name
 
-    def _save_index(self, skill: Skill) -> None:
-        data = json.dumps(skill.to_json(), indent=1).encode("utf-8")
-        atomic_write(self._dir(skill.name) / INDEX, data)
+    def writable(self, name: str) -> None:
+        """Refuse now what writing ``name`` would refuse (a bad name, a quarantined folder)."""
+        with self._lock:
+            self._writable(name)
+
+    def _writable(self, name: str) -> Path:
+        """The folder of ``name`` if it may be written (a valid name, not quarantined)."""
+        d = self._dir(name)
+        if name in self._damaged:
+            raise QuarantinedError(
+                f"skill {name!r} is damaged and quarantined ({self._damaged[name]}); it is "
+                "not overwritten: repair or delete it first"
+            )
+        return d
+
+    def _commit(self, skill: Skill) -> Skill:
+        """Write ``skill``'s index, then (only then) make it the one in memory."""
+        with _writing(f"the index of {skill.name!r}"):
+            atomic_write(self._dir(skill.name) / INDEX, skill.to_bytes())
+        self._skills[skill.name] = skill
+        return skill
 
     # ------------------------------------------------------------ queries
 
@@ -230,11 +454,22 @@ class SkillStore:
             try:
                 return self._skills[name]
             except KeyError:
-                raise StoreError(f"no skill named {name!r}") from None
+                if name in self._damaged:
+                    raise QuarantinedError(f"skill {name!r} is damaged and quarantined: "
+                                  f"{self._damaged[name]}") from None  # fmt: skip
+                raise NotFoundError(f"no skill named {name!r}") from None
 
     def infos(self) -> list[SkillInfo]:
         with self._lock:
             return [self._skills[n].info() for n in sorted(self._skills)]
+
+    def damaged(self) -> list[DamagedSkill]:
+        """The quarantined folders, with why."""
+        with self._lock:
+            return [
+                DamagedSkill(folder=n if is_name(n) else repr(n)[:300], problem=why[:2000])
+                for n, why in sorted(self._damaged.items())
+            ]
 
     def get(self, name: str, version: int | None = None) -> StoredVersion:
         with self._lock:
@@ -244,11 +479,17 @@ class SkillStore:
             if key in self._cache:
                 self._cache.move_to_end(key)
                 return self._cache[key]
-            arrays = _load_npz(self._dir(name) / f"v{info.version:04d}.npz")
-            dmp_arrays = {k[4:]: v for k, v in arrays.items() if k.startswith("dmp/")}
-            out = StoredVersion(
-                info, dmp_from_arrays(dmp_arrays), Trajectory(arrays["traj/t"], arrays["traj/y"])
-            )
+            path = self._dir(name) / _version_file(info.version)
+            try:
+                dmp, traj = _decode_version(_load_npz(path))
+            except FileNotFoundError:
+                raise MissingFileError(f"skill {name!r}: version {info.version}'s file is missing "
+                                  f"({path.name})") from None  # fmt: skip
+            except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+                raise BadSkillFileError(
+                    f"not a LAP skill file: {name}/{path.name} ({exc})"
+                ) from None
+            out = StoredVersion(info, dmp, traj)
             self._remember(key, out)
             return out
 
@@ -260,51 +501,41 @@ class SkillStore:
             self._cache.popitem(last=False)
 
     def demonstration(self, name: str, demo_id: str) -> Trajectory:
+        self.skill(name)
         path = self._dir(name) / "demos" / f"{demo_id}.npz"
+        if not _MEMBER.fullmatch(f"demos/{demo_id}.npz"):
+            raise NotFoundError(f"skill {name!r} has no demonstration {demo_id!r}")
         try:
             a = _load_npz(path)
+            imp = a["impedance"].astype(bool) if "impedance" in a else None
+            return Trajectory(a["t"], a["y"], imp)
         except FileNotFoundError:
-            raise StoreError(f"skill {name!r} has no demonstration {demo_id!r}") from None
-        imp = a["impedance"].astype(bool) if "impedance" in a else None
-        return Trajectory(a["t"], a["y"], imp)
+            raise NotFoundError(f"skill {name!r} has no demonstration {demo_id!r}") from None
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+            raise BadSkillFileError(
+                f"not a LAP skill file: {name}/demos/{demo_id}.npz ({exc})"
+            ) from None
 
     # ------------------------------------------------------------ writes
 
-    def add_demonstration(
-        self, name: str, traj: Trajectory, kind: str, save_index: bool = True
-    ) -> str:
-        """Persist a demonstration (D1, D2, ...) of skill ``name``; returns its id.
+    @staticmethod
+    def _new_demo(skill: Skill | None, ddir: Path) -> str:
+        existing = set(skill.demos) if skill else set()
+        n = len(existing) + 1
+        while f"d{n:04d}" in existing or (ddir / f"d{n:04d}.npz").exists():
+            n += 1
+        return f"d{n:04d}"
 
-        ``save_index=False``: the caller writes the index next (one fsync fewer)."""
+    def add_demonstration(self, name: str, traj: Trajectory, kind: str) -> str:
+        """Persist a demonstration (e.g. an executed run) of skill ``name``; its id."""
         with self._lock:
-            skill = self._skills.get(name)
-            existing = set(skill.demos) if skill else set()
-            ddir = self._dir(name) / "demos"
-            ddir.mkdir(parents=True, exist_ok=True)
-            n = len(existing) + 1
-            while f"d{n:04d}" in existing or (ddir / f"d{n:04d}.npz").exists():
-                n += 1
-            demo_id = f"d{n:04d}"
-            arrays: dict[str, NDArray[Any]] = {"t": traj.t, "y": traj.y}
-            if traj.impedance is not None:
-                arrays["impedance"] = traj.impedance.astype(np.uint8)
-            arrays["kind"] = np.frombuffer(kind.encode(), dtype=np.uint8).copy()
-            atomic_write(ddir / f"{demo_id}.npz", _npz_bytes(arrays))
-            if skill is not None:
-                skill.demos.append(demo_id)
-                if save_index:
-                    self._save_index(skill)
+            skill = self.skill(name)
+            ddir = self._writable(name) / "demos"
+            demo_id = self._new_demo(skill, ddir)
+            with _writing(f"a demonstration of {name!r}"):
+                atomic_write(ddir / f"{demo_id}.npz", _npz_bytes(_demo_arrays(traj, kind)))
+            self._commit(dataclasses.replace(skill, demos=(*skill.demos, demo_id)))
             return demo_id
-
-    def _write_version(self, name: str, info: VersionInfo, dmp: DMP, traj: Trajectory) -> None:
-        arrays = {f"dmp/{k}": v for k, v in dmp_to_arrays(dmp).items()}
-        arrays["traj/t"] = traj.t
-        arrays["traj/y"] = traj.y
-        u = np.linspace(0.0, 1.0, FORCING_SAMPLES)
-        arrays["forcing/u"] = u
-        arrays["forcing/f"] = dmp.forcing_term(u)
-        atomic_write(self._dir(name) / f"v{info.version:04d}.npz", _npz_bytes(arrays))
-        self._remember((name, info.version), StoredVersion(info, dmp, traj))
 
     def create(
         self,
@@ -312,192 +543,337 @@ class SkillStore:
         dmp: DMP,
         traj: Trajectory,
         info: VersionInfo,
-        splice: Splice = Splice.SMOOTH,
+        demo: Trajectory | None = None,
+        splice: Splice | None = None,
         n_kernels: int | None = None,
-        demo_id: str | None = None,
     ) -> Skill:
-        """A new skill with L1, or a new L1 appended to an existing skill (re-teaching)."""
+        """A new skill with L1 learned from ``demo`` (stored as D1), or a new L1 of an
+        existing skill (re-teaching: appended, made current; ``splice`` changes the
+        skill's setting when given)."""
         with self._lock:
-            skill = self._skills.get(name)
-            if skill is None:
-                skill = Skill(name, time.time(), splice, n_kernels, demos=[])
-                if demo_id is not None:
-                    skill.demos.append(demo_id)
-                number = 1
-            else:
-                number = max(v.version for v in skill.versions) + 1
-                if demo_id is not None and demo_id not in skill.demos:
-                    skill.demos.append(demo_id)
+            d = self._writable(name)
+            old = self._skills.get(name)
+            if old is None:
+                return self._create_new(name, d, dmp, traj, info, demo, splice, n_kernels)
+            number = old.next_version()
+            demos = old.demos
+            if demo is not None:
+                demo_id = self._new_demo(old, d / "demos")
+                with _writing(f"a demonstration of {name!r}"):
+                    atomic_write(d / "demos" / f"{demo_id}.npz",
+                                 _npz_bytes(_demo_arrays(demo, "D1")))  # fmt: skip
+                demos = (*demos, demo_id)
+                info = info.model_copy(update={"demonstration": demo_id})
             info = info.model_copy(update={"version": number})
-            self._write_version(name, info, dmp, traj)
-            new = Skill(
-                name,
-                skill.created_s,
-                splice if number == 1 else skill.splice,
-                n_kernels if number == 1 else skill.n_kernels,
-                [*skill.versions, info],
-                number,
-                [],
-                list(skill.demos),
+            with _writing(f"version {number} of {name!r}"):
+                atomic_write(d / _version_file(number), _npz_bytes(_version_arrays(dmp, traj)))
+            new = dataclasses.replace(
+                old,
+                splice=splice or old.splice,
+                versions=(*old.versions, info),
+                current=number,
+                redo=(),
+                demos=demos,
             )
-            self._save_index(new)
-            self._skills[name] = new
+            self._commit(new)
+            self._remember((name, number), StoredVersion(info, dmp, traj))
             return new
 
-    def add_version(self, name: str, dmp: DMP, traj: Trajectory, info: VersionInfo) -> VersionInfo:
-        """Append L(n+1) and make it current (the redo stack is cleared)."""
+    def _create_new(
+        self,
+        name: str,
+        d: Path,
+        dmp: DMP,
+        traj: Trajectory,
+        info: VersionInfo,
+        demo: Trajectory | None,
+        splice: Splice | None,
+        n_kernels: int | None,
+    ) -> Skill:
+        """Assemble the folder in a hidden staging folder, then rename it into place."""
+        if d.exists() or d.is_symlink():  # not loaded, not quarantined: appeared meanwhile
+            raise QuarantinedError(
+                f"skill folder {name!r} exists but was not loaded; not overwritten"
+            )
+        demos: tuple[str, ...] = ()
+        if demo is not None:
+            demos = ("d0001",)
+            info = info.model_copy(update={"demonstration": "d0001"})
+        info = info.model_copy(update={"version": 1})
+        skill = Skill(name, time.time(), splice or Splice.SMOOTH, n_kernels, (info,), 1, (), demos)
+        staging: Path | None = None
+        try:
+            with _writing(f"the new skill {name!r}"):
+                staging = Path(tempfile.mkdtemp(prefix=".new-", dir=self.root))
+                if demo is not None:
+                    atomic_write(staging / "demos" / "d0001.npz",
+                                 _npz_bytes(_demo_arrays(demo, "D1")))  # fmt: skip
+                atomic_write(staging / _version_file(1), _npz_bytes(_version_arrays(dmp, traj)))
+                atomic_write(staging / INDEX, skill.to_bytes())
+                os.replace(staging, d)
+                staging = None
+                _fsync_dir(self.root)
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+        self._skills[name] = skill
+        self._remember((name, 1), StoredVersion(info, dmp, traj))
+        return skill
+
+    def add_version(
+        self,
+        name: str,
+        dmp: DMP,
+        traj: Trajectory,
+        info: VersionInfo,
+        demo: Trajectory | None = None,
+        demo_kind: str = "D2",
+    ) -> VersionInfo:
+        """Append L(n+1) (adapted to ``demo``, stored with it) and make it current (the
+        redo stack is cleared)."""
         with self._lock:
             skill = self.skill(name)
-            number = max(v.version for v in skill.versions) + 1
+            d = self._writable(name)
+            demos = skill.demos
+            if demo is not None:
+                demo_id = self._new_demo(skill, d / "demos")
+                with _writing(f"a demonstration of {name!r}"):
+                    atomic_write(d / "demos" / f"{demo_id}.npz",
+                                 _npz_bytes(_demo_arrays(demo, demo_kind)))  # fmt: skip
+                demos = (*demos, demo_id)
+                info = info.model_copy(update={"demonstration": demo_id})
+            number = skill.next_version()
             info = info.model_copy(update={"version": number})
-            self._write_version(name, info, dmp, traj)
-            skill.versions.append(info)
-            skill.current = number
-            skill.redo = []
-            self._save_index(skill)
+            with _writing(f"version {number} of {name!r}"):
+                atomic_write(d / _version_file(number), _npz_bytes(_version_arrays(dmp, traj)))
+            self._commit(dataclasses.replace(skill, versions=(*skill.versions, info),
+                                             current=number, redo=(), demos=demos))  # fmt: skip
+            self._remember((name, number), StoredVersion(info, dmp, traj))
             return info
 
     def accept(self, name: str) -> VersionInfo:
         with self._lock:
             skill = self.skill(name)
+            self._writable(name)
             cur = skill.version()
             new = cur.model_copy(update={"accepted": True})
-            skill.versions = [new if v.version == cur.version else v for v in skill.versions]
-            skill.redo = []
-            self._save_index(skill)
+            versions = tuple(new if v.version == cur.version else v for v in skill.versions)
+            self._commit(dataclasses.replace(skill, versions=versions, redo=()))
             return new
 
     def undo(self, name: str) -> VersionInfo:
         with self._lock:
             skill = self.skill(name)
+            self._writable(name)
             cur = skill.version()
             if cur.parent is None:
-                raise StoreError(f"skill {name!r}: nothing to undo (L{cur.version} is learned)")
-            skill.redo.append(cur.version)
-            skill.current = cur.parent
-            self._save_index(skill)
-            return skill.version()
+                raise NothingToDoError(
+                    f"skill {name!r}: nothing to undo (L{cur.version} is learned)"
+                )
+            new = dataclasses.replace(skill, redo=(*skill.redo, cur.version), current=cur.parent)
+            return self._commit(new).version()
 
     def redo(self, name: str) -> VersionInfo:
         with self._lock:
             skill = self.skill(name)
+            self._writable(name)
             if not skill.redo:
-                raise StoreError(f"skill {name!r}: nothing to redo")
-            skill.current = skill.redo.pop()
-            self._save_index(skill)
-            return skill.version()
+                raise NothingToDoError(f"skill {name!r}: nothing to redo")
+            new = dataclasses.replace(skill, current=skill.redo[-1], redo=skill.redo[:-1])
+            return self._commit(new).version()
 
     def configure(self, name: str, splice: Splice | None) -> Skill:
         with self._lock:
             skill = self.skill(name)
-            if splice is not None:
-                skill.splice = splice
-            self._save_index(skill)
-            return skill
+            self._writable(name)
+            return self._commit(dataclasses.replace(skill, splice=splice or skill.splice))
 
     def delete(self, name: str) -> None:
+        """Delete a skill, or a quarantined folder of that name."""
         with self._lock:
-            self.skill(name)
             d = self._dir(name)
+            if name not in self._damaged:
+                self.skill(name)
             # rename first (atomic), then remove: a crash leaves no half-deleted skill
-            trash = self.root / f".deleted-{name}-{os.getpid()}-{time.monotonic_ns()}"
-            os.replace(d, trash)
-            _fsync_dir(self.root)
-            del self._skills[name]
+            trash = self.root / f".deleted-{os.getpid()}-{time.monotonic_ns()}"
+            with _writing(f"the store (deleting {name!r})"):
+                os.replace(d, trash)
+                _fsync_dir(self.root)
+            self._skills.pop(name, None)
+            self._damaged.pop(name, None)
             for key in [k for k in self._cache if k[0] == name]:
                 del self._cache[key]
             shutil.rmtree(trash, ignore_errors=True)
 
+    # ------------------------------------------------------------ export / import
+
     def export(self, name: str) -> str:
-        """The skill's directory as a zip archive, base64."""
+        """The skill as a zip archive, base64: its index and every file the index names.
+
+        Refused (:class:`TooBig`) when import would refuse it: what export writes, import
+        reads."""
         with self._lock:
-            self.skill(name)
+            skill = self.skill(name)
             d = self._dir(name)
+            files = [INDEX, *(_version_file(v.version) for v in skill.versions),
+                     *(f"demos/{x}.npz" for x in skill.demos)]  # fmt: skip
             buf = io.BytesIO()
             with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-                for f in sorted(d.rglob("*")):
-                    if f.is_file() and not f.name.startswith("."):
-                        z.write(f, f.relative_to(d).as_posix())
-            return base64.b64encode(buf.getvalue()).decode("ascii")
+                for f in files:
+                    try:
+                        z.write(d / f, f)
+                    except FileNotFoundError:
+                        raise MissingFileError(f"skill {name!r}: {f} is missing; cannot export "
+                                          "it") from None  # fmt: skip
+                try:
+                    _check_sizes(z)
+                except BadArchiveError as exc:
+                    raise TooBigError(f"skill {name!r} is too big to export: {exc}") from None
+            size = buf.tell()
+        if size > MAX_ARCHIVE_BYTES:
+            raise TooBigError(
+                f"skill {name!r} is too big to export: {size / 2**20:.1f} MiB zipped; import "
+                f"reads at most {MAX_ARCHIVE_BYTES / 2**20:.0f} MiB (delete some versions)"
+            )
+        return base64.b64encode(buf.getbuffer()).decode("ascii")
 
     def import_(self, archive: str, name: str | None = None, replace: bool = False) -> Skill:
+        """Import an archive ``export`` wrote. Everything is checked before anything is
+        written; the skill becomes visible whole (a staging folder renamed into place)."""
         try:
             raw = base64.b64decode(archive, validate=True)
+        except (ValueError, binascii.Error) as exc:
+            raise BadArchiveError(f"not base64 ({exc})") from None
+        if len(raw) > MAX_ARCHIVE_BYTES:
+            raise BadArchiveError(f"{len(raw)} bytes; at most {MAX_ARCHIVE_BYTES}")
+        try:
             z = zipfile.ZipFile(io.BytesIO(raw))
-        except (ValueError, zipfile.BadZipFile) as exc:
-            raise StoreError(f"archive: not a base64 zip archive ({exc})") from None
+        except (zipfile.BadZipFile, ValueError, EOFError) as exc:
+            raise BadArchiveError(f"not a zip archive ({exc})") from None
         with z:
-            members = z.namelist()
-            if INDEX not in members:
-                raise StoreError(f"archive: no {INDEX}")
-            for m in members:
-                if m.startswith("/") or ".." in Path(m).parts:
-                    raise StoreError(f"archive: unsafe member {m!r}")
-            _check_sizes(z, "archive")
+            members = _check_members(z)
             try:
-                skill = Skill.from_json(json.loads(z.read(INDEX)))
-                _check_index(skill)
-            except (ValueError, KeyError, TypeError, AttributeError) as exc:
-                raise StoreError(f"archive: bad {INDEX} ({exc})") from None
-            skill.name = name or skill.name
+                skill = Skill.from_bytes(_read_member(z, members[INDEX]))
+            except ValueError as exc:
+                raise BadArchiveError(f"{INDEX}: {exc}") from None
+            target = name or skill.name
+            if not is_name(target):
+                raise StoreError(
+                    f"{target!r} is not a valid skill name (letters, digits, "
+                    "_ . -, at most 64, not starting with . or -)"
+                )
+            skill = dataclasses.replace(skill, name=target)
+            needed = {_version_file(v.version) for v in skill.versions}
+            needed |= {f"demos/{x}.npz" for x in skill.demos}
+            missing = sorted(needed - set(members))
+            if missing:
+                raise BadArchiveError(f"{INDEX} names {missing[0]}, which it does not hold")
             with self._lock:
-                if skill.name in self._skills and not replace:
-                    raise StoreError(f"skill {skill.name!r} exists (set replace to overwrite)")
-                d = self._dir(skill.name)
-                staging = Path(tempfile.mkdtemp(prefix=f".import-{skill.name}-", dir=self.root))
-                for m in members:
-                    if m == INDEX or m.endswith("/"):
-                        continue
-                    target = staging / m
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    target.write_bytes(z.read(m))
-                atomic_write(staging / INDEX, json.dumps(skill.to_json(), indent=1).encode())
-                # validate every version before it becomes visible
-                for v in skill.versions:
-                    try:
-                        path = staging / f"v{v.version:04d}.npz"
-                        with zipfile.ZipFile(path) as npz:  # an npz is a zip: no bomb inside
-                            _check_sizes(npz, f"version {v.version}")
-                        a = _load_npz(path)
-                        dmp_from_arrays({k[4:]: x for k, x in a.items() if k.startswith("dmp/")})
-                        Trajectory(a["traj/t"], a["traj/y"])
-                    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-                        shutil.rmtree(staging, ignore_errors=True)
-                        raise StoreError(f"archive: version {v.version}: {exc}") from None
-                if d.exists():
-                    trash = self.root / f".deleted-{skill.name}-{time.monotonic_ns()}"
-                    os.replace(d, trash)
-                    shutil.rmtree(trash, ignore_errors=True)
-                os.replace(staging, d)
-                _fsync_dir(self.root)
-                self._skills[skill.name] = skill
-                for key in [k for k in self._cache if k[0] == skill.name]:
+                if target in self._skills and not replace:
+                    raise SkillExistsError(f"skill {target!r} exists (set replace to overwrite)")
+                d = self._writable(target)
+                self._unpack(z, members, needed, skill, d)
+                self._skills[target] = skill
+                for key in [k for k in self._cache if k[0] == target]:
                     del self._cache[key]
                 return skill
 
+    def _unpack(
+        self,
+        z: zipfile.ZipFile,
+        members: dict[str, zipfile.ZipInfo],
+        needed: set[str],
+        skill: Skill,
+        d: Path,
+    ) -> None:
+        staging: Path | None = None
+        try:
+            with _writing(f"the imported skill {skill.name!r}"):
+                staging = Path(tempfile.mkdtemp(prefix=".import-", dir=self.root))
+            for member in sorted(needed):
+                data = _read_member(z, members[member])
+                _check_file(member, data)
+                with _writing(f"the imported skill {skill.name!r}"):
+                    atomic_write(staging / member, data)
+            with _writing(f"the imported skill {skill.name!r}"):
+                atomic_write(staging / INDEX, skill.to_bytes())
+                if d.exists() or d.is_symlink():
+                    trash = self.root / f".deleted-{os.getpid()}-{time.monotonic_ns()}"
+                    os.replace(d, trash)
+                    shutil.rmtree(trash, ignore_errors=True)
+                os.replace(staging, d)
+                staging = None
+                _fsync_dir(self.root)
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
 
-def _check_sizes(z: zipfile.ZipFile, what: str) -> None:
-    """Refuse a zip with too many members or too many bytes once uncompressed, unread."""
+
+def _check_sizes(z: zipfile.ZipFile) -> None:
+    """Refuse a zip with too many members or bytes once uncompressed, unread."""
     infos = z.infolist()
     if len(infos) > MAX_ARCHIVE_MEMBERS:
-        raise StoreError(f"{what}: {len(infos)} files; at most {MAX_ARCHIVE_MEMBERS}")
+        raise BadArchiveError(f"{len(infos)} files; at most {MAX_ARCHIVE_MEMBERS}")
+    for i in infos:
+        if i.file_size > MAX_MEMBER_BYTES:
+            raise BadArchiveError(
+                f"{i.filename!r} is {i.file_size / 2**20:.0f} MiB uncompressed; at most "
+                f"{MAX_MEMBER_BYTES / 2**20:.0f} MiB (a zip bomb?)"
+            )
     total = sum(i.file_size for i in infos)
-    if total > MAX_ARCHIVE_BYTES:
-        raise StoreError(
-            f"{what}: {total / 2**20:.0f} MiB uncompressed; at most "
-            f"{MAX_ARCHIVE_BYTES / 2**20:.0f} MiB (a zip bomb?)"
-        )
+    if total > MAX_UNPACKED_BYTES:
+        raise BadArchiveError(f"{total / 2**20:.0f} MiB uncompressed; at most "
+                         f"{MAX_UNPACKED_BYTES / 2**20:.0f} MiB (a zip bomb?)")  # fmt: skip
 
 
-def _check_index(skill: Skill) -> None:
-    """Every version the index points at (current, redo, parents) is in it."""
-    numbers = {v.version for v in skill.versions}
-    if not numbers:
-        raise StoreError("no versions")
-    for what, n in [
-        ("current", skill.current),
-        *(("redo", r) for r in skill.redo),
-        *(("parent", v.parent) for v in skill.versions if v.parent is not None),
-    ]:
-        if n not in numbers:
-            raise StoreError(f"{what} version {n} is not among the versions {sorted(numbers)}")
+def _check_members(z: zipfile.ZipFile) -> dict[str, zipfile.ZipInfo]:
+    """The archive's files by name: only the store's own (index, versions, demos), each
+    once, none a link; folders (``demos/``) are allowed and skipped."""
+    _check_sizes(z)
+    out: dict[str, zipfile.ZipInfo] = {}
+    for info in z.infolist():
+        if info.filename == "demos/" and info.is_dir():
+            continue
+        if not _MEMBER.fullmatch(info.filename):
+            raise BadArchiveError(f"unexpected member {info.filename!r} (a skill archive holds "
+                             f"{INDEX}, vNNNN.npz and demos/dNNNN.npz)")  # fmt: skip
+        mode = info.external_attr >> 16
+        if stat.S_ISLNK(mode) or info.is_dir():
+            raise BadArchiveError(f"member {info.filename!r} is a link or a folder, not a file")
+        if info.filename in out:
+            raise BadArchiveError(f"member {info.filename!r} appears twice")
+        out[info.filename] = info
+    if INDEX not in out:
+        raise BadArchiveError(f"no {INDEX}")
+    return out
+
+
+def _read_member(z: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
+    """One member's bytes, at most what its header says (a lying header is refused)."""
+    try:
+        with z.open(info) as f:
+            data = f.read(info.file_size + 1)
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError,
+            RuntimeError, OSError) as exc:  # fmt: skip
+        raise BadArchiveError(f"{info.filename}: {exc}") from None
+    if len(data) != info.file_size:
+        raise BadArchiveError(f"{info.filename}: {len(data)} bytes, but its header says "
+                         f"{info.file_size}")  # fmt: skip
+    return data
+
+
+def _check_file(member: str, data: bytes) -> None:
+    """A version or demonstration file as the store writes them."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as npz:  # an npz is a zip: no bomb inside
+            inner = sum(i.file_size for i in npz.infolist())
+        if inner > MAX_MEMBER_BYTES:
+            raise BadArchiveError(f"{member}: {inner / 2**20:.0f} MiB uncompressed; at most "
+                             f"{MAX_MEMBER_BYTES / 2**20:.0f} MiB (a zip bomb?)")  # fmt: skip
+        arrays = _load_npz(io.BytesIO(data))
+        if member.startswith("demos/"):
+            Trajectory(arrays["t"], arrays["y"])
+        else:
+            _decode_version(arrays)
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise BadArchiveError(f"{member}: not a LAP skill file ({exc})") from None

@@ -102,7 +102,7 @@ def test_export_import_delete(tmp_path: Path, data: tuple[logic.Learned, logic.A
         other.get("copy", 2).trajectory.y, store.get("eight", 2).trajectory.y
     )
     assert other.demonstration("copy", "d0001").n == data[0].trajectory.n
-    with pytest.raises(StoreError, match="not a base64 zip"):
+    with pytest.raises(StoreError, match="not a LAP archive: not a zip"):
         other.import_("bm90IGEgemlw")
     other.delete("eight")
     assert SkillStore(tmp_path / "two").names() == ["copy"]

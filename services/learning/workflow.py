@@ -1,0 +1,405 @@
+"""The workflow steps of phases 1-2: record, learn, run, correct (impedance → position:
+adapt), adapt offline, accept / undo / redo, produce, halt.
+
+Each step first asks the state table (:mod:`services.learning.states`) whether it may
+run now; a refusal changes nothing. The state changes only when the step has done what
+it says (the robot answered, the store wrote). One lock serialises the steps; the robot
+states of a run are appended under their own small lock.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import NoReplyError, RemoteError
+from lap_common.core.trajectory import Trajectory
+from services.learning import logic, states
+from services.learning.errors import NoSkillError, ProduceError, RobotError, SkillBusyError
+from services.learning.report import Reporter
+from services.learning.robot import Robot
+from services.learning.store import SkillStore, StoreError
+
+log = logging.getLogger("lap.learning")
+
+DEFAULT_SKILL = "skill"
+#: After ``position``, wait until the run has been recorded this far past the switch
+#: (robot time, s) before assembling D2, or at most ``SETTLE_WALL_S`` of wall time.
+SETTLE_S = 0.02
+SETTLE_WALL_S = 0.05
+#: A robot state of the run this much robot time after the previous one is refused, s
+#: (the robot publishes every few ms; one state far ahead would hide the rest of the run).
+MAX_STATE_GAP_S = 2.0
+#: The executor gets this long to accept a production run, s.
+PRODUCE_TIMEOUT_S = 60.0
+
+
+class Producer(Protocol):
+    def request(self, key: str, msg: Any, reply: type[Any], *, timeout: float = 5.0) -> Any: ...
+
+
+@dataclass
+class Run:
+    """One adaptation run on the robot: what runs, and the robot states recorded."""
+
+    skill: str
+    version: int
+    execution_id: str
+    reference: Trajectory
+    correction_speed: float
+    samples: logic.RunSamples
+    corrected: bool = False
+
+
+class Workflow:
+    """The learning workflow over a robot, a store and a reporter."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        store: SkillStore,
+        report: Reporter,
+        producer: Producer,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.robot = robot
+        self.store = store
+        self.report = report
+        self.producer = producer
+        self.clock = clock
+        self.lock = threading.RLock()
+        self.samples_lock = threading.Lock()
+        self.state: m.LearningState = "idle"
+        #: the skill commands without a name act on: the one changed last
+        infos = store.infos()
+        latest = max(infos, key=lambda i: max(v.created_s for v in i.versions), default=None)
+        self.active: str | None = latest.skill if latest is not None else None
+        self._record: tuple[str, int | None] | None = None  # skill, kernels
+        self.run: Run | None = None
+        self._runs = 0
+        #: the rollout of the version being run (computed at run start, not at position)
+        self._rollouts: dict[tuple[str, int], Any] = {}
+
+    # ================================================================ helpers
+
+    def _check(self, command: str) -> None:
+        states.check(self.state, command)
+
+    def reply(self, skills: list[m.SkillInfo] | None = None, **kw: Any) -> m.LearningReply:
+        return m.LearningReply(skills=tuple(skills or ()), state=self.state, **kw)
+
+    def event(self, kind: Any, *, skill: str | None = None, **kw: Any) -> None:
+        info = self.store.skill(skill).info() if skill and self.store.has(skill) else None
+        self.report.event(kind, self.state, skill=info, **kw)
+
+    def skill_name(self, name: str | None) -> str:
+        """The named skill, or the active one; it must exist."""
+        name = name or self.active
+        if name is None:
+            raise NoSkillError("no skill yet: teach one first (record, or learn)")
+        self.store.skill(name)  # NotFoundError / QuarantinedError
+        return name
+
+    def _not_running(self, name: str | None) -> None:
+        if name is not None and self.run is not None and self.run.skill == name:
+            raise SkillBusyError(f"skill {name!r} is being run; abort first")
+
+    # ================================================================ the store
+
+    def list(self) -> m.LearningReply:
+        self._check("list")
+        return self.reply(self.store.infos(), damaged=tuple(self.store.damaged()))
+
+    def get(self, name: str, version: int | None) -> m.LearningReply:
+        self._check("get")
+        v = self.store.get(name, version)
+        return self.reply([self.store.skill(name).info()],
+                          trajectory=m.TrajectoryMsg.from_trajectory(v.trajectory),
+                          message=f"L{v.info.version}")  # fmt: skip
+
+    def configure(self, name: str, splice: m.Splice | None) -> m.LearningReply:
+        self._check("configure")
+        skill = self.store.configure(name, splice)
+        return self.reply([skill.info()], message=f"splice {skill.splice.value}")
+
+    def delete(self, name: str) -> m.LearningReply:
+        self._check("delete")
+        self._not_running(name)
+        self.store.delete(name)
+        if self.active == name:
+            names = self.store.names()
+            self.active = names[-1] if names else None
+        self.event("deleted", message=f"deleted {name}")
+        return self.reply(message=f"deleted {name}")
+
+    def export(self, name: str) -> m.LearningReply:
+        self._check("export")
+        archive = self.store.export(name)
+        return self.reply([self.store.skill(name).info()], archive=archive)
+
+    def import_(self, archive: str, name: str | None, replace: bool) -> m.LearningReply:
+        self._check("import")
+        self._not_running(name)
+        skill = self.store.import_(archive, name, replace)
+        self.event("imported", skill=skill.name, message=f"imported {skill.name}")
+        return self.reply([skill.info()], message=f"imported {skill.name}")
+
+    # ================================================================ phase 1
+
+    def learn(self, name: str, demo: Trajectory, n_kernels: int | None,
+              splice: m.Splice | None) -> m.LearningReply:  # fmt: skip
+        self._check("learn")
+        logic.check_path(demo, "demonstration")
+        return self._learn(name, demo, n_kernels, splice)
+
+    def _learn(
+        self, name: str, demo: Trajectory, n_kernels: int | None, splice: m.Splice | None = None
+    ) -> m.LearningReply:
+        self._not_running(name)
+        learned = logic.learn_version(demo, "pending", n_kernels)
+        skill = self.store.create(name, learned.dmp, learned.trajectory, learned.info,
+                                  demo=demo, splice=splice, n_kernels=n_kernels)  # fmt: skip
+        self.active = name
+        version = skill.version()
+        self.event("learned", skill=name, version=version, message=f"L{version.version}")
+        self.report.learned(name, demo, learned.dmp, learned.trajectory, version.version)
+        return self.reply([skill.info()],
+                          trajectory=m.TrajectoryMsg.from_trajectory(learned.trajectory),
+                          message=f"L{version.version} from {version.demonstration}")  # fmt: skip
+
+    def record(self, name: str | None, n_kernels: int | None) -> m.LearningReply:
+        self._check("record")
+        name = name or self.active or DEFAULT_SKILL
+        self.store.writable(name)  # a bad or quarantined name: refused before the robot moves
+        self.robot.mode(m.RobotMode.FREE_DRIVE)
+        try:
+            self.robot.record("start")
+        except RobotError:
+            self.robot.mode(m.RobotMode.POSITION)
+            raise
+        self.state = "recording"
+        self._record = (name, n_kernels)
+        self.event("state", message=f"recording a demonstration of {name}", command="record")
+        return self.reply(message=f"recording {name}: guide the robot, then stop-record")
+
+    def stop_record(self) -> m.LearningReply:
+        self._check("stop-record")
+        name, n_kernels = self._record or (DEFAULT_SKILL, None)
+        rec = self.robot.record("stop")
+        self.state = "idle"
+        self._record = None
+        self.robot.mode(m.RobotMode.POSITION)
+        if rec.recording is None:
+            raise logic.LearningError("the robot returned no recording")
+        traj = rec.recording.trajectory
+        return self._learn(name, Trajectory(traj.t - traj.t[0], traj.y), n_kernels)
+
+    # ================================================================ phase 2
+
+    def adapt(self, name: str | None, d2: Trajectory, splice: m.Splice | None,
+              region: tuple[float, float] | None) -> m.LearningReply:  # fmt: skip
+        self._check("adapt")
+        logic.check_path(d2, "correction")
+        name = self.skill_name(name)
+        skill = self.store.skill(name)
+        return self._adapt(name, skill.current, d2, splice or skill.splice, region,
+                           time.monotonic())  # fmt: skip
+
+    def _adapt(
+        self,
+        name: str,
+        version: int,
+        d2: Trajectory,
+        splice: m.Splice,
+        region: tuple[float, float] | None,
+        t_command: float,
+    ) -> m.LearningReply:
+        t_start = time.monotonic()
+        ln = self.store.get(name, version)
+        before = self._rollouts.get((name, version))
+        adapted = logic.adapt_version(ln.dmp, version, d2, "pending", splice, region, before)
+        t_adapted = time.monotonic()
+        info = self.store.add_version(name, adapted.dmp, adapted.trajectory, adapted.info,
+                                      demo=d2)  # fmt: skip
+        t_stored = time.monotonic()
+        latency = (t_stored - t_command) * 1000.0
+        msg = (
+            f"L{info.version} from L{version} and {info.demonstration} ({splice.value}); "
+            f"{latency:.1f} ms (before: {(t_start - t_command) * 1000:.1f}, adapt: "
+            f"{(t_adapted - t_start) * 1000:.1f}, store: {(t_stored - t_adapted) * 1000:.1f})"
+        )
+        self.event("adapted", skill=name, version=info, message=msg)
+        log.info("%s: %s", name, msg)
+        self.report.adapted(name, adapted, info, d2)
+        axes = ("x", "y", "z")[: d2.dims]
+        mse = (
+            m.MsePerAxis(label=f"L{version} vs D2", axes=axes,
+                         mse_m2=tuple(v * 1e-6 for v in info.metrics.mse_before_full_mm2)),
+            m.MsePerAxis(label=f"L{info.version} vs D2", axes=axes,
+                         mse_m2=tuple(v * 1e-6 for v in info.metrics.mse_after_full_mm2)),
+        )  # fmt: skip
+        out = m.TrajectoryMsg.from_trajectory(adapted.trajectory)
+        return self.reply([self.store.skill(name).info()], mse=mse, message=msg, trajectory=out)
+
+    def start_run(self, name: str | None, correction_speed: float) -> m.LearningReply:
+        self._check("run")
+        name = self.skill_name(name)
+        skill = self.store.skill(name)
+        ln = self.store.get(name, skill.current)
+        self._runs += 1
+        execution_id = f"adapt-{name}-v{skill.current}-{int(self.clock())}-{self._runs}"
+        run = Run(name, skill.current, execution_id, ln.trajectory, correction_speed,
+                  logic.RunSamples.empty())  # fmt: skip
+        rollout = ln.dmp.rollout()
+        self.robot.mode(m.RobotMode.POSITION)
+        self.run = run  # before executing: the first states and the result are ours
+        try:
+            reply = self.robot.execute(execution_id, ln.trajectory)
+        except BaseException:
+            self.run = None
+            raise
+        self._rollouts = {(name, skill.current): rollout}
+        self.state = "running"
+        self.active = name
+        msg = f"running L{skill.current} of {name} ({reply.expected_duration_s:.1f} s)"
+        self.event("state", skill=name, message=msg, command="run")
+        return self.reply([skill.info()], message=msg)
+
+    def impedance(self) -> m.LearningReply:
+        self._check("impedance")
+        run = self.run
+        assert run is not None
+        self.robot.mode(m.RobotMode.IMPEDANCE, speed_scale=run.correction_speed)
+        self.state = "correcting"
+        self.event("state", skill=run.skill, message="correcting", command="impedance")
+        return self.reply(message="impedance mode: correct the robot, then position")
+
+    def position(self) -> m.LearningReply:
+        self._check("position")
+        t_command = time.monotonic()
+        run = self.run
+        assert run is not None
+        self.robot.mode(m.RobotMode.POSITION)
+        run.corrected = True
+        self.state = "finishing"  # the robot follows the rest of L(n) in position mode
+        t_mode = time.monotonic()
+        self._settle(run)
+        log.info("position: mode switch %.1f ms, settle %.1f ms",
+                 (t_mode - t_command) * 1000, (time.monotonic() - t_mode) * 1000)  # fmt: skip
+        with self.samples_lock:
+            r = run.samples
+            samples = logic.RunSamples(list(r.t), list(r.y), list(r.impedance), list(r.progress))
+        d2 = logic.assemble_d2(samples, run.reference)
+        skill = self.store.skill(run.skill)
+        return self._adapt(run.skill, run.version, d2, skill.splice, None, t_command)
+
+    def _settle(self, run: Run) -> None:
+        """Let the recording cover a little of the run after the switch (the window)."""
+        with self.samples_lock:
+            t_switch = run.samples.t[-1] if run.samples.t else 0.0
+        deadline = time.monotonic() + SETTLE_WALL_S
+        while time.monotonic() < deadline:
+            with self.samples_lock:
+                if run.samples.t and run.samples.t[-1] >= t_switch + SETTLE_S:
+                    return
+            time.sleep(0.002)
+
+    def add_state(self, execution_id: str | None, t: float, y: tuple[float, float, float],
+                  impedance: bool, progress: float) -> str | None:  # fmt: skip
+        """A robot state: appended to the run it belongs to. Returns why it is refused
+        (a jump far ahead of the run's previous state), or None."""
+        run = self.run
+        if run is None or execution_id != run.execution_id:
+            return None
+        with self.samples_lock:
+            last = run.samples.t[-1] if run.samples.t else None
+            if last is not None and t > last + MAX_STATE_GAP_S:
+                return (f"robot time {t:.6g} s is {t - last:.3g} s after the run's previous "
+                        "state")  # fmt: skip
+            run.samples.append(t, y, impedance, progress)
+        return None
+
+    def finished(self, res: m.ExecutionResult) -> None:
+        """The execution result of a run: store the executed run; idle again."""
+        run = self.run
+        if run is None or res.execution_id != run.execution_id:
+            return
+        self.run = None
+        self.state = "idle"
+        msg = f"run {run.execution_id} {res.status}"
+        if res.message:
+            msg += f" ({res.message})"
+        if res.executed is not None:
+            try:
+                demo_id = self.store.add_demonstration(
+                    run.skill, res.executed.trajectory, "D2 (executed)"
+                )
+                msg += f"; executed run stored as {demo_id}"
+            except StoreError as exc:
+                log.error("storing the executed run: %s", exc)
+                msg += f"; the executed run was not stored: {exc}"
+        if not run.corrected:
+            msg += "; no correction (no new version)"
+        log.info("%s", msg)
+        self.event("state", skill=run.skill, message=msg)
+
+    def action(self, command: str, name: str | None) -> m.LearningReply:
+        """accept / undo / redo of the named or active skill."""
+        self._check(command)
+        name = self.skill_name(name)
+        if command == "accept":
+            v = self.store.accept(name)
+            kind: Any = "accepted"
+        elif command == "undo":
+            v = self.store.undo(name)
+            kind = "undone"
+        else:
+            v = self.store.redo(name)
+            kind = "redone"
+        msg = f"{command}: L{v.version} of {name} is current"
+        self.event(kind, skill=name, version=v, message=msg, command=command)
+        return self.reply([self.store.skill(name).info()], message=msg)
+
+    # ================================================================ phase 3 / halt
+
+    def produce_target(self) -> str:
+        """Under the lock: the skill ``produce`` runs (refused in the wrong state)."""
+        self._check("produce")
+        return self.skill_name(None)
+
+    def produce(self, name: str) -> None:
+        """Ask the executor for a production run (outside the lock: it may take a while)."""
+        cmd = m.ProductionCommand(command="run", skill=name)
+        try:
+            reply = self.producer.request(keys.PRODUCTION_COMMAND, cmd, m.ProductionReply,
+                                          timeout=PRODUCE_TIMEOUT_S)  # fmt: skip
+        except RemoteError as exc:
+            raise ProduceError(f"produce: {exc.reply.message}") from None
+        except NoReplyError:
+            raise ProduceError("produce: the executor does not answer") from None
+        self.event("state", skill=name, command="produce",
+                   message=f"producing {name} L{reply.version}: {reply.speedup:.2f}x, "
+                   f"binding {reply.binding}")  # fmt: skip
+
+    def end(self, reason: str) -> m.LearningReply:
+        """Under the lock, after the robot was told to stop: end whatever is in progress
+        (nothing is stored) and go idle."""
+        previous = self.state
+        try:
+            if previous == "recording":
+                try:
+                    self.robot.record("stop")
+                except RobotError as exc:  # halting goes on regardless
+                    log.warning("halt: %s", exc)
+            if previous in ("recording", "correcting"):
+                self.robot.mode(m.RobotMode.POSITION)
+        finally:
+            self.state, self.run, self._record = "idle", None, None
+        self.event("state", message=f"halted ({reason}) while {previous}", command="halt")
+        return self.reply(message=f"halted while {previous}")
