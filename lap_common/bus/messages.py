@@ -60,12 +60,8 @@ def is_name(value: object) -> bool:
     return isinstance(value, str) and _NAME_RE.fullmatch(value) is not None
 
 
-Vec3 = Annotated[tuple[float, float, float], Field(description="x, y, z")]
 Quaternion = Annotated[
     tuple[float, float, float, float], Field(description="unit quaternion w, x, y, z")
-]
-Joints7 = Annotated[
-    tuple[float, float, float, float, float, float, float], Field(description="joints 1..7")
 ]
 
 # Physical sanity bounds: far beyond any LAP robot, sensor or hand, so that a value past
@@ -1008,9 +1004,6 @@ def describe_error(exc: ValidationError) -> tuple[str, str | None]:
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     where = f"{path}: " if path else ""
     return f"{where}{msg}{got}{more}", path
-
-
-_TAG = re.compile(r"^[a-z]+$")
 
 
 def _is_union_tag(part: object) -> bool:
