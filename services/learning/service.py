@@ -139,12 +139,13 @@ class Learning:
     def halt(self, reason: str) -> m.LearningReply:
         """Stop the robot now (before taking the lock: never behind a step), then end
         whatever is in progress (nothing is stored)."""
+        previous = self.flow.state  # the stop's result may end the run before we lock
         try:
             self.flow.robot.stop(reason)
         except DomainError as exc:
             log.error("halt: %s", exc)
         with self.flow.lock:
-            return self.flow.end(reason)
+            return self.flow.end(reason, previous)
 
 
 def _field_of(req: Any) -> str | None:

@@ -832,14 +832,15 @@ def _check_members(z: zipfile.ZipFile) -> dict[str, zipfile.ZipInfo]:
     _check_sizes(z)
     out: dict[str, zipfile.ZipInfo] = {}
     for info in z.infolist():
+        if stat.S_ISLNK(info.external_attr >> 16):
+            raise BadArchiveError(f"member {info.filename!r} is a symbolic link")
         if info.filename == "demos/" and info.is_dir():
             continue
         if not _MEMBER.fullmatch(info.filename):
             raise BadArchiveError(f"unexpected member {info.filename!r} (a skill archive holds "
                              f"{INDEX}, vNNNN.npz and demos/dNNNN.npz)")  # fmt: skip
-        mode = info.external_attr >> 16
-        if stat.S_ISLNK(mode) or info.is_dir():
-            raise BadArchiveError(f"member {info.filename!r} is a link or a folder, not a file")
+        if info.is_dir():
+            raise BadArchiveError(f"member {info.filename!r} is a folder, not a file")
         if info.filename in out:
             raise BadArchiveError(f"member {info.filename!r} appears twice")
         out[info.filename] = info

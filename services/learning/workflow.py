@@ -331,6 +331,11 @@ class Workflow:
         if run is None or res.execution_id != run.execution_id:
             return
         self.run = None
+        if self.state == "correcting":  # the run ended under the operator's hand
+            try:
+                self.robot.mode(m.RobotMode.POSITION)
+            except RobotError as exc:
+                log.error("back to position mode after the run: %s", exc)
         self.state = "idle"
         msg = f"run {run.execution_id} {res.status}"
         if res.message:
@@ -387,10 +392,9 @@ class Workflow:
                    message=f"producing {name} L{reply.version}: {reply.speedup:.2f}x, "
                    f"binding {reply.binding}")  # fmt: skip
 
-    def end(self, reason: str) -> m.LearningReply:
-        """Under the lock, after the robot was told to stop: end whatever is in progress
-        (nothing is stored) and go idle."""
-        previous = self.state
+    def end(self, reason: str, previous: m.LearningState) -> m.LearningReply:
+        """Under the lock, after the robot was told to stop: end whatever was in progress
+        (``previous``: the state when the halt came; nothing is stored) and go idle."""
         try:
             if previous == "recording":
                 try:

@@ -1,0 +1,401 @@
+"""The learning service's logic in-process: the real ``Learning`` on the fake bus with a
+small fake robot (tests/learning/fake_robot.py). The state table end to end (teach, run,
+correct, adapt, accept / undo / redo, produce, halt), every refusal in every state
+(changing nothing), the robot's ``busy``, the typed error codes, and the data defects of
+issue 17 (V1, D1, D2, D4) over the bus."""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import os
+import threading
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lap_common.bus import keys
+from lap_common.bus import messages as m
+from lap_common.bus.fake import FakeBus, FakeService
+from lap_common.bus.runtime import RemoteError
+from lap_common.core.examples import EightSpec, eight_correction, eight_demo
+from lap_common.core.trajectory import Trajectory
+from services.learning import states
+from services.learning.service import Learning
+from services.learning.store import SkillStore
+from tests.learning.fake_robot import FakeRobot
+
+REPO = Path(__file__).resolve().parents[2]
+V = m.VoiceCommand
+SPEC = EightSpec(duration_s=4.0, rate_hz=100.0, width_m=0.08, height_m=0.05)
+
+
+def _demo() -> Trajectory:
+    return eight_demo(SPEC)
+
+
+@dataclass
+class Rig:
+    bus: FakeBus
+    robot: FakeRobot
+    learning: Learning
+    client: FakeService
+    store: SkillStore
+    events: list[m.LearningEvent]
+    root: Path
+
+    def ask(self, req: Any) -> m.LearningReply:
+        return self.client.request(keys.LEARNING_COMMAND, m.LearningCommand(req),
+                                   m.LearningReply, timeout=30)  # fmt: skip
+
+    def refused(self, req: Any) -> m.ErrorReply:
+        with pytest.raises(RemoteError) as info:
+            self.ask(req)
+        return info.value.reply
+
+    def say(self, command: m.VoiceCommand) -> None:
+        self.client.put(keys.SPEECH_COMMAND, m.SpeechCommand(
+            command=command, phrase=command.value, confidence=1.0, language="en",
+            t_start_s=0.0, t_end_s=0.5, source="test", stamp_s=1.7e9))  # fmt: skip
+        self.bus.settle()
+
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.events]
+
+    def disk(self) -> dict[str, Any]:
+        """What a restart would load: the skills' indexes on disk."""
+        return {s.skill: s for s in SkillStore(self.root).infos()}
+
+
+def _rig(root: Path) -> Iterator[Rig]:
+    bus = FakeBus()
+    try:
+        robot = FakeRobot(bus)
+        store = SkillStore(root)
+        learning = Learning(bus.service("learning"), store, rerun=False)
+        client = bus.service("client")
+        events: list[m.LearningEvent] = []
+        lock = threading.Lock()
+
+        def on_event(ev: m.LearningEvent, _key: str) -> None:
+            with lock:
+                events.append(ev)
+
+        client.subscribe(keys.LEARNING_EVENT, m.LearningEvent, on_event)
+        yield Rig(bus, robot, learning, client, store, events, root)
+    finally:
+        bus.close()
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    yield from _rig(tmp_path / "skills")
+
+
+# ---------------------------------------------------------------- the state table
+
+
+def _request(command: str) -> Any:
+    """A request of each table command (valid in its own right)."""
+    demo = m.TrajectoryMsg.from_trajectory(_demo())
+    d2, _ = eight_correction(SPEC)
+    return {
+        "record": m.RecordCommand(skill="eight"),
+        "learn": m.LearnRequest(skill="eight", demonstration=demo),
+        "run": m.RunRequest(skill="eight"),
+        "adapt": m.AdaptRequest(skill="eight", correction=m.TrajectoryMsg.from_trajectory(d2)),
+        **{c: m.ActionRequest(command=c, skill="eight")  # type: ignore[arg-type]
+           for c in ("stop-record", "impedance", "position", "accept", "undo", "redo")},
+    }[command]  # fmt: skip
+
+
+def _refusals_change_nothing(rig: Rig, state: str) -> int:
+    """Every query command the table refuses in ``state`` is refused, naming the state and
+    what is possible, and changes nothing (state, store, robot). Returns how many."""
+    assert rig.learning.state == state
+    before = (rig.store.infos(), rig.disk(), len(rig.robot.calls), len(rig.events))
+    n = 0
+    for command, row in states.ROWS.items():
+        if state in row.states or command not in _COMMANDS:
+            continue
+        err = rig.refused(_request(command))
+        assert err.code == m.ErrorCode.INVALID_REQUEST and err.field == "command"
+        assert err.message.startswith(f"{command}: not possible while {state} (only when "), err
+        assert "possible now: " + ", ".join(states.possible(state)) in err.message  # type: ignore[arg-type]
+        n += 1
+    rig.bus.settle()
+    assert rig.learning.state == state
+    assert (rig.store.infos(), rig.disk(), len(rig.robot.calls), len(rig.events)) == before
+    return n
+
+
+_COMMANDS = ("record", "learn", "run", "adapt", "stop-record", "impedance", "position",
+             "accept", "undo", "redo")  # fmt: skip
+
+
+def test_the_state_table_end_to_end(rig: Rig) -> None:
+    r = rig.robot
+    refused = 0
+    # idle, no skill yet
+    assert rig.refused(m.RunRequest()).message.startswith("no skill yet")
+    assert rig.refused(m.ActionRequest(command="accept")).field == "skill"
+    assert rig.refused(m.GetSkillRequest(skill="nope")).code == m.ErrorCode.NOT_FOUND
+    # learn (no robot): L1
+    learned = rig.ask(_request("learn"))
+    assert learned.skills[0].version == 1 and learned.state == "idle"
+    refused += _refusals_change_nothing(rig, "idle")
+    # record → recording: the robot in free-drive, recording
+    r.taught = Trajectory(_demo().t, _demo().y + np.array([0.0, 0.0, 0.01]))
+    assert rig.ask(m.RecordCommand(skill="eight")).state == "recording"
+    assert r.mode == m.RobotMode.FREE_DRIVE and r.recording
+    refused += _refusals_change_nothing(rig, "recording")
+    # stop-record → idle: re-taught, L2 is a new learned version (parent None)
+    again = rig.ask(m.ActionRequest(command="stop-record"))
+    assert again.state == "idle" and r.mode == m.RobotMode.POSITION and not r.recording
+    v2 = again.skills[0].versions[-1]
+    assert v2.version == 2 and v2.parent is None and again.skills[0].version == 2
+    # run → running (owner learning, position mode)
+    running = rig.ask(m.RunRequest())  # the active skill
+    assert running.state == "running"
+    ex = r.commands(keys.ROBOT_EXECUTE)[-1]
+    assert isinstance(ex, m.ExecuteRequest) and ex.owner == "learning"
+    r.advance(0.3)
+    refused += _refusals_change_nothing(rig, "running")
+    # impedance → correcting (slowed)
+    assert rig.ask(m.ActionRequest(command="impedance")).state == "correcting"
+    mode = r.commands(keys.ROBOT_MODE)[-1]
+    assert isinstance(mode, m.ModeRequest) and mode.speed_scale == 0.5
+    r.advance(0.6)  # the operator pushes 15 mm toward -y meanwhile
+    refused += _refusals_change_nothing(rig, "correcting")
+    # position → finishing: L3 adapted from L2 and the run's D2
+    adapted = rig.ask(m.ActionRequest(command="position"))
+    assert adapted.state == "finishing" and r.mode == m.RobotMode.POSITION
+    v3 = adapted.skills[0].versions[-1]
+    assert v3.version == 3 and v3.parent == 2 and v3.segment is not None
+    assert v3.metrics.mse_before_segment_mm2[1] > 10.0  # the push, 15 mm
+    assert v3.metrics.mse_after_segment_mm2[1] < 0.5 * v3.metrics.mse_before_segment_mm2[1]
+    assert "adapted" in rig.kinds()
+    refused += _refusals_change_nothing(rig, "finishing")
+    # accept / undo / redo while finishing
+    assert rig.ask(m.ActionRequest(command="undo")).skills[0].version == 2
+    assert rig.ask(m.ActionRequest(command="redo")).skills[0].version == 3
+    assert rig.ask(m.ActionRequest(command="accept")).skills[0].versions[-1].accepted
+    # the execution result → idle; the executed run is stored as a demonstration
+    r.advance(1.0)
+    r.finish()
+    rig.bus.settle()
+    assert rig.learning.state == "idle"
+    done = [e for e in rig.events if e.kind == "state" and e.message.startswith("run ")]
+    assert "completed; executed run stored as d0004" in done[-1].message
+    assert rig.disk()["eight"].version == 3
+    # undo at L... the learned L2 has no parent: nothing to undo after one undo
+    assert rig.ask(m.ActionRequest(command="undo")).skills[0].version == 2
+    err = rig.refused(m.ActionRequest(command="undo"))
+    assert "nothing to undo" in err.message and err.field == "command"
+    assert refused == 3 + 9 + 9 + 9 + 7  # every refusal of the table was tried
+
+
+def test_voice_commands_follow_the_same_table(rig: Rig) -> None:
+    rig.say(V.PRODUCE)
+    ev = rig.events[-1]
+    assert ev.kind == "rejected" and ev.command == "produce" and "no skill yet" in ev.message
+    rig.ask(_request("learn"))
+    rig.say(V.POSITION)
+    ev = rig.events[-1]
+    assert ev.kind == "rejected" and ev.message.startswith("position: not possible while idle")
+    rig.ask(m.RunRequest())
+    rig.say(V.PRODUCE)  # production while an adaptation runs: refused by the table
+    assert rig.events[-1].message.startswith("produce: not possible while running")
+    rig.say(V.IMPEDANCE)
+    assert rig.learning.state == "correcting"
+    rig.say(V.HALT)  # robot stop, the run dropped, nothing stored
+    assert rig.learning.state == "idle"
+    assert rig.robot.motion is None and rig.robot.mode == m.RobotMode.POSITION
+    assert [s.version for s in rig.disk()["eight"].versions] == [1]
+    rig.say(V.PRODUCE)  # allowed now; nobody serves the executor's key
+    assert rig.events[-1].kind == "rejected"
+    assert rig.events[-1].message == "produce: the executor does not answer"
+
+
+def test_the_robot_refuses_busy_while_another_owner_moves(rig: Rig) -> None:
+    rig.ask(_request("learn"))
+    other = rig.bus.service("executor")
+    other.request(keys.ROBOT_EXECUTE, m.ExecuteRequest(
+        execution_id="prod-1", owner="executor",
+        trajectory=m.TrajectoryMsg.from_trajectory(_demo())), m.ExecuteReply)  # fmt: skip
+    err = rig.refused(m.RunRequest())
+    assert err.code == m.ErrorCode.BUSY
+    assert err.message == "robot: busy: execution 'prod-1' of owner 'executor' is running"
+    assert rig.learning.state == "idle" and rig.learning.flow.run is None
+    # the other owner's states and result are not the learning service's
+    rig.robot.advance(0.5)
+    rig.robot.finish()
+    rig.bus.settle()
+    assert rig.learning.state == "idle" and len(rig.disk()["eight"].versions) == 1
+    assert rig.ask(m.RunRequest()).state == "running"  # free again
+
+
+def test_abort_from_every_state_stores_nothing(rig: Rig) -> None:
+    rig.ask(_request("learn"))
+    for setup in ([], [m.RecordCommand()], [m.RunRequest()],
+                  [m.RunRequest(), m.ActionRequest(command="impedance")]):  # fmt: skip
+        for req in setup:
+            rig.ask(req)
+            if rig.robot.motion is not None:
+                rig.robot.advance(0.2)
+        state = rig.learning.state
+        reply = rig.ask(m.ActionRequest(command="abort"))
+        assert reply.state == "idle" and reply.message == f"halted while {state}"
+        assert not rig.robot.recording and rig.robot.motion is None
+        assert rig.robot.mode == m.RobotMode.POSITION
+    rig.bus.settle()
+    assert [v.version for v in rig.disk()["eight"].versions] == [1]
+
+
+def test_the_docs_show_the_state_table() -> None:
+    table = states.markdown()
+    for doc in ("docs/learning.md", "README.md"):
+        assert table in (REPO / doc).read_text(), f"{doc}: paste states.markdown()"
+
+
+# ---------------------------------------------------------------- issue 17: V1, D1, D2, D4
+
+
+def _evil_archive(archive: str, name: str = "evil\n") -> str:
+    """The attack of V1: the exported archive with ``"name": "evil\\n"`` in skill.json."""
+    import base64
+
+    src = zipfile.ZipFile(io.BytesIO(base64.b64decode(archive)))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "skill.json":
+                index = json.loads(data)
+                index["name"] = name
+                data = json.dumps(index).encode()
+            z.writestr(info.filename, data)
+    return base64.b64encode(out.getvalue()).decode()
+
+
+def test_v1_an_import_named_evil_newline_writes_nothing_and_the_store_starts(
+    rig: Rig, tmp_path: Path
+) -> None:
+    rig.ask(_request("learn"))
+    archive = rig.ask(m.ExportSkillRequest(skill="eight")).archive
+    assert archive is not None
+    err = rig.refused(m.ImportSkillRequest(archive=_evil_archive(archive)))
+    assert err.code == m.ErrorCode.INVALID_REQUEST
+    assert err.message.startswith("'evil\\n' is not a valid skill name")
+    assert sorted(p.name for p in rig.root.iterdir()) == ["eight"]  # nothing written
+    assert [s.skill for s in rig.ask(m.ListSkillsRequest()).skills] == ["eight"]
+    # the name is refused by the schema on every learning request
+    with pytest.raises(RemoteError, match="invalid_payload"):
+        rig.client.request_raw(keys.LEARNING_COMMAND, b'{"command": "delete", "skill": '
+                               b'"evil\\n"}', m.LearningReply)  # fmt: skip
+    # a folder such as the old bug left: the store starts, reports it, skips it
+    (rig.root / "evil\n").mkdir()
+    (rig.root / "evil\n" / "skill.json").write_text("{}")
+    gen = _rig(rig.root)  # a restart
+    again = next(gen)
+    try:
+        listed = again.ask(m.ListSkillsRequest())
+        assert [s.skill for s in listed.skills] == ["eight"]
+        assert [d.folder for d in listed.damaged] == ["'evil\\n'"]
+        assert "not a valid skill name" in listed.damaged[0].problem
+        status = again.client.request(keys.status("learning"), m.StatusRequest(), m.StatusInfo)
+        assert status.counters["store:quarantined"] == 1
+    finally:
+        gen.close()
+
+
+def test_d1_a_truncated_index_is_quarantined_never_overwritten(rig: Rig) -> None:
+    rig.ask(_request("learn"))
+    index = rig.root / "eight" / "skill.json"
+    index.write_bytes(index.read_bytes()[:40])  # truncated
+    v1 = (rig.root / "eight" / "v0001.npz").read_bytes()
+    gen = _rig(rig.root)  # a restart
+    again = next(gen)
+    try:
+        listed = again.ask(m.ListSkillsRequest())
+        assert listed.skills == ()
+        assert [d.folder for d in listed.damaged] == ["eight"]
+        assert listed.damaged[0].problem.startswith("skill.json: not JSON")
+        err = again.refused(_request("learn"))  # re-teaching the same name
+        assert "skill 'eight' is damaged and quarantined" in err.message
+        assert again.refused(m.GetSkillRequest(skill="eight")).message.startswith(
+            "skill 'eight' is damaged and quarantined: skill.json: not JSON"
+        )
+        assert (rig.root / "eight" / "v0001.npz").read_bytes() == v1
+        assert index.stat().st_size == 40
+        again.ask(m.DeleteSkillRequest(skill="eight"))  # the operator's choice
+        assert again.ask(_request("learn")).skills[0].version == 1
+    finally:
+        gen.close()
+
+
+def _enospc(*_a: Any, **_k: Any) -> None:
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_d2_failed_writes_change_nothing_in_memory(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig.ask(_request("learn"))
+    rig.ask(_request("adapt"))  # L2
+    rig.ask(m.ActionRequest(command="undo"))  # current L1, redo [2]
+
+    def full(commands: tuple[str, ...]) -> None:
+        before = rig.ask(m.ListSkillsRequest()).skills
+        with monkeypatch.context() as p:
+            p.setattr(os, "replace", _enospc)  # 0 bytes free: every atomic write fails
+            for command in commands:
+                err = rig.refused(m.ActionRequest(command=command))  # type: ignore[arg-type]
+                assert err.code == m.ErrorCode.INTERNAL
+                assert err.message.startswith("disk full: cannot write the index of 'eight'")
+            for req in (
+                _request("adapt"),
+                m.ConfigureRequest(skill="eight", splice="hard"),
+                m.LearnRequest(skill="new", demonstration=_request("learn").demonstration),
+            ):
+                assert rig.refused(req).message.startswith("disk full: cannot write "), req
+            assert rig.ask(m.ListSkillsRequest()).skills == before  # memory: as on disk
+        assert tuple(rig.disk().values()) == before
+        assert sorted(p.name for p in rig.root.iterdir()) == ["eight"]  # no staging left
+
+    full(("redo", "accept", "redo"))
+    assert rig.ask(m.ActionRequest(command="redo")).skills[0].version == 2  # the disk's redo
+    full(("undo", "undo"))
+    assert rig.ask(m.ActionRequest(command="undo")).skills[0].version == 1
+
+
+def test_d4_missing_and_corrupt_files_are_named(rig: Rig) -> None:
+    rig.ask(_request("learn"))
+    d2, _ = eight_correction(SPEC)
+    rig.ask(m.AdaptRequest(skill="eight", correction=m.TrajectoryMsg.from_trajectory(d2)))
+    gen = _rig(rig.root)  # a restart: nothing cached
+    again = next(gen)
+    try:
+        (rig.root / "eight" / "v0002.npz").unlink()
+        err = again.refused(m.GetSkillRequest(skill="eight", version=2))
+        assert err.code == m.ErrorCode.NOT_FOUND
+        assert err.message == "skill 'eight': version 2's file is missing (v0002.npz)"
+        buf = io.BytesIO()
+        np.savez(buf, x=np.array([object()], dtype=object))  # pickled object data
+        (rig.root / "eight" / "v0001.npz").write_bytes(buf.getvalue())
+        err = again.refused(m.GetSkillRequest(skill="eight", version=1))
+        assert err.message.startswith("not a LAP skill file: eight/v0001.npz")
+        (rig.root / "eight" / "v0001.npz").write_bytes(b"garbage")
+        assert again.refused(m.RunRequest()).message.startswith(
+            "skill 'eight': version 2's file is missing"
+        )
+        again.ask(m.ActionRequest(command="undo"))
+        assert again.refused(m.RunRequest()).message.startswith("not a LAP skill file: ")
+    finally:
+        gen.close()
