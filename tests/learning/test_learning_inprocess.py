@@ -119,6 +119,7 @@ def _refusals_change_nothing(rig: Rig, state: str) -> int:
     """Every query command the table refuses in ``state`` is refused, naming the state and
     what is possible, and changes nothing (state, store, robot). Returns how many."""
     assert rig.learning.state == state
+    rig.bus.settle()  # the events of the steps before have arrived
     before = (rig.store.infos(), rig.disk(), len(rig.robot.calls), len(rig.events))
     n = 0
     for command, row in states.ROWS.items():
