@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import base64
+import io
 import json
+import stat
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +14,7 @@ import pytest
 
 from lap_common.bus.messages import Splice
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
+from lap_common.core.trajectory import Trajectory
 from services.learning import logic
 from services.learning.store import SkillStore, StoreError, atomic_write
 
@@ -135,3 +140,195 @@ def test_a_reload_removes_what_an_interrupted_write_left(
     again = SkillStore(tmp_path)
     assert not leftover.exists()
     assert [v.version for v in again.skill("eight").versions] == [1, 2]
+
+
+# ---------------------------------------------------------------- issue 17: V1, D3, D4
+
+
+def _zip(members: dict[str, bytes], links: tuple[str, ...] = ()) -> str:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            info = zipfile.ZipInfo(name)
+            if name in links:
+                info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            z.writestr(info, data)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _members(archive: str) -> dict[str, bytes]:
+    z = zipfile.ZipFile(io.BytesIO(base64.b64decode(archive)))
+    return {i.filename: z.read(i) for i in z.infolist()}
+
+
+def _lying(archive: str, member: str, size: int) -> str:
+    """The archive with ``member``'s size header rewritten to ``size`` bytes."""
+    buf = io.BytesIO(base64.b64decode(archive))
+    with zipfile.ZipFile(buf, "a") as z:
+        z.getinfo(member).file_size = size
+        z._didModify = True  # rewrite the central directory with the lie
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def test_d4_bad_archives_are_not_lap_archives_and_leave_nothing(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+) -> None:
+    store = SkillStore(tmp_path / "one")
+    _fill(store, data)
+    good = store.export("eight")
+    files = _members(good)
+    index = files["skill.json"]
+    other = SkillStore(tmp_path / "two")
+    cases = {
+        "a lying size header": (_lying(good, "v0002.npz", 1000), "v0002.npz: "),
+        "a file as a folder": (_zip({**files, "v0001.npz/x": b"x"}), "unexpected member"),
+        "a file under a file": (_zip({**files, "demos": b"x"}), "unexpected member 'demos'"),
+        "a symlinked folder": (_zip({"demos/": b"/etc", **files}, links=("demos/",)),
+                               "member 'demos/' is a symbolic link"),
+        "deeply nested JSON": (_zip({**files, "skill.json": b"[" * 200_000 + b"]" * 200_000}),
+                               "skill.json: nested too deeply"),
+        "a traversal": (_zip({**files, "../../x.npz": b"x"}), "unexpected member"),
+        "a missing version": (_zip({k: v for k, v in files.items() if k != "v0001.npz"}),
+                              "skill.json names v0001.npz, which it does not hold"),
+        "a pickled npz": (_zip({**files, "v0001.npz": _pickled()}),
+                          "v0001.npz: not a LAP skill file"),
+        "not base64": ("no base64!", "not base64"),
+    }  # fmt: skip
+    for what, (archive, text) in cases.items():
+        with pytest.raises(StoreError) as info:
+            other.import_(archive, "x")
+        assert str(info.value).startswith("not a LAP archive: "), what
+        assert text in str(info.value), (what, str(info.value))
+        assert list(other.root.iterdir()) == [], what  # no .import-* left behind
+    assert index in files.values() and other.names() == []
+    other.import_(good, "x")  # the good one still imports
+    assert other.names() == ["x"]
+
+
+def _pickled() -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, x=np.array([object()], dtype=object))
+    return buf.getvalue()
+
+
+def test_v1_names_are_checked_by_a_full_match_before_anything_is_written(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+) -> None:
+    store = SkillStore(tmp_path)
+    _fill(store, data)
+    index = json.loads(_members(store.export("eight"))["skill.json"])
+    index["name"] = "evil\n"
+    archive = _zip({**_members(store.export("eight")), "skill.json": json.dumps(index).encode()})
+    with pytest.raises(StoreError, match=r"^'evil\\n' is not a valid skill name"):
+        store.import_(archive)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eight"]
+    l1 = data[0]
+    for bad in ("evil\n", "a/b", ".hidden", "x" * 65, ""):
+        with pytest.raises(StoreError, match="not a valid skill name"):
+            store.create(bad, l1.dmp, l1.trajectory, l1.info)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eight"]
+    # one definition: keys, recordings and messages use it too
+    from lap_common.bus import keys, recording
+    from lap_common.bus.messages import Name, is_name
+
+    assert not is_name("evil\n") and is_name("evil")
+    with pytest.raises(ValueError, match="not a valid name"):
+        keys.robot_execution("evil\n")
+    with pytest.raises(ValueError, match="session id"):
+        recording.check_session_id("evil\n")
+    from pydantic import TypeAdapter, ValidationError
+
+    with pytest.raises(ValidationError):
+        TypeAdapter(Name).validate_python("evil\n")
+    # a folder of that name (as the old bug left it) is quarantined, never fatal
+    (tmp_path / "evil\n").mkdir()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "skill.json").write_text('{"format": 1, "name": "broken"}')
+    (tmp_path / "stray.txt").write_text("x")
+    again = SkillStore(tmp_path)
+    assert again.names() == ["eight"]
+    assert {d.folder: d.problem.split(" (")[0] for d in again.damaged()} == {
+        "'evil\\n'": "not a valid skill name",
+        "broken": "skill.json: no 'created_s'",
+        "stray.txt": "not a folder",
+    }
+
+
+def _big_skill(store: SkillStore, data: tuple[logic.Learned, logic.Adapted], mib: int) -> None:
+    """A skill whose export is about ``mib`` MiB zipped: versions with long, noisy (so
+    incompressible) demonstrations, as many adaptation runs of a long skill make."""
+    l1, l2 = data
+    store.create("big", l1.dmp, l1.trajectory, l1.info)
+    rng = np.random.default_rng(1)
+    n = 100_000  # 3.2 MB of float64 (t, x, y, z) per demonstration
+    t = np.linspace(0.0, 200.0, n)
+    for _ in range(max(1, mib * 2**20 // (4 * 8 * n))):
+        y = np.asarray(l1.trajectory.y[0]) + rng.normal(0.0, 1e-3, (n, 3))
+        store.add_version("big", l2.dmp, l2.trajectory, l2.info, demo=Trajectory(t, y))
+
+
+def test_d3_what_export_writes_import_reads(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+) -> None:
+    """An export over the old 64 MiB key limit (the attack: 96 versions, 67.7 MB zipped,
+    90 MB of base64) fits the learning command's bound and imports."""
+    from lap_common.bus import keys
+    from lap_common.bus import messages as m
+
+    store = SkillStore(tmp_path / "one")
+    _big_skill(store, data, 80)
+    archive = store.export("big")
+    assert len(base64.b64decode(archive)) > 64 * 10**6
+    payload = m.encode(m.LearningCommand(m.ImportSkillRequest(archive=archive, skill="copy")))
+    assert len(payload) > 64 << 20  # refused before (the bulk command limit)
+    assert len(payload) <= keys.qos_for(keys.LEARNING_COMMAND).max_bytes
+    req = m.LearningCommand.model_validate_json(payload).root  # the schema accepts it
+    assert isinstance(req, m.ImportSkillRequest)
+    other = SkillStore(tmp_path / "two")
+    skill = other.import_(req.archive, req.skill)
+    assert skill.versions == store.skill("big").versions
+    np.testing.assert_array_equal(
+        other.demonstration("copy", "d0003").y, store.demonstration("big", "d0003").y
+    )
+    del archive, payload, req
+
+
+def test_d3_export_refuses_what_import_would_refuse(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lap_common.bus import messages as m
+    from services.learning import store as store_module
+
+    store = SkillStore(tmp_path)
+    _big_skill(store, data, 4)
+    monkeypatch.setattr(store_module, "MAX_ARCHIVE_BYTES", 2 << 20)
+    with pytest.raises(StoreError, match=r"too big to export: .* MiB zipped; import reads at"):
+        store.export("big")
+    # the bound is one figure: the schema's, the key's and the store's agree
+    assert m.ImportSkillRequest.model_fields["archive"].metadata[0].max_length == (
+        (m.MAX_ARCHIVE_BYTES + 2) // 3 * 4
+    )
+
+
+def test_d4_disk_full_is_named_and_changes_nothing(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+    import os
+
+    store = SkillStore(tmp_path)
+    _fill(store, data)
+    before = store.skill("eight")
+
+    def enospc(*_a: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", enospc)
+    for op in (store.undo, store.accept, lambda n: store.configure(n, Splice.SMOOTH)):
+        with pytest.raises(StoreError, match="^disk full: cannot write the index of 'eight'"):
+            op("eight")
+    with pytest.raises(StoreError, match="^disk full: "):
+        store.add_version("eight", data[1].dmp, data[1].trajectory, data[1].info)
+    assert store.skill("eight") == before
+    monkeypatch.undo()
+    assert SkillStore(tmp_path).skill("eight") == before
