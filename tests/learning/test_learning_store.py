@@ -325,9 +325,9 @@ def test_d4_disk_full_is_named_and_changes_nothing(
 
     monkeypatch.setattr(os, "replace", enospc)
     for op in (store.undo, store.accept, lambda n: store.configure(n, Splice.SMOOTH)):
-        with pytest.raises(StoreError, match="^disk full: cannot write the index of 'eight'"):
+        with pytest.raises(StoreError, match=r"^disk full: cannot write the index of 'eight'"):
             op("eight")
-    with pytest.raises(StoreError, match="^disk full: "):
+    with pytest.raises(StoreError, match=r"^disk full: "):
         store.add_version("eight", data[1].dmp, data[1].trajectory, data[1].info)
     assert store.skill("eight") == before
     monkeypatch.undo()
