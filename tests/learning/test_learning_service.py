@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -92,35 +93,24 @@ def _production_done(st: Stack, timeout: float = 60.0) -> m.ProductionReply:
     raise AssertionError("production did not finish")
 
 
-def test_wrong_state_commands_get_clear_errors_and_change_nothing(
-    st: Stack, events: Collector
-) -> None:
-    for req, text in [
-        (m.ActionRequest(command="position"), "position: not possible while idle"),
-        (m.ActionRequest(command="impedance"), "impedance: not possible while idle"),
-        (m.ActionRequest(command="stop-record"), "stop-record: not possible while idle"),
-        (m.RunRequest(), "no skill yet"),
-        (m.ActionRequest(command="accept"), "no skill yet"),
-        (m.GetSkillRequest(skill="nope"), "no skill named 'nope'"),
-    ]:
-        with pytest.raises(RemoteError, match=text):
-            st.learning(req)
+def test_wrong_state_commands_over_zenoh(st: Stack, events: Collector) -> None:
+    """The refusals over the real bus (every state and command: test_learning_inprocess)."""
+    err = None
+    try:
+        st.learning(m.ActionRequest(command="position"))
+    except RemoteError as exc:
+        err = exc.reply
+    assert err is not None and err.code == m.ErrorCode.INVALID_REQUEST
+    assert err.message.startswith("position: not possible while idle (only when correcting)")
+    with pytest.raises(RemoteError, match="no skill yet"):
+        st.learning(m.RunRequest())
     st.say(V.PRODUCE)
     ev = events.wait(lambda e: e.kind == "rejected")
     assert ev.command == "produce" and "no skill yet" in ev.message
-    st.learning(m.RecordCommand(skill="tmp"))
-    with pytest.raises(RemoteError, match="record: not possible while recording"):
-        st.learning(m.RecordCommand(skill="tmp"))
-    st.say(V.RECORD)
-    assert (
-        "record: not possible"
-        in events.wait(lambda e: e.kind == "rejected" and e.command == "record").message
-    )
-    assert st.learning(m.ActionRequest(command="abort")).state == "idle"
     assert st.learning(m.ListSkillsRequest()).skills == ()
     bad = st.session.get(keys.LEARNING_COMMAND, payload=b'{"command": "fly"}', timeout=5)
-    err = next(iter(bad)).err
-    assert err is not None and b"command" in err.payload.to_bytes()
+    err2 = next(iter(bad)).err
+    assert err2 is not None and b"command" in err2.payload.to_bytes()
 
 
 def test_teach_adapt_accept_produce_by_queries(
@@ -227,6 +217,19 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     assert "e2" in table and "eight-copy" not in table
     bad = subprocess.run([*lap, "delete", "nope"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "no skill named 'nope'" in bad.stderr
+    # V1 as the attack ran it: "name": "evil\n" in the exported archive's skill.json
+    evil = tmp_path / "evil.zip"
+    with zipfile.ZipFile(zipped) as src, zipfile.ZipFile(evil, "w") as z:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "skill.json":
+                data = json.dumps({**json.loads(data), "name": "evil\n"}).encode()
+            z.writestr(info.filename, data)
+    bad = subprocess.run([*lap, "import", str(evil)], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "'evil\\n' is not a valid skill name" in bad.stderr
+    assert sorted(p.name for p in (st.tmp / "data" / "skills").iterdir()) == ["e2", "eight"]
+    out = subprocess.run([*lap, "--json"], capture_output=True, text=True, timeout=60, check=True)
+    assert json.loads(out.stdout)["damaged"] == []
     assert st.procs["learning"].poll() is None
     # offline learn + adapt (D1, D2 in the requests), then a clean stop: the Rerun file
     spec = EightSpec(duration_s=6.0, rate_hz=250.0, width_m=0.08, height_m=0.05)

@@ -24,7 +24,8 @@ def register(sub: SubParsers) -> None:
         help="list, export, import or delete the learned skills (asks the learning service)",
         description=(
             'lap skills [--json]: JSON {"skills": [{"name", "versions": [{"version", "created", '
-            '"splice", "metrics"}], "current"}]}. lap skills export NAME --out FILE.zip; '
+            '"splice", "metrics"}], "current"}], "damaged": [{"folder", "problem"}]} (damaged: '
+            "store folders quarantined, not loaded). lap skills export NAME --out FILE.zip; "
             "lap skills import FILE.zip [--name NAME] [--replace]; lap skills delete NAME."
         ),
     )
@@ -62,7 +63,8 @@ def skills_json(reply: m.LearningReply) -> dict[str, Any]:
                 "splice": s.splice.value,
             }
             for s in reply.skills
-        ]
+        ],
+        "damaged": [{"folder": d.folder, "problem": d.problem} for d in reply.damaged],
     }
 
 
@@ -91,6 +93,10 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "import":
         path = Path(_need(args.target, "the archive file"))
         try:
+            size = path.stat().st_size
+            if size > m.MAX_ARCHIVE_BYTES:
+                raise CommandError(f"{path}: {size} bytes; a skill archive is at most "
+                                   f"{m.MAX_ARCHIVE_BYTES} bytes (what export writes)")  # fmt: skip
             archive = base64.b64encode(path.read_bytes()).decode("ascii")
         except OSError as exc:
             raise CommandError(f"{path}: {exc.strerror}") from None
@@ -123,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
     if args.action != "list":
         print(reply.message or f"{args.action}: done")
         return 0
+    for d in reply.damaged:
+        print(f"quarantined: {d.folder}: {d.problem} (not loaded; delete or repair it)")
     if not reply.skills:
         print("no skills")
         return 0
