@@ -17,7 +17,7 @@ from typing import Literal
 
 import zenoh
 
-from lap_common.bus.messages import MAX_ARCHIVE_BYTES, is_name
+from lap_common.bus.messages import is_name
 
 ROOT = "lap"
 
@@ -128,17 +128,6 @@ CONTROL = QoS(
 BULK_COMMAND = QoS(
     zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, False, 64 << 20, 1 << 14, 512 << 20
 )
-#: The learning command: trajectories, and skill archives of up to ``MAX_ARCHIVE_BYTES``
-#: (base64: 4/3 of it) plus the JSON around them (``export`` refuses a bigger archive, so
-#: what export writes, import reads).
-LEARNING = QoS(
-    zenoh.CongestionControl.BLOCK,
-    zenoh.Priority.DATA_HIGH,
-    False,
-    (MAX_ARCHIVE_BYTES + 2) // 3 * 4 + (1 << 20),
-    1 << 14,
-    512 << 20,
-)
 #: Emergency stop: highest user priority.
 STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10, 1 << 14)
 #: Telemetry: may drop under congestion, so a slow subscriber never stalls the producer.
@@ -188,7 +177,7 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
             "learning, executor", CONTROL, "a recognised voice command"),
     KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply", "clients, executor",
-            "learning", LEARNING, "teach / run / correct / accept / undo / get / list skills"),
+            "learning", BULK_COMMAND, "teach / run / correct / accept / undo / get / list skills"),
     KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",
             "executor, clients, Rerun", RESULT, "a version was created / state changed / rejected"),
     KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",

@@ -671,21 +671,40 @@ class ExportSkillRequest(Message):
 
 
 #: The largest skill archive (the zip), bytes: ``export`` refuses to write a bigger one and
-#: ``import`` reads any it writes (``lap/learning/command`` accepts its base64 and the JSON
-#: around it). 96 versions of a 20 s skill with their demonstrations are about 68 MB.
+#: ``import`` reads any it writes. 96 versions of a 20 s skill with their demonstrations
+#: are about 68 MB.
 MAX_ARCHIVE_BYTES = 128 << 20
+#: An archive is imported in parts of at most this many bytes (before base64), so that
+#: each request stays well below the learning command's 64 MiB payload limit.
+ARCHIVE_PART_BYTES = 32 << 20
 
 
 class ImportSkillRequest(Message):
-    """Import an archive made by ``export`` (optionally under another name)."""
+    """Import an archive made by ``export`` (optionally under another name).
+
+    An archive bigger than :data:`ARCHIVE_PART_BYTES` goes in parts: the same ``upload``
+    id, ``part`` 0, 1, 2, ... in order, ``last`` on the final one (which imports; the
+    others are acknowledged as received). One request with ``part`` 0 and ``last`` (the
+    defaults) is a whole archive."""
 
     command: Literal["import"] = "import"
     archive: str = Field(
-        max_length=(MAX_ARCHIVE_BYTES + 2) // 3 * 4,
-        description="base64 of the zip archive that export returned",
+        max_length=(ARCHIVE_PART_BYTES + 2) // 3 * 4,
+        description="base64 of the zip archive that export returned (or of one part of it)",
     )
     skill: Name | None = Field(default=None, description="default: the archive's name")
     replace: bool = False
+    upload: Name | None = Field(default=None, description="parts: the upload's id")
+    part: int = Field(
+        default=0, ge=0, le=MAX_ARCHIVE_BYTES // ARCHIVE_PART_BYTES, description="0, 1, ..."
+    )
+    last: bool = Field(default=True, description="the final part: import now")
+
+    @model_validator(mode="after")
+    def _parts(self) -> Self:
+        if self.upload is None and not (self.part == 0 and self.last):
+            raise ValueError("an archive in parts needs an upload id")
+        return self
 
 
 LearningRequest = Annotated[

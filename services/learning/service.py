@@ -111,7 +111,7 @@ class Learning:
                 case m.ExportSkillRequest():
                     return f.export(req.skill)
                 case m.ImportSkillRequest():
-                    return f.import_(req.archive, req.skill, req.replace)
+                    return f.import_(req)
                 case m.LearnRequest():
                     return f.learn(req.skill, req.demonstration.trajectory, req.n_kernels,
                                    req.splice)  # fmt: skip

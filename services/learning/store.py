@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 
 from lap_common.bus.messages import (
+    ARCHIVE_PART_BYTES,
     MAX_ARCHIVE_BYTES,
     DamagedSkill,
     ErrorCode,
@@ -87,7 +88,11 @@ MAX_INDEX_BYTES = 16 << 20
 #: The files of a skill folder (and of an archive): the index, versions, demonstrations.
 _MEMBER = re.compile(r"skill\.json|v[0-9]{4,6}\.npz|demos/d[0-9]{4,6}\.npz")
 #: Hidden folders the store makes (staging, trash): removed on start.
-_HIDDEN = (".new-", ".import-", ".deleted-")
+_HIDDEN = (".new-", ".import-", ".deleted-", ".upload-")
+#: Uploads in parts (``upload_part``): at most this many at once; one not finished within
+#: this long is dropped, s.
+MAX_UPLOADS = 4
+UPLOAD_TTL_S = 600.0
 
 
 # ================================================================ errors
@@ -144,6 +149,12 @@ class BadArchiveError(StoreError):
 
 class TooBigError(StoreError):
     """A skill too big to export (import would refuse the archive)."""
+
+
+class UploadError(StoreError):
+    """A part of an upload out of order, an unknown upload, too many at once."""
+
+    field = "part"
 
 
 class StorageError(StoreError):
@@ -740,10 +751,61 @@ class SkillStore:
     def import_(self, archive: str, name: str | None = None, replace: bool = False) -> Skill:
         """Import an archive ``export`` wrote. Everything is checked before anything is
         written; the skill becomes visible whole (a staging folder renamed into place)."""
-        try:
-            raw = base64.b64decode(archive, validate=True)
-        except (ValueError, binascii.Error) as exc:
-            raise BadArchiveError(f"not base64 ({exc})") from None
+        return self._import(_b64(archive), name, replace)
+
+    def upload_part(self, upload: str, part: int, archive: str) -> int:
+        """Keep ``part`` (base64) of the archive being uploaded as ``upload``; the bytes
+        received so far. Parts come in order from 0; part 0 starts the upload afresh."""
+        raw = _b64(archive)
+        if len(raw) > ARCHIVE_PART_BYTES:
+            raise BadArchiveError(f"part {part}: {len(raw)} bytes; at most {ARCHIVE_PART_BYTES}")
+        with self._lock:
+            d = self._upload_dir(upload)
+            now = time.time()
+            for old in self.root.glob(".upload-*"):  # abandoned uploads
+                with contextlib.suppress(OSError):
+                    if now - old.stat().st_mtime > UPLOAD_TTL_S:
+                        shutil.rmtree(old, ignore_errors=True)
+            if part == 0:
+                shutil.rmtree(d, ignore_errors=True)
+                if len(list(self.root.glob(".upload-*"))) >= MAX_UPLOADS:
+                    raise UploadError(f"{MAX_UPLOADS} uploads are in progress; retry later")
+                with _writing(f"upload {upload!r}"):
+                    d.mkdir()
+            have = _parts(d)
+            if len(have) != part:
+                raise UploadError(f"upload {upload!r}: part {part} out of order (expected "
+                                  f"part {len(have)}; start again from part 0)")  # fmt: skip
+            total = sum(f.stat().st_size for f in have) + len(raw)
+            if total > MAX_ARCHIVE_BYTES:
+                shutil.rmtree(d, ignore_errors=True)
+                raise BadArchiveError(f"more than {MAX_ARCHIVE_BYTES} bytes")
+            try:
+                with _writing(f"upload {upload!r}"):
+                    atomic_write(d / f"{part:04d}", raw)
+            except StorageError:
+                shutil.rmtree(d, ignore_errors=True)
+                raise
+            return total
+
+    def import_upload(self, upload: str, name: str | None = None, replace: bool = False) -> Skill:
+        """Import the archive uploaded in parts as ``upload`` (the upload is removed)."""
+        with self._lock:
+            d = self._upload_dir(upload)
+            if not d.is_dir():
+                raise UploadError(f"no upload {upload!r} (start with part 0)")
+            try:
+                raw = b"".join(f.read_bytes() for f in _parts(d))
+                return self._import(raw, name, replace)
+            finally:
+                shutil.rmtree(d, ignore_errors=True)
+
+    def _upload_dir(self, upload: str) -> Path:
+        if not is_name(upload):
+            raise UploadError(f"{upload!r} is not a valid upload id")
+        return self.root / f".upload-{upload}"
+
+    def _import(self, raw: bytes, name: str | None, replace: bool) -> Skill:
         if len(raw) > MAX_ARCHIVE_BYTES:
             raise BadArchiveError(f"{len(raw)} bytes; at most {MAX_ARCHIVE_BYTES}")
         try:
@@ -807,6 +869,18 @@ class SkillStore:
         finally:
             if staging is not None:
                 shutil.rmtree(staging, ignore_errors=True)
+
+
+def _parts(d: Path) -> list[Path]:
+    """The parts of an upload received so far, in order."""
+    return sorted(f for f in d.iterdir() if f.name.isdigit()) if d.is_dir() else []
+
+
+def _b64(archive: str) -> bytes:
+    try:
+        return base64.b64decode(archive, validate=True)
+    except (ValueError, binascii.Error) as exc:
+        raise BadArchiveError(f"not base64 ({exc})") from None
 
 
 def _check_sizes(z: zipfile.ZipFile) -> None:

@@ -143,10 +143,18 @@ class Workflow:
         archive = self.store.export(name)
         return self.reply([self.store.skill(name).info()], archive=archive)
 
-    def import_(self, archive: str, name: str | None, replace: bool) -> m.LearningReply:
+    def import_(self, req: m.ImportSkillRequest) -> m.LearningReply:
+        """A whole archive, or one part of an upload (the last part imports)."""
         self._check("import")
-        self._not_running(name)
-        skill = self.store.import_(archive, name, replace)
+        self._not_running(req.skill)
+        if req.upload is None:
+            skill = self.store.import_(req.archive, req.skill, req.replace)
+        else:
+            size = self.store.upload_part(req.upload, req.part, req.archive)
+            if not req.last:
+                return self.reply(message=f"upload {req.upload}: part {req.part} received "
+                                  f"({size} bytes so far)")  # fmt: skip
+            skill = self.store.import_upload(req.upload, req.skill, req.replace)
         self.event("imported", skill=skill.name, message=f"imported {skill.name}")
         return self.reply([skill.info()], message=f"imported {skill.name}")
 

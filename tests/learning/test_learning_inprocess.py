@@ -6,6 +6,7 @@ issue 17 (V1, D1, D2, D4) over the bus."""
 
 from __future__ import annotations
 
+import base64
 import errno
 import io
 import json
@@ -26,7 +27,7 @@ from lap_common.bus.fake import FakeBus, FakeService
 from lap_common.bus.runtime import RemoteError
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
 from lap_common.core.trajectory import Trajectory
-from services.learning import states
+from services.learning import logic, states
 from services.learning.service import Learning
 from services.learning.store import SkillStore
 from tests.learning.fake_robot import FakeRobot
@@ -400,3 +401,37 @@ def test_d4_missing_and_corrupt_files_are_named(rig: Rig) -> None:
         assert again.refused(m.RunRequest()).message.startswith("not a LAP skill file: ")
     finally:
         gen.close()
+
+
+def test_d3_a_big_export_imports_in_parts_over_the_bus(rig: Rig) -> None:
+    """The attack: 96 versions exported to 67.7 MB, import refused by the 64 MiB key limit.
+    An export over that limit (76 MiB zipped) goes back in parts, each request below the
+    limit, through the fake bus's real size check."""
+    from lap_common.tools.cli.skills import import_requests
+    from tests.learning.test_learning_store import _big_skill
+
+    rig.ask(_request("learn"))
+    l1 = rig.store.get("eight", 1)
+    learned = logic.Learned(l1.dmp, l1.trajectory, l1.info)
+    adapted = logic.adapt_version(l1.dmp, 1, eight_correction(SPEC)[0], "d", m.Splice.SMOOTH)
+    _big_skill(rig.store, (learned, adapted), 76)
+    archive = rig.ask(m.ExportSkillRequest(skill="big")).archive
+    assert archive is not None
+    raw = base64.b64decode(archive)
+    assert len(raw) > 64 << 20
+    whole = m.encode(m.LearningCommand(m.ImportSkillRequest.model_construct(
+        archive=archive, skill="copy", command="import")))  # fmt: skip
+    limit = keys.qos_for(keys.LEARNING_COMMAND).max_bytes
+    assert len(whole) > limit  # one request: refused by the key limit
+    with pytest.raises(RemoteError, match="oversized"):
+        rig.client.request_raw(keys.LEARNING_COMMAND, whole, m.LearningReply, timeout=60)
+    reqs = import_requests(raw, "copy", False)
+    assert len(reqs) == 3
+    for req in reqs:
+        assert len(m.encode(m.LearningCommand(req))) < limit
+        reply = rig.ask(req)
+    assert reply.message == "imported copy"
+    assert reply.skills[0].versions == rig.store.skill("big").versions
+    np.testing.assert_array_equal(rig.store.demonstration("copy", "d0003").y,
+                                  rig.store.demonstration("big", "d0003").y)  # fmt: skip
+    assert sorted(p.name for p in rig.root.iterdir()) == ["big", "copy", "eight"]

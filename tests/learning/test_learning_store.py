@@ -267,30 +267,37 @@ def _big_skill(store: SkillStore, data: tuple[logic.Learned, logic.Adapted], mib
         store.add_version("big", l2.dmp, l2.trajectory, l2.info, demo=Trajectory(t, y))
 
 
-def test_d3_what_export_writes_import_reads(
-    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted]
+def test_d3_uploads_in_parts_come_in_order_and_are_bounded(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """An export over the old 64 MiB key limit (the attack: 96 versions, 67.7 MB zipped,
-    90 MB of base64) fits the learning command's bound and imports."""
-    from lap_common.bus import keys
-    from lap_common.bus import messages as m
+    from services.learning import store as store_module
 
     store = SkillStore(tmp_path / "one")
-    _big_skill(store, data, 80)
-    archive = store.export("big")
-    assert len(base64.b64decode(archive)) > 64 * 10**6
-    payload = m.encode(m.LearningCommand(m.ImportSkillRequest(archive=archive, skill="copy")))
-    assert len(payload) > 64 << 20  # refused before (the bulk command limit)
-    assert len(payload) <= keys.qos_for(keys.LEARNING_COMMAND).max_bytes
-    req = m.LearningCommand.model_validate_json(payload).root  # the schema accepts it
-    assert isinstance(req, m.ImportSkillRequest)
+    _fill(store, data)
+    raw = base64.b64decode(store.export("eight"))
     other = SkillStore(tmp_path / "two")
-    skill = other.import_(req.archive, req.skill)
-    assert skill.versions == store.skill("big").versions
-    np.testing.assert_array_equal(
-        other.demonstration("copy", "d0003").y, store.demonstration("big", "d0003").y
-    )
-    del archive, payload, req
+    third = len(raw) // 3 + 1
+    parts = [base64.b64encode(raw[i : i + third]).decode() for i in range(0, len(raw), third)]
+    assert len(parts) == 3
+    with pytest.raises(StoreError, match="part 1 out of order"):
+        other.upload_part("u", 1, parts[1])
+    assert other.upload_part("u", 0, parts[0]) == third
+    with pytest.raises(StoreError, match=r"part 2 out of order \(expected part 1"):
+        other.upload_part("u", 2, parts[2])
+    other.upload_part("u", 1, parts[1])
+    other.upload_part("u", 2, parts[2])
+    assert other.import_upload("u", "copy").versions == store.skill("eight").versions
+    assert [p.name for p in other.root.iterdir()] == ["copy"]  # the upload is gone
+    with pytest.raises(StoreError, match="no upload 'u'"):
+        other.import_upload("u")
+    monkeypatch.setattr(store_module, "MAX_ARCHIVE_BYTES", 2 * third)
+    other.upload_part("v", 0, parts[0])
+    other.upload_part("v", 1, parts[1])
+    with pytest.raises(StoreError, match="not a LAP archive: more than"):
+        other.upload_part("v", 2, parts[2])
+    assert [p.name for p in other.root.iterdir()] == ["copy"]
+    with pytest.raises(StoreError, match="not a valid upload id"):
+        other.upload_part("../x", 0, parts[0])
 
 
 def test_d3_export_refuses_what_import_would_refuse(
@@ -304,10 +311,12 @@ def test_d3_export_refuses_what_import_would_refuse(
     monkeypatch.setattr(store_module, "MAX_ARCHIVE_BYTES", 2 << 20)
     with pytest.raises(StoreError, match=r"too big to export: .* MiB zipped; import reads at"):
         store.export("big")
-    # the bound is one figure: the schema's, the key's and the store's agree
-    assert m.ImportSkillRequest.model_fields["archive"].metadata[0].max_length == (
-        (m.MAX_ARCHIVE_BYTES + 2) // 3 * 4
-    )
+    # a part's base64 fits the schema, and a part's request the key's payload limit
+    from lap_common.bus import keys
+
+    b64 = (m.ARCHIVE_PART_BYTES + 2) // 3 * 4
+    assert m.ImportSkillRequest.model_fields["archive"].metadata[0].max_length == b64
+    assert b64 + 4096 < keys.qos_for(keys.LEARNING_COMMAND).max_bytes
 
 
 def test_d4_disk_full_is_named_and_changes_nothing(

@@ -6,6 +6,7 @@ import argparse
 import base64
 import binascii
 import datetime
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +79,34 @@ def _ask(session: zenoh.Session, req: Any, timeout: float) -> m.LearningReply:
         raise CommandError("the learning service does not answer (is `lap up` running?)") from None
 
 
+def import_requests(raw: bytes, name: str | None, replace: bool) -> list[m.ImportSkillRequest]:
+    """The requests that import archive ``raw``: one, or parts of at most
+    :data:`~lap_common.bus.messages.ARCHIVE_PART_BYTES` under one upload id."""
+    step = m.ARCHIVE_PART_BYTES
+    if len(raw) <= step:
+        return [m.ImportSkillRequest(archive=base64.b64encode(raw).decode("ascii"), skill=name,
+                                     replace=replace)]  # fmt: skip
+    upload = f"cli-{secrets.token_hex(6)}"
+    parts = [raw[i : i + step] for i in range(0, len(raw), step)]
+    return [
+        m.ImportSkillRequest(
+            archive=base64.b64encode(part).decode("ascii"),
+            skill=name,
+            replace=replace,
+            upload=upload,
+            part=i,
+            last=i == len(parts) - 1,
+        )
+        for i, part in enumerate(parts)
+    ]
+
+
+def _import(session: zenoh.Session, raw: bytes, args: argparse.Namespace) -> m.LearningReply:
+    for req in import_requests(raw, args.name, args.replace):
+        reply = _ask(session, req, args.timeout)
+    return reply
+
+
 def _need(value: str | None, what: str) -> str:
     if not value:
         raise CommandError(f"{what} is required")
@@ -97,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
             if size > m.MAX_ARCHIVE_BYTES:
                 raise CommandError(f"{path}: {size} bytes; a skill archive is at most "
                                    f"{m.MAX_ARCHIVE_BYTES} bytes (what export writes)")  # fmt: skip
-            archive = base64.b64encode(path.read_bytes()).decode("ascii")
+            raw = path.read_bytes()
         except OSError as exc:
             raise CommandError(f"{path}: {exc.strerror}") from None
     try:
@@ -116,8 +145,7 @@ def run(args: argparse.Namespace) -> int:
             except (OSError, binascii.Error) as exc:
                 raise CommandError(f"{out}: {exc}") from None
         elif args.action == "import":
-            req = m.ImportSkillRequest(archive=archive, skill=args.name, replace=args.replace)
-            reply = _ask(session, req, args.timeout)
+            reply = _import(session, raw, args)
         else:
             name = _need(args.target, "the skill name")
             reply = _ask(session, m.DeleteSkillRequest(skill=name), args.timeout)
