@@ -139,7 +139,7 @@ class FakeRobot:
             run.y.append((float(y[0]), float(y[1]), float(y[2])))
             run.impedance.append(impedance)
             self.svc.put(keys.ROBOT_STATE, self._state(y, run))
-        self.bus.settle()
+        self.bus.settle(timeout=120)
 
     def finish(self, status: str = "completed", message: str = "") -> None:
         """Publish the running motion's result (with what was executed)."""

@@ -19,7 +19,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import request
+from lap_common.bus.runtime import NoReplyError, request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
 from lap_common.tools.supervisor import Router, clean_env, router_process
@@ -59,11 +59,28 @@ class Stack:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             replies = list(self.session.liveliness().get(keys.alive(name), timeout=1.0))
-            if any(r.ok is not None for r in replies):
+            if any(r.ok is not None for r in replies) and self._ready(name):
                 return
             assert proc.poll() is None, f"{name} exited during start-up: {self.log(name)}"
             time.sleep(0.1)
         raise AssertionError(f"{name} did not come up within {timeout} s")
+
+    def _ready(self, name: str) -> bool:
+        """The service's own queryable answers (its token comes up before the service has
+        declared its keys: a query in between finds nobody)."""
+        probe: tuple[str, Any, type[Any]] | None = {
+            "learning": (keys.LEARNING_COMMAND, m.LearningCommand(m.ListSkillsRequest()),
+                         m.LearningReply),
+            "executor": (keys.PRODUCTION_COMMAND, m.ProductionCommand(command="status"),
+                         m.ProductionReply),
+        }.get(name)  # fmt: skip
+        if probe is None:
+            return True
+        try:
+            request(self.session, *probe, timeout=2.0)
+        except NoReplyError:
+            return False
+        return True
 
     def log(self, name: str) -> str:
         p = self.tmp / f"{name}.log"

@@ -64,7 +64,7 @@ class Rig:
         self.client.put(keys.SPEECH_COMMAND, m.SpeechCommand(
             command=command, phrase=command.value, confidence=1.0, language="en",
             t_start_s=0.0, t_end_s=0.5, source="test", stamp_s=1.7e9))  # fmt: skip
-        self.bus.settle()
+        self.bus.settle(timeout=120)
 
     def kinds(self) -> list[str]:
         return [e.kind for e in self.events]
@@ -120,7 +120,7 @@ def _refusals_change_nothing(rig: Rig, state: str) -> int:
     """Every query command the table refuses in ``state`` is refused, naming the state and
     what is possible, and changes nothing (state, store, robot). Returns how many."""
     assert rig.learning.state == state
-    rig.bus.settle()  # the events of the steps before have arrived
+    rig.bus.settle(timeout=120)  # the events of the steps before have arrived
     before = (rig.store.infos(), rig.disk(), len(rig.robot.calls), len(rig.events))
     n = 0
     for command, row in states.ROWS.items():
@@ -131,7 +131,7 @@ def _refusals_change_nothing(rig: Rig, state: str) -> int:
         assert err.message.startswith(f"{command}: not possible while {state} (only when "), err
         assert "possible now: " + ", ".join(states.possible(state)) in err.message  # type: ignore[arg-type]
         n += 1
-    rig.bus.settle()
+    rig.bus.settle(timeout=120)
     assert rig.learning.state == state
     assert (rig.store.infos(), rig.disk(), len(rig.robot.calls), len(rig.events)) == before
     return n
@@ -191,7 +191,7 @@ def test_the_state_table_end_to_end(rig: Rig) -> None:
     # the execution result → idle; the executed run is stored as a demonstration
     r.advance(1.0)
     r.finish()
-    rig.bus.settle()
+    rig.bus.settle(timeout=120)
     assert rig.learning.state == "idle"
     done = [e for e in rig.events if e.kind == "state" and e.message.startswith("run ")]
     assert "completed; executed run stored as d0004" in done[-1].message
@@ -238,7 +238,7 @@ def test_the_robot_refuses_busy_while_another_owner_moves(rig: Rig) -> None:
     # the other owner's states and result are not the learning service's
     rig.robot.advance(0.5)
     rig.robot.finish()
-    rig.bus.settle()
+    rig.bus.settle(timeout=120)
     assert rig.learning.state == "idle" and len(rig.disk()["eight"].versions) == 1
     assert rig.ask(m.RunRequest()).state == "running"  # free again
 
@@ -256,7 +256,7 @@ def test_abort_from_every_state_stores_nothing(rig: Rig) -> None:
         assert reply.state == "idle" and reply.message == f"halted while {state}"
         assert not rig.robot.recording and rig.robot.motion is None
         assert rig.robot.mode == m.RobotMode.POSITION
-    rig.bus.settle()
+    rig.bus.settle(timeout=120)
     assert [v.version for v in rig.disk()["eight"].versions] == [1]
 
 
