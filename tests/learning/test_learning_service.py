@@ -51,13 +51,14 @@ def states(st: Stack) -> Iterator[Collector]:
         c.close()
 
 
-def _eight(duration_s: float = 6.0) -> Trajectory:
-    """A small eight (8 x 5 cm): short runs within the joint speed limits."""
+def _eight(duration_s: float = 8.0) -> Trajectory:
+    """A small eight (8 x 5 cm) in 8 s: short runs well within the joint speed limits (in
+    6 s, A4 reached 69-73°/s of the 67.5 robot-sim allows in some null-space postures)."""
     spec = EightSpec(duration_s=duration_s, rate_hz=500.0, width_m=0.08, height_m=0.05)
     return eight_demo(spec)
 
 
-def _demo(duration_s: float = 6.0) -> m.TrajectoryMsg:
+def _demo(duration_s: float = 8.0) -> m.TrajectoryMsg:
     return m.TrajectoryMsg.from_trajectory(_eight(duration_s))
 
 
@@ -257,7 +258,7 @@ def test_teach_adapt_accept_produce_by_voice(
     st: Stack, events: Collector, states: Collector
 ) -> None:
     here = np.array(states.wait(lambda s: True, start=len(states.items)).ee_position)
-    taught = _eight(6.0)
+    taught = _eight(8.0)
     taught = Trajectory(taught.t, taught.y - taught.y[0] + here)  # from where the pen is
     st.say(V.RECORD)
     events.wait(lambda e: e.kind == "state" and e.state == "recording")
