@@ -396,9 +396,9 @@ class Workflow:
             raise ProduceError(f"produce: {exc.reply.message}") from None
         except NoReplyError:
             raise ProduceError("produce: the executor does not answer") from None
+        # the executor answers at once; its plan and cycles follow on lap/production/event
         self.event("state", skill=name, command="produce",
-                   message=f"producing {name} L{reply.version}: {reply.speedup:.2f}x, "
-                   f"binding {reply.binding}")  # fmt: skip
+                   message=f"producing {name}: run {reply.run_id} {reply.state}")  # fmt: skip
 
     def end(self, reason: str, previous: m.LearningState) -> m.LearningReply:
         """Under the lock, after the robot was told to stop: end whatever was in progress

@@ -141,6 +141,7 @@ class Demo:
         self.events: queue.Queue[m.LearningEvent] = queue.Queue()
         self.heard: list[m.SpeechCommand] = []
         self.results: dict[str, m.ExecutionResult] = {}
+        self.production_events: queue.Queue[m.ProductionEvent] = queue.Queue()
         self._state: m.RobotState | None = None
         self._lock = threading.Lock()
         # Zenoh's callbacks only hand samples over; workers decode them
@@ -150,6 +151,9 @@ class Demo:
             Subscription(self.session, keys.ROBOT_STATE, m.RobotState, self._on_state),
             Subscription(
                 self.session, keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self._on_result
+            ),
+            Subscription(
+                self.session, keys.PRODUCTION_EVENT, m.ProductionEvent, self._on_production
             ),
         ]
 
@@ -175,6 +179,9 @@ class Demo:
     def _on_result(self, res: m.ExecutionResult, _key: str) -> None:
         with self._lock:
             self.results[res.execution_id] = res
+
+    def _on_production(self, ev: m.ProductionEvent, _key: str) -> None:
+        self.production_events.put(ev)
 
     def robot_rate(self) -> float:
         """Robot seconds per wall second, measured over the last half second or so."""
@@ -386,27 +393,40 @@ class Demo:
         raise DemoError(f"no result of {execution} within {timeout} s")
 
     def _production(self, skill: str, timeout: float = 120.0) -> dict[str, Any]:
+        """Wait for the production run that "produce" started: its plan, then its first
+        cycle, on lap/production/event (the executor answers the run before it plans)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            status = request(
-                self.session,
-                keys.PRODUCTION_COMMAND,
-                m.ProductionCommand(command="status"),
-                m.ProductionReply,
-            )
-            done = [e for e in status.events if e.skill == skill and e.status != "failed"]
-            if done:
-                ev = done[-1]
+        planned: m.ProductionEvent | None = None
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                got = (f"run {planned.run_id} was planned ({planned.speedup:.2f}x) but no cycle "
+                       "ended" if planned is not None and planned.speedup is not None else
+                       "no plan either: is the executor running?")  # fmt: skip
+                raise DemoError(f"no production cycle of {skill} on {keys.PRODUCTION_EVENT} "
+                                f"within {timeout:g} s ({got})")  # fmt: skip
+            try:
+                ev = self.production_events.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                continue
+            if ev.skill != skill:
+                continue
+            if ev.kind == "planned":
+                planned = ev
+            elif ev.kind == "finished" and ev.state != "completed":  # before any cycle
+                raise DemoError(f"production of {skill} {ev.state}: {ev.message}")
+            elif ev.kind == "cycle":
+                if ev.status != "completed":
+                    raise DemoError(f"production cycle {ev.execution_id} {ev.status}: "
+                                    f"{ev.message}")  # fmt: skip
                 return {
                     "speedup": ev.speedup,
                     "cycle_time_s": ev.cycle_time_s,
                     "binding": ev.binding,
-                    "within_limits": status.within_limits,
+                    "within_limits": ev.within_limits,
                     "tracking_rms_mm": ev.tracking_rms_mm,
                     "status": ev.status,
                 }
-            time.sleep(0.1)
-        raise DemoError(f"no production cycle of {skill} within {timeout} s")
 
 
 def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) -> dict[str, Any]:
