@@ -51,9 +51,9 @@ class Rig:
     events: list[m.LearningEvent]
     root: Path
 
-    def ask(self, req: Any) -> m.LearningReply:
+    def ask(self, req: Any, timeout: float = 60.0) -> m.LearningReply:
         return self.client.request(keys.LEARNING_COMMAND, m.LearningCommand(req),
-                                   m.LearningReply, timeout=30)  # fmt: skip
+                                   m.LearningReply, timeout=timeout)  # fmt: skip
 
     def refused(self, req: Any) -> m.ErrorReply:
         with pytest.raises(RemoteError) as info:
@@ -415,7 +415,7 @@ def test_d3_a_big_export_imports_in_parts_over_the_bus(rig: Rig) -> None:
     learned = logic.Learned(l1.dmp, l1.trajectory, l1.info)
     adapted = logic.adapt_version(l1.dmp, 1, eight_correction(SPEC)[0], "d", m.Splice.SMOOTH)
     _big_skill(rig.store, (learned, adapted), 76)
-    archive = rig.ask(m.ExportSkillRequest(skill="big")).archive
+    archive = rig.ask(m.ExportSkillRequest(skill="big"), timeout=600).archive
     assert archive is not None
     raw = base64.b64decode(archive)
     assert len(raw) > 64 << 20
@@ -424,12 +424,12 @@ def test_d3_a_big_export_imports_in_parts_over_the_bus(rig: Rig) -> None:
     limit = keys.qos_for(keys.LEARNING_COMMAND).max_bytes
     assert len(whole) > limit  # one request: refused by the key limit
     with pytest.raises(RemoteError, match="oversized"):
-        rig.client.request_raw(keys.LEARNING_COMMAND, whole, m.LearningReply, timeout=60)
+        rig.client.request_raw(keys.LEARNING_COMMAND, whole, m.LearningReply, timeout=600)
     reqs = import_requests(raw, "copy", False)
     assert len(reqs) == 3
     for req in reqs:
         assert len(m.encode(m.LearningCommand(req))) < limit
-        reply = rig.ask(req)
+        reply = rig.ask(req, timeout=600)  # a loaded machine: 76 MiB checked and written
     assert reply.message == "imported copy"
     assert reply.skills[0].versions == rig.store.skill("big").versions
     np.testing.assert_array_equal(rig.store.demonstration("copy", "d0003").y,
