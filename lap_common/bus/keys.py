@@ -17,6 +17,8 @@ from typing import Literal
 
 import zenoh
 
+from lap_common.bus.messages import is_name
+
 ROOT = "lap"
 
 # -------------------------------------------------------------- robot
@@ -58,12 +60,10 @@ STATUS_ALL = "lap/status/*"
 # -------------------------------------------------------------- benchmarks
 BENCH_ROOT = "lap/bench"
 
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
-
 
 def _chunk(kind: str, value: str) -> str:
     """Validate one key chunk (no ``/``, no wildcards, no ``$``): it is a name, not a pattern."""
-    if not _NAME.match(value):
+    if not is_name(value):
         raise ValueError(
             f"{kind} {value!r} is not a valid name (letters, digits, _ . -, at most 64, "
             "not starting with . or -)"
