@@ -246,8 +246,13 @@ class Service:
         version: str = __version__,
         config: zenoh.Config | None = None,
         queue_size: int | None = None,
+        announce: bool = True,
     ):
+        """``announce``: declare the liveliness token in :meth:`open` (default), or only
+        when :meth:`announce` / :meth:`run` is called, once every key is declared."""
         keys.alive(name)  # validates the name
+        self._announce_on_open = announce
+        self._announced = False
         self.name = name
         self.version = version
         self.counters = Counters()
@@ -275,16 +280,30 @@ class Service:
         cfg = self._config if self._config is not None else client_config()
         self._session = zenoh.open(cfg)
         try:
-            token = self.session.liveliness().declare_token(keys.alive(self.name))
-            self._entities.append(_Entity(keys.alive(self.name), token.undeclare))
             self.queryable(
                 keys.status(self.name), StatusRequest, self._status_reply, allow_empty=True
             )
+            if self._announce_on_open:
+                self.announce()
         except BaseException:
             self.close()
             raise
         log.info("service %s %s up (pid %d)", self.name, self.version, os.getpid())
         return self
+
+    def announce(self) -> None:
+        """Declare the liveliness token ``lap/alive/<name>``: "this service is ready".
+
+        A service that declares its queryables after :meth:`open` is built with
+        ``announce=False`` and announces once they are declared (:meth:`run` does it),
+        so that whoever waits for the token (``lap up``, tests, a commander) never finds
+        the service alive but its keys not yet served. Idempotent."""
+        with self._lock:
+            if self._announced:
+                return
+            self._announced = True
+        token = self.session.liveliness().declare_token(keys.alive(self.name))
+        self._add(_Entity(keys.alive(self.name), token.undeclare))
 
     def close(self) -> None:
         """Undeclare everything (newest first), stop the workers, close the session."""
@@ -335,7 +354,9 @@ class Service:
         return self._stop.is_set()
 
     def run(self, *, install_signals: bool = True) -> None:
-        """Block until :meth:`stop`, SIGINT or SIGTERM."""
+        """Announce the service (if not yet), then block until :meth:`stop`, SIGINT or
+        SIGTERM."""
+        self.announce()
         previous: dict[signal.Signals, Any] = {}
         if install_signals and threading.current_thread() is threading.main_thread():
 

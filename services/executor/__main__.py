@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # the robot layer's IK (no simulator): plans start from the home posture until the
     # robot's state arrives
-    with Service("executor") as svc:
+    with Service("executor", announce=False) as svc:  # announced by run(), once ready
         Executor(svc, None, HOME_POSTURE.copy())
         svc.run()
     return 0

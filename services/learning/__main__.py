@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.learning.store import SkillStore
 
     store = SkillStore(args.data_dir / "skills" if args.data_dir else None)
-    with Service("learning") as svc:
+    with Service("learning", announce=False) as svc:  # announced by run(), once ready
         Learning(svc, store, rerun=not args.no_rerun)
         svc.run()
     return 0

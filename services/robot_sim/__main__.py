@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     # MUJOCO_LOG.TXT in whatever directory the service was started from
     mujoco.set_mju_user_warning(lambda msg: log.warning("mujoco: %s", msg))
     sim = Simulator()
-    with Service("robot-sim") as svc:
+    with Service("robot-sim", announce=False) as svc:  # announced by run(), once ready
         robot = RobotSim(svc, sim, options)
         robot.start()
         viewer = None

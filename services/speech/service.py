@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     rec = None if args.no_recording else recording.open_recording(NAME)
     try:
-        with Service(NAME) as svc:
+        with Service(NAME, announce=False) as svc:  # announced by run(), once ready
             pub: TypedPublisher[SpeechCommand] = svc.publisher(keys.SPEECH_COMMAND, SpeechCommand)
             speech = SpeechEngine(engine, pub.put, rec=rec, counters=svc.counters)
             svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)

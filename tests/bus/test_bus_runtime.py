@@ -282,6 +282,32 @@ def test_liveliness_appears_and_disappears(cfg: zenoh.Config, session: zenoh.Ses
         sub.undeclare()
 
 
+def test_a_service_announced_late_is_alive_only_once_its_keys_are_served(
+    cfg: zenoh.Config, session: zenoh.Session
+) -> None:
+    """announce=False: no token until announce(); whoever sees the token finds the keys."""
+
+    def alive() -> bool:
+        return any(
+            r.ok is not None for r in session.liveliness().get(keys.alive("late"), timeout=1.0)
+        )
+
+    with Service("late", config=cfg, announce=False) as svc:
+        time.sleep(0.3)
+        assert not alive()
+        svc.queryable(
+            MODE + "/late", m.ModeRequest, lambda r: m.ModeReply(mode=r.mode, previous=r.mode)
+        )
+        svc.announce()
+        svc.announce()  # idempotent
+        deadline = time.monotonic() + 5.0
+        while not alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert alive()
+        req = m.ModeRequest(mode=m.RobotMode.POSITION)
+        assert request(session, MODE + "/late", req, m.ModeReply).mode is m.RobotMode.POSITION
+
+
 def test_no_server_means_no_reply_error(session: zenoh.Session) -> None:
     with pytest.raises(NoReplyError, match="no reply"):
         request(session, "lap/test/nobody", m.StopRequest(), m.StopReply, timeout=0.5)
