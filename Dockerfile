@@ -19,6 +19,9 @@ COPY schemas schemas
 RUN pip install --no-cache-dir .
 
 # Data and recordings live in volumes (compose.yaml); credentials are never baked in.
+# compose.secure.yaml runs the containers as a non-root user (LAP_UID:LAP_GID): the
+# volume mount points must be writable by it (sticky, like /tmp).
+RUN mkdir -p /data /recordings && chmod 1777 /data /recordings
 ENV LAP_DATA_DIR=/data \
     LAP_RECORDINGS_DIR=/recordings \
     LAP_ZENOH_CONNECT=tcp/127.0.0.1:7447
