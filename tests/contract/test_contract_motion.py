@@ -1,0 +1,235 @@
+"""The driver contract: one owner of motion, stop, owner death, free-drive
+(docs/robot-driver.md)."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import RemoteError
+from tests.contract.driver import (
+    HOLD_DRIFT_M,
+    HOLD_SPEED_M_S,
+    MAX_EXECUTION_S,
+    OWNER_A,
+    OWNER_B,
+    PATIENCE_S,
+    STOP_HOLD_S,
+    Driver,
+    OwnerProcess,
+    eight,
+    msg,
+    position,
+    progress_rate,
+    speed,
+)
+
+
+def _stop_timing(states: list[m.RobotState], sent: int) -> tuple[float, float]:
+    """(robot time the reference began to slow down, robot time the arm held) of a motion
+    stopped after ``states[sent - 1]`` (the states of that motion and after, in order).
+
+    The stop takes effect when the motion's progress starts to fall behind its rate
+    before the stop (the path's clock slowing down); the arm holds from the first state
+    on which it moves slower than HOLD_SPEED_M_S and its progress no longer advances.
+    """
+    before = [s for s in states[:sent] if s.execution_id is not None]
+    rates = [progress_rate(a, b) for a, b in zip(before[-40:], before[-39:], strict=False)]
+    nominal = float(np.median(rates))
+    assert nominal > 0, "the motion did not advance before the stop"
+    began = None
+    for a, b in zip(states[sent - 1 :], states[sent:], strict=False):
+        if b.execution_id is None or progress_rate(a, b) < 0.95 * nominal:
+            began = a.sim_time_s
+            break
+    assert began is not None, "the motion never slowed down"
+    held = None
+    for s in states[sent:]:
+        if s.sim_time_s >= began and speed(s) < HOLD_SPEED_M_S:
+            held = s.sim_time_s
+            break
+    assert held is not None, "the arm never held"
+    return began, held
+
+
+def _assert_holds(driver: Driver, duration_s: float = 1.0) -> None:
+    """The arm stays within HOLD_DRIFT_M for ``duration_s`` of robot time."""
+    start = len(driver.states)
+    driver.states.wait_robot_time(duration_s)
+    pts = np.array([s.ee_position for s in driver.states.since(start)])
+    drift = float(np.linalg.norm(pts - pts[0], axis=1).max())
+    assert drift < HOLD_DRIFT_M, f"the arm drifted {drift * 1e3:.2f} mm in {duration_s:g} s"
+
+
+def test_stop_brings_the_arm_to_a_hold_within_100_ms_and_reports_it(
+    driver: Driver, measure: Callable[[str, float], None]
+) -> None:
+    start = len(driver.states)
+    path = msg(eight(20.0))  # the contract's reference: a 20 s path at 500 Hz
+    t0 = time.monotonic()
+    driver.execute("stop-me", path, OWNER_A)
+    measure("execute_20s_reply_ms", round((time.monotonic() - t0) * 1e3, 1))
+    driver.running("stop-me", 0.3)
+    sent = len(driver.states)
+    t0 = time.monotonic()
+    reply = driver.stop("contract: stop during motion")
+    measure("stop_reply_ms", round((time.monotonic() - t0) * 1e3, 1))
+    assert reply.stopped
+    assert reply.execution_id == "stop-me"
+    assert reply.cancelled == ()
+    result = driver.results.wait("stop-me")
+    assert result.status == "stopped"
+    assert result.executed is not None and result.executed.trajectory.duration_s > 1.0
+    driver.states.wait(lambda s: s.execution_id is None, what="after the stop")
+    _assert_holds(driver)
+    states = driver.states.since(start)
+    began, held = _stop_timing(states, sent - start)
+    measure("stop_hold_s", round(held - began, 4))
+    # one state period of slack: the stream samples the motion
+    period = float(np.median(np.diff([s.sim_time_s for s in states])))
+    assert held - began <= STOP_HOLD_S + period, f"held {held - began:.3f} s after the stop"
+    assert "contract: stop during motion" in result.message, result.message
+    # nothing is left to stop
+    again = driver.stop("contract: nothing runs")
+    assert not again.stopped and again.execution_id is None and again.cancelled == ()
+
+
+def test_an_execute_while_another_owner_s_motion_runs_is_busy_naming_it(driver: Driver) -> None:
+    start = len(driver.states)
+    driver.execute("busy-a", eight(20.0), OWNER_A)
+    driver.running("busy-a", 0.05)
+    path = msg(eight(10.0))
+    for execution_id, owner, preempt in (
+        ("busy-b", OWNER_B, False),
+        ("busy-b-preempt", OWNER_B, True),  # only the running motion's owner may pre-empt
+        ("busy-a-again", OWNER_A, False),  # its own owner too, unless it asks to pre-empt
+    ):
+        err = driver.refused(execution_id, path, owner, preempt=preempt)
+        assert err.code == m.ErrorCode.BUSY, err
+        assert "busy-a" in err.message and OWNER_A in err.message, err.message
+    still = driver.states.latest()
+    assert still.execution_id == "busy-a"
+    assert driver.stop("contract: end of the busy test").execution_id == "busy-a"
+    assert driver.results.wait("busy-a").status == "stopped"
+    seen = {s.execution_id for s in driver.states.since(start)}
+    assert seen <= {None, "busy-a"}, seen
+    for refused in ("busy-b", "busy-b-preempt", "busy-a-again"):
+        assert driver.results.get(refused) == []
+
+
+def test_the_same_owner_may_pre_empt_its_own_motion(driver: Driver) -> None:
+    start = len(driver.states)
+    driver.execute("first", eight(20.0), OWNER_A)
+    driver.running("first", 0.2)
+    reply = driver.execute("second", eight(10.0), OWNER_A, preempt=True)
+    assert reply.execution_id == "second"
+    old = driver.results.wait("first")
+    assert old.status == "stopped"
+    assert re.search(r"pre-?empted", old.message) and "second" in old.message, old.message
+    driver.running("second")
+    result = driver.results.wait("second")
+    assert result.status == "completed", result.message
+    ids = [s.execution_id for s in driver.states.since(start) if s.execution_id]
+    # the first ran, then the second: never interleaved
+    assert ids and ids[0] == "first" and ids[-1] == "second"
+    assert ids.index("second") > len(ids) - 1 - ids[::-1].index("first")
+
+
+def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
+    start = len(driver.states)
+    err = driver.refused("orphan", eight(10.0), "contract-nobody")
+    assert err.code == m.ErrorCode.INVALID_REQUEST, err
+    assert "lap/alive/contract-nobody" in err.message, err.message
+    driver.states.wait_robot_time(0.2)
+    assert all(s.execution_id != "orphan" for s in driver.states.since(start))
+    assert driver.results.get("orphan") == []
+
+
+def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> None:
+    """The longest request the contract allows (its check takes longest): stop arrives
+    while it is checked, cancels it, and nothing moves."""
+    n = m.MAX_SAMPLES - 1000
+    duration = MAX_EXECUTION_S - 10.0
+    path = eight(duration, rate_hz=(n - 1) / duration)
+    start = len(driver.states)
+    before = driver.states.latest()
+    outcome: list[object] = []
+
+    def execute() -> None:
+        try:
+            outcome.append(driver.execute("long-check", path, OWNER_A))
+        except RemoteError as exc:
+            outcome.append(exc.reply)
+
+    worker = threading.Thread(target=execute, daemon=True)
+    worker.start()
+    try:
+        # stop until a stop finds the request accepted (it is sent, decoded, then checked)
+        deadline = time.monotonic() + PATIENCE_S
+        while True:
+            stop = driver.stop("contract: stop during the check")
+            if stop.stopped or not worker.is_alive() or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)
+        assert stop.stopped, f"no stop found the request accepted; it ended with {outcome}"
+        assert stop.cancelled == ("long-check",), stop
+        assert stop.execution_id is None, stop
+        worker.join(PATIENCE_S)
+        assert outcome and isinstance(outcome[0], m.ErrorReply), outcome
+        assert re.search(r"cancel", outcome[0].message), outcome[0]
+        result = driver.results.wait("long-check")
+        assert result.status == "cancelled"
+        assert "contract: stop during the check" in result.message
+        driver.states.wait_robot_time(0.5)
+        assert all(s.execution_id != "long-check" for s in driver.states.since(start))
+        after = driver.states.latest()
+        assert np.linalg.norm(position(after) - position(before)) < 1e-3
+    finally:
+        worker.join(PATIENCE_S)
+        driver.stop("contract: clean up after the long check")
+
+
+def test_the_motion_of_an_owner_killed_with_sigkill_is_stopped(
+    driver: Driver, owner_process: OwnerProcess
+) -> None:
+    name = owner_process.name
+    driver.execute("doomed", eight(20.0), name)
+    driver.running("doomed", 0.1)
+    os.kill(owner_process.proc.pid, signal.SIGKILL)
+    owner_process.proc.wait()
+    result = driver.results.wait("doomed")
+    assert result.status == "stopped"
+    assert name in result.message and "went away" in result.message, result.message
+    driver.states.wait(lambda s: s.execution_id is None, what="after the owner died")
+    _assert_holds(driver)
+    # and it may not start anything more
+    err = driver.refused("doomed-again", eight(10.0), name)
+    assert f"lap/alive/{name}" in err.message
+
+
+def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
+    driver: Driver,
+) -> None:
+    path = eight(20.0)
+    driver.execute("to-free", path, OWNER_A)
+    driver.running("to-free", 0.3)
+    assert driver.mode(m.RobotMode.FREE_DRIVE).previous == m.RobotMode.POSITION
+    result = driver.results.wait("to-free")
+    assert result.status == "stopped"
+    assert re.search(r"free.drive", result.message), result.message
+    mm = re.search(r"(\d+(?:\.\d+)?) mm", result.message)
+    assert mm, f"the message does not say how far from the path's end: {result.message}"
+    end = driver.states.wait(lambda s: s.execution_id is None, what="after free-drive")
+    assert end.mode == m.RobotMode.FREE_DRIVE
+    gap_mm = float(np.linalg.norm(position(end) - path.y[-1])) * 1e3
+    assert float(mm.group(1)) == pytest.approx(gap_mm, abs=5.0)
+    driver.states.wait_robot_time(0.5)  # settled
+    _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
