@@ -121,11 +121,15 @@ def driver(driver_endpoint: str) -> Iterator[Driver]:
 
 
 @pytest.fixture(autouse=True)
-def idle_driver(driver: Driver) -> Iterator[Driver]:
-    """Every test starts and ends with the robot still, in position mode."""
+def idle_driver(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Every test of the driver starts and ends with the robot still, in position mode."""
+    if "driver" not in request.fixturenames:
+        yield None
+        return
+    driver: Driver = request.getfixturevalue("driver")
     driver.idle()
     try:
-        yield driver
+        yield None
     finally:
         driver.idle()
         assert not driver.states.undecodable, driver.states.undecodable[:3]
