@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import signal
@@ -33,31 +34,35 @@ from tests.contract.driver import (
 )
 
 
-def _stop_timing(states: list[m.RobotState], sent: int) -> tuple[float, float]:
-    """(robot time the reference began to slow down, robot time the arm held) of a motion
-    stopped after ``states[sent - 1]`` (the states of that motion and after, in order).
+def _slowdown(motion: list[m.RobotState], sent: int) -> tuple[float, float | None, int]:
+    """How one motion was brought to rest, from its states (in order) and the index of the
+    first of them received after the stop (or the pre-emption) was sent.
 
-    The stop takes effect when the motion's progress starts to fall behind its rate
-    before the stop (the path's clock slowing down); the arm holds from the first state
-    on which it moves slower than HOLD_SPEED_M_S and its progress no longer advances.
+    Returns (robot time its path's clock began to slow down, robot time it came to rest
+    or None if its states end before, states in between). The clock slows down when the
+    progress falls behind its rate before the stop; it is at rest when the progress no
+    longer advances.
     """
-    before = [s for s in states[:sent] if s.execution_id is not None]
-    rates = [progress_rate(a, b) for a, b in zip(before[-40:], before[-39:], strict=False)]
+    rates = [progress_rate(a, b) for a, b in itertools.pairwise(motion[max(0, sent - 40) : sent])]
     nominal = float(np.median(rates))
     assert nominal > 0, "the motion did not advance before the stop"
-    began = None
-    for a, b in zip(states[sent - 1 :], states[sent:], strict=False):
-        if b.execution_id is None or progress_rate(a, b) < 0.95 * nominal:
+    began, rest, between = None, None, 0
+    for a, b in itertools.pairwise(motion[sent - 1 :]):
+        r = progress_rate(a, b) / nominal
+        if began is None and r < 0.95:
             began = a.sim_time_s
-            break
+        if began is not None:
+            if r <= 0.05:
+                rest = b.sim_time_s
+                break
+            between += 1
     assert began is not None, "the motion never slowed down"
-    held = None
-    for s in states[sent:]:
-        if s.sim_time_s >= began and speed(s) < HOLD_SPEED_M_S:
-            held = s.sim_time_s
-            break
-    assert held is not None, "the arm never held"
-    return began, held
+    return began, rest, between
+
+
+def _first_after(motion: list[m.RobotState], state: m.RobotState) -> int:
+    """Index of the first state of ``motion`` from ``state`` on (len if none)."""
+    return next((i for i, s in enumerate(motion) if s.seq >= state.seq), len(motion))
 
 
 def _assert_holds(driver: Driver, duration_s: float = 1.0) -> None:
@@ -91,7 +96,10 @@ def test_stop_brings_the_arm_to_a_hold_within_100_ms_and_reports_it(
     driver.states.wait(lambda s: s.execution_id is None, what="after the stop")
     _assert_holds(driver)
     states = driver.states.since(start)
-    began, held = _stop_timing(states, sent - start)
+    motion = [s for s in states if s.execution_id == "stop-me"]
+    began, _, _ = _slowdown(motion, _first_after(motion, states[sent - start]))
+    # the arm (not only its reference) holds: the first state after that it is still
+    held = next(s.sim_time_s for s in states if s.sim_time_s >= began and speed(s) < HOLD_SPEED_M_S)
     measure("stop_hold_s", round(held - began, 4))
     # one state period of slack: the stream samples the motion
     period = float(np.median(np.diff([s.sim_time_s for s in states])))
@@ -125,10 +133,13 @@ def test_an_execute_while_another_owner_s_motion_runs_is_busy_naming_it(driver: 
         assert driver.results.get(refused) == []
 
 
-def test_the_same_owner_may_pre_empt_its_own_motion(driver: Driver) -> None:
+def test_the_same_owner_may_pre_empt_its_own_motion(
+    driver: Driver, measure: Callable[[str, float], None]
+) -> None:
     start = len(driver.states)
     driver.execute("first", eight(20.0), OWNER_A)
     driver.running("first", 0.2)
+    sent = len(driver.states)
     reply = driver.execute("second", eight(10.0), OWNER_A, preempt=True)
     assert reply.execution_id == "second"
     old = driver.results.wait("first")
@@ -137,10 +148,19 @@ def test_the_same_owner_may_pre_empt_its_own_motion(driver: Driver) -> None:
     driver.running("second")
     result = driver.results.wait("second")
     assert result.status == "completed", result.message
-    ids = [s.execution_id for s in driver.states.since(start) if s.execution_id]
+    states = driver.states.since(start)
+    ids = [s.execution_id for s in states if s.execution_id]
     # the first ran, then the second: never interleaved
     assert ids and ids[0] == "first" and ids[-1] == "second"
     assert ids.index("second") > len(ids) - 1 - ids[::-1].index("first")
+    # the first was decelerated as a stop decelerates, not dropped at full speed: its
+    # path's clock slowed down over several states, and came to rest within the stop's time
+    first = [s for s in states if s.execution_id == "first"]
+    began, rest, between = _slowdown(first, _first_after(first, states[sent - start]))
+    assert between >= 3 and rest is not None, "the first motion ended at full speed"
+    measure("preempt_decel_s", round(rest - began, 4))
+    period = float(np.median(np.diff([s.sim_time_s for s in states])))
+    assert rest - began <= STOP_HOLD_S + period, f"decelerated over {rest - began:.3f} s"
 
 
 def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
