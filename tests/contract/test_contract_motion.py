@@ -176,9 +176,7 @@ def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
 def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> None:
     """The longest request the contract allows (its check takes longest): stop arrives
     while it is checked, cancels it, and nothing moves."""
-    n = m.MAX_SAMPLES - 1000
-    duration = MAX_EXECUTION_S - 10.0
-    path = eight(duration, rate_hz=(n - 1) / duration)
+    path = _longest_path()
     start = len(driver.states)
     before = driver.states.latest()
     outcome: list[object] = []
@@ -253,3 +251,54 @@ def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
     assert float(mm.group(1)) == pytest.approx(gap_mm, abs=5.0)
     driver.states.wait_robot_time(0.5)  # settled
     _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
+
+
+def _longest_path() -> m.TrajectoryMsg:
+    """The longest request the contract allows (its check takes longest): an eight of
+    MAX_EXECUTION_S - 10 s in nearly MAX_SAMPLES samples."""
+    n = m.MAX_SAMPLES - 1000
+    duration = MAX_EXECUTION_S - 10.0
+    return msg(eight(duration, rate_hz=(n - 1) / duration))
+
+
+def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
+    driver: Driver, owner_process: OwnerProcess, measure: Callable[[str, float], None]
+) -> None:
+    """The owner dies after sending the longest request: refused at its arrival (no token)
+    or cancelled while it is checked (no result but ``cancelled``), and nothing moves."""
+    name = owner_process.name
+    path = _longest_path()
+    start = len(driver.states)
+    before = driver.states.latest()
+    outcome: list[object] = []
+
+    def execute() -> None:
+        try:
+            outcome.append(driver.execute("orphaned", path, name))
+        except RemoteError as exc:
+            outcome.append(exc.reply)
+
+    worker = threading.Thread(target=execute, daemon=True)
+    worker.start()
+    try:
+        driver.states.wait_robot_time(1.0)  # the request is on its way, or being checked
+        os.kill(owner_process.proc.pid, signal.SIGKILL)
+        owner_process.proc.wait()
+        worker.join(PATIENCE_S)
+        assert outcome and isinstance(outcome[0], m.ErrorReply), outcome
+        reason = outcome[0].message
+        accepted = re.search(r"cancel", reason) is not None
+        measure("orphan_was_accepted", float(accepted))
+        if accepted:  # cancelled while it was checked, because its owner went away
+            result = driver.results.wait("orphaned")
+            assert result.status == "cancelled", result
+            assert name in result.message and "went away" in result.message, result
+        else:  # the owner was gone when it arrived
+            assert f"lap/alive/{name}" in reason, reason
+            assert driver.results.get("orphaned") == []
+        driver.states.wait_robot_time(0.5)
+        assert all(s.execution_id != "orphaned" for s in driver.states.since(start))
+        assert np.linalg.norm(position(driver.states.latest()) - position(before)) < 1e-3
+    finally:
+        worker.join(PATIENCE_S)
+        driver.stop("contract: clean up after the orphaned request")
