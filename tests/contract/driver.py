@@ -192,6 +192,32 @@ class Driver:
         )
         return request(self.session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=PATIENCE_S)
 
+    def send(
+        self, execution_id: str, traj: m.TrajectoryMsg, owner: str
+    ) -> Callable[[], m.ExecuteReply | m.ErrorReply]:
+        """Send an execute now (it is on its way when this returns); the returned function
+        waits for its reply: the ExecuteReply, or the ErrorReply."""
+        req = m.ExecuteRequest(execution_id=execution_id, trajectory=traj, owner=owner)
+        qos = keys.qos_for(keys.ROBOT_EXECUTE)
+        replies = self.session.get(
+            keys.ROBOT_EXECUTE,
+            payload=m.encode(req),
+            encoding=m.encoding_of(m.ExecuteRequest),
+            timeout=PATIENCE_S,
+            congestion_control=qos.congestion,
+            priority=qos.priority,
+        )
+
+        def reply() -> m.ExecuteReply | m.ErrorReply:
+            for r in replies:
+                if r.ok is not None:
+                    return m.decode(m.ExecuteReply, r.ok.payload.to_bytes())
+                if r.err is not None:
+                    return m.decode(m.ErrorReply, r.err.payload.to_bytes())
+            raise AssertionError(f"no reply to execute {execution_id} within {PATIENCE_S:g} s")
+
+        return reply
+
     def refused(self, execution_id: str, traj: Trajectory | m.TrajectoryMsg, owner: str,
                 **kw: object) -> m.ErrorReply:  # fmt: skip
         """Execute what must be refused: the error reply (AssertionError if accepted, after

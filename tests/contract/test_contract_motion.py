@@ -7,7 +7,6 @@ import itertools
 import os
 import re
 import signal
-import threading
 import time
 from collections.abc import Callable
 
@@ -15,7 +14,6 @@ import numpy as np
 import pytest
 
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import RemoteError
 from tests.contract.driver import (
     HOLD_DRIFT_M,
     HOLD_SPEED_M_S,
@@ -179,30 +177,21 @@ def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> N
     path = _longest_path()
     start = len(driver.states)
     before = driver.states.latest()
-    outcome: list[object] = []
-
-    def execute() -> None:
-        try:
-            outcome.append(driver.execute("long-check", path, OWNER_A))
-        except RemoteError as exc:
-            outcome.append(exc.reply)
-
-    worker = threading.Thread(target=execute, daemon=True)
-    worker.start()
+    reply = driver.send("long-check", path, OWNER_A)
     try:
         # stop until a stop finds the request accepted (it is sent, decoded, then checked)
         deadline = time.monotonic() + PATIENCE_S
         while True:
             stop = driver.stop("contract: stop during the check")
-            if stop.stopped or not worker.is_alive() or time.monotonic() > deadline:
+            if stop.stopped or time.monotonic() > deadline:
                 break
             time.sleep(0.01)
-        assert stop.stopped, f"no stop found the request accepted; it ended with {outcome}"
+        assert stop.stopped, "no stop found the request accepted"
         assert stop.cancelled == ("long-check",), stop
         assert stop.execution_id is None, stop
-        worker.join(PATIENCE_S)
-        assert outcome and isinstance(outcome[0], m.ErrorReply), outcome
-        assert re.search(r"cancel", outcome[0].message), outcome[0]
+        answer = reply()
+        assert isinstance(answer, m.ErrorReply), answer
+        assert re.search(r"cancel", answer.message), answer
         result = driver.results.wait("long-check")
         assert result.status == "cancelled"
         assert "contract: stop during the check" in result.message
@@ -211,7 +200,6 @@ def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> N
         after = driver.states.latest()
         assert np.linalg.norm(position(after) - position(before)) < 1e-3
     finally:
-        worker.join(PATIENCE_S)
         driver.stop("contract: clean up after the long check")
 
 
@@ -270,23 +258,14 @@ def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
     path = _longest_path()
     start = len(driver.states)
     before = driver.states.latest()
-    outcome: list[object] = []
-
-    def execute() -> None:
-        try:
-            outcome.append(driver.execute("orphaned", path, name))
-        except RemoteError as exc:
-            outcome.append(exc.reply)
-
-    worker = threading.Thread(target=execute, daemon=True)
-    worker.start()
+    reply = driver.send("orphaned", path, name)
     try:
-        driver.states.wait_robot_time(1.0)  # the request is on its way, or being checked
+        driver.states.wait_robot_time(3.0)  # the request arrives, and is being checked
         os.kill(owner_process.proc.pid, signal.SIGKILL)
         owner_process.proc.wait()
-        worker.join(PATIENCE_S)
-        assert outcome and isinstance(outcome[0], m.ErrorReply), outcome
-        reason = outcome[0].message
+        answer = reply()
+        assert isinstance(answer, m.ErrorReply), answer
+        reason = answer.message
         accepted = re.search(r"cancel", reason) is not None
         measure("orphan_was_accepted", float(accepted))
         if accepted:  # cancelled while it was checked, because its owner went away
@@ -300,5 +279,4 @@ def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
         assert all(s.execution_id != "orphaned" for s in driver.states.since(start))
         assert np.linalg.norm(position(driver.states.latest()) - position(before)) < 1e-3
     finally:
-        worker.join(PATIENCE_S)
         driver.stop("contract: clean up after the orphaned request")
