@@ -109,7 +109,8 @@ def driver(driver_endpoint: str) -> Iterator[Driver]:
     try:
         for owner in (OWNER_A, OWNER_B):
             wait_for_token(driver_endpoint, keys.alive(owner))
-        d = Driver(session, driver_endpoint, states, results)
+        external = bool(os.environ.get(CONNECT_ENV, "").strip())
+        d = Driver(session, driver_endpoint, states, results, external)
         d.states.latest()  # the stream flows
         yield d
     finally:

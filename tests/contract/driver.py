@@ -171,6 +171,8 @@ class Driver:
     endpoint: str
     states: StateLog
     results: ResultLog
+    #: a driver found at $LAP_CONTRACT_CONNECT (not robot-sim started by the suite)
+    external: bool = False
 
     def execute(
         self,

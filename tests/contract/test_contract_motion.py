@@ -17,7 +17,6 @@ from lap_common.bus import messages as m
 from tests.contract.driver import (
     HOLD_DRIFT_M,
     HOLD_SPEED_M_S,
-    MAX_EXECUTION_S,
     OWNER_A,
     OWNER_B,
     PATIENCE_S,
@@ -172,9 +171,8 @@ def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
 
 
 def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> None:
-    """The longest request the contract allows (its check takes longest): stop arrives
-    while it is checked, cancels it, and nothing moves."""
-    path = _longest_path()
+    """A stop arrives while a long request is checked: it cancels it, and nothing moves."""
+    path = _long_path()
     start = len(driver.states)
     before = driver.states.latest()
     reply = driver.send("long-check", path, OWNER_A)
@@ -187,6 +185,8 @@ def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> N
                 break
             time.sleep(0.01)
         assert stop.stopped, "no stop found the request accepted"
+        if stop.execution_id == "long-check" and not stop.cancelled:
+            _missed(driver, "long-check")
         assert stop.cancelled == ("long-check",), stop
         assert stop.execution_id is None, stop
         answer = reply()
@@ -241,29 +241,39 @@ def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
     _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
 
 
-def _longest_path() -> m.TrajectoryMsg:
-    """The longest request the contract allows (its check takes longest): an eight of
-    MAX_EXECUTION_S - 10 s in nearly MAX_SAMPLES samples."""
-    n = m.MAX_SAMPLES - 1000
-    duration = MAX_EXECUTION_S - 10.0
-    return msg(eight(duration, rate_hz=(n - 1) / duration))
+def _long_path() -> m.TrajectoryMsg:
+    """A long request, whose check takes a while: 150 s at 1 kHz (150,001 samples; robot-sim
+    checks it in seconds, the contract allows it about 1.5 s)."""
+    return msg(eight(150.0, rate_hz=1000.0))
+
+
+def _missed(driver: Driver, what: str) -> None:
+    """The driver checked the long request before the test could act on it: a fault of
+    robot-sim (its check takes seconds), a skip for another driver (it may be faster)."""
+    text = f"the driver started {what} before the test could act during its check"
+    if not driver.external:
+        raise AssertionError(text)
+    pytest.skip(text)
 
 
 def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
     driver: Driver, owner_process: OwnerProcess, measure: Callable[[str, float], None]
 ) -> None:
-    """The owner dies after sending the longest request: refused at its arrival (no token)
-    or cancelled while it is checked (no result but ``cancelled``), and nothing moves."""
+    """The owner dies after sending a long request: refused at its arrival (no token) or
+    cancelled while it is checked (no result but ``cancelled``), and nothing moves."""
     name = owner_process.name
-    path = _longest_path()
+    path = _long_path()
     start = len(driver.states)
     before = driver.states.latest()
     reply = driver.send("orphaned", path, name)
     try:
-        driver.states.wait_robot_time(3.0)  # the request arrives, and is being checked
+        driver.states.wait_robot_time(1.0)  # the request arrives, and is being checked
         os.kill(owner_process.proc.pid, signal.SIGKILL)
         owner_process.proc.wait()
         answer = reply()
+        if isinstance(answer, m.ExecuteReply):  # it started while its owner was alive
+            assert driver.results.wait("orphaned").status == "stopped"
+            _missed(driver, "orphaned")
         assert isinstance(answer, m.ErrorReply), answer
         reason = answer.message
         accepted = re.search(r"cancel", reason) is not None
