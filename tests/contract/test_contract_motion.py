@@ -142,9 +142,9 @@ def test_the_same_owner_may_pre_empt_its_own_motion(
     old = driver.results.wait("first")
     assert old.status == "stopped"
     assert re.search(r"pre-?empted", old.message) and "second" in old.message, old.message
-    driver.running("second")
-    result = driver.results.wait("second")
-    assert result.status == "completed", result.message
+    driver.running("second", 0.05)  # then the second runs (stopped here: it is the first's)
+    assert driver.stop("contract: the second ran").execution_id == "second"
+    assert driver.results.wait("second").status == "stopped"
     states = driver.states.since(start)
     ids = [s.execution_id for s in states if s.execution_id]
     # the first ran, then the second: never interleaved
