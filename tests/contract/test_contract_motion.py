@@ -142,7 +142,7 @@ def test_the_same_owner_may_pre_empt_its_own_motion(
     old = driver.results.wait("first")
     assert old.status == "stopped"
     assert re.search(r"pre-?empted", old.message) and "second" in old.message, old.message
-    driver.running("second", 0.05)  # then the second runs (stopped here: it is the first's)
+    driver.running("second", 0.05)  # then the second runs (its completion would add nothing)
     assert driver.stop("contract: the second ran").execution_id == "second"
     assert driver.results.wait("second").status == "stopped"
     states = driver.states.since(start)
