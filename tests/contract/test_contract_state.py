@@ -60,11 +60,21 @@ def test_execution_id_and_progress_are_streamed_while_executing(driver: Driver) 
     reply = driver.execute("state-eight", path, OWNER_A)
     result = driver.results.wait("state-eight")
     assert result.status == "completed", result.message
-    got = [s for s in driver.states.since(start) if s.execution_id == "state-eight"]
+    states = driver.states.since(start)
+    got = [s for s in states if s.execution_id == "state-eight"]
     assert len(got) > 100
     p = np.array([s.progress for s in got])
+    t = np.array([s.sim_time_s for s in got])
     assert (np.diff(p) >= 0).all(), "progress must not go back"
-    assert p[0] < 0.05 and p[-1] >= 0.99, (p[0], p[-1])
+    assert p[0] < 0.05, p[0]  # 0 while the robot approaches the path's first point
+    # the fraction of the path done: at speed 1 in position mode it grows at 1 / 10 s
+    moving = (p > 0.05) & (p < 0.95)
+    slope = np.polyfit(t[moving], p[moving], 1)[0]
+    assert slope == pytest.approx(1.0 / path.duration_s, rel=0.02), slope
+    # up to 1 at the end (when the stream lost none of the motion's last states)
+    after = states[states.index(got[-1]) + 1 :]
+    if after and after[0].seq == got[-1].seq + 1:
+        assert p[-1] >= 0.99, p[-1]
     for s in got:
         _plausible(s)
     # the motion took as long as the reply said it would, on the robot's clock
