@@ -230,15 +230,15 @@ def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
     assert driver.mode(m.RobotMode.FREE_DRIVE).previous == m.RobotMode.POSITION
     result = driver.results.wait("to-free")
     assert result.status == "stopped"
+    end = driver.states.wait(lambda s: s.execution_id is None, what="after free-drive")
+    gap_mm = float(np.linalg.norm(position(end) - path.y[-1])) * 1e3
+    driver.states.wait(lambda s: s.mode == m.RobotMode.FREE_DRIVE, what="in free-drive")
+    driver.states.wait_robot_time(0.5)  # settled
+    _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
     assert re.search(r"free.drive", result.message), result.message
     mm = re.search(r"(\d+(?:\.\d+)?) mm", result.message)
     assert mm, f"the message does not say how far from the path's end: {result.message}"
-    end = driver.states.wait(lambda s: s.execution_id is None, what="after free-drive")
-    assert end.mode == m.RobotMode.FREE_DRIVE
-    gap_mm = float(np.linalg.norm(position(end) - path.y[-1])) * 1e3
-    assert float(mm.group(1)) == pytest.approx(gap_mm, abs=5.0)
-    driver.states.wait_robot_time(0.5)  # settled
-    _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
+    assert float(mm.group(1)) == pytest.approx(gap_mm, abs=5.0), result.message
 
 
 def _long_path() -> m.TrajectoryMsg:
