@@ -67,8 +67,12 @@ def _assert_holds(driver: Driver, duration_s: float = 1.0) -> None:
     start = len(driver.states)
     driver.states.wait_robot_time(duration_s)
     pts = np.array([s.ee_position for s in driver.states.since(start)])
-    drift = float(np.linalg.norm(pts - pts[0], axis=1).max())
-    assert drift < HOLD_DRIFT_M, f"the arm drifted {drift * 1e3:.2f} mm in {duration_s:g} s"
+    far = int(np.argmax(np.linalg.norm(pts - pts[0], axis=1)))
+    drift = pts[far] - pts[0]
+    assert np.linalg.norm(drift) < HOLD_DRIFT_M, (
+        f"the arm drifted {np.linalg.norm(drift) * 1e3:.2f} mm in {duration_s:g} s "
+        f"(by {np.round(drift * 1e3, 2).tolist()} mm, from {np.round(pts[0], 4).tolist()} m)"
+    )
 
 
 def test_stop_brings_the_arm_to_a_hold_within_100_ms_and_reports_it(
