@@ -98,13 +98,18 @@ def test_stop_brings_the_arm_to_a_hold_within_100_ms_and_reports_it(
     _assert_holds(driver)
     states = driver.states.since(start)
     motion = [s for s in states if s.execution_id == "stop-me"]
-    began, _, _ = _slowdown(motion, _first_after(motion, states[sent - start]))
+    began, rest, _ = _slowdown(motion, _first_after(motion, states[sent - start]))
     # the arm (not only its reference) holds: the first state after that it is still
     held = next(s.sim_time_s for s in states if s.sim_time_s >= began and speed(s) < HOLD_SPEED_M_S)
     measure("stop_hold_s", round(held - began, 4))
     # one state period of slack: the stream samples the motion
     period = float(np.median(np.diff([s.sim_time_s for s in states])))
-    assert held - began <= STOP_HOLD_S + period, f"held {held - began:.3f} s after the stop"
+    profile = [(round(s.sim_time_s - began, 3), round(s.progress, 5), round(speed(s), 4))
+               for s in states if began <= s.sim_time_s <= held][::10]  # fmt: skip
+    detail = (f"the path's clock slowed at {began:.3f} s and rested at {rest} s, the arm held "
+              f"at {held:.3f} s; (t - slowed, progress, tool m/s): {profile[:30]}")  # fmt: skip
+    assert rest is not None and rest - began <= STOP_HOLD_S + period, detail
+    assert held - began <= STOP_HOLD_S + period, detail
     assert "contract: stop during motion" in result.message, result.message
     # nothing is left to stop
     again = driver.stop("contract: nothing runs")
