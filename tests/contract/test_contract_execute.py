@@ -76,7 +76,7 @@ def _bad_paths() -> dict[str, tuple[m.TrajectoryMsg, dict[str, object], str]]:
             r"A\d|joint|range|cannot be followed",
         ),
         "through the base": (msg(_hold([-0.2, -0.2, 0.1], 2.0)), {}, r"base"),
-        "2-D": (msg(Trajectory(base.t, base.y[:, :2])), {}, r"3"),
+        "2-D": (msg(Trajectory(base.t, base.y[:, :2])), {}, r"\(n, 3\)|3-D|3 columns|three"),
         "longer than a work cycle": (
             msg(_hold(base.y[0], MAX_EXECUTION_S + 1.0, rate_hz=10.0)), {},
             rf"{MAX_EXECUTION_S:.0f}",
