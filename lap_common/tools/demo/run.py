@@ -31,7 +31,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import request
+from lap_common.bus.runtime import Subscription, request
 from lap_common.bus.zenoh_config import client_config, credentials_env
 from lap_common.core.dmp import min_jerk
 from lap_common.core.examples import (
@@ -141,39 +141,47 @@ class Demo:
         self.events: queue.Queue[m.LearningEvent] = queue.Queue()
         self.heard: list[m.SpeechCommand] = []
         self.results: dict[str, m.ExecutionResult] = {}
+        self.production_events: queue.Queue[m.ProductionEvent] = queue.Queue()
         self._state: m.RobotState | None = None
         self._lock = threading.Lock()
-        self._subs = [
-            self.session.declare_subscriber(keys.LEARNING_EVENT, self._on_event),
-            self.session.declare_subscriber(keys.SPEECH_COMMAND, self._on_command),
-            self.session.declare_subscriber(keys.ROBOT_STATE, self._on_state),
-            self.session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on_result),
+        # Zenoh's callbacks only hand samples over; workers decode them
+        self._subs: list[Subscription[Any]] = [
+            Subscription(self.session, keys.LEARNING_EVENT, m.LearningEvent, self._on_event),
+            Subscription(self.session, keys.SPEECH_COMMAND, m.SpeechCommand, self._on_command),
+            Subscription(self.session, keys.ROBOT_STATE, m.RobotState, self._on_state),
+            Subscription(
+                self.session, keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self._on_result
+            ),
+            Subscription(
+                self.session, keys.PRODUCTION_EVENT, m.ProductionEvent, self._on_production
+            ),
         ]
 
     def close(self) -> None:
         for sub in self._subs:
-            sub.undeclare()  # type: ignore[no-untyped-call]
+            sub.close()
         self.audio.undeclare()
         self.session.close()  # type: ignore[no-untyped-call]
 
     # ------------------------------------------------------------ streams
 
-    def _on_event(self, sample: zenoh.Sample) -> None:
-        self.events.put(m.decode(m.LearningEvent, sample.payload.to_bytes()))
+    def _on_event(self, ev: m.LearningEvent, _key: str) -> None:
+        self.events.put(ev)
 
-    def _on_command(self, sample: zenoh.Sample) -> None:
+    def _on_command(self, cmd: m.SpeechCommand, _key: str) -> None:
         with self._lock:
-            self.heard.append(m.decode(m.SpeechCommand, sample.payload.to_bytes()))
+            self.heard.append(cmd)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        st = m.decode(m.RobotState, sample.payload.to_bytes())
+    def _on_state(self, st: m.RobotState, _key: str) -> None:
         with self._lock:
             self._state = st
 
-    def _on_result(self, sample: zenoh.Sample) -> None:
-        res = m.decode(m.ExecutionResult, sample.payload.to_bytes())
+    def _on_result(self, res: m.ExecutionResult, _key: str) -> None:
         with self._lock:
             self.results[res.execution_id] = res
+
+    def _on_production(self, ev: m.ProductionEvent, _key: str) -> None:
+        self.production_events.put(ev)
 
     def robot_rate(self) -> float:
         """Robot seconds per wall second, measured over the last half second or so."""
@@ -385,27 +393,40 @@ class Demo:
         raise DemoError(f"no result of {execution} within {timeout} s")
 
     def _production(self, skill: str, timeout: float = 120.0) -> dict[str, Any]:
+        """Wait for the production run that "produce" started: its plan, then its first
+        cycle, on lap/production/event (the executor answers the run before it plans)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            status = request(
-                self.session,
-                keys.PRODUCTION_COMMAND,
-                m.ProductionCommand(command="status"),
-                m.ProductionReply,
-            )
-            done = [e for e in status.events if e.skill == skill and e.status != "failed"]
-            if done:
-                ev = done[-1]
+        planned: m.ProductionEvent | None = None
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                got = (f"run {planned.run_id} was planned ({planned.speedup:.2f}x) but no cycle "
+                       "ended" if planned is not None and planned.speedup is not None else
+                       "no plan either: is the executor running?")  # fmt: skip
+                raise DemoError(f"no production cycle of {skill} on {keys.PRODUCTION_EVENT} "
+                                f"within {timeout:g} s ({got})")  # fmt: skip
+            try:
+                ev = self.production_events.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                continue
+            if ev.skill != skill:
+                continue
+            if ev.kind == "planned":
+                planned = ev
+            elif ev.kind == "finished" and ev.state != "completed":  # before any cycle
+                raise DemoError(f"production of {skill} {ev.state}: {ev.message}")
+            elif ev.kind == "cycle":
+                if ev.status != "completed":
+                    raise DemoError(f"production cycle {ev.execution_id} {ev.status}: "
+                                    f"{ev.message}")  # fmt: skip
                 return {
                     "speedup": ev.speedup,
                     "cycle_time_s": ev.cycle_time_s,
                     "binding": ev.binding,
-                    "within_limits": status.within_limits,
+                    "within_limits": ev.within_limits,
                     "tracking_rms_mm": ev.tracking_rms_mm,
                     "status": ev.status,
                 }
-            time.sleep(0.1)
-        raise DemoError(f"no production cycle of {skill} within {timeout} s")
 
 
 def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) -> dict[str, Any]:
