@@ -163,6 +163,40 @@ class ResultLog:
         self._sub.undeclare()
 
 
+class Pending:
+    """An execute sent, its reply not yet taken: the ExecuteReply, or the ErrorReply."""
+
+    def __init__(self, execution_id: str, replies: zenoh.handlers.Handler[zenoh.Reply]) -> None:
+        self.execution_id = execution_id
+        self._replies = replies
+        self._answer: m.ExecuteReply | m.ErrorReply | None = None
+
+    @staticmethod
+    def _decode(r: zenoh.Reply) -> m.ExecuteReply | m.ErrorReply:
+        if r.ok is not None:
+            return m.decode(m.ExecuteReply, r.ok.payload.to_bytes())
+        assert r.err is not None
+        return m.decode(m.ErrorReply, r.err.payload.to_bytes())
+
+    def poll(self) -> m.ExecuteReply | m.ErrorReply | None:
+        """The reply if it has come, else None (never waits)."""
+        if self._answer is None:
+            r = self._replies.try_recv()
+            if r is not None:
+                self._answer = self._decode(r)
+        return self._answer
+
+    def wait(self) -> m.ExecuteReply | m.ErrorReply:
+        """The reply (AssertionError if none comes within PATIENCE_S)."""
+        if self._answer is None:
+            r = next(iter(self._replies), None)
+            if r is None:
+                raise AssertionError(f"no reply to execute {self.execution_id} within "
+                                     f"{PATIENCE_S:g} s")  # fmt: skip
+            self._answer = self._decode(r)
+        return self._answer
+
+
 @dataclass
 class Driver:
     """The driver as its clients see it: queries, the state stream, the results."""
@@ -194,11 +228,8 @@ class Driver:
         )
         return request(self.session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=PATIENCE_S)
 
-    def send(
-        self, execution_id: str, traj: m.TrajectoryMsg, owner: str
-    ) -> Callable[[], m.ExecuteReply | m.ErrorReply]:
-        """Send an execute now (it is on its way when this returns); the returned function
-        waits for its reply: the ExecuteReply, or the ErrorReply."""
+    def send(self, execution_id: str, traj: m.TrajectoryMsg, owner: str) -> Pending:
+        """Send an execute now (it is on its way when this returns), without waiting."""
         req = m.ExecuteRequest(execution_id=execution_id, trajectory=traj, owner=owner)
         qos = keys.qos_for(keys.ROBOT_EXECUTE)
         replies = self.session.get(
@@ -209,16 +240,7 @@ class Driver:
             congestion_control=qos.congestion,
             priority=qos.priority,
         )
-
-        def reply() -> m.ExecuteReply | m.ErrorReply:
-            for r in replies:
-                if r.ok is not None:
-                    return m.decode(m.ExecuteReply, r.ok.payload.to_bytes())
-                if r.err is not None:
-                    return m.decode(m.ErrorReply, r.err.payload.to_bytes())
-            raise AssertionError(f"no reply to execute {execution_id} within {PATIENCE_S:g} s")
-
-        return reply
+        return Pending(execution_id, replies)
 
     def refused(self, execution_id: str, traj: Trajectory | m.TrajectoryMsg, owner: str,
                 **kw: object) -> m.ErrorReply:  # fmt: skip

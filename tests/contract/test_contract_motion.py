@@ -190,15 +190,15 @@ def test_stop_cancels_a_motion_whose_check_is_still_running(driver: Driver) -> N
         deadline = time.monotonic() + PATIENCE_S
         while True:
             stop = driver.stop("contract: stop during the check")
-            if stop.stopped or time.monotonic() > deadline:
+            if stop.stopped or reply.poll() is not None or time.monotonic() > deadline:
                 break
             time.sleep(0.01)
-        assert stop.stopped, "no stop found the request accepted"
+        assert stop.stopped, f"no stop found the request accepted; it was answered {reply.poll()}"
         if stop.execution_id == "long-check" and not stop.cancelled:
             _missed(driver, "long-check")
         assert stop.cancelled == ("long-check",), stop
         assert stop.execution_id is None, stop
-        answer = reply()
+        answer = reply.wait()
         assert isinstance(answer, m.ErrorReply), answer
         assert re.search(r"cancel", answer.message), answer
         result = driver.results.wait("long-check")
@@ -279,9 +279,13 @@ def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
         driver.states.wait_robot_time(1.0)  # the request arrives, and is being checked
         os.kill(owner_process.proc.pid, signal.SIGKILL)
         owner_process.proc.wait()
-        answer = reply()
-        if isinstance(answer, m.ExecuteReply):  # it started while its owner was alive
-            assert driver.results.wait("orphaned").status == "stopped"
+        answer = reply.wait()
+        if isinstance(answer, m.ExecuteReply):  # it started: right only if its owner was alive
+            n = len(driver.states)  # then, and its death must stop it (not 7.5 s later)
+            driver.states.wait(lambda s: s.execution_id != "orphaned" or s.progress > 0.05,
+                               start=n, what="of the orphaned motion ending")  # fmt: skip
+            got = driver.results.get("orphaned")
+            assert got and got[0].status == "stopped", "the motion of a killed owner runs on"
             _missed(driver, "orphaned")
         assert isinstance(answer, m.ErrorReply), answer
         reason = answer.message
