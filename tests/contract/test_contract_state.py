@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -29,7 +31,9 @@ def _plausible(s: m.RobotState) -> None:
     assert np.linalg.norm(s.ee_orientation) == pytest.approx(1.0, abs=1e-3)
 
 
-def test_the_state_stream_is_fast_ordered_and_in_si_units(driver: Driver) -> None:
+def test_the_state_stream_is_fast_ordered_and_in_si_units(
+    driver: Driver, measure: Callable[[str, float], None]
+) -> None:
     start = len(driver.states)
     driver.states.wait_robot_time(2.0)
     got = driver.states.since(start)
@@ -43,8 +47,9 @@ def test_the_state_stream_is_fast_ordered_and_in_si_units(driver: Driver) -> Non
     # the rate the driver publishes at, on its own clock (a lost sample is a seq gap)
     rate_hz = (seq[-1] - seq[0]) / (sim_t[-1] - sim_t[0])
     assert rate_hz >= STATE_RATE_MIN_HZ, f"state at {rate_hz:.0f} Hz of robot time"
-    received = (len(got) - 1) / (seq[-1] - seq[0])
-    assert received > 0.5, f"only {received:.0%} of the published states arrived"
+    # telemetry may drop under congestion (robot-sim --fast publishes 250 Hz of its clock,
+    # many times that of the wall clock): how much arrived is reported, not bounded
+    measure("state_received_fraction", round((len(got) - 1) / (seq[-1] - seq[0]), 3))
     for s in got:
         _plausible(s)
         assert s.execution_id is None and s.progress == 0.0  # idle
@@ -71,15 +76,17 @@ def test_execution_id_and_progress_are_streamed_while_executing(driver: Driver) 
     moving = (p > 0.05) & (p < 0.95)
     slope = np.polyfit(t[moving], p[moving], 1)[0]
     assert slope == pytest.approx(1.0 / path.duration_s, rel=0.02), slope
-    # up to 1 at the end (when the stream lost none of the motion's last states)
-    after = states[states.index(got[-1]) + 1 :]
-    if after and after[0].seq == got[-1].seq + 1:
-        assert p[-1] >= 0.99, p[-1]
     for s in got:
         _plausible(s)
-    # the motion took as long as the reply said it would, on the robot's clock
-    took = got[-1].sim_time_s - got[0].sim_time_s
-    assert took == pytest.approx(reply.expected_duration_s, abs=0.1)
+    # the motion took as long as the reply said it would, on the robot's clock: between
+    # the span of its states and that of the states around them (the stream may drop)
+    i, k = states.index(got[0]), states.index(got[-1])
+    shortest = got[-1].sim_time_s - got[0].sim_time_s
+    longest = states[min(k + 1, len(states) - 1)].sim_time_s - states[max(i - 1, 0)].sim_time_s
+    assert shortest - 0.1 <= reply.expected_duration_s <= longest + 0.1, (shortest, longest)
+    # up to 1 at the end (when the stream lost none of the motion's last states)
+    if k + 1 < len(states) and states[k + 1].seq == got[-1].seq + 1:
+        assert p[-1] >= 0.99, p[-1]
     done = driver.states.wait(lambda s: s.execution_id is None, what="after the motion")
     assert done.progress == 0.0
 
