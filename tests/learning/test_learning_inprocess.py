@@ -12,6 +12,7 @@ import io
 import json
 import os
 import threading
+import time
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -67,7 +68,18 @@ class Rig:
         self.bus.settle(timeout=120)
 
     def kinds(self) -> list[str]:
+        self.bus.settle(timeout=120)  # the events published so far have arrived
         return [e.kind for e in self.events]
+
+    def wait_kind(self, kind: str, timeout: float = 60.0) -> bool:
+        """Whether an event of ``kind`` arrives within ``timeout`` (it may be published
+        from a thread of the service's own, after the reply)."""
+        deadline = time.monotonic() + timeout
+        while kind not in self.kinds():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def disk(self) -> dict[str, Any]:
         """What a restart would load: the skills' indexes on disk."""
@@ -182,7 +194,7 @@ def test_the_state_table_end_to_end(rig: Rig) -> None:
     assert v3.version == 3 and v3.parent == 2 and v3.segment is not None
     assert v3.metrics.mse_before_segment_mm2[1] > 10.0  # the push, 15 mm
     assert v3.metrics.mse_after_segment_mm2[1] < 0.5 * v3.metrics.mse_before_segment_mm2[1]
-    assert "adapted" in rig.kinds()
+    assert rig.wait_kind("adapted")
     refused += _refusals_change_nothing(rig, "finishing")
     # accept / undo / redo while finishing
     assert rig.ask(m.ActionRequest(command="undo")).skills[0].version == 2
