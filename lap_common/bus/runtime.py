@@ -392,15 +392,21 @@ class Service:
         with self._lock:
             self._entities.append(ent)
 
-    def watch_alive(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+    def watch_alive(
+        self, key: str, on_change: Callable[[str, bool], None], *, history: bool = False
+    ) -> None:
         """Call ``on_change(name, alive)`` when a liveliness token under ``key`` (e.g.
         ``lap/alive/*``) appears or vanishes; a crashed or disconnected holder's token
-        vanishes within the lease. Runs in Zenoh's thread: ``on_change`` must not block."""
+        vanishes within the lease. ``history``: the tokens alive when the watch is declared
+        are reported too (``alive=True``), so a watcher that keeps a set of live names
+        starts from the right one. Runs in Zenoh's thread: ``on_change`` must not block."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             on_change(keys.last_chunk(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
 
-        sub = self.session.liveliness().declare_subscriber(key, _direct(on_sample))
+        sub = self.session.liveliness().declare_subscriber(
+            key, _direct(on_sample), history=history
+        )
         self._add(_Entity(key, sub.undeclare))
 
     def publisher(

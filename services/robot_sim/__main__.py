@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
             robot.join()
             if viewer is not None:
                 viewer.close()
+    if robot.fault is not None:  # the control loop died (its traceback is logged)
+        log.critical("robot-sim ends after a fault: %r", robot.fault)
+        return 1
     return 0
 
 

@@ -1,30 +1,48 @@
-"""The robot-sim service: the simulator on the Zenoh backbone.
+"""The robot-sim service: the simulator on the Zenoh backbone, as a robot driver.
 
-One thread steps the simulation (real-time paced, or as fast as possible);
-query handlers run in the runtime's worker threads and hand their work to
-the stepping thread through a command queue, so MuJoCo's data is touched by
-one thread only. Trajectory validation (IK along the path) runs in the
-handler thread on its own MuJoCo data.
+Threads, and what each may do:
+
+- the *stepping* thread steps the simulation (real-time paced, or as fast as possible)
+  and is the only one that touches MuJoCo's data; other threads hand it work through a
+  command queue, run between two steps. An exception in it ends the process (exit 1,
+  the liveliness token goes with it, ``lap up`` restarts the service): a robot whose
+  control loop died must not look alive.
+- the *checker* thread checks trajectories (IK along the path, on its own MuJoCo data),
+  one at a time from a bounded queue; a query worker never waits for a check: execute
+  and operator scripts answer with a deferred reply (a Future the runtime sends when it
+  is done).
+- query workers only validate, arbitrate (cheap, under one lock) and hand work on.
+
+One owner of motion: a motion (an execute, or the simulated operator's ``place``) is
+*accepted* from the moment its request passes arbitration until its result: being
+checked, queued to start, running. While one is accepted another is refused ``busy``,
+naming it and its owner, unless it comes from the same owner with ``preempt``. The
+owner must hold ``lap/alive/<owner>`` when the request arrives and when the motion
+starts; a stop, or the owner's token vanishing, cancels every accepted motion that has
+not started (result ``cancelled``) and stops the running one.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 import queue
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import mujoco
 import numpy as np
 import rerun as rr
+from pydantic import BaseModel
 
 from lap_common.bus import keys, recording
 from lap_common.bus import messages as msgs
 from lap_common.bus.messages import (
+    ErrorCode,
     ExecuteReply,
     ExecuteRequest,
     ExecutionResult,
@@ -46,6 +64,7 @@ from lap_common.core.trajectory import Trajectory
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
 from services.robot_sim.scenarios import CorrectingHand
 from services.robot_sim.sim import (
+    MAX_EXECUTION_S,
     Mode,
     Recording,
     Simulator,
@@ -65,8 +84,15 @@ MODE_NAMES = {v: k for k, v in MODES.items()}
 #: An external wrench older than this is ignored (the stream went quiet), s. A haptic
 #: device streams at 100 Hz or more; a quarter second tolerates a loaded machine.
 WRENCH_TIMEOUT_S = 0.25
-#: How long a handler waits for the stepping thread, s.
+#: How long a handler waits for the stepping thread to take a command, s (it takes one
+#: every 4 ms of robot time; a command not taken by then is withdrawn, never run late).
 COMMAND_TIMEOUT_S = 5.0
+#: Requests waiting for the checker thread, at most (one motion is accepted at a time; the
+#: rest are operator scripts' paths). More are refused ``busy``.
+CHECK_QUEUE = 4
+#: The owner of the simulated operator's ``place`` (OperatorScript names none; it needs no
+#: token, and like any motion it is refused while another owner's motion is accepted).
+OPERATOR_OWNER = "operator"
 
 
 @dataclass(frozen=True)
@@ -120,6 +146,66 @@ def to_msg(rec: Recording | Trajectory) -> TrajectoryMsg:
     return TrajectoryMsg.from_trajectory(rec)
 
 
+class Stage(enum.StrEnum):
+    """Where an accepted request is (the words complete "execution 'A' of owner 'o' is")."""
+
+    CHECKING = "being checked"
+    QUEUED = "queued to start"
+    RUNNING = "running"
+
+
+#: What the stepping thread runs once a request is checked: the reply, or None when the
+#: request was settled meanwhile (cancelled).
+Start = Callable[[], BaseModel | None]
+
+
+@dataclass(eq=False)
+class Job:
+    """One request on its way through the checker to the stepping thread.
+
+    A *motion* (``motion_id`` set) is what arbitration is about; an operator script that
+    only installs a hand (teach, correct) has none. ``reply`` is the query's deferred
+    reply, settled exactly once (:meth:`RobotSim._settle`).
+    """
+
+    what: str  # "execution 'A'" / "operator script 's'", for messages
+    check: Callable[[], Start]  # runs in the checker thread; raises RequestError
+    motion_id: str | None = None
+    owner: str | None = None
+    needs_token: bool = False  # the owner must hold lap/alive/<owner>
+    exclusive: bool = False  # refused while any motion is accepted (teach)
+    stage: Stage = Stage.CHECKING
+    cancelled: str | None = None  # why, once cancelled (it never starts)
+    started: bool = False
+    settled: bool = False
+    reply: Future[Any] = field(default_factory=Future)
+
+
+@dataclass(frozen=True)
+class Running:
+    """The motion the simulator runs (from its start to its result)."""
+
+    execution_id: str
+    owner: str
+
+
+def owner_refusal(owner: str) -> RequestError:
+    return RequestError(
+        f"owner {owner!r} holds no liveliness token {keys.alive(owner)}", field="owner"
+    )
+
+
+def bound_duration(traj: Trajectory, speed_scale: float, field_name: str) -> None:
+    """Refuse at once what lasts longer than a work cycle (before it waits for a check)."""
+    duration = float(traj.t[-1] - traj.t[0]) / speed_scale
+    if duration > MAX_EXECUTION_S:
+        raise RequestError(
+            f"too long: {duration:.6g} s at speed scale {speed_scale:g}; the robot executes "
+            f"at most {MAX_EXECUTION_S:.0f} s (a work cycle)",
+            field=field_name,
+        )
+
+
 class RobotSim:
     """The service logic around one :class:`Simulator`."""
 
@@ -137,19 +223,32 @@ class RobotSim:
         self._state = svc.publisher(keys.ROBOT_STATE, RobotState)
         self._rec: rr.RecordingStream | None = None
         self._rerun_buf: list[tuple[float, np.ndarray, np.ndarray, float, bool]] = []
+        self._script: WrenchSource | None = None
+        #: the arm's joints, copied by the stepping thread every few steps (seeds the checks)
+        self._q_now = sim.data.qpos[:7].copy()
+        #: execution id -> why it was stopped, for its ExecutionResult (stepping thread)
+        self._stop_reasons: dict[str, str] = {}
+        #: set when the stepping thread failed: the process ends with a non-zero exit
+        self.fault: BaseException | None = None
+        # arbitration: everything below is guarded by _lock, held briefly, never blocking
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()  # names holding lap/alive/<name>
+        self._jobs: list[Job] = []  # accepted, not started, not settled
+        self._running: Running | None = None
+        self._checks: queue.Queue[Job | None] = queue.Queue()
+        # the owners' tokens first (those alive before robot-sim started are reported
+        # too), then the keys that need them
+        svc.watch_alive(keys.ALIVE_ALL, self._on_alive, history=True)
         svc.queryable(keys.ROBOT_MODE, ModeRequest, self.on_mode)
         svc.queryable(keys.ROBOT_EXECUTE, ExecuteRequest, self.on_execute)
         svc.queryable(keys.ROBOT_STOP, StopRequest, self.on_stop, allow_empty=True)
         svc.queryable(keys.ROBOT_RECORD, RecordRequest, self.on_record)
         svc.subscribe(keys.OPERATOR_WRENCH, OperatorWrench, self.on_wrench)
         svc.queryable(keys.OPERATOR_SCRIPT, OperatorScript, self.on_script)
-        self._script: WrenchSource | None = None
-        #: execution id -> the service whose liveliness it depends on (ExecuteRequest.owner)
-        self._owners: dict[str, str] = {}
-        #: execution id -> why it was stopped, for its ExecutionResult
-        self._stop_reasons: dict[str, str] = {}
-        svc.watch_alive(keys.ALIVE_ALL, self._on_alive)
         self._thread = threading.Thread(target=self._loop, name="robot-sim:step", daemon=True)
+        self._checker = threading.Thread(
+            target=self._check_loop, name="robot-sim:check", daemon=True
+        )
         #: a mujoco.viewer handle, synced from the stepping thread (``--viewer``)
         self.viewer: Any = None
 
@@ -161,20 +260,156 @@ class RobotSim:
                 self._rec = recording.open_recording("robot-sim")
             except OSError as exc:
                 log.warning("no Rerun recording: %s", exc)
+        self._checker.start()
         self._thread.start()
 
     def join(self, timeout: float = 5.0) -> None:
+        self._checks.put(None)
         self._thread.join(timeout)
+        self._checker.join(timeout)
         if self._rec is not None:
             self._flush_rerun()
             recording.close_recording(self._rec)
             self._rec = None
 
-    def _call(self, fn: Callable[[], Any]) -> Any:
-        """Run ``fn`` in the stepping thread between two steps; return its result."""
+    def _call(self, fn: Callable[[], Any], timeout: float = COMMAND_TIMEOUT_S) -> Any:
+        """Run ``fn`` in the stepping thread between two steps; return its result.
+
+        A command the stepping thread has not taken within ``timeout`` is withdrawn (it
+        never runs after its caller gave up); one it has taken is waited for."""
         fut: Future[Any] = Future()
         self._commands.put((fn, fut))
-        return fut.result(timeout=COMMAND_TIMEOUT_S)
+        try:
+            return fut.result(timeout)
+        except TimeoutError:
+            if not fut.cancel():  # it is running now: its outcome is the answer
+                return fut.result()
+            raise RequestError(
+                f"robot-sim's control loop did not take the command within {timeout:g} s; "
+                "nothing was done",
+                code=ErrorCode.BUSY,
+            ) from None
+
+    # ----------------------------------------------------------- arbitration
+
+    def _accepted(self) -> list[tuple[str, str, Stage, Job | None]]:
+        """(execution id, owner, stage, job) of every accepted motion (under the lock)."""
+        out: list[tuple[str, str, Stage, Job | None]] = []
+        if self._running is not None:
+            out.append((self._running.execution_id, self._running.owner, Stage.RUNNING, None))
+        for job in self._jobs:
+            if job.motion_id is not None and job.owner is not None:
+                out.append((job.motion_id, job.owner, job.stage, job))
+        return out
+
+    def _admit(self, job: Job, preempt: bool = False) -> Future[Any]:
+        """Accept ``job`` or refuse it (RequestError); queue its check. Never blocks."""
+        with self._lock:
+            if job.needs_token and job.owner is not None and job.owner not in self._alive:
+                raise owner_refusal(job.owner)
+            replaced: list[Job] = []
+            for motion_id, owner, stage, other in self._accepted():
+                if job.motion_id is not None and motion_id == job.motion_id:
+                    raise RequestError(
+                        f"execution {motion_id!r} is already {stage}; a new motion needs a "
+                        "new execution_id",
+                        field="execution_id",
+                    )
+                if job.motion_id is not None and preempt and owner == job.owner:
+                    if other is not None:
+                        replaced.append(other)
+                    continue
+                if job.motion_id is not None or job.exclusive:
+                    raise RequestError(
+                        f"busy: execution {motion_id!r} of owner {owner!r} is {stage}",
+                        code=ErrorCode.BUSY,
+                    )
+            waiting = sum(1 for j in self._jobs if j.stage == Stage.CHECKING)
+            if waiting >= CHECK_QUEUE:
+                raise RequestError(
+                    f"busy: {waiting} requests are waiting for their trajectory check; retry later",
+                    code=ErrorCode.BUSY,
+                )
+            why = f"replaced by {job.motion_id!r} of the same owner before it started"
+            for other in replaced:
+                other.cancelled = why
+                self._jobs.remove(other)
+            self._jobs.append(job)
+            self._checks.put(job)
+        self._finish_cancelled(replaced, why)
+        return job.reply
+
+    def _cancel_where(self, which: Callable[[Job], bool], why: str) -> list[Job]:
+        """Mark the accepted, not started requests ``which`` selects as cancelled (under the
+        lock: from now on none of them can start); :meth:`_finish_cancelled` settles them."""
+        with self._lock:
+            gone = [j for j in self._jobs if which(j)]
+            for job in gone:
+                job.cancelled = why
+                self._jobs.remove(job)
+        return gone
+
+    def _finish_cancelled(self, jobs: list[Job], why: str) -> None:
+        """Answer cancelled requests and publish their motions' results (any thread but
+        Zenoh's)."""
+        for job in jobs:
+            self._settle(job, error=RequestError(f"{job.what} was cancelled before it "
+                                                 f"started: {why}"))  # fmt: skip
+            if job.motion_id is not None:
+                self._publish_result(
+                    ExecutionResult(execution_id=job.motion_id, status="cancelled", message=why)
+                )
+                log.warning("%s cancelled before it started: %s", job.what, why)
+
+    def _settle(
+        self, job: Job, reply: BaseModel | None = None, error: BaseException | None = None
+    ) -> None:
+        """Complete ``job``'s deferred reply, once (later calls are ignored)."""
+        with self._lock:
+            if job.settled:
+                return
+            job.settled = True
+            if job in self._jobs:
+                self._jobs.remove(job)
+        if error is not None:
+            job.reply.set_exception(error)
+        else:
+            job.reply.set_result(reply)
+
+    def _take(self, job: Job) -> bool:
+        """At its start (stepping thread, under the lock): may ``job`` start? Marks it
+        started; False if it was cancelled or settled meanwhile."""
+        if job.cancelled is not None or job.settled or job.started:
+            return False
+        job.started = True
+        if job in self._jobs:
+            self._jobs.remove(job)
+        return True
+
+    # ----------------------------------------------------------- the checker
+
+    def _check_loop(self) -> None:
+        """Check the queued requests one at a time; hand each checked one to the stepping
+        thread and settle its reply with what starting it gave."""
+        while True:
+            job = self._checks.get()
+            if job is None:
+                return
+            with self._lock:
+                if job.cancelled is not None or job.settled:
+                    continue  # settled by whoever cancelled it
+            try:
+                start = job.check()
+                with self._lock:
+                    if job.cancelled is not None or job.settled:
+                        continue
+                    job.stage = Stage.QUEUED
+                reply = self._call(start)
+            except Exception as exc:  # noqa: BLE001 - handed to the reply: a RequestError is answered with its code, anything else is logged with its traceback and answered "internal"
+                self._settle(job, error=exc)
+                continue
+            if reply is not None:
+                self._settle(job, reply)
 
     # ----------------------------------------------------------- handlers
 
@@ -192,7 +427,7 @@ class RobotSim:
             changes["impedance_speed"] = req.speed_scale
         try:
             new_control = replace(control, **changes) if changes else control
-        except ValueError as exc:
+        except ValueError as exc:  # ControlConfig names the bad value
             raise RequestError(str(exc)) from None
 
         def apply() -> Mode:
@@ -205,46 +440,98 @@ class RobotSim:
         previous = self._call(apply)
         return ModeReply(mode=req.mode, previous=MODE_NAMES[previous])
 
-    def on_execute(self, req: ExecuteRequest) -> ExecuteReply:
+    def on_execute(self, req: ExecuteRequest) -> Future[Any]:
+        """Arbitrate at once; the reply follows when the motion has started (or failed)."""
         if req.mode == RobotMode.FREE_DRIVE:  # nothing follows a reference in free-drive
             raise RequestError(
                 "a trajectory cannot be executed in free-drive; use position or impedance",
                 field="mode",
             )
         traj = req.trajectory.trajectory
-        q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
-        try:
-            t, y = self.sim.check_trajectory(traj.t, traj.y, req.speed_scale, q_start=q_now)
-        except TrajectoryRejected as exc:
-            raise RequestError(f"trajectory rejected: {exc}", field="trajectory") from None
+        bound_duration(traj, req.speed_scale, "trajectory")
         mode = MODES[req.mode]
+        eid = req.execution_id
 
-        def start() -> float:
-            if self.sim.mode != mode:
-                self.sim.set_mode(mode)
-            ref = self.sim.execute(t, y, req.execution_id)
-            if req.owner is not None:
-                self._owners[req.execution_id] = req.owner
-            self._log_text(f"execute {req.execution_id} ({ref.duration_s:.2f} s)")
-            return ref.duration_s
+        def check() -> Start:  # checker thread
+            try:
+                t, y = self.sim.check_trajectory(
+                    traj.t, traj.y, req.speed_scale, q_start=self._q_now
+                )
+            except TrajectoryRejected as exc:
+                raise RequestError(f"trajectory rejected: {exc}", field="trajectory") from None
 
-        duration = self._call(start)
-        return ExecuteReply(
-            execution_id=req.execution_id,
-            result_key=keys.robot_execution(req.execution_id),
-            expected_duration_s=duration,
-        )
+            def start() -> ExecuteReply | None:  # stepping thread
+                duration = self._start_motion(job, t, y, mode)
+                if duration is None:
+                    return None
+                return ExecuteReply(execution_id=eid, result_key=keys.robot_execution(eid),
+                                    expected_duration_s=duration)  # fmt: skip
+
+            return start
+
+        job = Job(f"execution {eid!r}", check, motion_id=eid, owner=req.owner, needs_token=True)
+        return self._admit(job, req.preempt)
+
+    def _start_motion(
+        self, job: Job, t: np.ndarray, y: np.ndarray, mode: Mode, hand_off: bool = False
+    ) -> float | None:
+        """Start a checked motion (stepping thread): its duration, s, or None if it was
+        cancelled meanwhile. The owner's token is checked again here: nothing starts that
+        its owner no longer wants. ``hand_off``: the simulated operator lets go first."""
+        assert job.motion_id is not None and job.owner is not None
+        previous: Running | None = None
+        lost: str | None = None
+        with self._lock:
+            if not self._take(job):
+                return None
+            if job.needs_token and job.owner not in self._alive:
+                job.cancelled = lost = f"owner {job.owner!r} went away before it started"
+            else:
+                previous = self._running
+                self._running = Running(job.motion_id, job.owner)
+        if lost is not None:
+            self._finish_cancelled([job], lost)
+            return None
+        if previous is not None:  # the same owner's motion, pre-empted
+            self._stop_reasons[previous.execution_id] = f"pre-empted by {job.motion_id!r}"
+        if hand_off:
+            self._release_hand()
+        before = self.sim.mode
+        if before != mode:
+            self.sim.set_mode(mode)
+        try:
+            ref = self.sim.execute(t, y, job.motion_id)
+        except TrajectoryRejected as exc:  # planned from where the arm is now, and refused
+            if before != mode:
+                self.sim.set_mode(before)
+            if previous is not None:
+                self._stop_reasons.pop(previous.execution_id, None)
+            with self._lock:
+                self._running = previous
+            raise RequestError(f"trajectory rejected at its start: {exc}",
+                               field="trajectory") from None  # fmt: skip
+        self._log_text(f"execute {job.motion_id} of {job.owner} ({ref.duration_s:.2f} s)")
+        return ref.duration_s
 
     def on_stop(self, req: StopRequest) -> StopReply:
-        def stop() -> tuple[bool, str | None]:
-            ref = self.sim.reference
-            stopped = self.sim.stop()
-            if stopped:
-                self._log_text(f"stop ({req.reason or 'requested'})", "WARN")
-            return stopped, ref.execution_id if (ref is not None and stopped) else None
+        """Always wins: cancels every accepted request that has not started (at once, under
+        the lock), then decelerates the running motion to a hold."""
+        why = f"stop ({req.reason or 'requested'})"
+        cancelled = self._cancel_where(lambda _job: True, why)
+        self._finish_cancelled(cancelled, why)
 
-        stopped, execution_id = self._call(stop)
-        return StopReply(stopped=stopped, execution_id=execution_id)
+        def stop() -> str | None:
+            ref = self.sim.reference
+            if ref is None or not self.sim.stop():
+                return None
+            self._stop_reasons.setdefault(ref.execution_id, why)
+            self._log_text(why, "WARN")
+            return ref.execution_id
+
+        running = self._call(stop)
+        ids = tuple(j.motion_id for j in cancelled if j.motion_id is not None)
+        return StopReply(stopped=running is not None or bool(ids), execution_id=running,
+                         cancelled=ids)  # fmt: skip
 
     def on_record(self, req: RecordRequest) -> RecordReply:
         def record() -> RecordReply:
@@ -265,74 +552,94 @@ class RobotSim:
         result: RecordReply = self._call(record)
         return result
 
-    def on_script(self, req: OperatorScript) -> OperatorScriptReply:
-        """Give the simulated operator a path to teach or to correct toward (or cancel)."""
-        try:
-            config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
-        except ValueError as exc:
-            raise RequestError(str(exc)) from None
-        path = None if req.path is None else req.path.trajectory
-        if path is not None and path.dims != 3:
+    def on_script(self, req: OperatorScript) -> OperatorScriptReply | Future[Any]:
+        """Give the simulated operator a path to teach or to correct toward (or cancel).
+
+        The hand never moves the arm behind a motion's back: ``place`` is a motion (owner
+        :data:`OPERATOR_OWNER`, refused ``busy`` while another is accepted) and ``teach``
+        is refused while any motion is accepted. ``correct`` pushes only while the robot
+        is in impedance mode, which the motion's owner chooses; ``cancel`` (let go) is
+        always allowed."""
+        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        if req.kind == "cancel" or req.path is None:
+
+            def let_go() -> OperatorScriptReply:
+                self._release_hand()
+                self._log_text(f"operator script {req.script_id}: cancelled")
+                return OperatorScriptReply(script_id=req.script_id, starts_at_s=self.sim.time)
+
+            reply: OperatorScriptReply = self._call(let_go)
+            return reply
+        path = req.path.trajectory
+        if path.dims != 3:
             raise RequestError(f"the path must be 3-D, got {path.dims} columns", field="path")
-        if req.kind == "place" and path is not None:
+        bound_duration(path, 1.0, "path")
+        if req.kind == "place":
             return self._place(req.script_id, path)
-        if path is not None:  # the hand takes the arm along it: the robot's checks apply
-            q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
+
+        def check() -> Start:  # checker thread: the hand takes the arm along it
             try:
-                self.sim.check_trajectory(path.t, path.y, q_start=q_now, approach=False)
+                self.sim.check_trajectory(path.t, path.y, q_start=self._q_now, approach=False)
             except TrajectoryRejected as exc:
                 raise RequestError(f"path rejected: {exc}", field="path") from None
+            return install
 
-        def install() -> OperatorScriptReply:
+        def install() -> OperatorScriptReply | None:  # stepping thread
+            with self._lock:
+                if job.exclusive and (busy := self._accepted()):
+                    motion_id, owner, stage, _ = busy[0]
+                    raise RequestError(
+                        f"busy: execution {motion_id!r} of owner {owner!r} is {stage}",
+                        code=ErrorCode.BUSY,
+                    )
+                if not self._take(job):
+                    return None
             self._release_hand()
             now = self.sim.time
-            if req.kind == "cancel" or path is None:
-                self._log_text(f"operator script {req.script_id}: cancelled")
-                return OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
             if req.kind == "teach":
                 t0 = now + req.start_in_s
                 end = t0 + path.duration_s
                 hand: WrenchSource = SimulatedOperator(
                     path_target(path.t, path.y, t0), now, end + config.onset_s, config
                 ).wrench
-                reply = OperatorScriptReply(script_id=req.script_id, starts_at_s=t0, ends_at_s=end)
+                out = OperatorScriptReply(script_id=req.script_id, starts_at_s=t0, ends_at_s=end)
             else:
                 target = path_target(path.t, path.y)
                 hand = CorrectingHand(self.sim, lambda s: target(s), config)  # type: ignore[arg-type, return-value]
-                reply = OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
+                out = OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
             self._script = hand
             self.sim.wrench_sources.append(hand)
             self._log_text(f"operator script {req.script_id}: {req.kind}")
-            return reply
+            return out
 
-        result: OperatorScriptReply = self._call(install)
-        return result
+        job = Job(f"operator script {req.script_id!r}", check, exclusive=req.kind == "teach")
+        return self._admit(job)
 
-    def _place(self, script_id: str, path: Trajectory) -> OperatorScriptReply:
+    def _place(self, script_id: str, path: Trajectory) -> Future[Any]:
         """The operator puts the tool at ``path``'s first point: an approach in position
         mode (the hand guiding the arm there), then a short hold, as execution
-        ``script_id``."""
+        ``script_id`` of owner :data:`OPERATOR_OWNER`."""
         hold_t = np.linspace(0.0, 0.5, 26)
         hold_y = np.repeat(path.y[:1], hold_t.size, axis=0)
-        q_now = self._call(lambda: self.sim.data.qpos[:7].copy())
-        try:
-            t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=q_now)
-        except TrajectoryRejected as exc:
-            raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
 
-        def start() -> OperatorScriptReply:
-            self._release_hand()
-            if self.sim.mode != Mode.POSITION:
-                self.sim.set_mode(Mode.POSITION)
-            now = self.sim.time
-            ref = self.sim.execute(t, y, script_id)
-            self._log_text(f"operator script {script_id}: place ({ref.duration_s:.2f} s)")
-            return OperatorScriptReply(
-                script_id=script_id, starts_at_s=now, ends_at_s=now + ref.duration_s
-            )
+        def check() -> Start:  # checker thread
+            try:
+                t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=self._q_now)
+            except TrajectoryRejected as exc:
+                raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
 
-        result: OperatorScriptReply = self._call(start)
-        return result
+            def start() -> OperatorScriptReply | None:  # stepping thread
+                now = self.sim.time
+                duration = self._start_motion(job, t, y, Mode.POSITION, hand_off=True)
+                if duration is None:
+                    return None
+                return OperatorScriptReply(script_id=script_id, starts_at_s=now,
+                                           ends_at_s=now + duration)  # fmt: skip
+
+            return start
+
+        job = Job(f"execution {script_id!r}", check, motion_id=script_id, owner=OPERATOR_OWNER)
+        return self._admit(job)
 
     def _release_hand(self) -> None:
         """The simulated operator lets go (stepping thread)."""
@@ -343,25 +650,42 @@ class RobotSim:
     def on_wrench(self, msg: OperatorWrench, _key: str) -> None:
         self.wrench.update(msg)
 
-    def _on_alive(self, gone: str, alive: bool) -> None:  # zenoh thread: hand over, never block
+    def _on_alive(self, name: str, alive: bool) -> None:  # zenoh thread: never block
         if alive:
+            with self._lock:
+                self._alive.add(name)
             return
+        with self._lock:
+            self._alive.discard(name)
+        why = f"owner {name!r} went away (crashed or lost its connection)"
+        # from here on none of its accepted motions can start
+        gone = self._cancel_where(lambda job: job.owner == name, why)
 
-        def stop_if_owned() -> None:
-            ref = self.sim.reference
-            if ref is None or self._owners.get(ref.execution_id) != gone:
+        def stop_what_it_owns() -> None:  # stepping thread
+            self._finish_cancelled(gone, why)
+            with self._lock:
+                running = self._running
+            if running is None or running.owner != name or not self.sim.stop():
                 return
-            if self.sim.stop():
-                why = f"{gone} went away (crashed or lost its connection): stopped and holding"
-                self._stop_reasons[ref.execution_id] = why
-                log.warning("execution %s: %s", ref.execution_id, why)
-                self._log_text(f"stop: {why}", "WARN")
+            self._stop_reasons.setdefault(running.execution_id, f"{why}: stopped and holding")
+            log.warning("execution %s: %s", running.execution_id, why)
+            self._log_text(f"stop: {why}", "WARN")
 
-        self._commands.put((stop_if_owned, Future()))
+        self._commands.put((stop_what_it_owns, Future()))
 
     # ----------------------------------------------------------- stepping
 
     def _loop(self) -> None:
+        try:
+            self._step_loop()
+        except BaseException as exc:  # a fault of the control loop: the process must end
+            log.critical("robot-sim's stepping thread failed; ending the process", exc_info=exc)
+            self.fault = exc
+            self.svc.stop()
+        finally:
+            self._drain_commands()
+
+    def _step_loop(self) -> None:
         sim, opts = self.sim, self.options
         state_every = max(1, round(1.0 / (opts.state_hz * sim.dt)))
         rerun_every = max(1, round(1.0 / (opts.rerun_hz * sim.dt)))
@@ -369,39 +693,55 @@ class RobotSim:
         start_wall = time.monotonic()
         start_sim = sim.time
         steps = 0
-        try:
-            while not self.svc.stopping:
-                self._run_commands()
-                for _ in range(batch):
-                    sim.step()
-                    steps += 1
-                    if steps % state_every == 0:
-                        self._publish_state()
-                    if steps % rerun_every == 0 and self._rec is not None:
-                        self._buffer_rerun()
-                self._watchdog()
-                self._publish_results()
-                if self.viewer is not None and steps % 16 == 0:
-                    self.viewer.sync()
-                if opts.realtime:
-                    ahead = (sim.time - start_sim) - (time.monotonic() - start_wall)
-                    if ahead > 0:
-                        time.sleep(ahead)
-                    elif ahead < -0.5:  # fell behind (loaded machine): do not try to catch up
-                        start_wall = time.monotonic() - (sim.time - start_sim)
-        finally:
-            self._run_commands()  # answer what is pending rather than time it out
+        while not self.svc.stopping:
+            self._run_commands()
+            for _ in range(batch):
+                sim.step()
+                steps += 1
+                if steps % state_every == 0:
+                    self._publish_state()
+                if steps % rerun_every == 0 and self._rec is not None:
+                    self._buffer_rerun()
+            self._q_now = sim.data.qpos[:7].copy()
+            self._watchdog()
+            self._publish_results()
+            if self.viewer is not None and steps % 16 == 0:
+                self.viewer.sync()
+            if opts.realtime:
+                ahead = (sim.time - start_sim) - (time.monotonic() - start_wall)
+                if ahead > 0:
+                    time.sleep(ahead)
+                elif ahead < -0.5:  # fell behind (loaded machine): do not try to catch up
+                    start_wall = time.monotonic() - (sim.time - start_sim)
 
     def _run_commands(self) -> None:
+        """Run what the handlers handed over. A RequestError is the caller's answer; any
+        other exception is a fault of the robot: the caller is told, and it ends the loop."""
         while True:
             try:
                 fn, fut = self._commands.get_nowait()
             except queue.Empty:
                 return
+            if not fut.set_running_or_notify_cancel():
+                continue  # withdrawn by a caller that gave up: never run late
             try:
                 fut.set_result(fn())
-            except (RequestError, ValueError) as exc:
+            except RequestError as exc:
                 fut.set_exception(exc)
+            except BaseException as exc:
+                fut.set_exception(exc)
+                raise
+
+    def _drain_commands(self) -> None:
+        """The loop has ended: what is still queued is answered, not run."""
+        while True:
+            try:
+                _, fut = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(RequestError("robot-sim is shutting down; nothing was done",
+                                               code=ErrorCode.BUSY))  # fmt: skip
 
     def _watchdog(self) -> None:
         """Hold position when a streamed wrench goes quiet in free-drive."""
@@ -448,24 +788,30 @@ class RobotSim:
         while self.sim.finished:
             done = self.sim.finished.pop(0)
             executed = to_msg(done.executed) if done.executed.t.size >= 2 else None
-            self._owners.pop(done.execution_id, None)
-            result = ExecutionResult(
-                execution_id=done.execution_id,
-                status=done.status,
-                message=self._stop_reasons.pop(done.execution_id, ""),
-                executed=executed,
+            with self._lock:
+                if self._running is not None and self._running.execution_id == done.execution_id:
+                    self._running = None
+            self._publish_result(
+                ExecutionResult(
+                    execution_id=done.execution_id,
+                    status=done.status,
+                    message=self._stop_reasons.pop(done.execution_id, ""),
+                    executed=executed,
+                )
             )
-            key = keys.robot_execution(done.execution_id)
-            qos = keys.qos_for(key)
-            self.svc.session.put(
-                key,
-                msgs.encode(result),
-                encoding=msgs.encoding_of(ExecutionResult),
-                congestion_control=qos.congestion,
-                priority=qos.priority,
-            )
-            self.svc.counters.inc(keys.ROBOT_EXECUTION_ALL, "published")
-            self._log_text(f"execution {done.execution_id} {done.status}")
+
+    def _publish_result(self, result: ExecutionResult) -> None:
+        key = keys.robot_execution(result.execution_id)
+        qos = keys.qos_for(key)
+        self.svc.session.put(
+            key,
+            msgs.encode(result),
+            encoding=msgs.encoding_of(ExecutionResult),
+            congestion_control=qos.congestion,
+            priority=qos.priority,
+        )
+        self.svc.counters.inc(keys.ROBOT_EXECUTION_ALL, "published")
+        self._log_text(f"execution {result.execution_id} {result.status}")
 
     # ----------------------------------------------------------- rerun
 

@@ -23,13 +23,19 @@ from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
 REPO = Path(__file__).resolve().parents[2]
 
 
+#: The owner this test's motions name; the test session holds its liveliness token.
+OWNER = "test-robot-client"
+
+
 @pytest.fixture(scope="module")
 def session(router: Router) -> Iterator[zenoh.Session]:
     s = zenoh.open(client_config([router.endpoint], env={}))
+    token = s.liveliness().declare_token(keys.alive(OWNER))
     try:
         yield s
     finally:
-        s.close()
+        token.undeclare()  # type: ignore[no-untyped-call]
+        s.close()  # type: ignore[no-untyped-call]
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +131,9 @@ def test_execute_the_eight_and_receive_what_the_robot_did(
     robot: subprocess.Popen[bytes], session: zenoh.Session
 ) -> None:
     demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=200.0))
-    req = m.ExecuteRequest(execution_id="eight-1", trajectory=m.TrajectoryMsg.from_trajectory(demo))
+    req = m.ExecuteRequest(
+        execution_id="eight-1", trajectory=m.TrajectoryMsg.from_trajectory(demo), owner=OWNER
+    )
     reply = request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
     assert reply.result_key == keys.robot_execution("eight-1")
     result = _wait_result(session, reply.result_key, timeout=60)
@@ -177,12 +185,15 @@ def test_trajectories_outside_the_workspace_are_rejected_with_the_reason(
         request(
             session,
             keys.ROBOT_EXECUTE,
-            m.ExecuteRequest(execution_id="far", trajectory=bad),
+            m.ExecuteRequest(execution_id="far", trajectory=bad, owner=OWNER),
             m.ExecuteReply,
             timeout=30,
         )
     fast = m.ExecuteRequest(
-        execution_id="fast", trajectory=m.TrajectoryMsg.from_trajectory(demo), speed_scale=4.0
+        execution_id="fast",
+        trajectory=m.TrajectoryMsg.from_trajectory(demo),
+        speed_scale=4.0,
+        owner=OWNER,
     )
     with pytest.raises(RemoteError, match="would move at"):
         request(session, keys.ROBOT_EXECUTE, fast, m.ExecuteReply, timeout=30)
@@ -212,14 +223,18 @@ def test_stop_decelerates_and_reports_a_stopped_execution(
     robot: subprocess.Popen[bytes], session: zenoh.Session
 ) -> None:
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=100.0))
-    req = m.ExecuteRequest(execution_id="to-stop", trajectory=m.TrajectoryMsg.from_trajectory(demo))
+    req = m.ExecuteRequest(
+        execution_id="to-stop", trajectory=m.TrajectoryMsg.from_trajectory(demo), owner=OWNER
+    )
     reply = request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
     time.sleep(0.3)
     stop = request(session, keys.ROBOT_STOP, m.StopRequest(reason="test"), m.StopReply)
     assert stop.stopped
     assert stop.execution_id == "to-stop"
+    assert stop.cancelled == ()
     result = _wait_result(session, reply.result_key, timeout=10)
     assert result.status == "stopped"
+    assert result.message == "stop (test)"
 
 
 def test_the_operator_places_the_tool_at_a_path_s_start(
@@ -249,7 +264,9 @@ def test_the_operator_places_the_tool_at_a_path_s_start(
     assert np.linalg.norm(np.array(states.latest().ee_position) - start) < 1e-3
     assert states.latest().mode == m.RobotMode.POSITION
     # executing in free-drive would do nothing: refused, naming the field
-    free = m.ExecuteRequest(execution_id="free", trajectory=path, mode=m.RobotMode.FREE_DRIVE)
+    free = m.ExecuteRequest(
+        execution_id="free", trajectory=path, mode=m.RobotMode.FREE_DRIVE, owner=OWNER
+    )
     with pytest.raises(RemoteError, match="free-drive") as err:
         request(session, keys.ROBOT_EXECUTE, free, m.ExecuteReply)
     assert err.value.reply.field == "mode"
@@ -353,7 +370,7 @@ def test_the_simulated_operator_corrects_an_execution_by_script(
     )
     request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
     req = m.ExecuteRequest(
-        execution_id="corrected", trajectory=m.TrajectoryMsg.from_trajectory(demo)
+        execution_id="corrected", trajectory=m.TrajectoryMsg.from_trajectory(demo), owner=OWNER
     )
     got: list[m.ExecutionResult] = []
     sub = session.declare_subscriber(
