@@ -404,9 +404,7 @@ class Service:
         def on_sample(sample: zenoh.Sample) -> None:
             on_change(keys.last_chunk(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
 
-        sub = self.session.liveliness().declare_subscriber(
-            key, _direct(on_sample), history=history
-        )
+        sub = self.session.liveliness().declare_subscriber(key, _direct(on_sample), history=history)
         self._add(_Entity(key, sub.undeclare))
 
     def publisher(
