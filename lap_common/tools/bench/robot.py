@@ -100,6 +100,8 @@ def rtf_unpaced() -> dict[str, float]:
         try:
             wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
             with zenoh.open(client_config([router.endpoint], env={})) as client:
+                # the motion's owner ("bench") holds its token, as robot-sim requires
+                token = client.liveliness().declare_token(keys.alive("bench"))
                 states: list[tuple[float, float]] = []
                 done: list[float] = []
                 sub = client.declare_subscriber(
@@ -122,6 +124,7 @@ def rtf_unpaced() -> dict[str, float]:
                     time.sleep(0.01)
                 res.undeclare()  # type: ignore[no-untyped-call]
                 sub.undeclare()  # type: ignore[no-untyped-call]
+                token.undeclare()  # type: ignore[no-untyped-call]
         finally:
             stop(proc)
     run = [s for s in states if t0 <= s[0] <= (done[0] if done else np.inf)]

@@ -1391,51 +1391,54 @@ def run_fuzz(
     the pause before the services' memory is read at the end.
     """
     t_start = time.monotonic()
-    before = {n: _status(session, n) for n in services}
-    pids: dict[str, int | None] = {n: (s.pid if s else None) for n, s in before.items()}
-    restarts: dict[str, list[int]] = {n: [] for n in services}
-    reports: list[KeyReport] = []
-    for target in targets(services, tag=tag):
-        if only is not None and target.name not in only:
-            continue
-        t0 = time.monotonic()
-        cs = cases_for(target, seed=seed, per_key=per_key, tag=tag)
-        rep = KeyReport(target.name, target.key, target.kind, target.consumers,
-                        schema_valid=cs.schema_valid)  # fmt: skip
-        for case in cs.cases:
-            if case_filter is not None and not case_filter(case):
+    # the owner the execute cases name holds its token: robot-sim refuses an owner without
+    # one before anything else, and each case must reach the check it is about
+    with session.liveliness().declare_token(keys.alive(FUZZ_OWNER)):
+        before = {n: _status(session, n) for n in services}
+        pids: dict[str, int | None] = {n: (s.pid if s else None) for n, s in before.items()}
+        restarts: dict[str, list[int]] = {n: [] for n in services}
+        reports: list[KeyReport] = []
+        for target in targets(services, tag=tag):
+            if only is not None and target.name not in only:
                 continue
-            if target.kind == "query":
-                res = _send_query(session, target, case)
-            else:
-                res = _send_sample(session, target, case, settle_s)
-            rep.results.append(res)
-        for name in target.consumers or tuple(services):
-            st = _status(session, name) or _wait_back(session, name, restart_timeout_s)
-            if st is None:
-                rep.crashed.append(name)  # gone, and not back
-            elif st.pid != pids.get(name):
-                rep.crashed.append(name)  # a new process: the old one died
-                restarts[name].append(st.pid)
-                pids[name] = st.pid
-            rep.rss_after[name] = None if st is None else st.rss_bytes
-        rep.seconds = time.monotonic() - t0
-        reports.append(rep)
-        if progress is not None:
-            s = rep.summary()
-            progress(f"{rep.concrete_key}: {s['cases']} cases, {s['errors']} errors, "
-                     f"{s['rejected']} rejected, {s['accepted']} accepted, "
-                     f"{s['justified']} justified, {s['silent']} silent, {s['unnamed']} "
-                     f"unnamed, {s['crashes']} crashes, {rep.seconds:.1f} s")  # fmt: skip
-    time.sleep(settle_after_s)  # let transient buffers of the last cases go
-    health: list[ServiceHealth] = []
-    for name in services:
-        after = _status(session, name)
-        b = before[name]
-        health.append(ServiceHealth(
-            name, None if b is None else b.pid, None if after is None else after.pid,
-            None if b is None else b.rss_bytes, None if after is None else after.rss_bytes,
-            None if b is None else b.peak_rss_bytes,
-            None if after is None else after.peak_rss_bytes, restarts[name],
-        ))  # fmt: skip
-    return FuzzReport(seed, per_key, reports, health, time.monotonic() - t_start)
+            t0 = time.monotonic()
+            cs = cases_for(target, seed=seed, per_key=per_key, tag=tag)
+            rep = KeyReport(target.name, target.key, target.kind, target.consumers,
+                            schema_valid=cs.schema_valid)  # fmt: skip
+            for case in cs.cases:
+                if case_filter is not None and not case_filter(case):
+                    continue
+                if target.kind == "query":
+                    res = _send_query(session, target, case)
+                else:
+                    res = _send_sample(session, target, case, settle_s)
+                rep.results.append(res)
+            for name in target.consumers or tuple(services):
+                st = _status(session, name) or _wait_back(session, name, restart_timeout_s)
+                if st is None:
+                    rep.crashed.append(name)  # gone, and not back
+                elif st.pid != pids.get(name):
+                    rep.crashed.append(name)  # a new process: the old one died
+                    restarts[name].append(st.pid)
+                    pids[name] = st.pid
+                rep.rss_after[name] = None if st is None else st.rss_bytes
+            rep.seconds = time.monotonic() - t0
+            reports.append(rep)
+            if progress is not None:
+                s = rep.summary()
+                progress(f"{rep.concrete_key}: {s['cases']} cases, {s['errors']} errors, "
+                         f"{s['rejected']} rejected, {s['accepted']} accepted, "
+                         f"{s['justified']} justified, {s['silent']} silent, {s['unnamed']} "
+                         f"unnamed, {s['crashes']} crashes, {rep.seconds:.1f} s")  # fmt: skip
+        time.sleep(settle_after_s)  # let transient buffers of the last cases go
+        health: list[ServiceHealth] = []
+        for name in services:
+            after = _status(session, name)
+            b = before[name]
+            health.append(ServiceHealth(
+                name, None if b is None else b.pid, None if after is None else after.pid,
+                None if b is None else b.rss_bytes, None if after is None else after.rss_bytes,
+                None if b is None else b.peak_rss_bytes,
+                None if after is None else after.peak_rss_bytes, restarts[name],
+            ))  # fmt: skip
+        return FuzzReport(seed, per_key, reports, health, time.monotonic() - t_start)
