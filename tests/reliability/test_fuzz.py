@@ -129,11 +129,10 @@ def test_a_production_run_at_margin_1_stays_within_what_the_robot_accepts(
     traj = m.TrajectoryMsg.from_trajectory(demo)
     fast = m.ExecuteRequest(execution_id="limits-fast", trajectory=traj, speed_scale=6.0,
                             owner=fuzz.FUZZ_OWNER)  # fmt: skip
-    with (
-        client.liveliness().declare_token(keys.alive(fuzz.FUZZ_OWNER)),
-        pytest.raises(RemoteError, match="would move at") as err,
-    ):
-        request(client, keys.ROBOT_EXECUTE, fast, m.ExecuteReply, timeout=60)
+    with client.liveliness().declare_token(keys.alive(fuzz.FUZZ_OWNER)):  # the owner's
+        time.sleep(0.3)  # robot-sim sees the token
+        with pytest.raises(RemoteError, match="would move at") as err:
+            request(client, keys.ROBOT_EXECUTE, fast, m.ExecuteReply, timeout=60)
     assert err.value.reply.field == "trajectory"
 
 
