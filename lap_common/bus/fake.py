@@ -383,7 +383,12 @@ class FakeService:
         """Publish bytes as they are (a test sending garbage)."""
         self.bus._publish(key, data)
 
-    def watch_alive(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+    def watch_alive(
+        self, key: str, on_change: Callable[[str, bool], None], *, history: bool = True
+    ) -> None:
+        """As :meth:`Service.watch_alive`; the tokens present are always reported (the
+        fake's watch has history whatever ``history`` says)."""
+        del history
         self.bus._watch(key, on_change)
 
     # ---------------------------------------------------------- client side

@@ -40,7 +40,6 @@ import rerun as rr
 from pydantic import BaseModel
 
 from lap_common.bus import keys, recording
-from lap_common.bus import messages as msgs
 from lap_common.bus.messages import (
     ErrorCode,
     ExecuteReply,
@@ -801,16 +800,7 @@ class RobotSim:
             )
 
     def _publish_result(self, result: ExecutionResult) -> None:
-        key = keys.robot_execution(result.execution_id)
-        qos = keys.qos_for(key)
-        self.svc.session.put(
-            key,
-            msgs.encode(result),
-            encoding=msgs.encoding_of(ExecutionResult),
-            congestion_control=qos.congestion,
-            priority=qos.priority,
-        )
-        self.svc.counters.inc(keys.ROBOT_EXECUTION_ALL, "published")
+        self.svc.put(keys.robot_execution(result.execution_id), result)
         self._log_text(f"execution {result.execution_id} {result.status}")
 
     # ----------------------------------------------------------- rerun
