@@ -1,52 +1,59 @@
 """The simulated robot: MuJoCo physics at 1 kHz and the iiwa's three control modes.
 
-position
-    Stiff Cartesian tracking. A differential IK on the *commanded* joint
-    state (damped least squares, velocity-limited to a margin of the
-    datasheet speeds, clamped to the joint ranges, with a null-space pull to
-    a posture) turns the TCP reference into joint targets; a computed-torque
-    law ``M (ddq_c + Kp e + Kd de) + bias`` tracks them.
-impedance
-    Cartesian impedance ``J^T [K (x_ref - x) + D (v_ref - v); K_r e_R - D_r w]``
-    plus gravity and Coriolis compensation and a null-space posture term; the
-    reference keeps advancing along the trajectory at a reduced speed (the
-    paper: "low speed and stiffness") so the operator can push the arm off it.
-free-drive
-    Gravity and Coriolis compensation and a little joint damping: the arm
-    goes where the hand takes it (teaching the first demonstration).
+:class:`Simulator` composes the parts, each in its own module:
 
-Mode switches are bumpless: the torques of the old and new laws are blended
-over ``switch_blend_s``, and position mode starts its joint targets from the
-measured state, so neither the commanded torque nor the end effector jumps.
+- the model (:mod:`services.robot_sim.model`): the MJCF of the iiwa 14, marker and plate;
+- the control laws (:mod:`services.robot_sim.control`): position (computed torque on a
+  differential IK), Cartesian impedance, free-drive, and the blend between them;
+- the motion (:mod:`services.robot_sim.motion`): the TCP reference, the approach to a
+  path's first point, stop and hand-over decelerations;
+- the recorder (:mod:`services.robot_sim.recorder`): the operator's recordings and each
+  execution's samples;
+- the trajectory checks (here, for now): a path is refused before any motion if the arm
+  cannot follow it within its limits.
+
+One step (``mj_step1`` → control → ``mj_step2``): MuJoCo computes the kinematics, mass
+matrix and bias forces of the current state; the reference advances; the active law
+turns it into torques; MuJoCo integrates. The split lets the control read what
+``mj_step1`` computed instead of computing it again. Mode switches are bumpless: the
+torques of the old and new laws are blended over ``switch_blend_s``, and position mode
+starts its joint targets from the measured state, so neither the commanded torque nor
+the end effector jumps.
 """
 
 from __future__ import annotations
 
-import enum
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
-from lap_common.core.dmp import min_jerk
-from lap_common.robot.iiwa14 import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE
+from lap_common.robot.iiwa14 import JOINT_RANGE, JOINT_SPEED, REACH, SHOULDER, TOOL_DOWN
+from services.robot_sim.control import (
+    FREEDRIVE_NULL_STIFFNESS,
+    ControlConfig,
+    Controller,
+    Mode,
+)
 from services.robot_sim.model import ModelSpec, mjcf
+from services.robot_sim.motion import (
+    APPROACH_DWELL_S,
+    Reference,
+    approach_problem,
+    plan_approach,
+)
+from services.robot_sim.recorder import MAX_RECORDING_S, Finished, Recorder, Recording
 
-#: The tool pointing down (TCP frame axes as columns): the arm's own orientation
-#: when it reaches forward over the plate with A1 = A3 = A5 = A7 = 0.
-TOOL_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
-SHOULDER = np.array([0.0, 0.0, 0.36])
-#: A2→A6 at full stretch, m (datasheet 0.42 + 0.40).
-REACH = 0.82
-#: Free-drive: stiffness of the null-space posture spring, N·m/rad.
-FREEDRIVE_NULL_STIFFNESS = 10.0
+__all__ = [
+    "APPROACH_DWELL_S", "FREEDRIVE_NULL_STIFFNESS", "MAX_RECORDING_S", "TOOL_DOWN",
+    "ControlConfig", "Finished", "Mode", "PhysicsError", "Recording", "Reference",
+    "Simulator", "TrajectoryRejected", "Wrench", "WrenchSource",
+]  # fmt: skip
+
 #: The marker draws while its tip is at most this far above the plate, m.
 DRAWING_GAP_M = 1e-4
-#: After approaching a trajectory's first point the robot waits this long, s.
-APPROACH_DWELL_S = 0.3
 #: The longest trajectory the robot executes (after speed scaling), s.
 MAX_EXECUTION_S = 900.0
 #: The most points the IK check of a trajectory visits (every 20 ms up to 10 minutes).
@@ -54,136 +61,26 @@ MAX_CHECK_POINTS = 30_000
 #: Samples farther than this from the polyline of a trajectory's 20 ms check points are
 #: checked themselves (m): detail below it is left to the controller's speed clamp.
 CHECK_DETAIL_M = 5e-4
-#: A recording keeps at most this long (the first 15 minutes), s: bounded memory.
-MAX_RECORDING_S = 900.0
+#: MuJoCo's warnings that mean the simulation cannot be trusted any more: a full contact
+#: or constraint buffer, NaN/inf/huge positions, velocities, accelerations or controls
+#: (on a bad acceleration MuJoCo resets the arm to its straight-up pose by itself).
+_FATAL_WARNINGS = slice(
+    int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_BADCTRL) + 1
+)
 
 Wrench = tuple[np.ndarray, np.ndarray]
+#: ``source(t, x, v, tool_z, w) -> (force, torque)``: a hand on the tool. The arrays it is
+#: given are the simulator's buffers, valid during the call only.
 WrenchSource = Callable[[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray], Wrench]
-
-
-class Mode(enum.StrEnum):
-    POSITION = "position"
-    IMPEDANCE = "impedance"
-    FREEDRIVE = "freedrive"
 
 
 class TrajectoryRejected(ValueError):  # noqa: N818 - reads as what happened
     """A trajectory the robot must not execute; the message says why."""
 
 
-@dataclass(frozen=True)
-class ControlConfig:
-    """Controller gains and limits, SI units.
-
-    ik_gain_1_s : position-error gain of the differential IK, 1/s
-    joint_bandwidth_hz : of the computed-torque joint tracking
-    velocity_margin : fraction of the datasheet joint speeds the IK may command
-    range_margin_rad : the IK keeps this far inside the joint ranges
-    null_gain_1_s : pull of the redundant joint toward the posture, 1/s
-    stiffness_n_m : impedance-mode translational stiffness, N/m (low: 100..1000)
-    rot_stiffness_nm_rad : impedance-mode rotational stiffness, N·m/rad
-    damping_ratio : impedance-mode damping ratio; apparent_mass_kg : for it
-    impedance_speed : the reference's speed in impedance mode, fraction of normal
-    freedrive_damping_nms_rad : extra joint damping in free-drive
-    switch_blend_s : torque blend on a mode switch, s
-    stop_time_s : deceleration of a stop, s (the robot holds within 0.1 s)
-    rate_time_constant_s : how fast the reference speed follows a change, s
-    """
-
-    ik_gain_1_s: float = 30.0
-    joint_bandwidth_hz: float = 20.0
-    velocity_margin: float = 0.9
-    range_margin_rad: float = 0.05
-    null_gain_1_s: float = 2.0
-    stiffness_n_m: float = 300.0
-    rot_stiffness_nm_rad: float = 40.0
-    damping_ratio: float = 0.8
-    apparent_mass_kg: float = 3.0
-    impedance_speed: float = 0.5
-    freedrive_damping_nms_rad: float = 1.0
-    switch_blend_s: float = 0.05
-    stop_time_s: float = 0.08
-    rate_time_constant_s: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("stiffness_n_m", 1.0, 5000.0),
-            ("impedance_speed", 0.01, 1.0),
-            ("velocity_margin", 0.1, 1.0),
-            ("damping_ratio", 0.05, 3.0),
-            ("stop_time_s", 0.001, 0.1),
-            ("rot_stiffness_nm_rad", 0.0, 300.0),
-        ):
-            value = getattr(self, name)
-            if not lo <= value <= hi:
-                raise ValueError(f"ControlConfig.{name} must be in [{lo}, {hi}], got {value}")
-
-
-@dataclass
-class Reference:
-    """A TCP path being executed: position as a function of path time ``s``."""
-
-    t: np.ndarray  # (n,) s
-    y: np.ndarray  # (n, 3) m
-    execution_id: str
-    speed_scale: float = 1.0
-    #: path time before which the robot is still approaching the first point
-    approach_s: float = 0.0
-    s: float = 0.0
-    rate: float = 1.0
-    stopping: bool = False
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.t[-1])
-
-    @property
-    def done(self) -> bool:
-        return self.s >= self.duration_s
-
-    @property
-    def progress(self) -> float:
-        span = self.duration_s - self.approach_s
-        return float(np.clip((self.s - self.approach_s) / span, 0.0, 1.0)) if span > 0 else 1.0
-
-    def point(self) -> tuple[np.ndarray, np.ndarray]:
-        """Reference position (3,) m and velocity (3,) m/s now."""
-        s = min(self.s, self.duration_s)
-        i = int(np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 2))
-        w = (s - self.t[i]) / (self.t[i + 1] - self.t[i])
-        pos = self.y[i] * (1 - w) + self.y[i + 1] * w
-        if self.done:
-            return pos, np.zeros(3)
-        slope = (self.y[i + 1] - self.y[i]) / (self.t[i + 1] - self.t[i])
-        return pos, slope * self.rate
-
-
-@dataclass(frozen=True)
-class Recording:
-    """TCP samples: t (n,) s from the first sample, y (n, 3) m, impedance (n,) bool."""
-
-    t: np.ndarray
-    y: np.ndarray
-    impedance: np.ndarray
-
-
-@dataclass(frozen=True)
-class Finished:
-    """An execution that ended: ``status`` completed or stopped, and what the robot did."""
-
-    execution_id: str
-    status: str
-    executed: Recording
-
-
-def _to_recording(samples: list[tuple[float, np.ndarray, bool]]) -> Recording:
-    if not samples:
-        return Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool))
-    t = np.array([s[0] for s in samples])
-    return Recording(
-        t - t[0], np.array([s[1] for s in samples]), np.array([s[2] for s in samples], dtype=bool)
-    )
+class PhysicsError(RuntimeError):
+    """The simulation became unstable (NaN, divergence, full buffers): its state means
+    nothing any more. Not a client's error: the driver must end (and be restarted)."""
 
 
 class Simulator:
@@ -196,7 +93,6 @@ class Simulator:
         start_tcp: np.ndarray | None = None,
     ) -> None:
         self.spec = spec or ModelSpec()
-        self.control = control or ControlConfig()
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.spec))
         self.data = mujoco.MjData(self.model)
         self.kin = mujoco.MjData(self.model)  # kinematics of the commanded joints
@@ -212,31 +108,33 @@ class Simulator:
         self.pen_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "pen_tip")
         self.plate_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "plate")
         self.nq = 7
-        self._jacp = np.zeros((3, self.model.nv))
-        self._jacr = np.zeros((3, self.model.nv))
-        self._mass = np.zeros((self.model.nv, self.model.nv))
-        self._qfrc = np.zeros(self.model.nv)
-        self._contact = np.zeros(6)
-        self.posture = np.array([0.0, 0.6, 0.0, -1.3, 0.0, 1.25, 0.0])
-        self.mode = Mode.POSITION
+        self.controller = Controller(
+            self.model, self.data, self.kin, self.tcp_site, control or ControlConfig()
+        )
+        #: the posture the redundant joint is pulled toward (the controller's array)
+        self.posture = self.controller.posture
+        #: the running motion; a motion taking over waits in _pending until it is at rest
         self.reference: Reference | None = None
+        self._pending: Reference | None = None
+        #: the motion being stopped for a switch to free-drive, and that switch
+        self._freedrive_stop: Reference | None = None
+        self._pending_mode: Mode | None = None
         self.hold = np.zeros(3)
-        self.q_cmd = np.zeros(7)
-        self.dq_cmd = np.zeros(7)
-        self._ddq_cmd = np.zeros(7)
-        self._blend_from: Mode | None = None
-        self._hold_force = np.zeros(3)
-        self._q_integral = np.zeros(7)
-        self._blend_left = 0.0
         self.wrench_sources: list[WrenchSource] = []
-        self.last_tau = np.zeros(7)
-        self.last_wrench: Wrench = (np.zeros(3), np.zeros(3))
+        self._no_wrench: Wrench = (np.zeros(3), np.zeros(3))
+        self.last_wrench: Wrench = self._no_wrench
+        self._qfrc = np.zeros(self.model.nv)
+        self._applied = False  # qfrc_applied holds a hand's wrench
+        self._contact = np.zeros(6)
+        self._x_ref = np.zeros(3)
+        self._v_ref = np.zeros(3)
+        self._zero3 = np.zeros(3)
+        self._tcp_x = self.data.site_xpos[self.tcp_site]  # live view
+        self._warnings = self.data.warning.number  # live view of MuJoCo's warning counters
         #: record every this many steps (2: 500 Hz)
         self.record_every = 2
-        self._max_recording = int(MAX_RECORDING_S / (self.dt * self.record_every))
+        self.recorder = Recorder(int(MAX_RECORDING_S / (self.dt * self.record_every)))
         self._steps = 0
-        self._recording: list[tuple[float, np.ndarray, bool]] | None = None
-        self._executed: list[tuple[float, np.ndarray, bool]] = []
         self.finished: list[Finished] = []
         self.reset(start_tcp)
 
@@ -251,14 +149,16 @@ class Simulator:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:7] = q
         mujoco.mj_forward(self.model, self.data)
-        self.q_cmd = q.copy()
-        self.dq_cmd[:] = 0.0
-        self._ddq_cmd[:] = 0.0
-        self._q_integral = np.zeros(7)
-        self.mode = Mode.POSITION
+        ctl = self.controller
+        ctl.invalidate()
+        ctl.start_position()
+        ctl.mode = Mode.POSITION
+        ctl.blend_from = None
         self.reference = None
+        self._pending = None
+        self._freedrive_stop = None
+        self._pending_mode = None
         self.hold = self.tcp_position()
-        self._blend_from = None
 
     def inverse_kinematics(
         self,
@@ -298,31 +198,53 @@ class Simulator:
 
     # ----------------------------------------------------------- queries
 
+    # ----------------------------------------------------------- queries
+
+    @property
+    def control(self) -> ControlConfig:
+        return self.controller.control
+
+    @control.setter
+    def control(self, control: ControlConfig) -> None:
+        self.controller.set_config(control)
+
+    @property
+    def mode(self) -> Mode:
+        """The law in control (a switch to free-drive waits until a running motion stopped)."""
+        return self.controller.mode
+
+    @property
+    def q_cmd(self) -> np.ndarray:
+        """Position mode's commanded joints (7,) rad."""
+        return self.controller.q_cmd
+
+    @property
+    def dq_cmd(self) -> np.ndarray:
+        """Position mode's commanded joint speeds (7,) rad/s."""
+        return self.controller.dq_cmd
+
+    @property
+    def last_tau(self) -> np.ndarray:
+        """The actuator torques (7,) N·m of the last step (the controller's buffer)."""
+        return self.controller.last_tau
+
     @property
     def time(self) -> float:
         return float(self.data.time)
 
     def tcp_position(self) -> np.ndarray:
-        return np.asarray(self.data.site_xpos[self.tcp_site]).copy()
-
-    def tcp_rotation(self) -> np.ndarray:
-        return np.asarray(self.data.site_xmat[self.tcp_site]).reshape(3, 3).copy()
+        return np.array(self._tcp_x)
 
     def pen_tip(self) -> np.ndarray:
         return np.asarray(self.data.site_xpos[self.pen_site]).copy()
 
     def jacobian(self) -> np.ndarray:
         """6x7 Jacobian of the TCP (linear rows first) at the current state."""
-        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.tcp_site)
-        J = np.empty((6, 7))
-        J[:3] = self._jacp[:, :7]
-        J[3:] = self._jacr[:, :7]
-        return J
+        return self.controller.jacobian().copy()
 
     def tcp_twist(self) -> np.ndarray:
         """Linear (m/s) and angular (rad/s) velocity of the TCP, (6,)."""
-        out: np.ndarray = self.jacobian() @ self.data.qvel[:7]
-        return out
+        return self.controller.twist().copy()
 
     def pen_gap(self) -> float:
         """Height of the marker tip above the plate surface, m (negative: pressed in)."""
@@ -338,78 +260,274 @@ class Simulator:
 
     def pen_force(self) -> float:
         """Normal contact force between the marker and the plate, N (0 without contact)."""
+        d = self.data
+        if d.ncon == 0:
+            return 0.0
+        pair = {self.pen_geom, self.plate_geom}
         total = 0.0
-        for i in range(self.data.ncon):
-            con = self.data.contact[i]
-            if {int(con.geom1), int(con.geom2)} == {self.pen_geom, self.plate_geom}:
-                mujoco.mj_contactForce(self.model, self.data, i, self._contact)
+        for i, (g1, g2) in enumerate(d.contact.geom.tolist()):
+            if {g1, g2} == pair:
+                mujoco.mj_contactForce(self.model, d, i, self._contact)
                 total += abs(float(self._contact[0]))
         return total
+
+    def reference_point(self) -> tuple[np.ndarray, np.ndarray]:
+        """The TCP reference now: position (3,) m, velocity (3,) m/s (new arrays)."""
+        if self.reference is None:
+            return self.hold.copy(), np.zeros(3)
+        return self.reference.point()
 
     # ---------------------------------------------------------- commands
 
     def set_mode(self, mode: Mode) -> Mode:
-        """Switch mode bumplessly; returns the previous mode."""
+        """Switch mode bumplessly; returns the previous mode.
+
+        Free-drive while a motion runs: the motion is stopped first (decelerated like a
+        stop, its result ``stopped`` saying how far the arm ended from the path's end)
+        and the arm goes into free-drive once at rest; :attr:`mode` changes then.
+        """
         previous = self.mode
-        if mode == previous:
+        self._pending_mode = None
+        self._settle()
+        if mode == Mode.FREEDRIVE and self.reference is not None:
+            self._cancel_pending("the robot was switched to free-drive")
+            self.reference.stopping = True
+            self._freedrive_stop = self.reference
+            self._pending_mode = Mode.FREEDRIVE
             return previous
+        if mode != previous:
+            self._switch(mode)
+        return previous
+
+    def _switch(self, mode: Mode) -> None:
+        ctl = self.controller
         if mode == Mode.POSITION:
             # start the joint targets where the arm is, and hold there when idle:
             # no pull back to where the arm was before it was pushed
-            self.q_cmd = self.data.qpos[:7].copy()
-            self.dq_cmd = self.data.qvel[:7].copy()
-            self._ddq_cmd[:] = 0.0
-            self._q_integral[:] = 0.0
+            ctl.start_position()
             if self.reference is None:
-                self.hold = self._kinematics(self.q_cmd)[0]
-        if mode == Mode.IMPEDANCE:
-            # keep pressing as hard as the arm pressed a moment ago (the marker's
-            # force), so the compliant arm does not rise off the plate
-            self._hold_force = np.zeros(3)
-            if self._steps > 0:  # last_tau is the torque of the previous step
-                J = self.jacobian()
-                rhs = J @ (self.last_tau - self.data.qfrc_bias[:7])
-                self._hold_force = np.linalg.solve(J @ J.T + 1e-6 * _I6, rhs)[:3]
-        self._blend_from = previous
-        self._blend_left = self.control.switch_blend_s
-        self.mode = mode
-        return previous
+                self.hold = self._kinematics(ctl.q_cmd)[0]
+        elif mode == Mode.IMPEDANCE:
+            ctl.start_impedance()
+        else:
+            ctl.start_freedrive()
+        ctl.switch(mode)
 
     def execute(
         self, t: np.ndarray, y: np.ndarray, execution_id: str, speed_scale: float = 1.0
     ) -> Reference:
         """Start following the TCP path ``y`` (n, 3) at times ``t`` (n,) / ``speed_scale``.
 
-        If the path starts away from the TCP the robot first approaches its
-        first point (minimum jerk, at most 0.1 m/s). Raises
-        :class:`TrajectoryRejected` naming the problem. ``t, y`` just returned by
-        :meth:`check_trajectory` (e.g. in a request handler's thread) are not checked
-        again: the IK along the path takes up to seconds and this runs between two
-        control steps.
+        The path is checked (:meth:`check_trajectory`) unless ``t, y`` are what it just
+        returned (e.g. in a request handler's thread: the IK along the path takes up to
+        seconds and this runs between two control steps). The approach to the first point
+        (minimum jerk, at most 5 cm/s) is planned and checked from where the tool is now.
+
+        While another motion runs this is a hand-over: the running motion decelerates
+        exactly like a stop (its result ``stopped``, "pre-empted by <id>"), then this one
+        starts with its approach planned from where the arm came to rest; the approach is
+        checked now from the point the stop will reach (and again at the start: if it
+        cannot start from there, its result is ``failed``). A motion still waiting for a
+        hand-over is replaced (``cancelled``). Raises :class:`TrajectoryRejected` naming
+        the problem; nothing changes then.
         """
         checked = self._checked
         if not (checked is not None and checked[0] is t and checked[1] is y and speed_scale == 1):
             t, y = self.check_trajectory(t, y, speed_scale)
-        here = self.tcp_position()
-        gap = float(np.linalg.norm(y[0] - here))
-        approach = max(0.5, gap / 0.05) if gap > 1e-4 else 0.0
-        if approach > 0:
-            # approach, then dwell a moment so that the marker settles on the plate
-            ta = np.linspace(0.0, approach, max(int(approach * 100), 2))
-            b, _, _ = min_jerk(ta / approach)
-            ya = here + b[:, None] * (y[0] - here)
-            approach += APPROACH_DWELL_S
-            t = np.concatenate([ta, [approach], t[1:] + approach])
-            y = np.vstack([ya, y[:1], y[1:]])
-        if self.reference is not None:  # a new trajectory replaces the running one
-            self.finished.append(
-                Finished(self.reference.execution_id, "stopped", _to_recording(self._executed))
-            )
-        self._executed = []
-        ref = Reference(t, y, execution_id, speed_scale, approach)
+        self._settle()
+        running = self.reference
+        if running is None:
+            here = self.tcp_position()
+        else:
+            here = running.position_at(running.rest_s(self.dt, self.control.stop_time_s))
+        problem = approach_problem(here, y[0], self.spec.pen.holder_length_m)
+        if problem is not None:
+            raise TrajectoryRejected(problem)
+        ta, ya, approach = plan_approach(here, t, y)
+        # the speed is in t already (check_trajectory divided by it): the rate is 1
+        ref = Reference(ta, ya, execution_id, 1.0, approach)
+        ref.path = (t, y)
         ref.rate = self._target_rate(ref)
-        self.reference = ref
+        self._pending_mode = None  # the latest command wins over a pending free-drive
+        self._freedrive_stop = None
+        if running is None:
+            self.recorder.take_executed()
+            self.reference = ref
+            return ref
+        self._cancel_pending(f"pre-empted by {execution_id} before it started")
+        if not running.stopping:
+            running.stopping = True
+            running.message = f"pre-empted by {execution_id}"
+        self._pending = ref
         return ref
+
+    def start_recording(self) -> None:
+        """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`, at
+        most :data:`MAX_RECORDING_S` (the rest is not kept: bounded memory)."""
+        self.recorder.start()
+
+    def stop_recording(self) -> Recording:
+        """The samples since :meth:`start_recording` (empty if it was not called)."""
+        return self.recorder.stop()
+
+    @property
+    def recording(self) -> bool:
+        return self.recorder.recording
+
+    def stop(self, reason: str = "") -> bool:
+        """Decelerate the reference to a hold within ``stop_time_s``; False if idle.
+
+        A motion waiting to take over is cancelled. ``reason`` becomes the stopped
+        motion's message (default "stop requested").
+        """
+        ref = self.reference
+        if ref is None or ref.done:
+            return False
+        self._cancel_pending(f"stopped before it started ({reason or 'stop requested'})")
+        ref.stopping = True
+        if self._freedrive_stop is not ref:
+            ref.message = reason or "stop requested"
+        return True
+
+    # --------------------------------------------------------------- step
+
+    def _target_rate(self, ref: Reference) -> float:
+        rate = 1.0 if ref.s < ref.approach_s else ref.speed_scale
+        if self.controller.mode == Mode.IMPEDANCE:
+            rate *= self.control.impedance_speed
+        return rate
+
+    def step(self, n: int = 1) -> None:
+        """Advance the simulation by ``n`` control-and-physics steps.
+
+        Raises :class:`PhysicsError` if the simulation became unstable.
+        """
+        for _ in range(n):
+            self._step()
+
+    def _step(self) -> None:
+        m, d, ctl = self.model, self.data, self.controller
+        mujoco.mj_step1(m, d)  # kinematics, M and its factor, bias forces of this state
+        ctl.steps += 1
+        ref = self.reference
+        if ref is None:
+            x_ref, v_ref = self.hold, self._zero3
+        else:
+            c = ctl.control
+            if ref.stopping:
+                target = 0.0
+            else:
+                target = 1.0 if ref.s < ref.approach_s else ref.speed_scale
+                if ctl.mode == Mode.IMPEDANCE:
+                    target *= c.impedance_speed
+            ref.advance(self.dt, target, c.stop_time_s, c.rate_time_constant_s)
+            x_ref, v_ref = self._x_ref, self._v_ref
+            ref.point_into(x_ref, v_ref)
+        d.ctrl[:7] = ctl.torque(x_ref, v_ref)
+        if self.wrench_sources:
+            self._apply_wrench()
+        elif self._applied:
+            d.qfrc_applied[:] = 0.0
+            self._applied = False
+            self.last_wrench = self._no_wrench
+        mujoco.mj_step2(m, d)
+        self._steps += 1
+        if self._steps % self.record_every == 0:
+            self._record()
+
+    def _apply_wrench(self) -> None:
+        """The hand (or haptic device): a wrench at the TCP, from every source summed."""
+        m, d, ctl = self.model, self.data, self.controller
+        x = self._tcp_x
+        twist = ctl.twist()
+        tool_z = ctl.tcp.R[:, 2]
+        force, torque = self._no_wrench
+        for i, source in enumerate(self.wrench_sources):
+            f, t = source(float(d.time), x, twist[:3], tool_z, twist[3:])
+            force, torque = (f, t) if i == 0 else (force + f, torque + t)
+        if force.any() or torque.any():
+            self._qfrc[:] = 0.0
+            mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
+            d.qfrc_applied[:] = self._qfrc
+            self._applied = True
+        elif self._applied:
+            d.qfrc_applied[:] = 0.0
+            self._applied = False
+        self.last_wrench = (force, torque)
+
+    def _record(self) -> None:
+        if self._warnings[_FATAL_WARNINGS].any():
+            self._raise_physics_error()
+        ref = self.reference
+        self.recorder.sample(
+            float(self.data.time),
+            self._tcp_x,
+            self.controller.mode == Mode.IMPEDANCE,
+            ref is not None and ref.s >= ref.approach_s,
+        )
+        if ref is not None and (ref.s >= ref.duration_s or (ref.stopping and ref.rate <= 0.0)):
+            self._settle()
+
+    def _raise_physics_error(self) -> None:
+        names = {int(w): w.name for w in mujoco.mjtWarning}
+        found = [
+            f"{names.get(i, i)} (dof {int(self.data.warning.lastinfo[i])})"
+            for i in range(len(self._warnings))
+            if self._warnings[i] and i in range(*_FATAL_WARNINGS.indices(len(self._warnings)))
+        ]
+        raise PhysicsError(
+            f"the simulation became unstable at t = {self.time:.3f} s: MuJoCo warned "
+            f"{', '.join(found)}; its state cannot be trusted (restart the driver)"
+        )
+
+    def _settle(self) -> None:
+        """End the running motion if it completed or came to rest; then start the motion
+        waiting to take over, its approach planned from where the arm is now."""
+        ref = self.reference
+        if ref is None or not (ref.done or ref.halted):
+            return
+        if ref.done and not ref.stopping:
+            self._end(ref, "completed", "", self.recorder.take_executed())
+        else:
+            message = ref.message
+            if ref is self._freedrive_stop:
+                gap = float(np.linalg.norm(self._tcp_x - ref.y[-1]))
+                message = (
+                    f"switched to free-drive: the arm ended {gap * 1e3:.1f} mm from the path's end"
+                )
+            self._end(ref, "stopped", message, self.recorder.take_executed())
+        self.hold = ref.position_at(ref.s)
+        self.reference = None
+        if ref is self._freedrive_stop:
+            self._freedrive_stop = None
+            if self._pending_mode == Mode.FREEDRIVE:
+                self._pending_mode = None
+                self._switch(Mode.FREEDRIVE)
+        nxt, self._pending = self._pending, None
+        if nxt is None:
+            return
+        here = self.tcp_position()
+        t, y = nxt.path
+        problem = approach_problem(here, y[0], self.spec.pen.holder_length_m)
+        if problem is not None:
+            self._end(nxt, "failed", f"cannot start from where the arm came to rest: {problem}")
+            return
+        ta, ya, approach = plan_approach(here, t, y)
+        nxt.replan(ta, ya, approach)
+        nxt.rate = self._target_rate(nxt)
+        self.reference = nxt
+
+    def _cancel_pending(self, why: str) -> None:
+        if self._pending is not None:
+            self._end(self._pending, "cancelled", why)
+            self._pending = None
+
+    def _end(
+        self, ref: Reference, status: str, message: str, executed: Recording | None = None
+    ) -> None:
+        if executed is None:
+            executed = Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool))
+        self.finished.append(Finished(ref.execution_id, status, executed, message))
 
     def check_trajectory(
         self,
@@ -585,194 +703,6 @@ class Simulator:
                 f"{at[k]:.3f} s, over {self.control.velocity_margin:.0%} of its limit "
                 f"({math.degrees(JOINT_SPEED[j]):.0f}°/s); slow the trajectory down"
             )
-
-    def start_recording(self) -> None:
-        """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`, at
-        most :data:`MAX_RECORDING_S` (the rest is not kept: bounded memory)."""
-        self._recording = []
-
-    def stop_recording(self) -> Recording:
-        """The samples since :meth:`start_recording` (empty if it was not called)."""
-        samples, self._recording = self._recording or [], None
-        return _to_recording(samples)
-
-    @property
-    def recording(self) -> bool:
-        return self._recording is not None
-
-    def stop(self) -> bool:
-        """Decelerate the reference to a hold within ``stop_time_s``; False if idle."""
-        ref = self.reference
-        if ref is None or ref.done:
-            return False
-        ref.stopping = True
-        return True
-
-    # --------------------------------------------------------------- step
-
-    def _target_rate(self, ref: Reference) -> float:
-        if ref.stopping:
-            return 0.0
-        rate = 1.0 if ref.s < ref.approach_s else ref.speed_scale
-        if self.mode == Mode.IMPEDANCE:
-            rate *= self.control.impedance_speed
-        return rate
-
-    def _advance_reference(self) -> None:
-        ref = self.reference
-        if ref is None:
-            return
-        target = self._target_rate(ref)
-        if ref.stopping:
-            ref.rate = max(0.0, ref.rate - self.dt / self.control.stop_time_s * 1.0)
-        else:
-            alpha = self.dt / self.control.rate_time_constant_s
-            ref.rate += (target - ref.rate) * min(alpha, 1.0)
-        ref.s = min(ref.s + ref.rate * self.dt, ref.duration_s)
-
-    def reference_point(self) -> tuple[np.ndarray, np.ndarray]:
-        if self.reference is None:
-            return self.hold, np.zeros(3)
-        x, v = self.reference.point()
-        if self.reference.stopping and self.reference.rate <= 0.0:
-            v = np.zeros(3)
-        return x, v
-
-    def step(self, n: int = 1) -> None:
-        """Advance the simulation by ``n`` control-and-physics steps."""
-        for _ in range(n):
-            self._step()
-
-    def _step(self) -> None:
-        m, d = self.model, self.data
-        mujoco.mj_step1(m, d)
-        self._advance_reference()
-        x_ref, v_ref = self.reference_point()
-        q, dq = d.qpos[:7], d.qvel[:7]
-        J = self.jacobian()
-        mujoco.mj_fullM(m, d, self._mass)
-        bias = d.qfrc_bias[:7]
-        if Mode.POSITION in (self.mode, self._blend_from):
-            self._update_joint_targets(x_ref, v_ref)
-        tau = self._torque(self.mode, x_ref, v_ref, q, dq, J, bias)
-        if self._blend_from is not None:
-            w = 1.0 - self._blend_left / self.control.switch_blend_s
-            old = self._torque(self._blend_from, x_ref, v_ref, q, dq, J, bias)
-            tau = w * tau + (1.0 - w) * old
-            self._blend_left -= self.dt
-            if self._blend_left <= 0.0:
-                self._blend_from = None
-        np.clip(tau, -JOINT_TORQUE, JOINT_TORQUE, out=tau)
-        d.ctrl[:7] = tau
-        self.last_tau = tau
-        # the hand (or haptic device): a wrench applied at the TCP
-        d.qfrc_applied[:] = 0.0
-        force, torque = np.zeros(3), np.zeros(3)
-        if self.wrench_sources:
-            x = d.site_xpos[self.tcp_site].copy()
-            twist = J @ dq
-            tool_z = d.site_xmat[self.tcp_site].reshape(3, 3)[:, 2].copy()
-            for source in self.wrench_sources:
-                f, t = source(self.time, x, twist[:3], tool_z, twist[3:])
-                force, torque = force + f, torque + t
-            if force.any() or torque.any():
-                self._qfrc[:] = 0.0
-                mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
-                d.qfrc_applied[:] = self._qfrc
-        self.last_wrench = (force, torque)
-        mujoco.mj_step2(m, d)
-        self._steps += 1
-        if self._steps % self.record_every == 0:
-            self._record()
-
-    def _record(self) -> None:
-        sample = (self.time, self.tcp_position(), self.mode == Mode.IMPEDANCE)
-        if self._recording is not None and len(self._recording) < self._max_recording:
-            self._recording.append(sample)
-        ref = self.reference
-        if ref is None:
-            return
-        if ref.s >= ref.approach_s:
-            self._executed.append(sample)
-        halted = ref.stopping and ref.rate <= 0.0
-        if ref.done or halted:
-            status = "completed" if ref.done and not ref.stopping else "stopped"
-            self.finished.append(Finished(ref.execution_id, status, _to_recording(self._executed)))
-            self._executed = []
-            self.hold = ref.point()[0]
-            self.reference = None
-
-    def _torque(
-        self,
-        mode: Mode,
-        x_ref: np.ndarray,
-        v_ref: np.ndarray,
-        q: np.ndarray,
-        dq: np.ndarray,
-        J: np.ndarray,
-        bias: np.ndarray,
-    ) -> np.ndarray:
-        c = self.control
-        if mode == Mode.POSITION:
-            # PID with a triple pole at the bandwidth: the integral removes the
-            # static deflection under a steady push (position mode is stiff)
-            w = 2 * np.pi * c.joint_bandwidth_hz
-            err = self.q_cmd - q
-            if self.mode == Mode.POSITION:
-                self._q_integral += err * self.dt
-                np.clip(self._q_integral, -0.01, 0.01, out=self._q_integral)
-            acc = (
-                self._ddq_cmd
-                + 3 * w * w * err
-                + w**3 * self._q_integral
-                + 3 * w * (self.dq_cmd - dq)
-            )
-            out: np.ndarray = self._mass[:7, :7] @ acc + bias
-            return out
-        if mode == Mode.IMPEDANCE:
-            x = self.data.site_xpos[self.tcp_site]
-            R = self.data.site_xmat[self.tcp_site].reshape(3, 3)
-            twist = J @ dq
-            k = c.stiffness_n_m
-            d_lin = 2 * c.damping_ratio * math.sqrt(k * c.apparent_mass_kg)
-            kr = c.rot_stiffness_nm_rad
-            d_rot = 2 * c.damping_ratio * math.sqrt(kr * 0.05)
-            force = k * (x_ref - x) + d_lin * (v_ref - twist[:3]) + self._hold_force
-            moment = kr * _orientation_error(R, TOOL_DOWN) - d_rot * twist[3:]
-            null = _nullspace(J) @ (20.0 * (self.posture - q) - 2.0 * dq)
-            out = J.T @ np.concatenate([force, moment]) + null + bias
-            return out
-        # free-drive: float, with a little damping like the real robot's hand guiding, and
-        # a weak posture spring in the null space (it does not move the TCP) so that the
-        # elbow does not drift while the hand guides the tool
-        null = _nullspace(J) @ (FREEDRIVE_NULL_STIFFNESS * (self.posture - q))
-        out = bias - c.freedrive_damping_nms_rad * dq + null
-        return out
-
-    def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
-        """One step of differential IK on the commanded joints."""
-        c = self.control
-        x, R, J = self._kinematics(self.q_cmd)
-        v = np.empty(6)
-        v[:3] = v_ref + c.ik_gain_1_s * (x_ref - x)
-        v[3:] = c.ik_gain_1_s * _orientation_error(R, TOOL_DOWN)
-        pinv = J.T @ np.linalg.inv(J @ J.T + 1e-4 * _I6)  # damped: bounded near singularities
-        null = c.null_gain_1_s * (self.posture - self.q_cmd)
-        dq = pinv @ v + null - pinv @ (J @ null)
-        limit = JOINT_SPEED * c.velocity_margin
-        scale = float(np.max(np.abs(dq) / limit))
-        if scale > 1.0:
-            dq /= scale  # keep the direction, respect every joint's speed
-        q_next = self.q_cmd + dq * self.dt
-        hi = JOINT_RANGE - c.range_margin_rad
-        blocked = np.abs(q_next) > hi
-        if blocked.any():
-            dq[blocked] = 0.0
-            q_next = np.minimum(np.maximum(q_next, -hi), hi)
-        ddq = (dq - self.dq_cmd) / self.dt
-        self._ddq_cmd += 0.2 * (ddq - self._ddq_cmd)  # light filter of the feedforward
-        self.q_cmd = q_next
-        self.dq_cmd = dq
 
 
 _I6 = np.eye(6)

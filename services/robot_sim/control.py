@@ -1,0 +1,481 @@
+"""The iiwa's three control laws at 1 kHz, and the bumpless blend between them.
+
+position
+    Stiff Cartesian tracking in two stages. A differential IK integrates the
+    *commanded* joints ``q_cmd`` (not the measured ones: the joint loop's small
+    tracking error must not feed back into the Cartesian command) toward the TCP
+    reference; a computed-torque law ``M (ddq_c + Kp e + Ki ∫e + Kd de) + bias``
+    makes the arm follow ``q_cmd``. Multiplying by the mass matrix M decouples the
+    joints, so one bandwidth holds for the whole arm whatever its posture.
+impedance
+    Cartesian impedance ``J^T [K (x_ref - x) + D (v_ref - v); K_r e_R - D_r w]``
+    plus gravity and Coriolis compensation and a null-space posture term: the
+    TCP behaves like a mass on a spring toward the reference, so the operator
+    can push it off (the paper's "low speed and stiffness").
+free-drive
+    Gravity and Coriolis compensation and a little joint damping: the arm floats
+    where the hand takes it. A weak spring holds the elbow (the redundant joint)
+    where it was when free-drive began, projected with the *dynamically
+    consistent* null space so that it never accelerates the TCP: nobody pushing
+    means the tool stays where it is.
+
+Everything per step works on buffers allocated once (the loop runs 1000 times per
+simulated second in Python: each avoided temporary array is worth ~0.5 µs), uses
+MuJoCo's C routines for the Jacobian (``mj_jacSite``), the mass matrix products
+(``mj_mulM``, ``mj_solveM``, on the factor ``mj_step1`` already computed) and a
+Cholesky factor for the 6x6 damped solve instead of an inverse.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from lap_common.robot.iiwa14 import (
+    HOME_POSTURE,
+    JOINT_RANGE,
+    JOINT_SPEED,
+    JOINT_TORQUE,
+    TOOL_DOWN,
+)
+
+#: Free-drive: stiffness of the null-space spring holding the elbow, N·m/rad.
+FREEDRIVE_NULL_STIFFNESS = 10.0
+#: Damping λ² of the least squares J^T (J J^T + λ² I)^-1: keeps joint speeds bounded
+#: near singularities at the price of a little tracking there.
+IK_DAMPING = 1e-4
+#: Regularisation of the operational-space inertia (J M^-1 J^T) before it is inverted.
+OSI_DAMPING = 1e-6
+
+
+class Mode(enum.StrEnum):
+    POSITION = "position"
+    IMPEDANCE = "impedance"
+    FREEDRIVE = "freedrive"
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Controller gains and limits, SI units.
+
+    ik_gain_1_s : position-error gain of the differential IK, 1/s
+    joint_bandwidth_hz : of the computed-torque joint tracking
+    velocity_margin : fraction of the datasheet joint speeds the IK may command
+    range_margin_rad : the IK keeps this far inside the joint ranges
+    null_gain_1_s : pull of the redundant joint toward the posture, 1/s
+    stiffness_n_m : impedance-mode translational stiffness, N/m (low: 100..1000)
+    rot_stiffness_nm_rad : impedance-mode rotational stiffness, N·m/rad
+    damping_ratio : impedance-mode damping ratio; apparent_mass_kg : for it
+    impedance_speed : the reference's speed in impedance mode, fraction of normal
+    freedrive_damping_nms_rad : extra joint damping in free-drive
+    switch_blend_s : torque blend on a mode switch, s
+    stop_time_s : deceleration of a stop, s (the robot holds within 0.1 s)
+    rate_time_constant_s : how fast the reference speed follows a change, s
+    """
+
+    ik_gain_1_s: float = 30.0
+    joint_bandwidth_hz: float = 20.0
+    velocity_margin: float = 0.9
+    range_margin_rad: float = 0.05
+    null_gain_1_s: float = 2.0
+    stiffness_n_m: float = 300.0
+    rot_stiffness_nm_rad: float = 40.0
+    damping_ratio: float = 0.8
+    apparent_mass_kg: float = 3.0
+    impedance_speed: float = 0.5
+    freedrive_damping_nms_rad: float = 1.0
+    switch_blend_s: float = 0.05
+    stop_time_s: float = 0.08
+    rate_time_constant_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (
+            ("stiffness_n_m", 1.0, 5000.0),
+            ("impedance_speed", 0.01, 1.0),
+            ("velocity_margin", 0.1, 1.0),
+            ("damping_ratio", 0.05, 3.0),
+            ("stop_time_s", 0.001, 0.1),
+            ("rot_stiffness_nm_rad", 0.0, 300.0),
+        ):
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise ValueError(f"ControlConfig.{name} must be in [{lo}, {hi}], got {value}")
+
+
+def orientation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) (axis times angle, rad, world frame) taking ``R`` to ``R_ref``.
+
+    ``R``, ``R_ref`` (3, 3) rotation matrices. The log map of ``E = R_ref R^T``: its
+    skew part is ``sin(angle) axis``; scalar arithmetic on the nine entries (one
+    array operation, not ten: this runs at 1 kHz).
+    """
+    e = (R_ref @ R.T).ravel().tolist()
+    vx, vy, vz = 0.5 * (e[7] - e[5]), 0.5 * (e[2] - e[6]), 0.5 * (e[3] - e[1])
+    cos = max(-1.0, min(1.0, 0.5 * (e[0] + e[4] + e[8] - 1.0)))
+    sin = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if sin < 1e-9:
+        if cos > 0:
+            return np.array([vx, vy, vz])  # no rotation
+        # half a turn: the axis is the eigenvector of E with eigenvalue 1
+        E = np.asarray(e).reshape(3, 3)
+        w, v = np.linalg.eigh(0.5 * (E + E.T))
+        out: np.ndarray = v[:, int(np.argmax(w))] * math.pi
+        return out
+    k = math.atan2(sin, cos) / sin
+    return np.array([vx * k, vy * k, vz * k])
+
+
+def error_to_tool_down(xmat: np.ndarray) -> tuple[float, float, float]:
+    """:func:`orientation_error` of the rotation ``xmat`` (9,) (row-major) to
+    :data:`TOOL_DOWN` = diag(-1, 1, -1), as three floats (rad).
+
+    With ``E = TOOL_DOWN R^T``, ``E[i][j] = s_i R[j][i]`` (``s = -1, 1, -1``): the nine
+    entries are signs and a transpose of ``R``'s, no product needed.
+    """
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = xmat.tolist()
+    vx, vy, vz = 0.5 * (-r5 - r7), 0.5 * (r2 - r6), 0.5 * (r1 + r3)
+    cos = 0.5 * (-r0 + r4 - r8 - 1.0)
+    sin = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if sin < 1e-9:
+        if cos > 0:
+            return vx, vy, vz
+        e = orientation_error(np.asarray(xmat, dtype=float).reshape(3, 3), TOOL_DOWN)
+        return float(e[0]), float(e[1]), float(e[2])
+    k = math.atan2(sin, max(-1.0, min(1.0, cos))) / sin
+    return vx * k, vy * k, vz * k
+
+
+class SiteJacobian:
+    """The TCP site of one MjData: live views of its position and orientation, and its
+    6x7 Jacobian (linear rows first) into a buffer, for the arm's seven joints."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, site: int) -> None:
+        self.model, self.data, self.site = model, data, site
+        self._jac = np.zeros((6, model.nv))
+        self._jacp, self._jacr = self._jac[:3], self._jac[3:]
+        #: (3,) m, live view (valid after the data's kinematics)
+        self.x: np.ndarray = data.site_xpos[site]
+        #: (9,) row-major and (3, 3), live views
+        self.xmat: np.ndarray = data.site_xmat[site]
+        self.R: np.ndarray = self.xmat.reshape(3, 3)
+        #: (6, 7), filled by :meth:`update`
+        self.J = np.zeros((6, 7))
+
+    def update(self) -> np.ndarray:
+        """The Jacobian at the data's current kinematics (``mj_kinematics`` + ``mj_comPos``)."""
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
+        self.J[:] = self._jac[:, :7]
+        return self.J
+
+
+class DampedSolver:
+    """``(J J^T + λ² I)^-1`` applied through a Cholesky factor (6x6, refactored per J)."""
+
+    def __init__(self, damping: float) -> None:
+        self._damping = damping * np.eye(6)
+        self._A = np.zeros((6, 6))
+        self._out = np.zeros(6)
+
+    def factor(self, J: np.ndarray) -> None:
+        np.dot(J, J.T, out=self._A)
+        self._A += self._damping
+        mujoco.mju_cholFactor(self._A, 0.0)
+
+    def solve(self, v: np.ndarray) -> np.ndarray:
+        """(6,) solution for the last factored J; the buffer is reused by the next call."""
+        mujoco.mju_cholSolve(self._out, self._A, v)
+        return self._out
+
+
+class Controller:
+    """The three laws over one :class:`mujoco.MjData`; the torque of the active mode
+    (blended with the previous one for ``switch_blend_s`` after a switch).
+
+    ``kin`` is a second MjData of the same model: the kinematics of the commanded joints.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        kin: mujoco.MjData,
+        tcp_site: int,
+        control: ControlConfig,
+    ) -> None:
+        self.model, self.data, self.kin = model, data, kin
+        self.control = control
+        self.dt = float(model.opt.timestep)
+        posture = HOME_POSTURE.copy()
+        self.mode = Mode.POSITION
+        self.blend_from: Mode | None = None
+        self.blend_left = 0.0
+        self.tcp = SiteJacobian(model, data, tcp_site)
+        self.tcp_cmd = SiteJacobian(model, kin, tcp_site)
+        self._dls = DampedSolver(IK_DAMPING)
+        # Position mode's joint state, one row each, so that every linear combination
+        # the laws need (errors, the PID's acceleration, the next command) is one small
+        # matrix product (coefficients @ rows) instead of a chain of vector operations.
+        self._S = np.zeros((_ROWS, 7))
+        S = self._S
+        #: commanded joints (7,) rad, speeds rad/s, accelerations rad/s²; error integral
+        self.q_cmd: np.ndarray = S[_Q]
+        self.dq_cmd: np.ndarray = S[_DQ]
+        self.ddq_cmd: np.ndarray = S[_DDQ]
+        self.q_integral: np.ndarray = S[_INT]
+        S[_POSTURE] = posture
+        self.posture: np.ndarray = S[_POSTURE]
+        #: the force (3,) N impedance mode keeps pressing with (taken over on a switch)
+        self.hold_force = np.zeros(3)
+        #: the joints free-drive holds the elbow at (its null-space spring's rest), rad
+        self.freedrive_anchor = np.zeros(7)
+        self.last_tau = np.zeros(7)
+        self._jac_step = -1  # the step the data's Jacobian was computed for
+        self.steps = 0
+        nv = model.nv
+        self._tau = np.zeros(7)
+        self._old = np.zeros(7)
+        self._v6 = np.zeros(6)
+        self._r6 = np.zeros(6)
+        self._t7 = np.zeros(7)
+        self._u7 = np.zeros(7)
+        self._q7 = np.zeros(7)
+        self._acc = np.zeros(nv)  # 8: the marker's slide stays 0 (not actuated)
+        self._macc = np.zeros(nv)
+        self._z8 = np.zeros(nv)
+        self._minv_jt = np.zeros((6, nv))
+        self._jac8 = np.zeros((6, nv))
+        self._osi = np.zeros((6, 6))
+        self._osi_damping = OSI_DAMPING * np.eye(6)
+        self._b6 = np.zeros(6)
+        self._twist = np.zeros(6)
+        self._neg_torque = -JOINT_TORQUE
+        self.set_config(control)
+
+    def set_config(self, control: ControlConfig) -> None:
+        """New gains (the service's mode requests change stiffness and speed)."""
+        self.control = c = control
+        w = 2 * math.pi * c.joint_bandwidth_hz
+        # PID with a triple pole at the bandwidth: (s + w)^3 = s^3 + 3w s^2 + 3w² s + w³
+        self._kp, self._kd, self._ki = 3 * w * w, 3 * w, w**3
+        self._speed_limit = JOINT_SPEED * c.velocity_margin
+        self._inv_speed_limit = 1.0 / self._speed_limit
+        self._range = JOINT_RANGE - c.range_margin_rad
+        dt = self.dt
+        rows = np.zeros((5, _ROWS))
+        # integral increment dt (q_cmd - q)
+        rows[0, _Q], rows[0, _QM] = dt, -dt
+        # acc = ddq_cmd + Kp (q_cmd - q) + Ki ∫ + Kd (dq_cmd - dq)
+        rows[1, [_DDQ, _Q, _QM, _INT, _DQ, _DQM]] = (
+            1.0,
+            self._kp,
+            -self._kp,
+            self._ki,
+            self._kd,
+            -self._kd,
+        )
+        # the next command q_cmd + dt dq_new
+        rows[2, _Q], rows[2, _DQN] = 1.0, dt
+        # the feedforward, lightly filtered: 0.8 ddq + 0.2 (dq_new - dq_cmd) / dt
+        rows[3, [_DDQ, _DQN, _DQ]] = 0.8, 0.2 / dt, -0.2 / dt
+        # the posture pull null_gain (posture - q_cmd)
+        rows[4, _POSTURE], rows[4, _Q] = c.null_gain_1_s, -c.null_gain_1_s
+        self._c_int, self._c_acc, self._c_next, self._c_ff, self._c_null = rows
+
+    # ---------------------------------------------------------- switching
+
+    def start_position(self) -> None:
+        """Joint targets from the measured state: no pull back to an older target."""
+        d = self.data
+        self.q_cmd[:] = d.qpos[:7]
+        self.dq_cmd[:] = d.qvel[:7]
+        self.ddq_cmd[:] = 0.0
+        self.q_integral[:] = 0.0
+
+    def start_impedance(self) -> None:
+        """Keep pressing as hard as the arm pressed a moment ago (the marker's force), so
+        the compliant arm does not rise off the plate: the TCP force (3,) N of the last
+        torque, ``(J J^T)^-1 J (tau - bias)``."""
+        self.hold_force[:] = 0.0
+        if self.steps > 0:  # last_tau is the torque of the previous step
+            J = self.jacobian()
+            rhs = J @ (self.last_tau - self.data.qfrc_bias[:7])
+            self.hold_force[:] = np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), rhs)[:3]
+
+    def invalidate(self) -> None:
+        """The data's state was set from outside (a reset): recompute what was cached."""
+        self._jac_step = -1
+
+    def start_freedrive(self) -> None:
+        self.freedrive_anchor[:] = self.data.qpos[:7]
+
+    def switch(self, mode: Mode) -> None:
+        self.blend_from = self.mode
+        self.blend_left = self.control.switch_blend_s
+        self.mode = mode
+
+    # ------------------------------------------------------------- queries
+
+    def jacobian(self) -> np.ndarray:
+        """The measured arm's TCP Jacobian (6, 7), computed once per step."""
+        if self._jac_step != self.steps:
+            self.tcp.update()
+            self._jac_step = self.steps
+        return self.tcp.J
+
+    def twist(self) -> np.ndarray:
+        """TCP linear (m/s) and angular (rad/s) velocity (6,) of the measured arm (buffer)."""
+        np.dot(self.jacobian(), self.data.qvel[:7], out=self._twist)
+        return self._twist
+
+    # ---------------------------------------------------------------- step
+
+    def torque(self, x_ref: np.ndarray, v_ref: np.ndarray) -> np.ndarray:
+        """Actuator torques (7,) N·m for the reference ``x_ref`` (3,) m, ``v_ref`` (3,) m/s.
+
+        Call after ``mj_step1`` (kinematics, mass matrix and its factor, bias forces of
+        the current state). The result is clipped to the datasheet torques.
+        """
+        blend = self.blend_from
+        if self.mode == Mode.POSITION or blend == Mode.POSITION:
+            self._update_joint_targets(x_ref, v_ref)
+        tau = self._law(self.mode, x_ref, v_ref, self._tau)
+        if blend is not None:
+            w = 1.0 - self.blend_left / self.control.switch_blend_s
+            old = self._law(blend, x_ref, v_ref, self._old)
+            tau *= w
+            old *= 1.0 - w
+            tau += old
+            self.blend_left -= self.dt
+            if self.blend_left <= 0.0:
+                self.blend_from = None
+        np.minimum(tau, JOINT_TORQUE, out=tau)  # (np.clip costs 4x as much)
+        np.maximum(tau, self._neg_torque, out=tau)
+        self.last_tau = tau.copy()
+        return tau
+
+    def _law(self, mode: Mode, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if mode == Mode.POSITION:
+            return self._position(out)
+        if mode == Mode.IMPEDANCE:
+            return self._impedance(x_ref, v_ref, out)
+        return self._freedrive(out)
+
+    def _position(self, out: np.ndarray) -> np.ndarray:
+        """Computed torque on the commanded joints: ``M acc + bias`` with
+        ``acc = ddq_c + Kp e + Ki ∫e + Kd de``. The integral removes the static deflection
+        under a steady push (position mode is stiff); it is clamped (anti-windup)."""
+        d, S, acc = self.data, self._S, self._acc
+        S[_QM] = d.qpos[:7]
+        S[_DQM] = d.qvel[:7]
+        if self.mode == Mode.POSITION:
+            np.dot(self._c_int, S, out=self._t7)
+            self.q_integral += self._t7
+            np.minimum(self.q_integral, 0.01, out=self.q_integral)  # anti-windup
+            np.maximum(self.q_integral, -0.01, out=self.q_integral)
+        np.dot(self._c_acc, S, out=acc[:7])
+        mujoco.mj_mulM(self.model, d, self._macc, acc)  # M (8x8) @ [acc; 0]
+        np.add(self._macc[:7], d.qfrc_bias[:7], out=out)
+        return out
+
+    def _impedance(self, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
+        c, d = self.control, self.data
+        J = self.jacobian()
+        twist = self.twist()
+        k = c.stiffness_n_m
+        d_lin = 2 * c.damping_ratio * math.sqrt(k * c.apparent_mass_kg)
+        kr = c.rot_stiffness_nm_rad
+        d_rot = 2 * c.damping_ratio * math.sqrt(kr * 0.05)
+        q, dq = d.qpos[:7], d.qvel[:7]
+        wrench = self._v6
+        wrench[:3] = k * (x_ref - self.tcp.x) + d_lin * (v_ref - twist[:3]) + self.hold_force
+        wrench[3:] = error_to_tool_down(self.tcp.xmat)
+        wrench[3:] *= kr
+        wrench[3:] -= d_rot * twist[3:]
+        # posture: (I - J^+ J) z with the damped pseudo-inverse J^+ = J^T (J J^T + λ² I)^-1
+        z = 20.0 * (self.posture - q) - 2.0 * dq
+        self._dls.factor(J)
+        np.dot(J, z, out=self._r6)
+        null = z - J.T @ self._dls.solve(self._r6)
+        np.dot(J.T, wrench, out=out)
+        out += null
+        out += d.qfrc_bias[:7]
+        return out
+
+    def _freedrive(self, out: np.ndarray) -> np.ndarray:
+        """``bias - D dq + N^T K (q_anchor - q)``, ``N^T = I - J^T Λ J M^-1`` and
+        ``Λ = (J M^-1 J^T)^-1`` (Khatib's dynamically consistent null space): the spring's
+        torque accelerates the joints only in directions where ``J M^-1 τ = 0``, so it
+        cannot move the TCP. (The kinematic projector ``I - J^T J^+T`` does not have that
+        property: its torque leaked into the task space and the idle tool crept 1.3 mm/s.)
+        """
+        m, d, c = self.model, self.data, self.control
+        self.jacobian()
+        jac = self._jac8
+        jac[:, :7] = self.tcp.J  # (6, 8): the marker's slide does not move the TCP
+        z = self._z8
+        np.subtract(self.freedrive_anchor, d.qpos[:7], out=z[:7])
+        z[:7] *= FREEDRIVE_NULL_STIFFNESS
+        mujoco.mj_solveM(m, d, self._minv_jt, jac)  # rows: (M^-1 J^T)^T = J M^-1
+        np.dot(self._minv_jt, jac.T, out=self._osi)  # Λ^-1 = J M^-1 J^T
+        self._osi += self._osi_damping
+        mujoco.mju_cholFactor(self._osi, 0.0)
+        np.dot(self._minv_jt, z, out=self._r6)  # J M^-1 z
+        mujoco.mju_cholSolve(self._b6, self._osi, self._r6)  # Λ J M^-1 z
+        np.dot(self.tcp.J.T, self._b6, out=out)
+        np.subtract(z[:7], out, out=out)
+        np.multiply(d.qvel[:7], c.freedrive_damping_nms_rad, out=self._t7)
+        out -= self._t7
+        out += d.qfrc_bias[:7]
+        return out
+
+    def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
+        """One step of differential IK on the commanded joints.
+
+        ``dq = n + J^+ (v - J n)``: the Cartesian velocity ``v = v_ref + K (x_ref - x)``
+        (feedforward plus a pull onto the path), and the posture pull ``n`` kept to the
+        motions that do not move the TCP; ``J^+`` damped least squares (bounded near
+        singularities). Then the speeds are scaled down together (the direction kept) to
+        ``velocity_margin`` of the datasheet and a joint at its range margin stops.
+        """
+        c, kin, S = self.control, self.kin, self._S
+        kin.qpos[:7] = self.q_cmd
+        mujoco.mj_kinematics(self.model, kin)
+        mujoco.mj_comPos(self.model, kin)
+        J = self.tcp_cmd.update()
+        v, r, n, dq_new = self._v6, self._r6, self._u7, S[_DQN]
+        gain = c.ik_gain_1_s
+        np.subtract(x_ref, self.tcp_cmd.x, out=v[:3])
+        v[:3] *= gain
+        v[:3] += v_ref
+        ex, ey, ez = error_to_tool_down(self.tcp_cmd.xmat)
+        v[3:] = (gain * ex, gain * ey, gain * ez)
+        np.dot(self._c_null, S, out=n)
+        np.dot(J, n, out=r)
+        np.subtract(v, r, out=r)
+        self._dls.factor(J)
+        np.dot(J.T, self._dls.solve(r), out=dq_new)
+        dq_new += n
+        np.multiply(dq_new, self._inv_speed_limit, out=n)
+        scale = max(n.max(), -n.min())
+        if scale > 1.0:
+            dq_new /= scale  # keep the direction, respect every joint's speed
+        qn = self._q7
+        np.dot(self._c_next, S, out=qn)
+        np.abs(qn, out=n)
+        n -= self._range
+        if n.max() > 0.0:  # a joint at its range margin stops there
+            dq_new[n > 0.0] = 0.0
+            np.clip(qn, -self._range, self._range, out=qn)
+        np.dot(self._c_ff, S, out=n)
+        self.ddq_cmd[:] = n
+        self.dq_cmd[:] = dq_new
+        self.q_cmd[:] = qn
+
+
+# rows of Controller._S
+_Q, _DQ, _DDQ, _INT, _QM, _DQM, _DQN, _POSTURE = range(8)
+_ROWS = 8
