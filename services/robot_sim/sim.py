@@ -469,11 +469,11 @@ class Simulator:
             self._settle()
 
     def _raise_physics_error(self) -> None:
-        names = {int(w): w.name for w in mujoco.mjtWarning}
+        lo, hi, _ = _FATAL_WARNINGS.indices(len(self._warnings))
         found = [
-            f"{names.get(i, i)} (dof {int(self.data.warning.lastinfo[i])})"
-            for i in range(len(self._warnings))
-            if self._warnings[i] and i in range(*_FATAL_WARNINGS.indices(len(self._warnings)))
+            f"{mujoco.mjtWarning(i).name} (dof/index {int(self.data.warning.lastinfo[i])})"
+            for i in range(lo, hi)
+            if self._warnings[i]
         ]
         raise PhysicsError(
             f"the simulation became unstable at t = {self.time:.3f} s: MuJoCo warned "
