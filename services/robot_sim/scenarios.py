@@ -9,6 +9,7 @@ Both return what the robot recorded, as a learning service would receive it.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -17,6 +18,8 @@ import numpy as np
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
 from services.robot_sim.sim import Mode, Recording, Simulator
 
+#: A correcting hand remembers at least this many of the progress samples it saw.
+SEEN_KEEP = 5000
 #: The operator takes the pen to the start of a path this long before it begins, s.
 PRE_ROLL_S = 1.5
 
@@ -71,15 +74,32 @@ class CorrectingHand:
         return None if ref is None else ref.s - ref.approach_s
 
     def _intention(self, at: float) -> np.ndarray:
-        return self.wanted(float(np.interp(at, self._seen_t, self._seen_s)))
+        """What the person wants at robot time ``at``: the progress they saw then
+        (interpolated; O(log n) per step, a control-rate callback must stay cheap)."""
+        ts, ss = self._seen_t, self._seen_s
+        i = bisect.bisect_right(ts, at)
+        if i == 0:
+            s = ss[0]
+        elif i == len(ts) or ts[i] <= ts[i - 1]:
+            s = ss[i - 1]
+        else:
+            s = ss[i - 1] + (ss[i] - ss[i - 1]) * (at - ts[i - 1]) / (ts[i] - ts[i - 1])
+        return self.wanted(s)
+
+    def _saw(self, t: float, s: float) -> None:
+        """Remember the progress seen at ``t``; only the last seconds (the reaction time is
+        under one), so memory and time stay bounded over a long execution."""
+        self._seen_t.append(t)
+        self._seen_s.append(s)
+        if len(self._seen_t) > 2 * SEEN_KEEP and t - self._seen_t[SEEN_KEEP] > 1.0:
+            del self._seen_t[:SEEN_KEEP], self._seen_s[:SEEN_KEEP]
 
     def __call__(
         self, t: float, x: np.ndarray, v: np.ndarray, tool_z: np.ndarray, w: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         s = self.progress()
         if s is not None:
-            self._seen_t.append(t)
-            self._seen_s.append(s)
+            self._saw(t, s)
         impedance = self.sim.mode == Mode.IMPEDANCE and s is not None
         if impedance and (self.hand is None or self.hand.t_end < t):
             self.hand = SimulatedOperator(self._intention, t, np.inf, self.config)

@@ -225,8 +225,6 @@ class RobotSim:
         self._script: WrenchSource | None = None
         #: the arm's joints, copied by the stepping thread every few steps (seeds the checks)
         self._q_now = sim.data.qpos[:7].copy()
-        #: execution id -> why it was stopped, for its ExecutionResult (stepping thread)
-        self._stop_reasons: dict[str, str] = {}
         #: set when the stepping thread failed: the process ends with a non-zero exit
         self.fault: BaseException | None = None
         # arbitration: everything below is guarded by _lock, held briefly, never blocking
@@ -491,8 +489,6 @@ class RobotSim:
         if lost is not None:
             self._finish_cancelled([job], lost)
             return None
-        if previous is not None:  # the same owner's motion, pre-empted
-            self._stop_reasons[previous.execution_id] = f"pre-empted by {job.motion_id!r}"
         if hand_off:
             self._release_hand()
         before = self.sim.mode
@@ -503,8 +499,6 @@ class RobotSim:
         except TrajectoryRejected as exc:  # planned from where the arm is now, and refused
             if before != mode:
                 self.sim.set_mode(before)
-            if previous is not None:
-                self._stop_reasons.pop(previous.execution_id, None)
             with self._lock:
                 self._running = previous
             raise RequestError(f"trajectory rejected at its start: {exc}",
@@ -519,16 +513,22 @@ class RobotSim:
         cancelled = self._cancel_where(lambda _job: True, why)
         self._finish_cancelled(cancelled, why)
 
-        def stop() -> str | None:
+        def stop() -> tuple[str | None, str | None]:
             ref = self.sim.reference
-            if ref is None or not self.sim.stop():
-                return None
-            self._stop_reasons.setdefault(ref.execution_id, why)
+            with self._lock:
+                started = self._running
+            if ref is None or not self.sim.stop(why):
+                return None, None
             self._log_text(why, "WARN")
-            return ref.execution_id
+            # a motion started but waiting for the one it pre-empts to come to rest is
+            # cancelled by the simulator's stop: it never moved
+            waiting = started.execution_id if started is not None else None
+            return ref.execution_id, None if waiting == ref.execution_id else waiting
 
-        running = self._call(stop)
+        running, handover = self._call(stop)
         ids = tuple(j.motion_id for j in cancelled if j.motion_id is not None)
+        if handover is not None:
+            ids += (handover,)
         return StopReply(stopped=running is not None or bool(ids), execution_id=running,
                          cancelled=ids)  # fmt: skip
 
@@ -664,9 +664,10 @@ class RobotSim:
             self._finish_cancelled(gone, why)
             with self._lock:
                 running = self._running
-            if running is None or running.owner != name or not self.sim.stop():
+            if running is None or running.owner != name:
                 return
-            self._stop_reasons.setdefault(running.execution_id, f"{why}: stopped and holding")
+            if not self.sim.stop(f"{why}: stopped and holding"):
+                return
             log.warning("execution %s: %s", running.execution_id, why)
             self._log_text(f"stop: {why}", "WARN")
 
@@ -794,7 +795,7 @@ class RobotSim:
                 ExecutionResult(
                     execution_id=done.execution_id,
                     status=done.status,
-                    message=self._stop_reasons.pop(done.execution_id, ""),
+                    message=done.message,
                     executed=executed,
                 )
             )

@@ -96,19 +96,33 @@ def _mode(session: zenoh.Session, mode: m.RobotMode) -> m.ModeReply:
     return request(session, keys.ROBOT_MODE, m.ModeRequest(mode=mode), m.ModeReply)
 
 
-def _wait_result(session: zenoh.Session, key: str, timeout: float) -> m.ExecutionResult:
-    got: list[m.ExecutionResult] = []
-    sub = session.declare_subscriber(
-        key, lambda s: got.append(m.decode(m.ExecutionResult, s.payload.to_bytes()))
-    )
-    try:
+class Results:
+    """Every execution result of the module, subscribed before any motion (a result that
+    comes right after its stop cannot slip by)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.items: dict[str, m.ExecutionResult] = {}
+        self._sub = session.declare_subscriber(keys.ROBOT_EXECUTION_ALL, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        res = m.decode(m.ExecutionResult, sample.payload.to_bytes())
+        self.items.setdefault(str(sample.key_expr), res)
+
+    def wait(self, key: str, timeout: float) -> m.ExecutionResult:
         deadline = time.monotonic() + timeout
-        while not got and time.monotonic() < deadline:
+        while key not in self.items and time.monotonic() < deadline:
             time.sleep(0.02)
+        assert key in self.items, f"no result on {key} within {timeout} s"
+        return self.items[key]
+
+
+@pytest.fixture(scope="module")
+def results(session: zenoh.Session) -> Iterator[Results]:
+    r = Results(session)
+    try:
+        yield r
     finally:
-        sub.undeclare()
-    assert got, f"no result on {key} within {timeout} s"
-    return got[0]
+        r._sub.undeclare()  # type: ignore[no-untyped-call]
 
 
 def test_state_stream_and_modes(
@@ -128,7 +142,7 @@ def test_state_stream_and_modes(
 
 
 def test_execute_the_eight_and_receive_what_the_robot_did(
-    robot: subprocess.Popen[bytes], session: zenoh.Session
+    robot: subprocess.Popen[bytes], session: zenoh.Session, results: Results
 ) -> None:
     demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=200.0))
     req = m.ExecuteRequest(
@@ -136,7 +150,7 @@ def test_execute_the_eight_and_receive_what_the_robot_did(
     )
     reply = request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
     assert reply.result_key == keys.robot_execution("eight-1")
-    result = _wait_result(session, reply.result_key, timeout=60)
+    result = results.wait(reply.result_key, timeout=60)
     assert result.status == "completed"
     assert result.executed is not None
     done = result.executed.trajectory
@@ -220,7 +234,7 @@ def test_a_wrench_from_another_process_moves_the_arm_in_impedance_mode(
 
 
 def test_stop_decelerates_and_reports_a_stopped_execution(
-    robot: subprocess.Popen[bytes], session: zenoh.Session
+    robot: subprocess.Popen[bytes], session: zenoh.Session, results: Results
 ) -> None:
     demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=100.0))
     req = m.ExecuteRequest(
@@ -232,7 +246,7 @@ def test_stop_decelerates_and_reports_a_stopped_execution(
     assert stop.stopped
     assert stop.execution_id == "to-stop"
     assert stop.cancelled == ()
-    result = _wait_result(session, reply.result_key, timeout=10)
+    result = results.wait(reply.result_key, timeout=10)
     assert result.status == "stopped"
     assert result.message == "stop (test)"
 
@@ -361,14 +375,16 @@ def test_the_simulated_operator_teaches_in_free_drive_by_script(
 def test_the_simulated_operator_corrects_an_execution_by_script(
     robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
 ) -> None:
-    demo = eight_demo(EightSpec(duration_s=10.0, rate_hz=200.0))
+    # 20 s: robot-sim runs as fast as it can here; the window between the two switches
+    # must stay wide enough in wall time for a client on a loaded machine
+    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
     from lap_common.core.trajectory import Trajectory
 
     wanted = Trajectory(demo.t, demo.y + np.array([0.0, 0.02, 0.0]))  # 2 cm to the left
     script = m.OperatorScript(
         script_id="shift", kind="correct", path=m.TrajectoryMsg.from_trajectory(wanted)
     )
-    request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
+    request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply, timeout=30)
     req = m.ExecuteRequest(
         execution_id="corrected", trajectory=m.TrajectoryMsg.from_trajectory(demo), owner=OWNER
     )
@@ -379,10 +395,13 @@ def test_the_simulated_operator_corrects_an_execution_by_script(
     )
     try:
         request(session, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=30)
+        seen = False
         for mode, at in ((m.RobotMode.IMPEDANCE, 0.3), (m.RobotMode.POSITION, 0.6)):
             deadline = time.monotonic() + 60
-            while states.latest().progress < at:
-                assert time.monotonic() < deadline
+            while (st := states.latest()).execution_id != "corrected" or st.progress < at:
+                seen = seen or st.execution_id == "corrected"
+                assert not (seen and st.execution_id is None), "it ended before the switch"
+                assert time.monotonic() < deadline, (mode, st)
                 time.sleep(0.002)
             _mode(session, mode)
         deadline = time.monotonic() + 60

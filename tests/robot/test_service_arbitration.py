@@ -255,7 +255,7 @@ def test_the_same_owner_pre_empts_its_own_motion(idle: Rig) -> None:
     request(idle.client, keys.ROBOT_EXECUTE, b, m.ExecuteReply, timeout=30)
     first = idle.watch.result("pre-a")
     assert first.status == "stopped"
-    assert first.message == "pre-empted by 'pre-b'"
+    assert first.message == "pre-empted by pre-b"
     assert idle.watch.result("pre-b").status == "completed"
 
 
