@@ -60,16 +60,11 @@ from lap_common.bus.messages import (
 )
 from lap_common.bus.runtime import RequestError, Service
 from lap_common.core.trajectory import Trajectory
+from lap_common.robot.checks import TrajectoryRejected
+from lap_common.robot.iiwa14 import MAX_EXECUTION_S
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
 from services.robot_sim.scenarios import CorrectingHand
-from services.robot_sim.sim import (
-    MAX_EXECUTION_S,
-    Mode,
-    Recording,
-    Simulator,
-    TrajectoryRejected,
-    WrenchSource,
-)
+from services.robot_sim.sim import Mode, Recording, Simulator, WrenchSource
 
 log = logging.getLogger("lap.robot_sim")
 

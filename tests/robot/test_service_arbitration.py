@@ -28,9 +28,10 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, RemoteError, Service, request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
+from lap_common.robot.iiwa14 import MAX_EXECUTION_S
 from lap_common.tools.supervisor import Router
 from services.robot_sim.service import CHECK_QUEUE, Options, RobotSim
-from services.robot_sim.sim import MAX_EXECUTION_S, Simulator
+from services.robot_sim.sim import Simulator
 
 OWNER = "arb-owner"
 OTHER = "arb-other"
