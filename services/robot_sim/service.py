@@ -7,10 +7,14 @@ Threads, and what each may do:
   command queue, run between two steps. An exception in it ends the process (exit 1,
   the liveliness token goes with it, ``lap up`` restarts the service): a robot whose
   control loop died must not look alive.
-- the *checker* thread checks trajectories (IK along the path, on its own MuJoCo data),
-  one at a time from a bounded queue; a query worker never waits for a check: execute
-  and operator scripts answer with a deferred reply (a Future the runtime sends when it
-  is done).
+- the *checker* thread checks trajectories (the robot layer's vectorised
+  :func:`~lap_common.robot.checks.check_path`, pure numpy), one at a time from a bounded
+  queue (:data:`CHECK_QUEUE`); a query worker never waits for a check: execute and
+  operator scripts answer with a deferred reply (a Future the runtime sends when the
+  motion has started, or it was refused or cancelled). A stop or the owner's death
+  cancels a request waiting for or in its check: a check already under way finishes
+  (bounded: at most :data:`~lap_common.robot.iiwa14.MAX_EXECUTION_S` of path) and its
+  outcome is dropped.
 - query workers only validate, arbitrate (cheap, under one lock) and hand work on.
 
 One owner of motion: a motion (an execute, or the simulated operator's ``place``) is
