@@ -391,6 +391,10 @@ def test_the_check_queue_is_bounded_and_a_stop_empties_it(idle: Rig) -> None:
 
     waiting = [Pending(idle.client, keys.OPERATOR_SCRIPT, correct(i)) for i in range(CHECK_QUEUE)]
     idle.sim.wait_in_check()
+    deadline = time.monotonic() + 30
+    while len(idle.robot._jobs) < CHECK_QUEUE:  # every one admitted (in whatever order)
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
     err = _refused(idle, correct(CHECK_QUEUE), keys.OPERATOR_SCRIPT)
     assert err.code == m.ErrorCode.BUSY and "waiting for their trajectory check" in err.message
     stop = request(idle.client, keys.ROBOT_STOP, m.StopRequest(reason="v4"), m.StopReply)
