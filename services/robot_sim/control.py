@@ -164,11 +164,14 @@ class SiteJacobian:
         self.R: np.ndarray = self.xmat.reshape(3, 3)
         #: (6, 7), filled by :meth:`update`
         self.J = np.zeros((6, 7))
+        self._jac7 = self._jac[:, :7]
+        #: the tool axis (3,), live view
+        self.z_axis: np.ndarray = self.R[:, 2]
 
     def update(self) -> np.ndarray:
         """The Jacobian at the data's current kinematics (``mj_kinematics`` + ``mj_comPos``)."""
         mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
-        self.J[:] = self._jac[:, :7]
+        np.copyto(self.J, self._jac7)
         return self.J
 
 
@@ -232,7 +235,12 @@ class Controller:
         self.hold_force = np.zeros(3)
         #: the joints free-drive holds the elbow at (its null-space spring's rest), rad
         self.freedrive_anchor = np.zeros(7)
-        self.last_tau = np.zeros(7)
+        # views into the MjData arrays (fixed for its lifetime): no view created per use
+        self._qpos, self._qvel = data.qpos[:7], data.qvel[:7]
+        self._bias = data.qfrc_bias[:7]
+        self._kin_qpos = kin.qpos[:7]
+        #: the torques (7,) N·m applied in the last step: the actuators' ``ctrl``
+        self.last_tau: np.ndarray = data.ctrl[:7]
         self._jac_step = -1  # the step the data's Jacobian was computed for
         self.steps = 0
         nv = model.nv
@@ -252,6 +260,10 @@ class Controller:
         self._osi_damping = OSI_DAMPING * np.eye(6)
         self._b6 = np.zeros(6)
         self._twist = np.zeros(6)
+        #: views (slicing costs as much as a small operation: made once)
+        self.twist_lin, self.twist_ang = self._twist[:3], self._twist[3:]
+        self._v_lin, self._v_ang = self._v6[:3], self._v6[3:]
+        self._acc7, self._macc7, self._z7 = self._acc[:7], self._macc[:7], self._z8[:7]
         self._neg_torque = -JOINT_TORQUE
         self.set_config(control)
 
@@ -289,9 +301,8 @@ class Controller:
 
     def start_position(self) -> None:
         """Joint targets from the measured state: no pull back to an older target."""
-        d = self.data
-        self.q_cmd[:] = d.qpos[:7]
-        self.dq_cmd[:] = d.qvel[:7]
+        self.q_cmd[:] = self._qpos
+        self.dq_cmd[:] = self._qvel
         self.ddq_cmd[:] = 0.0
         self.q_integral[:] = 0.0
 
@@ -302,7 +313,7 @@ class Controller:
         self.hold_force[:] = 0.0
         if self.steps > 0:  # last_tau is the torque of the previous step
             J = self.jacobian()
-            rhs = J @ (self.last_tau - self.data.qfrc_bias[:7])
+            rhs = J @ (self.last_tau - self._bias)
             self.hold_force[:] = np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), rhs)[:3]
 
     def invalidate(self) -> None:
@@ -328,7 +339,7 @@ class Controller:
 
     def twist(self) -> np.ndarray:
         """TCP linear (m/s) and angular (rad/s) velocity (6,) of the measured arm (buffer)."""
-        np.dot(self.jacobian(), self.data.qvel[:7], out=self._twist)
+        np.dot(self.jacobian(), self._qvel, out=self._twist)
         return self._twist
 
     # ---------------------------------------------------------------- step
@@ -352,10 +363,10 @@ class Controller:
             self.blend_left -= self.dt
             if self.blend_left <= 0.0:
                 self.blend_from = None
-        np.minimum(tau, JOINT_TORQUE, out=tau)  # (np.clip costs 4x as much)
-        np.maximum(tau, self._neg_torque, out=tau)
-        self.last_tau = tau.copy()
-        return tau
+        # into the actuators (np.clip costs 4x as much)
+        np.minimum(tau, JOINT_TORQUE, out=tau)
+        np.maximum(tau, self._neg_torque, out=self.last_tau)
+        return self.last_tau
 
     def _law(self, mode: Mode, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
         if mode == Mode.POSITION:
@@ -369,27 +380,27 @@ class Controller:
         ``acc = ddq_c + Kp e + Ki ∫e + Kd de``. The integral removes the static deflection
         under a steady push (position mode is stiff); it is clamped (anti-windup)."""
         d, S, acc = self.data, self._S, self._acc
-        S[_QM] = d.qpos[:7]
-        S[_DQM] = d.qvel[:7]
+        S[_QM] = self._qpos
+        S[_DQM] = self._qvel
         if self.mode == Mode.POSITION:
             np.dot(self._c_int, S, out=self._t7)
             self.q_integral += self._t7
             np.minimum(self.q_integral, 0.01, out=self.q_integral)  # anti-windup
             np.maximum(self.q_integral, -0.01, out=self.q_integral)
-        np.dot(self._c_acc, S, out=acc[:7])
+        np.dot(self._c_acc, S, out=self._acc7)
         mujoco.mj_mulM(self.model, d, self._macc, acc)  # M (8x8) @ [acc; 0]
-        np.add(self._macc[:7], d.qfrc_bias[:7], out=out)
+        np.add(self._macc7, self._bias, out=out)
         return out
 
     def _impedance(self, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
-        c, d = self.control, self.data
+        c = self.control
         J = self.jacobian()
         twist = self.twist()
         k = c.stiffness_n_m
         d_lin = 2 * c.damping_ratio * math.sqrt(k * c.apparent_mass_kg)
         kr = c.rot_stiffness_nm_rad
         d_rot = 2 * c.damping_ratio * math.sqrt(kr * 0.05)
-        q, dq = d.qpos[:7], d.qvel[:7]
+        q, dq = self._qpos, self._qvel
         wrench = self._v6
         wrench[:3] = k * (x_ref - self.tcp.x) + d_lin * (v_ref - twist[:3]) + self.hold_force
         wrench[3:] = error_to_tool_down(self.tcp.xmat)
@@ -402,7 +413,7 @@ class Controller:
         null = z - J.T @ self._dls.solve(self._r6)
         np.dot(J.T, wrench, out=out)
         out += null
-        out += d.qfrc_bias[:7]
+        out += self._bias
         return out
 
     def _freedrive(self, out: np.ndarray) -> np.ndarray:
@@ -416,9 +427,9 @@ class Controller:
         self.jacobian()
         jac = self._jac8
         jac[:, :7] = self.tcp.J  # (6, 8): the marker's slide does not move the TCP
-        z = self._z8
-        np.subtract(self.freedrive_anchor, d.qpos[:7], out=z[:7])
-        z[:7] *= FREEDRIVE_NULL_STIFFNESS
+        z, z7 = self._z8, self._z7
+        np.subtract(self.freedrive_anchor, self._qpos, out=z7)
+        z7 *= FREEDRIVE_NULL_STIFFNESS
         mujoco.mj_solveM(m, d, self._minv_jt, jac)  # rows: (M^-1 J^T)^T = J M^-1
         np.dot(self._minv_jt, jac.T, out=self._osi)  # Λ^-1 = J M^-1 J^T
         self._osi += self._osi_damping
@@ -426,10 +437,10 @@ class Controller:
         np.dot(self._minv_jt, z, out=self._r6)  # J M^-1 z
         mujoco.mju_cholSolve(self._b6, self._osi, self._r6)  # Λ J M^-1 z
         np.dot(self.tcp.J.T, self._b6, out=out)
-        np.subtract(z[:7], out, out=out)
-        np.multiply(d.qvel[:7], c.freedrive_damping_nms_rad, out=self._t7)
+        np.subtract(z7, out, out=out)
+        np.multiply(self._qvel, c.freedrive_damping_nms_rad, out=self._t7)
         out -= self._t7
-        out += d.qfrc_bias[:7]
+        out += self._bias
         return out
 
     def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
@@ -442,32 +453,33 @@ class Controller:
         ``velocity_margin`` of the datasheet and a joint at its range margin stops.
         """
         c, kin, S = self.control, self.kin, self._S
-        kin.qpos[:7] = self.q_cmd
+        self._kin_qpos[:] = self.q_cmd
         mujoco.mj_kinematics(self.model, kin)
         mujoco.mj_comPos(self.model, kin)
         J = self.tcp_cmd.update()
         v, r, n, dq_new = self._v6, self._r6, self._u7, S[_DQN]
-        gain = c.ik_gain_1_s
-        np.subtract(x_ref, self.tcp_cmd.x, out=v[:3])
-        v[:3] *= gain
-        v[:3] += v_ref
+        gain, v_lin = c.ik_gain_1_s, self._v_lin
+        np.subtract(x_ref, self.tcp_cmd.x, out=v_lin)
+        v_lin *= gain
+        v_lin += v_ref
         ex, ey, ez = error_to_tool_down(self.tcp_cmd.xmat)
-        v[3:] = (gain * ex, gain * ey, gain * ez)
+        self._v_ang[:] = (gain * ex, gain * ey, gain * ez)
         np.dot(self._c_null, S, out=n)
         np.dot(J, n, out=r)
         np.subtract(v, r, out=r)
         self._dls.factor(J)
         np.dot(J.T, self._dls.solve(r), out=dq_new)
         dq_new += n
-        np.multiply(dq_new, self._inv_speed_limit, out=n)
-        scale = max(n.max(), -n.min())
+        np.abs(dq_new, out=n)
+        n *= self._inv_speed_limit
+        scale = _max(n)
         if scale > 1.0:
             dq_new /= scale  # keep the direction, respect every joint's speed
         qn = self._q7
         np.dot(self._c_next, S, out=qn)
         np.abs(qn, out=n)
         n -= self._range
-        if n.max() > 0.0:  # a joint at its range margin stops there
+        if _max(n) > 0.0:  # a joint at its range margin stops there
             dq_new[n > 0.0] = 0.0
             np.clip(qn, -self._range, self._range, out=qn)
         np.dot(self._c_ff, S, out=n)
@@ -475,6 +487,9 @@ class Controller:
         self.dq_cmd[:] = dq_new
         self.q_cmd[:] = qn
 
+
+#: reductions without ndarray.max's Python-level wrapper
+_max = np.maximum.reduce
 
 # rows of Controller._S
 _Q, _DQ, _DDQ, _INT, _QM, _DQM, _DQN, _POSTURE = range(8)

@@ -68,6 +68,9 @@ _FATAL_WARNINGS = slice(
     int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_BADCTRL) + 1
 )
 
+_any = np.logical_or.reduce  # (without ndarray.any's Python-level wrapper)
+_count_nonzero = np.count_nonzero
+
 Wrench = tuple[np.ndarray, np.ndarray]
 #: ``source(t, x, v, tool_z, w) -> (force, torque)``: a hand on the tool. The arrays it is
 #: given are the simulator's buffers, valid during the call only.
@@ -131,6 +134,7 @@ class Simulator:
         self._zero3 = np.zeros(3)
         self._tcp_x = self.data.site_xpos[self.tcp_site]  # live view
         self._warnings = self.data.warning.number  # live view of MuJoCo's warning counters
+        self._fatal = self._warnings[_FATAL_WARNINGS]
         #: record every this many steps (2: 500 Hz)
         self.record_every = 2
         self.recorder = Recorder(int(MAX_RECORDING_S / (self.dt * self.record_every)))
@@ -423,7 +427,7 @@ class Simulator:
             ref.advance(self.dt, target, c.stop_time_s, c.rate_time_constant_s)
             x_ref, v_ref = self._x_ref, self._v_ref
             ref.point_into(x_ref, v_ref)
-        d.ctrl[:7] = ctl.torque(x_ref, v_ref)
+        ctl.torque(x_ref, v_ref)  # into d.ctrl
         if self.wrench_sources:
             self._apply_wrench()
         elif self._applied:
@@ -438,14 +442,13 @@ class Simulator:
     def _apply_wrench(self) -> None:
         """The hand (or haptic device): a wrench at the TCP, from every source summed."""
         m, d, ctl = self.model, self.data, self.controller
-        x = self._tcp_x
-        twist = ctl.twist()
-        tool_z = ctl.tcp.R[:, 2]
+        x, tool_z, v, w = self._tcp_x, ctl.tcp.z_axis, ctl.twist_lin, ctl.twist_ang
+        ctl.twist()  # into v, w
         force, torque = self._no_wrench
         for i, source in enumerate(self.wrench_sources):
-            f, t = source(float(d.time), x, twist[:3], tool_z, twist[3:])
+            f, t = source(float(d.time), x, v, tool_z, w)
             force, torque = (f, t) if i == 0 else (force + f, torque + t)
-        if force.any() or torque.any():
+        if _count_nonzero(force) or _count_nonzero(torque):  # (NaN counts: it will blow up)
             self._qfrc[:] = 0.0
             mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
             d.qfrc_applied[:] = self._qfrc
@@ -456,7 +459,7 @@ class Simulator:
         self.last_wrench = (force, torque)
 
     def _record(self) -> None:
-        if self._warnings[_FATAL_WARNINGS].any():
+        if _any(self._fatal):
             self._raise_physics_error()
         ref = self.reference
         self.recorder.sample(
