@@ -339,7 +339,12 @@ class Controller:
 
     def twist(self) -> np.ndarray:
         """TCP linear (m/s) and angular (rad/s) velocity (6,) of the measured arm (buffer)."""
-        np.dot(self.jacobian(), self._qvel, out=self._twist)
+        if self._jac_step != self.steps:  # (jacobian() inlined: this runs every step)
+            tcp = self.tcp
+            mujoco.mj_jacSite(self.model, self.data, tcp._jacp, tcp._jacr, tcp.site)
+            np.copyto(tcp.J, tcp._jac7)
+            self._jac_step = self.steps
+        np.dot(self.tcp.J, self._qvel, out=self._twist)
         return self._twist
 
     # ---------------------------------------------------------------- step

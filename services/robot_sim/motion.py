@@ -91,7 +91,9 @@ class Reference:
     @property
     def progress(self) -> float:
         span = self._duration - self.approach_s
-        return float(np.clip((self.s - self.approach_s) / span, 0.0, 1.0)) if span > 0 else 1.0
+        if span <= 0:
+            return 1.0
+        return min(max((self.s - self.approach_s) / span, 0.0), 1.0)  # (np.clip: 20x slower)
 
     def _segment(self, s: float) -> int:
         """i with t[i] <= s < t[i+1] (clipped to the first and last segment). ``s`` mostly

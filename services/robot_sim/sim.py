@@ -129,6 +129,7 @@ class Simulator:
         self._qfrc = np.zeros(self.model.nv)
         self._applied = False  # qfrc_applied holds a hand's wrench
         self._contact = np.zeros(6)
+        self._quat = np.zeros(4)
         self._x_ref = np.zeros(3)
         self._v_ref = np.zeros(3)
         self._zero3 = np.zeros(3)
@@ -274,6 +275,33 @@ class Simulator:
                 mujoco.mj_contactForce(self.model, d, i, self._contact)
                 total += abs(float(self._contact[0]))
         return total
+
+    def state_snapshot(self) -> dict[str, object]:
+        """The robot state now as plain Python values (SI units), for a state message.
+
+        q, dq, tau (7-tuples: rad, rad/s, N·m), ee_position (m), ee_orientation (w, x, y,
+        z quaternion), ee_velocity (m/s), external_force (N, the hand's), pen_force (N),
+        sim_time_s, execution_id (None when idle) and progress (0..1). Built with
+        ``tolist`` (a fifth of the cost of converting element by element: at 250 Hz
+        this is a noticeable share of the unpaced service's loop).
+        """
+        d, ctl = self.data, self.controller
+        quat = self._quat
+        mujoco.mju_mat2Quat(quat, ctl.tcp.xmat)
+        ref = self.reference
+        return {
+            "q": tuple(ctl._qpos.tolist()),
+            "dq": tuple(ctl._qvel.tolist()),
+            "tau": tuple(ctl.last_tau.tolist()),
+            "ee_position": tuple(self._tcp_x.tolist()),
+            "ee_orientation": tuple(quat.tolist()),
+            "ee_velocity": tuple(ctl.twist()[:3].tolist()),
+            "external_force": tuple(self.last_wrench[0].tolist()),
+            "pen_force": self.pen_force(),
+            "sim_time_s": float(d.time),
+            "execution_id": None if ref is None else ref.execution_id,
+            "progress": 0.0 if ref is None else ref.progress,
+        }
 
     def reference_point(self) -> tuple[np.ndarray, np.ndarray]:
         """The TCP reference now: position (3,) m, velocity (3,) m/s (new arrays)."""

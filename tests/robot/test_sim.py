@@ -218,3 +218,23 @@ def test_the_plate_pose_is_configurable() -> None:
     assert np.degrees(np.arccos(normal[2])) == pytest.approx(np.degrees(0.2), abs=1e-6)
     with pytest.raises(ValueError, match="tilt"):
         PlateSpec(tilt_rad=(1.0, 0.0))
+
+
+def test_the_state_snapshot_is_the_simulator_s_state(
+    eight10: tuple[np.ndarray, np.ndarray],
+) -> None:
+    sim = Simulator()
+    ref = sim.execute(*eight10, "eight")
+    sim.step(round((ref.approach_s + 1.0) / sim.dt))
+    snap = sim.state_snapshot()
+    np.testing.assert_array_equal(snap["q"], sim.data.qpos[:7])
+    np.testing.assert_array_equal(snap["tau"], sim.last_tau)
+    np.testing.assert_array_equal(snap["ee_position"], sim.tcp_position())
+    np.testing.assert_allclose(snap["ee_velocity"], sim.tcp_twist()[:3])
+    quat = np.asarray(snap["ee_orientation"])
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, quat)
+    np.testing.assert_allclose(R, sim.data.site_xmat[sim.tcp_site], atol=1e-12)
+    assert snap["execution_id"] == "eight" and 0.0 < float(snap["progress"]) < 1.0  # type: ignore[arg-type]
+    assert snap["pen_force"] == sim.pen_force() and snap["sim_time_s"] == sim.time
+    assert all(isinstance(v, float) for v in snap["q"])  # type: ignore[attr-defined]
