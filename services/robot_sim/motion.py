@@ -9,8 +9,10 @@ speed changes (impedance mode's slower reference) are smooth. A stop ramps the r
 The approach from where the tool is to the path's first point is planned when the
 motion *starts* (a minimum-jerk line at most 5 cm/s, then a dwell for the marker to
 settle), never from where the tool was when the request arrived: in between the arm
-may have moved. A motion that takes over from a running one (a hand-over) first brings
-the running one to rest exactly like a stop, then plans its approach from there.
+may have moved. The line is checked then, by the robot layer's
+:func:`lap_common.robot.checks.check_approach`. A motion that takes over from a running
+one (a hand-over) first brings the running one to rest exactly like a stop, then plans
+its approach from there.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lap_common.core.dmp import min_jerk
-from lap_common.robot.iiwa14 import SHOULDER, WRIST_TO_FLANGE_M
+from lap_common.robot.checks import APPROACH_GAP_M
 
 #: After approaching a trajectory's first point the robot waits this long, s.
 APPROACH_DWELL_S = 0.3
@@ -29,11 +31,6 @@ APPROACH_DWELL_S = 0.3
 APPROACH_SPEED_M_S = 0.05
 #: ... and takes at least this long, s.
 APPROACH_MIN_S = 0.5
-#: A first point closer than this to the tool needs no approach, m.
-APPROACH_GAP_M = 1e-4
-#: The wrist point must stay this far from the shoulder (A2) on the approach line: nearer
-#: is the column around the robot's base, m.
-BASE_CLEARANCE_M = 0.2
 
 
 @dataclass
@@ -175,33 +172,4 @@ def plan_approach(
         np.concatenate([ta, [approach], t[1:] + approach]),
         np.vstack([ya, y[:1], y[1:]]),
         approach,
-    )
-
-
-def approach_problem(here: np.ndarray, first: np.ndarray, holder_length_m: float) -> str | None:
-    """Why the straight approach from the TCP at ``here`` (3,) m to ``first`` (3,) m is
-    unsafe, or None.
-
-    Both ends are checked with the path (in reach, above the table); the line between
-    them stays in those convex regions, and what it can cross is the column around the
-    robot's base: the wrist point (``holder_length_m`` + the flange above the TCP, the
-    tool pointing down) within :data:`BASE_CLEARANCE_M` of the shoulder. A tool already
-    there (e.g. after free-drive) may leave it, not come back in. Vectorised over points
-    every centimetre: microseconds, cheap enough for the stepping thread.
-    """
-    gap = float(np.linalg.norm(first - here))
-    if gap <= APPROACH_GAP_M:
-        return None
-    s = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap / 0.01)) + 1))[:, None]
-    line = here + s * (first - here)
-    wrist = line + np.array([0.0, 0.0, holder_length_m + WRIST_TO_FLANGE_M])
-    inside = np.linalg.norm(wrist - SHOULDER, axis=1) < BASE_CLEARANCE_M
-    entering = np.flatnonzero(inside & (np.cumsum(~inside) > 0))
-    if not entering.size:
-        return None
-    p = line[int(entering[0])]
-    return (
-        f"the approach from the tool ({', '.join(f'{v:.3f}' for v in here)}) m to the "
-        f"first point passes outside the reachable workspace, through the robot's base at "
-        f"({', '.join(f'{v:.3f}' for v in p)}) m"
     )

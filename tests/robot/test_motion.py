@@ -12,7 +12,7 @@ import pytest
 from lap_common.core.dmp import min_jerk
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.robot.iiwa14 import SHOULDER
-from services.robot_sim.motion import Reference, approach_problem, plan_approach
+from services.robot_sim.motion import Reference, plan_approach
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator
 from services.robot_sim.sim import Mode, PhysicsError, Simulator, TrajectoryRejected
 
@@ -93,17 +93,6 @@ def test_s2_a_pre_empting_b_approaches_safely_from_where_a_came_to_rest() -> Non
     assert worst_clearance > 0.2
     assert worst_off < 2e-3  # the arm stays on its commanded line
     assert np.linalg.norm(sim.tcp_position() - sim.reference_point()[0]) < 1e-3
-
-
-def test_approach_problem_is_the_base_column_on_the_line() -> None:
-    holder = 0.12
-    assert approach_problem(np.array([0.55, 0.0, Z]), np.array([0.4, 0.2, Z]), holder) is None
-    why = approach_problem(np.array([-0.476, 0.275, Z]), np.array([0.55, 0.0, Z]), holder)
-    assert why is not None and "through the robot's base" in why
-    # leaving the column is allowed (a tool there after free-drive), entering is not
-    inside = np.array([0.05, 0.0, Z])
-    assert approach_problem(inside, np.array([0.55, 0.0, Z]), holder) is None
-    assert approach_problem(np.array([0.55, 0.0, Z]), inside, holder) is not None
 
 
 # ------------------------------------------------------------------ S3
