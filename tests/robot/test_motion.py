@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import re
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -238,5 +239,11 @@ def test_a_physics_blow_up_raises_instead_of_resetting_silently() -> None:
     sim = Simulator()
     sim.step(10)
     sim.wrench_sources.append(lambda *_: (np.array([np.nan, 0.0, 0.0]), np.zeros(3)))
-    with pytest.raises(PhysicsError, match="unstable"):
-        sim.step(10)
+    warned: list[str] = []
+    mujoco.set_mju_user_warning(warned.append)  # (not MuJoCo's MUJOCO_LOG.TXT in the cwd)
+    try:
+        with pytest.raises(PhysicsError, match="unstable.*mjWARN_BADQACC"):
+            sim.step(10)
+    finally:
+        mujoco.set_mju_user_warning(None)
+    assert warned and "QACC" in warned[0]
