@@ -242,7 +242,7 @@ def test_a_physics_blow_up_raises_instead_of_resetting_silently() -> None:
     warned: list[str] = []
     mujoco.set_mju_user_warning(warned.append)  # (not MuJoCo's MUJOCO_LOG.TXT in the cwd)
     try:
-        with pytest.raises(PhysicsError, match="unstable.*mjWARN_BADQACC"):
+        with pytest.raises(PhysicsError, match=r"unstable.*mjWARN_BADQACC"):
             sim.step(10)
     finally:
         mujoco.set_mju_user_warning(None)
