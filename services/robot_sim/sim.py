@@ -23,7 +23,6 @@ the end effector jumps.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import mujoco
@@ -32,7 +31,7 @@ import numpy as np
 from lap_common.robot import kinematics
 from lap_common.robot.checks import MAX_EXECUTION_S as MAX_EXECUTION_S  # re-exported
 from lap_common.robot.checks import TrajectoryRejected as TrajectoryRejected  # re-exported
-from lap_common.robot.checks import check_path
+from lap_common.robot.checks import check_approach, check_path
 from lap_common.robot.iiwa14 import TOOL_DOWN
 from services.robot_sim.control import (
     FREEDRIVE_NULL_STIFFNESS,
@@ -41,18 +40,25 @@ from services.robot_sim.control import (
     Mode,
 )
 from services.robot_sim.model import ModelSpec, mjcf
-from services.robot_sim.motion import (
-    APPROACH_DWELL_S,
-    Reference,
-    approach_problem,
-    plan_approach,
-)
+from services.robot_sim.motion import APPROACH_DWELL_S, Reference, plan_approach
 from services.robot_sim.recorder import MAX_RECORDING_S, Finished, Recorder, Recording
 
 __all__ = [
-    "APPROACH_DWELL_S", "FREEDRIVE_NULL_STIFFNESS", "MAX_RECORDING_S", "TOOL_DOWN",
-    "ControlConfig", "Finished", "Mode", "PhysicsError", "Recording", "Reference",
-    "Simulator", "TrajectoryRejected", "Wrench", "WrenchSource",
+    "APPROACH_DWELL_S",
+    "FREEDRIVE_NULL_STIFFNESS",
+    "MAX_EXECUTION_S",
+    "MAX_RECORDING_S",
+    "TOOL_DOWN",
+    "ControlConfig",
+    "Finished",
+    "Mode",
+    "PhysicsError",
+    "Recording",
+    "Reference",
+    "Simulator",
+    "TrajectoryRejected",
+    "Wrench",
+    "WrenchSource",
 ]  # fmt: skip
 
 #: The marker draws while its tip is at most this far above the plate, m.
@@ -63,6 +69,9 @@ DRAWING_GAP_M = 1e-4
 _FATAL_WARNINGS = slice(
     int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_BADCTRL) + 1
 )
+
+_any = np.logical_or.reduce  # (without ndarray.any's Python-level wrapper)
+_count_nonzero = np.count_nonzero
 
 Wrench = tuple[np.ndarray, np.ndarray]
 #: ``source(t, x, v, tool_z, w) -> (force, torque)``: a hand on the tool. The arrays it is
@@ -116,11 +125,13 @@ class Simulator:
         self._qfrc = np.zeros(self.model.nv)
         self._applied = False  # qfrc_applied holds a hand's wrench
         self._contact = np.zeros(6)
+        self._quat = np.zeros(4)
         self._x_ref = np.zeros(3)
         self._v_ref = np.zeros(3)
         self._zero3 = np.zeros(3)
         self._tcp_x = self.data.site_xpos[self.tcp_site]  # live view
         self._warnings = self.data.warning.number  # live view of MuJoCo's warning counters
+        self._fatal = self._warnings[_FATAL_WARNINGS]
         #: record every this many steps (2: 500 Hz)
         self.record_every = 2
         self.recorder = Recorder(int(MAX_RECORDING_S / (self.dt * self.record_every)))
@@ -254,6 +265,33 @@ class Simulator:
                 total += abs(float(self._contact[0]))
         return total
 
+    def state_snapshot(self) -> dict[str, object]:
+        """The robot state now as plain Python values (SI units), for a state message.
+
+        q, dq, tau (7-tuples: rad, rad/s, N·m), ee_position (m), ee_orientation (w, x, y,
+        z quaternion), ee_velocity (m/s), external_force (N, the hand's), pen_force (N),
+        sim_time_s, execution_id (None when idle) and progress (0..1). Built with
+        ``tolist`` (a fifth of the cost of converting element by element: at 250 Hz
+        this is a noticeable share of the unpaced service's loop).
+        """
+        d, ctl = self.data, self.controller
+        quat = self._quat
+        mujoco.mju_mat2Quat(quat, ctl.tcp.xmat)
+        ref = self.reference
+        return {
+            "q": tuple(ctl._qpos.tolist()),
+            "dq": tuple(ctl._qvel.tolist()),
+            "tau": tuple(ctl.last_tau.tolist()),
+            "ee_position": tuple(self._tcp_x.tolist()),
+            "ee_orientation": tuple(quat.tolist()),
+            "ee_velocity": tuple(ctl.twist()[:3].tolist()),
+            "external_force": tuple(self.last_wrench[0].tolist()),
+            "pen_force": self.pen_force(),
+            "sim_time_s": float(d.time),
+            "execution_id": None if ref is None else ref.execution_id,
+            "progress": 0.0 if ref is None else ref.progress,
+        }
+
     def reference_point(self) -> tuple[np.ndarray, np.ndarray]:
         """The TCP reference now: position (3,) m, velocity (3,) m/s (new arrays)."""
         if self.reference is None:
@@ -323,9 +361,7 @@ class Simulator:
             here = self.tcp_position()
         else:
             here = running.position_at(running.rest_s(self.dt, self.control.stop_time_s))
-        problem = approach_problem(here, y[0], self.spec.pen.holder_length_m)
-        if problem is not None:
-            raise TrajectoryRejected(problem)
+        check_approach(here, y[0], self.spec.pen.holder_length_m)  # microseconds
         ta, ya, approach = plan_approach(here, t, y)
         # the speed is in t already (check_trajectory divided by it): the rate is 1
         ref = Reference(ta, ya, execution_id, 1.0, approach)
@@ -406,7 +442,7 @@ class Simulator:
             ref.advance(self.dt, target, c.stop_time_s, c.rate_time_constant_s)
             x_ref, v_ref = self._x_ref, self._v_ref
             ref.point_into(x_ref, v_ref)
-        d.ctrl[:7] = ctl.torque(x_ref, v_ref)
+        ctl.torque(x_ref, v_ref)  # into d.ctrl
         if self.wrench_sources:
             self._apply_wrench()
         elif self._applied:
@@ -421,14 +457,13 @@ class Simulator:
     def _apply_wrench(self) -> None:
         """The hand (or haptic device): a wrench at the TCP, from every source summed."""
         m, d, ctl = self.model, self.data, self.controller
-        x = self._tcp_x
-        twist = ctl.twist()
-        tool_z = ctl.tcp.R[:, 2]
+        x, tool_z, v, w = self._tcp_x, ctl.tcp.z_axis, ctl.twist_lin, ctl.twist_ang
+        ctl.twist()  # into v, w
         force, torque = self._no_wrench
         for i, source in enumerate(self.wrench_sources):
-            f, t = source(float(d.time), x, twist[:3], tool_z, twist[3:])
+            f, t = source(float(d.time), x, v, tool_z, w)
             force, torque = (f, t) if i == 0 else (force + f, torque + t)
-        if force.any() or torque.any():
+        if _count_nonzero(force) or _count_nonzero(torque):  # (NaN counts: it will blow up)
             self._qfrc[:] = 0.0
             mujoco.mj_applyFT(m, d, force, torque, x, self.tool_body, self._qfrc)
             d.qfrc_applied[:] = self._qfrc
@@ -439,7 +474,7 @@ class Simulator:
         self.last_wrench = (force, torque)
 
     def _record(self) -> None:
-        if self._warnings[_FATAL_WARNINGS].any():
+        if _any(self._fatal):
             self._raise_physics_error()
         ref = self.reference
         self.recorder.sample(
@@ -491,9 +526,10 @@ class Simulator:
             return
         here = self.tcp_position()
         t, y = nxt.path
-        problem = approach_problem(here, y[0], self.spec.pen.holder_length_m)
-        if problem is not None:
-            self._end(nxt, "failed", f"cannot start from where the arm came to rest: {problem}")
+        try:
+            check_approach(here, y[0], self.spec.pen.holder_length_m)
+        except TrajectoryRejected as exc:
+            self._end(nxt, "failed", f"cannot start from where the arm came to rest: {exc}")
             return
         ta, ya, approach = plan_approach(here, t, y)
         nxt.replan(ta, ya, approach)
@@ -544,31 +580,3 @@ class Simulator:
         )
         self._checked = (checked.t, checked.y)
         return checked.t, checked.y
-
-
-_I6 = np.eye(6)
-_I7 = np.eye(7)
-
-
-def _nullspace(J: np.ndarray) -> np.ndarray:
-    """Projector onto the joint motions that do not move the TCP (damped near singularities)."""
-    pinv = J.T @ np.linalg.inv(J @ J.T + 1e-4 * _I6)
-    out: np.ndarray = _I7 - pinv @ J
-    return out
-
-
-def _orientation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis times angle, world frame) taking ``R`` to ``R_ref``."""
-    E = R_ref @ R.T
-    vee = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    cos = max(-1.0, min(1.0, 0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0)))
-    sin = math.sqrt(vee[0] * vee[0] + vee[1] * vee[1] + vee[2] * vee[2])
-    angle = math.atan2(sin, cos)
-    if sin < 1e-9:
-        if cos > 0:
-            return vee  # no rotation
-        # half a turn: the axis is the eigenvector of E with eigenvalue 1
-        w, v = np.linalg.eigh(0.5 * (E + E.T))
-        out: np.ndarray = v[:, int(np.argmax(w))] * math.pi
-        return out
-    return vee * (angle / sin)
