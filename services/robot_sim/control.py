@@ -16,8 +16,12 @@ free-drive
     Gravity and Coriolis compensation and a little joint damping: the arm floats
     where the hand takes it. A weak spring holds the elbow (the redundant joint)
     where it was when free-drive began, projected with the *dynamically
-    consistent* null space so that it never accelerates the TCP: nobody pushing
-    means the tool stays where it is.
+    consistent* null space so that it never accelerates the TCP. Like the real
+    iiwa's hand guiding, which moves only while the enabling switch is pressed, the
+    arm floats only while a hand pushes it: :data:`FREEDRIVE_RELEASE_S` after the last
+    push it holds its joints where they are (a joint-space hold), so nobody pushing
+    means the tool stays where it is — also when the pressed marker's spring would
+    otherwise lift it off the plate.
 
 Everything per step works on buffers allocated once (the loop runs 1000 times per
 simulated second in Python: each avoided temporary array is worth ~0.5 µs), uses
@@ -45,6 +49,9 @@ from lap_common.robot.iiwa14 import (
 
 #: Free-drive: stiffness of the null-space spring holding the elbow, N·m/rad.
 FREEDRIVE_NULL_STIFFNESS = 10.0
+#: Free-drive holds the arm this long after the hand's last push, s (a hand is never
+#: quite still; a quarter second tolerates a force passing through zero).
+FREEDRIVE_RELEASE_S = 0.2
 #: Damping λ² of the least squares J^T (J J^T + λ² I)^-1: keeps joint speeds bounded
 #: near singularities at the price of a little tracking there.
 IK_DAMPING = 1e-4
@@ -235,6 +242,9 @@ class Controller:
         self.hold_force = np.zeros(3)
         #: the joints free-drive holds the elbow at (its null-space spring's rest), rad
         self.freedrive_anchor = np.zeros(7)
+        #: free-drive with nobody pushing: the joints are held at freedrive_hold_q, rad
+        self.freedrive_held = False
+        self.freedrive_hold_q = np.zeros(7)
         # views into the MjData arrays (fixed for its lifetime): no view created per use
         self._qpos, self._qvel = data.qpos[:7], data.qvel[:7]
         self._bias = data.qfrc_bias[:7]
@@ -322,6 +332,14 @@ class Controller:
 
     def start_freedrive(self) -> None:
         self.freedrive_anchor[:] = self.data.qpos[:7]
+        self.hold_freedrive(True)  # until a hand pushes
+
+    def hold_freedrive(self, held: bool) -> None:
+        """Free-drive with nobody pushing (``held``: hold the joints where they are now) or
+        with a hand on the tool (float)."""
+        if held and not self.freedrive_held:
+            self.freedrive_hold_q[:] = self.data.qpos[:7]
+        self.freedrive_held = held
 
     def switch(self, mode: Mode) -> None:
         self.blend_from = self.mode
@@ -429,6 +447,8 @@ class Controller:
         property: its torque leaked into the task space and the idle tool crept 1.3 mm/s.)
         """
         m, d, c = self.model, self.data, self.control
+        if self.freedrive_held:
+            return self._hold(out)
         self.jacobian()
         jac = self._jac8
         jac[:, :7] = self.tcp.J  # (6, 8): the marker's slide does not move the TCP
@@ -446,6 +466,20 @@ class Controller:
         np.multiply(self._qvel, c.freedrive_damping_nms_rad, out=self._t7)
         out -= self._t7
         out += self._bias
+        return out
+
+    def _hold(self, out: np.ndarray) -> np.ndarray:
+        """Computed-torque hold of ``freedrive_hold_q``: ``M (Kp (q_h - q) - Kd dq) + bias``
+        with the position law's triple pole at the joint bandwidth (critically damped)."""
+        w = 2.0 * math.pi * self.control.joint_bandwidth_hz
+        acc = self._acc
+        acc[:] = 0.0
+        np.subtract(self.freedrive_hold_q, self._qpos, out=self._acc7)
+        self._acc7 *= 3.0 * w * w
+        np.multiply(self._qvel, 3.0 * w, out=self._t7)
+        self._acc7 -= self._t7
+        mujoco.mj_mulM(self.model, self.data, self._macc, acc)
+        np.add(self._macc7, self._bias, out=out)
         return out
 
     def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:

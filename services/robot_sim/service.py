@@ -38,7 +38,6 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-import mujoco
 import numpy as np
 import rerun as rr
 from pydantic import BaseModel
@@ -756,29 +755,13 @@ class RobotSim:
 
     def _publish_state(self) -> None:
         sim = self.sim
-        d = sim.data
-        twist = sim.tcp_twist()
-        ref = sim.reference
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, d.site_xmat[sim.tcp_site])
-        force, _ = sim.last_wrench
         # every value comes from the simulator: construct without re-validating
         msg = RobotState.model_construct(
             schema_version=1,
             seq=self._seq,
             stamp_s=time.time(),
             mode=MODE_NAMES[sim.mode],
-            q=tuple(float(v) for v in d.qpos[:7]),  # type: ignore[arg-type]
-            dq=tuple(float(v) for v in d.qvel[:7]),  # type: ignore[arg-type]
-            tau=tuple(float(v) for v in sim.last_tau),  # type: ignore[arg-type]
-            ee_position=tuple(float(v) for v in d.site_xpos[sim.tcp_site]),  # type: ignore[arg-type]
-            ee_orientation=tuple(float(v) for v in quat),  # type: ignore[arg-type]
-            ee_velocity=tuple(float(v) for v in twist[:3]),  # type: ignore[arg-type]
-            external_force=tuple(float(v) for v in force),  # type: ignore[arg-type]
-            pen_force=sim.pen_force(),
-            sim_time_s=sim.time,
-            execution_id=None if ref is None else ref.execution_id,
-            progress=0.0 if ref is None else ref.progress,
+            **sim.state_snapshot(),  # type: ignore[arg-type]
         )
         self._seq += 1
         self._state.put(msg)

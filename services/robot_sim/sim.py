@@ -23,6 +23,7 @@ the end effector jumps.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import mujoco
@@ -35,6 +36,7 @@ from lap_common.robot.checks import check_approach, check_path
 from lap_common.robot.iiwa14 import TOOL_DOWN
 from services.robot_sim.control import (
     FREEDRIVE_NULL_STIFFNESS,
+    FREEDRIVE_RELEASE_S,
     ControlConfig,
     Controller,
     Mode,
@@ -124,6 +126,7 @@ class Simulator:
         self.last_wrench: Wrench = self._no_wrench
         self._qfrc = np.zeros(self.model.nv)
         self._applied = False  # qfrc_applied holds a hand's wrench
+        self._last_push_s = -math.inf  # sim time of the last step a hand pushed, s
         self._contact = np.zeros(6)
         self._quat = np.zeros(4)
         self._x_ref = np.zeros(3)
@@ -449,6 +452,13 @@ class Simulator:
             d.qfrc_applied[:] = 0.0
             self._applied = False
             self.last_wrench = self._no_wrench
+        if ctl.mode == Mode.FREEDRIVE:
+            # the enabling switch: float while a hand (or the viewer's mouse) pushes
+            if self._applied or _any(d.xfrc_applied, axis=None):
+                self._last_push_s = float(d.time)
+            held = float(d.time) - self._last_push_s > FREEDRIVE_RELEASE_S
+            if held != ctl.freedrive_held:
+                ctl.hold_freedrive(held)
         mujoco.mj_step2(m, d)
         self._steps += 1
         if self._steps % self.record_every == 0:

@@ -232,6 +232,27 @@ def test_s4_idle_free_drive_holds_still_and_a_hand_still_moves_it() -> None:
     assert np.linalg.norm(sim.tcp_position() - x1) < 1e-3  # and it stays there
 
 
+def test_s4_free_drive_after_drawing_holds_though_the_pressed_marker_pushes_up() -> None:
+    """Stopped while drawing (the marker's spring compressed on the plate), free-drive
+    with nobody pushing holds the tool (the enabling-switch rule), instead of letting the
+    spring lift the arm off the plate and drift away."""
+    sim = Simulator()
+    demo = eight_demo(EightSpec(duration_s=10.0))
+    sim.execute(demo.t, demo.y, "draw")
+    for _ in range(300):  # until the marker presses on the plate, mid-drawing
+        sim.step(10)
+        if sim.pen_force() > 1.0 and sim.reference is not None and sim.reference.progress > 0.3:
+            break
+    assert sim.pen_force() > 1.0
+    sim.set_mode(Mode.FREEDRIVE)
+    sim.step(500)  # the stop, the switch, settle
+    assert sim.mode == Mode.FREEDRIVE and sim.reference is None
+    x0 = sim.tcp_position()
+    sim.step(10_000)  # 10 s, nobody pushing
+    assert np.linalg.norm(sim.tcp_position() - x0) < 1e-3
+    assert sim.pen_force() > 0.5  # still pressing on the plate where it stopped
+
+
 # -------------------------------------------------------------- faults
 
 
