@@ -94,7 +94,9 @@ OPERATOR_OWNER = "operator"
 
 @dataclass(frozen=True)
 class Options:
-    """realtime : pace the simulation 1:1 with the wall clock (else as fast as possible)
+    """realtime : pace the simulation 1:1 with the wall clock (else as fast as possible
+        while anything moves or is about to, and 1:1 while the robot is idle: a fast
+        simulator standing still would only burn a core the rest of the cell needs)
     state_hz : state stream rate, Hz (250 by default, up to 1000)
     rerun_hz : rate of the robot's samples on the Rerun recording, Hz
     """
@@ -690,6 +692,7 @@ class RobotSim:
         batch = 4  # steps between command checks and pacing (4 ms)
         start_wall = time.monotonic()
         start_sim = sim.time
+        was_paced = True
         steps = 0
         while not self.svc.stopping:
             self._run_commands()
@@ -705,12 +708,30 @@ class RobotSim:
             self._publish_results()
             if self.viewer is not None and steps % 16 == 0:
                 self.viewer.sync()
-            if opts.realtime:
+            paced = opts.realtime or self._idle()
+            if paced and not was_paced:  # pace from here on
+                start_wall, start_sim = time.monotonic(), sim.time
+            was_paced = paced
+            if paced:
                 ahead = (sim.time - start_sim) - (time.monotonic() - start_wall)
                 if ahead > 0:
                     time.sleep(ahead)
                 elif ahead < -0.5:  # fell behind (loaded machine): do not try to catch up
                     start_wall = time.monotonic() - (sim.time - start_sim)
+
+    def _idle(self) -> bool:
+        """Nothing moves: no motion (running or handed over; one being checked does not
+        move yet, and pacing leaves the checker the CPU), no recording, no simulated or
+        streamed hand (stepping thread)."""
+        sim = self.sim
+        return (
+            self._running is None
+            and sim.reference is None
+            and sim._pending is None
+            and not sim.recording
+            and self._script is None
+            and not self.wrench.fresh()
+        )
 
     def _run_commands(self) -> None:
         """Run what the handlers handed over. A RequestError is the caller's answer; any

@@ -195,6 +195,9 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
         # published and only the services' liveness is checked
         Target(_spec(keys.LEARNING_EVENT), keys.LEARNING_EVENT, m.LearningEvent, (),
                keys.LEARNING_EVENT),
+        # likewise production events (the demo, clients and Rerun take them)
+        Target(_spec(keys.PRODUCTION_EVENT), keys.PRODUCTION_EVENT, m.ProductionEvent, (),
+               keys.PRODUCTION_EVENT),
     ]  # fmt: skip
     chosen = set(services)
     out: list[Target] = []
@@ -333,6 +336,9 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
                                   executed=tm)]  # fmt: skip
     if n == keys.LEARNING_EVENT:
         return [m.LearningEvent(kind="state", message=f"{tag}", stamp_s=1.7e9)]
+    if n == keys.PRODUCTION_EVENT:
+        return [m.ProductionEvent(run_id=f"{tag}-run", kind="finished", state="completed",
+                                  skill="eight", version=1, cycles=1, cycles_done=1)]  # fmt: skip
     raise KeyError(n)
 
 

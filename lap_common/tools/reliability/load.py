@@ -16,7 +16,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.runtime import request, rss_bytes
+from lap_common.bus.runtime import Subscription, request, rss_bytes
 from lap_common.core import dmp
 from lap_common.core.adaptation import adapt
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
@@ -241,14 +241,14 @@ def _watch(endpoint: str, seconds: float) -> tuple[float, float]:
     """(messages per second, simulated s per wall s) of lap/robot/state for ``seconds``."""
     samples: list[tuple[float, float]] = []
 
-    def on_state(sample: zenoh.Sample) -> None:
-        st = m.decode(m.RobotState, sample.payload.to_bytes())
+    def on_state(st: m.RobotState, _key: str) -> None:
         samples.append((time.monotonic(), st.sim_time_s))
 
-    with client(endpoint) as session:
-        sub = session.declare_subscriber(keys.ROBOT_STATE, on_state)
+    with (
+        client(endpoint) as session,
+        Subscription(session, keys.ROBOT_STATE, m.RobotState, on_state),
+    ):
         time.sleep(seconds)
-        sub.undeclare()  # type: ignore[no-untyped-call]
     if len(samples) < 2:
         return 0.0, 0.0
     wall = samples[-1][0] - samples[0][0]
@@ -257,8 +257,10 @@ def _watch(endpoint: str, seconds: float) -> tuple[float, float]:
 
 def slow_subscriber(endpoint: str, seconds: float = 3.0, delay_s: float = 0.05) -> SlowSubscriber:
     """A client whose state callback sleeps ``delay_s`` per sample (it blocks its own
-    Zenoh thread): the robot's loop and the other subscribers must not notice."""
-    rate0, rtf0 = _watch(endpoint, seconds)
+    Zenoh thread): the robot's loop and the other subscribers must not notice.
+
+    The robot records meanwhile (so a ``--fast`` robot-sim runs unpaced, as it does while
+    anything moves; idle, it would pace itself to real time)."""
     count = 0
 
     def slow(sample: zenoh.Sample) -> None:
@@ -266,10 +268,18 @@ def slow_subscriber(endpoint: str, seconds: float = 3.0, delay_s: float = 0.05) 
         count += 1
         time.sleep(delay_s)
 
-    with client(endpoint) as session:
-        handler = zenoh.handlers.Callback(slow, indirect=False)  # in Zenoh's own thread
-        sub = session.declare_subscriber(keys.ROBOT_STATE, handler)
-        time.sleep(0.5)
-        rate1, rtf1 = _watch(endpoint, seconds)
-        sub.undeclare()  # type: ignore[no-untyped-call]
+    with client(endpoint) as control:
+        record = m.RecordRequest(action="start")
+        request(control, keys.ROBOT_RECORD, record, m.RecordReply, timeout=10.0)
+        try:
+            rate0, rtf0 = _watch(endpoint, seconds)
+            with client(endpoint) as session:
+                handler = zenoh.handlers.Callback(slow, indirect=False)  # in Zenoh's thread
+                sub = session.declare_subscriber(keys.ROBOT_STATE, handler)
+                time.sleep(0.5)
+                rate1, rtf1 = _watch(endpoint, seconds)
+                sub.undeclare()  # type: ignore[no-untyped-call]
+        finally:
+            stop = m.RecordRequest(action="stop")
+            request(control, keys.ROBOT_RECORD, stop, m.RecordReply, timeout=10.0)
     return SlowSubscriber(seconds, rate0, rate1, rtf0, rtf1, count)
