@@ -12,6 +12,9 @@ import pytest
 
 from lap_common.bus.recording import read_rrd
 
+#: a whole demo trial through the live stack (minutes): the slow pass runs it
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -165,6 +165,7 @@ def test_teach_adapt_accept_produce_by_queries(
     assert ev.tracking_rms_mm <= 1.0
 
 
+@pytest.mark.slow  # a live stack for half a minute (the logic: test_learning_inprocess)
 def test_kill_9_during_an_adaptation_loses_nothing(
     st: Stack, events: Collector, states: Collector
 ) -> None:
@@ -193,6 +194,7 @@ def test_kill_9_during_an_adaptation_loses_nothing(
     assert st.learning(m.GetSkillRequest(skill="eight", version=new)).trajectory is not None
 
 
+@pytest.mark.slow  # a live stack for half a minute (the logic: test_learning_inprocess)
 def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path) -> None:
     conf = st.learning(m.ConfigureRequest(skill="eight", splice=m.Splice.HARD))
     assert conf.skills[0].splice == m.Splice.HARD
@@ -255,6 +257,7 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     assert names == ["e2", "eight", "offline"]
 
 
+@pytest.mark.slow  # a live stack for half a minute (the logic: test_learning_inprocess)
 def test_teach_adapt_accept_produce_by_voice(
     st: Stack, events: Collector, states: Collector
 ) -> None:

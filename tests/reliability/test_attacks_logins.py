@@ -74,6 +74,7 @@ def test_idle_unauthenticated_connections_do_not_lock_operators_out(
     assert flood.closed_by_router == 0
 
 
+@pytest.mark.slow  # the control experiment of the V5 test beside it
 def test_the_flood_is_real_against_zenoh_s_default_bound(
     router: lg.SecureRouter, tmp_path: Path
 ) -> None:

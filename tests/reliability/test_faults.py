@@ -11,6 +11,10 @@ from lap_common.bus.runtime import request
 from lap_common.tools.reliability import SERVICE_NAMES, faults
 from lap_common.tools.supervisor import Up
 
+#: kill -9 and router restarts of a whole lap up stack: the slow pass (the owner-death
+#: path is also covered by tests/contract and tests/robot)
+pytestmark = pytest.mark.slow
+
 #: The issue's bound on reconnection after a router restart, s.
 RECONNECT_BOUND_S = 5.0
 

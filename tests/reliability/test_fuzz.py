@@ -90,6 +90,7 @@ def _still_working(client: zenoh.Session) -> None:
     assert not prod.running
 
 
+@pytest.mark.slow  # a fuzz pass over a live stack (the cases: test_fuzz_cases)
 def test_bad_input_on_every_key(
     stack: Up, client: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
 ) -> None:

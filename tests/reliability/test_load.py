@@ -19,7 +19,8 @@ def test_offline_adaptation_cycles_keep_memory_flat(cycles: int) -> None:
     assert res.growth <= GROWTH_BOUND, res
 
 
-@pytest.mark.parametrize("cycles", [pytest.param(40), pytest.param(200, marks=pytest.mark.slow)])
+@pytest.mark.slow  # a live lap up stack: the slow pass
+@pytest.mark.parametrize("cycles", [40, 200])
 def test_adaptation_cycles_over_zenoh_keep_the_learning_service_flat(
     stack: Up, client: zenoh.Session, cycles: int
 ) -> None:
@@ -27,6 +28,7 @@ def test_adaptation_cycles_over_zenoh_keep_the_learning_service_flat(
     assert res.growth <= GROWTH_BOUND, res
 
 
+@pytest.mark.slow  # a live lap up stack: the slow pass
 def test_a_burst_of_10000_voice_commands_loses_none(stack: Up, client: zenoh.Session) -> None:
     res = load.speech_command_burst(client, 10_000)
     assert res.received == {"learning": 10_000, "executor": 10_000}, res
@@ -34,12 +36,14 @@ def test_a_burst_of_10000_voice_commands_loses_none(stack: Up, client: zenoh.Ses
     assert res.lost == 0
 
 
+@pytest.mark.slow  # a live lap up stack: the slow pass
 def test_a_burst_of_10000_queries_is_answered_in_full(stack: Up, client: zenoh.Session) -> None:
     res = load.status_query_burst(client, "learning", 10_000)
     assert res.received == {"learning": 10_000}, res
     assert res.key == keys.status("learning")
 
 
+@pytest.mark.slow  # a live lap up stack: the slow pass
 def test_a_slow_subscriber_does_not_slow_the_robot(stack: Up) -> None:
     res = load.slow_subscriber(stack.endpoint, seconds=2.0)
     assert res.slow_received > 0  # it was subscribed and really slow
