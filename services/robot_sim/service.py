@@ -720,12 +720,13 @@ class RobotSim:
                     start_wall = time.monotonic() - (sim.time - start_sim)
 
     def _idle(self) -> bool:
-        """Nothing moves: no motion (running or handed over; one being checked does not
-        move yet, and pacing leaves the checker the CPU), no recording, no simulated or
-        streamed hand (stepping thread)."""
+        """Nothing moves or is about to: no motion (running, handed over, or accepted and
+        being checked), no recording, no simulated or streamed hand (stepping thread)."""
         sim = self.sim
+        with self._lock:
+            waiting = self._running is not None or bool(self._jobs)
         return (
-            self._running is None
+            not waiting
             and sim.reference is None
             and sim._pending is None
             and not sim.recording
