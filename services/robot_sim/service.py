@@ -111,31 +111,47 @@ class Options:
 
 
 class WrenchInput:
-    """The latest wrench from ``lap/operator/wrench`` with a watchdog."""
+    """The latest wrench from ``lap/operator/wrench`` with a watchdog.
 
-    def __init__(self) -> None:
+    A message acts for :data:`WRENCH_TIMEOUT_S` after it arrived, of wall time *and* of
+    robot time, whichever ends first: a robot running faster than real time (``--fast``)
+    must not be pushed for seconds of its own time by the last message of a stream."""
+
+    def __init__(self, robot_clock: Callable[[], float] = lambda: 0.0) -> None:
         self._lock = threading.Lock()
+        self._clock = robot_clock
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._stamp = -np.inf  # monotonic wall time of the last message
+        self._robot_stamp = -np.inf  # robot time when it arrived, s
+        self._zero = (np.zeros(3), np.zeros(3))
         self.active = False  # a stream was live and has not gone quiet since
 
     def update(self, msg: OperatorWrench) -> None:
+        robot_now = self._clock()
         with self._lock:
             self._force = np.asarray(msg.force, dtype=float)
             self._torque = np.asarray(msg.torque, dtype=float)
             self._stamp = time.monotonic()
+            self._robot_stamp = robot_now
 
     def fresh(self) -> bool:
+        robot_now = self._clock()
         with self._lock:
-            return time.monotonic() - self._stamp <= WRENCH_TIMEOUT_S
+            return (
+                time.monotonic() - self._stamp <= WRENCH_TIMEOUT_S
+                and robot_now - self._robot_stamp <= WRENCH_TIMEOUT_S
+            )
 
     def __call__(
         self, t: float, x: np.ndarray, v: np.ndarray, tool_z: np.ndarray, w: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
-            if time.monotonic() - self._stamp > WRENCH_TIMEOUT_S:
-                return np.zeros(3), np.zeros(3)
+            if (
+                time.monotonic() - self._stamp > WRENCH_TIMEOUT_S
+                or t - self._robot_stamp > WRENCH_TIMEOUT_S
+            ):
+                return self._zero
             return self._force.copy(), self._torque.copy()
 
 
@@ -215,7 +231,7 @@ class RobotSim:
         self._record_rerun = record
         self.sim = sim
         self.options = options or Options()
-        self.wrench = WrenchInput()
+        self.wrench = WrenchInput(lambda: sim.time)
         sim.wrench_sources.append(self.wrench)
         self._commands: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
         self._seq = 0
@@ -764,16 +780,18 @@ class RobotSim:
                                                code=ErrorCode.BUSY))  # fmt: skip
 
     def _watchdog(self) -> None:
-        """Hold position when a streamed wrench goes quiet in free-drive."""
-        fresh = self.wrench.fresh()
-        if fresh:
-            self.wrench.active = True
+        """Note when a wrench stream that guided the arm in free-drive goes quiet.
+
+        Nothing needs switching: free-drive holds the arm by itself once nobody pushes
+        (the enabling-switch rule, :data:`~services.robot_sim.control.FREEDRIVE_RELEASE_S`
+        after the last push), so a quiet stream leaves the arm where it was and a stream
+        that starts again moves it again."""
+        if self.wrench.fresh():
+            self.wrench.active = self.sim.mode == Mode.FREEDRIVE
         elif self.wrench.active:
             self.wrench.active = False
-            if self.sim.mode == Mode.FREEDRIVE:
-                log.warning("operator wrench stream went quiet: holding position")
-                self.sim.set_mode(Mode.POSITION)
-                self._log_text("wrench stream quiet: holding position", "WARN")
+            log.warning("operator wrench stream went quiet in free-drive: holding")
+            self._log_text("wrench stream quiet: holding", "WARN")
 
     def _publish_state(self) -> None:
         sim = self.sim

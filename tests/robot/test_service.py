@@ -310,6 +310,8 @@ def test_recording_a_demonstration_by_query(
 def test_robot_holds_when_the_wrench_stream_goes_quiet_in_free_drive(
     robot: subprocess.Popen[bytes], session: zenoh.Session, states: States
 ) -> None:
+    """A haptic stream guides the arm in free-drive (here with no force), then stops: the
+    arm stays where the stream left it (free-drive holds once nobody pushes)."""
     _mode(session, m.RobotMode.FREE_DRIVE)
     pub = session.declare_publisher(keys.OPERATOR_WRENCH)
     try:
@@ -319,12 +321,17 @@ def test_robot_holds_when_the_wrench_stream_goes_quiet_in_free_drive(
             time.sleep(0.01)
     finally:
         pub.undeclare()
-    deadline = time.monotonic() + 5.0  # the stream has gone quiet: the watchdog holds
-    while states.latest().mode != m.RobotMode.POSITION:
-        assert time.monotonic() < deadline, "still in free-drive 5 s after the stream stopped"
-        time.sleep(0.02)
+    time.sleep(0.5)  # the stream has gone quiet (0.25 s) and the arm came to rest
+    t0 = states.latest().sim_time_s
+    _wait_sim_time(states, t0 + 0.5)
+    a = states.latest()
+    _wait_sim_time(states, a.sim_time_s + 5.0)
+    b = states.latest()
+    assert b.mode == m.RobotMode.FREE_DRIVE
+    assert np.linalg.norm(np.subtract(b.ee_position, a.ee_position)) < 1e-3  # holds
     info = request(session, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo)
     assert info.counters[f"{keys.OPERATOR_WRENCH}:handled"] >= 30
+    _mode(session, m.RobotMode.POSITION)
 
 
 def _wait_sim_time(states: States, t: float, timeout: float = 60.0) -> None:
@@ -350,9 +357,11 @@ def test_the_simulated_operator_teaches_in_free_drive_by_script(
         start_in_s=0.5,
     )
     _mode(session, m.RobotMode.FREE_DRIVE)
+    # recording first: the robot runs faster than real time, and the hand starts 0.5 s of
+    # robot time after the script is installed
+    request(session, keys.ROBOT_RECORD, m.RecordRequest(action="start"), m.RecordReply)
     reply = request(session, keys.OPERATOR_SCRIPT, script, m.OperatorScriptReply)
     assert reply.ends_at_s is not None
-    request(session, keys.ROBOT_RECORD, m.RecordRequest(action="start"), m.RecordReply)
     _wait_sim_time(states, reply.ends_at_s + 0.5)
     rec = request(session, keys.ROBOT_RECORD, m.RecordRequest(action="stop"), m.RecordReply)
     cancel = m.OperatorScript(script_id="teach-line", kind="cancel")
