@@ -113,44 +113,39 @@ class Options:
 class WrenchInput:
     """The latest wrench from ``lap/operator/wrench`` with a watchdog.
 
-    A message acts for :data:`WRENCH_TIMEOUT_S` after it arrived, of wall time *and* of
-    robot time, whichever ends first: a robot running faster than real time (``--fast``)
-    must not be pushed for seconds of its own time by the last message of a stream."""
+    A message acts for :data:`WRENCH_TIMEOUT_S` of wall time after it arrived (a haptic
+    device streams at 100 Hz or more). A mode switch forgets it: a stream must be live in
+    the new mode to push the arm, so the last message of a stream that pushed in
+    impedance mode does not push the arm on in the free-drive that follows."""
 
-    def __init__(self, robot_clock: Callable[[], float] = lambda: 0.0) -> None:
+    def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._clock = robot_clock
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._stamp = -np.inf  # monotonic wall time of the last message
-        self._robot_stamp = -np.inf  # robot time when it arrived, s
         self._zero = (np.zeros(3), np.zeros(3))
         self.active = False  # a stream was live and has not gone quiet since
 
     def update(self, msg: OperatorWrench) -> None:
-        robot_now = self._clock()
         with self._lock:
             self._force = np.asarray(msg.force, dtype=float)
             self._torque = np.asarray(msg.torque, dtype=float)
             self._stamp = time.monotonic()
-            self._robot_stamp = robot_now
+
+    def forget(self) -> None:
+        """Drop the latest message (a mode switch)."""
+        with self._lock:
+            self._stamp = -np.inf
 
     def fresh(self) -> bool:
-        robot_now = self._clock()
         with self._lock:
-            return (
-                time.monotonic() - self._stamp <= WRENCH_TIMEOUT_S
-                and robot_now - self._robot_stamp <= WRENCH_TIMEOUT_S
-            )
+            return time.monotonic() - self._stamp <= WRENCH_TIMEOUT_S
 
     def __call__(
         self, t: float, x: np.ndarray, v: np.ndarray, tool_z: np.ndarray, w: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
-            if (
-                time.monotonic() - self._stamp > WRENCH_TIMEOUT_S
-                or t - self._robot_stamp > WRENCH_TIMEOUT_S
-            ):
+            if time.monotonic() - self._stamp > WRENCH_TIMEOUT_S:
                 return self._zero
             return self._force.copy(), self._torque.copy()
 
@@ -231,7 +226,7 @@ class RobotSim:
         self._record_rerun = record
         self.sim = sim
         self.options = options or Options()
-        self.wrench = WrenchInput(lambda: sim.time)
+        self.wrench = WrenchInput()
         sim.wrench_sources.append(self.wrench)
         self._commands: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
         self._seq = 0
@@ -447,6 +442,7 @@ class RobotSim:
             self.sim.control = new_control
             previous = self.sim.set_mode(mode)
             if previous != mode:
+                self.wrench.forget()
                 self._log_text(f"mode {previous} -> {mode}")
             return previous
 

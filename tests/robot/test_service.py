@@ -20,6 +20,10 @@ from lap_common.bus.zenoh_config import client_config
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
 
+#: robot-sim as a process, paced by wall-clock steps of the test: the slow pass (the
+#: default run checks the same behaviour in robot time: tests/contract, tests/robot/test_motion)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -236,7 +240,8 @@ def test_a_wrench_from_another_process_moves_the_arm_in_impedance_mode(
 def test_stop_decelerates_and_reports_a_stopped_execution(
     robot: subprocess.Popen[bytes], session: zenoh.Session, results: Results
 ) -> None:
-    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=100.0))
+    # long enough that it still runs when the stop comes, however fast the robot runs
+    demo = eight_demo(EightSpec(duration_s=200.0, rate_hz=10.0))
     req = m.ExecuteRequest(
         execution_id="to-stop", trajectory=m.TrajectoryMsg.from_trajectory(demo), owner=OWNER
     )

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from lap_common.bus import keys
@@ -19,6 +20,9 @@ from lap_common.bus.runtime import NoReplyError, RemoteError, request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
 from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
+
+#: a robot-sim process started, faulted and awaited (a minute under load): the slow pass
+pytestmark = pytest.mark.slow
 
 OWNER = "fault-client"
 
