@@ -109,6 +109,7 @@ def test_wrong_production_requests(st: Stack) -> None:
     assert err is not None and b"skill" in err.payload.to_bytes()
 
 
+@pytest.mark.slow  # timed against planning; in-process: test_executor_logic
 def test_a_halt_right_after_run_cancels_it_before_the_robot_moves(
     st: Stack, events: Collector
 ) -> None:

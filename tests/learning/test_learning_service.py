@@ -114,6 +114,7 @@ def test_wrong_state_commands_over_zenoh(st: Stack, events: Collector) -> None:
     assert err2 is not None and b"command" in err2.payload.to_bytes()
 
 
+@pytest.mark.slow  # paced by the test (in-process: test_learning_inprocess)
 def test_teach_adapt_accept_produce_by_queries(
     st: Stack, events: Collector, states: Collector
 ) -> None:

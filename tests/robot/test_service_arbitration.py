@@ -33,6 +33,10 @@ from lap_common.tools.supervisor import Router
 from services.robot_sim.service import CHECK_QUEUE, Options, RobotSim
 from services.robot_sim.sim import Simulator
 
+#: a real router and MuJoCo with gated checks, timed against the test: the slow pass (the
+#: default run checks the same rules against a robot-sim process: tests/contract)
+pytestmark = pytest.mark.slow
+
 OWNER = "arb-owner"
 OTHER = "arb-other"
 #: declared before robot-sim starts: its token is reported by the watch's history

@@ -32,6 +32,9 @@ from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
 from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
 
+#: the S1 attacks timed as reported (a client giving up after seconds): the slow pass
+pytestmark = pytest.mark.slow
+
 OWNER = "attack-client"
 #: The long path (as in the issue): its check still runs when the client gives up.
 LONG_S = 150.0
