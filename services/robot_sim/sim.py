@@ -363,7 +363,10 @@ class Simulator:
         if running is None:
             here = self.tcp_position()
         else:
-            here = running.position_at(running.rest_s(self.dt, self.control.stop_time_s))
+            # where the stop will bring the reference, plus where the arm is off it now
+            # (in impedance mode a hand may hold it centimetres away): the arm's rest point
+            rest = running.position_at(running.rest_s(self.dt, self.control.stop_time_s))
+            here = rest + (self.tcp_position() - self.reference_point()[0])
         check_approach(here, y[0], self.spec.pen.holder_length_m)  # microseconds
         ta, ya, approach = plan_approach(here, t, y)
         # the speed is in t already (check_trajectory divided by it): the rate is 1
