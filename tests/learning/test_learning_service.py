@@ -173,7 +173,7 @@ def test_kill_9_during_an_adaptation_loses_nothing(
 ) -> None:
     before = st.learning(m.ListSkillsRequest())
     traj = st.learning(m.GetSkillRequest(skill="eight")).trajectory
-    _run(st, states, 0.4)
+    _run(st, states, 0.05)  # early: the robot runs faster than real time
     st.learning(m.ActionRequest(command="impedance"))
     st.kill("learning")  # kill -9 while correcting
     st.production(command="halt")
@@ -183,9 +183,9 @@ def test_kill_9_during_an_adaptation_loses_nothing(
     again = st.learning(m.GetSkillRequest(skill="eight")).trajectory
     assert again == traj
     # acknowledged = on disk: kill -9 right after the position reply
-    _run(st, states, 0.4)
+    _run(st, states, 0.05)
     st.learning(m.ActionRequest(command="impedance"))
-    states.wait(lambda s: s.progress >= 0.6, start=len(states.items))
+    states.wait(lambda s: s.progress >= 0.3, start=len(states.items))
     reply = st.learning(m.ActionRequest(command="position"))
     new = reply.skills[0].version
     st.kill("learning")
