@@ -34,7 +34,7 @@ from lap_common.robot.iiwa14 import (
 #: Where the robot's figures come from (one place: the robot layer).
 __all__ = [
     "AXES", "FLANGE_OFFSET", "JOINT_OFFSETS", "JOINT_RANGE", "JOINT_SPEED", "JOINT_TORQUE",
-    "ModelSpec", "PenSpec", "PlateSpec", "forward_kinematics", "mjcf",
+    "ModelSpec", "PenSpec", "PlateSpec", "mjcf",
 ]  # fmt: skip
 #: Link masses, kg (the base, 5 kg, is fixed).
 LINK_MASS = np.array([4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3])
@@ -171,32 +171,3 @@ def mjcf(spec: ModelSpec | None = None) -> str:
   </actuator>
 </mujoco>
 """
-
-
-def forward_kinematics(
-    q: np.ndarray, holder_length_m: float = PenSpec().holder_length_m
-) -> np.ndarray:
-    """TCP pose from the datasheet chain alone (no MuJoCo): 4x4 homogeneous matrix.
-
-    ``q`` (7,) rad. An independent check of the MJCF's kinematics.
-    """
-    T = np.eye(4)
-    for i in range(7):
-        T = T @ _translate(JOINT_OFFSETS[i]) @ _rotate(AXES[i], float(q[i]))
-    out: np.ndarray = T @ _translate(FLANGE_OFFSET + holder_length_m)
-    return out
-
-
-def _translate(z: float) -> np.ndarray:
-    T = np.eye(4)
-    T[2, 3] = z
-    return T
-
-
-def _rotate(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues' rotation about a unit axis."""
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    T = np.eye(4)
-    T[:3, :3] = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
-    return T

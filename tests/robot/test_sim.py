@@ -7,12 +7,8 @@ import numpy as np
 import pytest
 
 from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
-from services.robot_sim.model import (
-    JOINT_RANGE,
-    JOINT_SPEED,
-    JOINT_TORQUE,
-    forward_kinematics,
-)
+from lap_common.robot.kinematics import forward_kinematics
+from services.robot_sim.model import JOINT_RANGE, JOINT_SPEED, JOINT_TORQUE
 from services.robot_sim.operator import OperatorConfig, SimulatedOperator
 from services.robot_sim.scenarios import correct, teach
 from services.robot_sim.sim import Mode, Simulator, TrajectoryRejected
@@ -31,14 +27,12 @@ def test_forward_kinematics_matches_an_independent_datasheet_chain() -> None:
         q = rng.uniform(-JOINT_RANGE, JOINT_RANGE)
         sim.data.qpos[:7] = q
         mujoco.mj_kinematics(sim.model, sim.data)
-        T = forward_kinematics(q)
-        np.testing.assert_allclose(sim.data.site_xpos[sim.tcp_site], T[:3, 3], atol=1e-12)
-        np.testing.assert_allclose(
-            sim.data.site_xmat[sim.tcp_site].reshape(3, 3), T[:3, :3], atol=1e-12
-        )
+        x, R = forward_kinematics(q[None])
+        np.testing.assert_allclose(sim.data.site_xpos[sim.tcp_site], x[0], atol=1e-12)
+        np.testing.assert_allclose(sim.data.site_xmat[sim.tcp_site].reshape(3, 3), R[0], atol=1e-12)
     # straight up: the datasheet offsets add up to the flange height
-    T = forward_kinematics(np.zeros(7), holder_length_m=0.0)
-    assert T[2, 3] == pytest.approx(0.36 + 0.42 + 0.40 + 0.126)
+    x, _ = forward_kinematics(np.zeros((1, 7)), holder_length_m=0.0)
+    assert x[0, 2] == pytest.approx(0.36 + 0.42 + 0.40 + 0.126)
 
 
 def test_model_carries_the_datasheet_limits() -> None:

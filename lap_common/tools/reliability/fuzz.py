@@ -69,6 +69,7 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
+from lap_common.robot.iiwa14 import HOME_POSTURE
 from lap_common.tools.reliability import SERVICE_NAMES
 
 #: Case families, in the order :func:`cases_for` samples them.
@@ -97,7 +98,7 @@ FAMILIES: tuple[str, ...] = (
 )
 
 #: The robot's resting posture in robot-sim (joints 1..7, rad): a plausible forged state.
-_POSTURE = (0.0, 0.6, 0.0, -1.3, 0.0, 1.25, 0.0)
+_POSTURE = tuple(HOME_POSTURE.tolist())  # the robot layer's posture
 #: Above the plate centre, where robot-sim starts (m).
 _HOME = (0.55, 0.0, 0.132)
 #: The owner the fuzzer's execute requests name (the fuzzing client holds its token).
