@@ -42,8 +42,6 @@ from typing import Any
 from lap_common.tools.reliability import SERVICE_NAMES, faults, fuzz, load, logins, motion
 from lap_common.tools.supervisor import clean_env, lap_up_process
 
-RECONNECT_GOAL_S = 5.0
-GROWTH_GOAL = 0.10
 
 
 def _say(text: str) -> None:
