@@ -43,7 +43,6 @@ from lap_common.tools.reliability import SERVICE_NAMES, faults, fuzz, load, logi
 from lap_common.tools.supervisor import clean_env, lap_up_process
 
 
-
 def _say(text: str) -> None:
     print(f"[reliability] {text}", file=sys.stderr, flush=True)
 
