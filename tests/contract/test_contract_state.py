@@ -65,6 +65,13 @@ def test_execution_id_and_progress_are_streamed_while_executing(driver: Driver) 
     reply = driver.execute("state-eight", path, OWNER_A)
     result = driver.results.wait("state-eight")
     assert result.status == "completed", result.message
+    # the result (another key, reliable) may overtake the motion's last states (dropped
+    # first under congestion): wait for the stream to show the motion over
+    first = driver.states.wait(lambda s: s.execution_id == "state-eight", start=start,
+                               what="of the motion")  # fmt: skip
+    i0 = start + driver.states.since(start).index(first)
+    done = driver.states.wait(lambda s: s.execution_id is None, start=i0, what="after the motion")
+    assert done.progress == 0.0
     states = driver.states.since(start)
     got = [s for s in states if s.execution_id == "state-eight"]
     assert len(got) > 100
@@ -87,8 +94,6 @@ def test_execution_id_and_progress_are_streamed_while_executing(driver: Driver) 
     # up to 1 at the end (when the stream lost none of the motion's last states)
     if k + 1 < len(states) and states[k + 1].seq == got[-1].seq + 1:
         assert p[-1] >= 0.99, p[-1]
-    done = driver.states.wait(lambda s: s.execution_id is None, what="after the motion")
-    assert done.progress == 0.0
 
 
 def test_mode_switches_are_answered_and_streamed(driver: Driver) -> None:
