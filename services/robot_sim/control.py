@@ -46,6 +46,7 @@ from lap_common.robot.iiwa14 import (
     JOINT_TORQUE,
     TOOL_DOWN,
 )
+from services.robot_sim import kernels
 
 #: Free-drive: stiffness of the null-space spring holding the elbow, N·m/rad.
 FREEDRIVE_NULL_STIFFNESS = 10.0
@@ -111,49 +112,6 @@ class ControlConfig:
             value = getattr(self, name)
             if not lo <= value <= hi:
                 raise ValueError(f"ControlConfig.{name} must be in [{lo}, {hi}], got {value}")
-
-
-def orientation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) (axis times angle, rad, world frame) taking ``R`` to ``R_ref``.
-
-    ``R``, ``R_ref`` (3, 3) rotation matrices. The log map of ``E = R_ref R^T``: its
-    skew part is ``sin(angle) axis``; scalar arithmetic on the nine entries (one
-    array operation, not ten: this runs at 1 kHz).
-    """
-    e = (R_ref @ R.T).ravel().tolist()
-    vx, vy, vz = 0.5 * (e[7] - e[5]), 0.5 * (e[2] - e[6]), 0.5 * (e[3] - e[1])
-    cos = max(-1.0, min(1.0, 0.5 * (e[0] + e[4] + e[8] - 1.0)))
-    sin = math.sqrt(vx * vx + vy * vy + vz * vz)
-    if sin < 1e-9:
-        if cos > 0:
-            return np.array([vx, vy, vz])  # no rotation
-        # half a turn: the axis is the eigenvector of E with eigenvalue 1
-        E = np.asarray(e).reshape(3, 3)
-        w, v = np.linalg.eigh(0.5 * (E + E.T))
-        out: np.ndarray = v[:, int(np.argmax(w))] * math.pi
-        return out
-    k = math.atan2(sin, cos) / sin
-    return np.array([vx * k, vy * k, vz * k])
-
-
-def error_to_tool_down(xmat: np.ndarray) -> tuple[float, float, float]:
-    """:func:`orientation_error` of the rotation ``xmat`` (9,) (row-major) to
-    :data:`TOOL_DOWN` = diag(-1, 1, -1), as three floats (rad).
-
-    With ``E = TOOL_DOWN R^T``, ``E[i][j] = s_i R[j][i]`` (``s = -1, 1, -1``): the nine
-    entries are signs and a transpose of ``R``'s, no product needed.
-    """
-    r0, r1, r2, r3, r4, r5, r6, r7, r8 = xmat.tolist()
-    vx, vy, vz = 0.5 * (-r5 - r7), 0.5 * (r2 - r6), 0.5 * (r1 + r3)
-    cos = 0.5 * (-r0 + r4 - r8 - 1.0)
-    sin = math.sqrt(vx * vx + vy * vy + vz * vz)
-    if sin < 1e-9:
-        if cos > 0:
-            return vx, vy, vz
-        e = orientation_error(np.asarray(xmat, dtype=float).reshape(3, 3), TOOL_DOWN)
-        return float(e[0]), float(e[1]), float(e[2])
-    k = math.atan2(sin, max(-1.0, min(1.0, cos))) / sin
-    return vx * k, vy * k, vz * k
 
 
 class SiteJacobian:
@@ -230,6 +188,9 @@ class Controller:
         # the laws need (errors, the PID's acceleration, the next command) is one small
         # matrix product (coefficients @ rows) instead of a chain of vector operations.
         self._S = np.zeros((_ROWS, 7))
+        #: the coefficients (5, 8) of the linear combinations of S's rows (set_config)
+        self._C = np.zeros((5, _ROWS))
+        self._e3 = np.zeros(3)
         S = self._S
         #: commanded joints (7,) rad, speeds rad/s, accelerations rad/s²; error integral
         self.q_cmd: np.ndarray = S[_Q]
@@ -259,8 +220,6 @@ class Controller:
         self._v6 = np.zeros(6)
         self._r6 = np.zeros(6)
         self._t7 = np.zeros(7)
-        self._u7 = np.zeros(7)
-        self._q7 = np.zeros(7)
         self._acc = np.zeros(nv)  # 8: the marker's slide stays 0 (not actuated)
         self._macc = np.zeros(nv)
         self._z8 = np.zeros(nv)
@@ -272,7 +231,6 @@ class Controller:
         self._twist = np.zeros(6)
         #: views (slicing costs as much as a small operation: made once)
         self.twist_lin, self.twist_ang = self._twist[:3], self._twist[3:]
-        self._v_lin, self._v_ang = self._v6[:3], self._v6[3:]
         self._acc7, self._macc7, self._z7 = self._acc[:7], self._macc[:7], self._z8[:7]
         self._neg_torque = -JOINT_TORQUE
         self.set_config(control)
@@ -287,11 +245,12 @@ class Controller:
         self._inv_speed_limit = 1.0 / self._speed_limit
         self._range = JOINT_RANGE - c.range_margin_rad
         dt = self.dt
-        rows = np.zeros((5, _ROWS))
+        rows = self._C
         # integral increment dt (q_cmd - q)
-        rows[0, _Q], rows[0, _QM] = dt, -dt
+        rows[:] = 0.0
+        rows[kernels.C_INT, _Q], rows[kernels.C_INT, _QM] = dt, -dt
         # acc = ddq_cmd + Kp (q_cmd - q) + Ki ∫ + Kd (dq_cmd - dq)
-        rows[1, [_DDQ, _Q, _QM, _INT, _DQ, _DQM]] = (
+        rows[kernels.C_ACC, [_DDQ, _Q, _QM, _INT, _DQ, _DQM]] = (
             1.0,
             self._kp,
             -self._kp,
@@ -300,12 +259,11 @@ class Controller:
             -self._kd,
         )
         # the next command q_cmd + dt dq_new
-        rows[2, _Q], rows[2, _DQN] = 1.0, dt
+        rows[kernels.C_NEXT, _Q], rows[kernels.C_NEXT, _DQN] = 1.0, dt
         # the feedforward, lightly filtered: 0.8 ddq + 0.2 (dq_new - dq_cmd) / dt
-        rows[3, [_DDQ, _DQN, _DQ]] = 0.8, 0.2 / dt, -0.2 / dt
+        rows[kernels.C_FF, [_DDQ, _DQN, _DQ]] = 0.8, 0.2 / dt, -0.2 / dt
         # the posture pull null_gain (posture - q_cmd)
-        rows[4, _POSTURE], rows[4, _Q] = c.null_gain_1_s, -c.null_gain_1_s
-        self._c_int, self._c_acc, self._c_next, self._c_ff, self._c_null = rows
+        rows[kernels.C_NULL, _POSTURE], rows[kernels.C_NULL, _Q] = c.null_gain_1_s, -c.null_gain_1_s
 
     # ---------------------------------------------------------- switching
 
@@ -402,16 +360,10 @@ class Controller:
         """Computed torque on the commanded joints: ``M acc + bias`` with
         ``acc = ddq_c + Kp e + Ki ∫e + Kd de``. The integral removes the static deflection
         under a steady push (position mode is stiff); it is clamped (anti-windup)."""
-        d, S, acc = self.data, self._S, self._acc
-        S[_QM] = self._qpos
-        S[_DQM] = self._qvel
-        if self.mode == Mode.POSITION:
-            np.dot(self._c_int, S, out=self._t7)
-            self.q_integral += self._t7
-            np.minimum(self.q_integral, 0.01, out=self.q_integral)  # anti-windup
-            np.maximum(self.q_integral, -0.01, out=self.q_integral)
-        np.dot(self._c_acc, S, out=self._acc7)
-        mujoco.mj_mulM(self.model, d, self._macc, acc)  # M (8x8) @ [acc; 0]
+        acc = self._acc
+        kernels.position_acc(self._S, self._qpos, self._qvel, self._C,
+                             self.mode == Mode.POSITION, 0.01, acc)  # fmt: skip
+        mujoco.mj_mulM(self.model, self.data, self._macc, acc)  # M (8x8) @ [acc; 0]
         np.add(self._macc7, self._bias, out=out)
         return out
 
@@ -426,8 +378,8 @@ class Controller:
         q, dq = self._qpos, self._qvel
         wrench = self._v6
         wrench[:3] = k * (x_ref - self.tcp.x) + d_lin * (v_ref - twist[:3]) + self.hold_force
-        wrench[3:] = error_to_tool_down(self.tcp.xmat)
-        wrench[3:] *= kr
+        kernels.rotation_error(TOOL_DOWN, self.tcp.xmat, self._e3)
+        np.multiply(self._e3, kr, out=wrench[3:])
         wrench[3:] -= d_rot * twist[3:]
         # posture: (I - J^+ J) z with the damped pseudo-inverse J^+ = J^T (J J^T + λ² I)^-1
         z = 20.0 * (self.posture - q) - 2.0 * dq
@@ -489,47 +441,21 @@ class Controller:
         (feedforward plus a pull onto the path), and the posture pull ``n`` kept to the
         motions that do not move the TCP; ``J^+`` damped least squares (bounded near
         singularities). Then the speeds are scaled down together (the direction kept) to
-        ``velocity_margin`` of the datasheet and a joint at its range margin stops.
+        ``velocity_margin`` of the datasheet and a joint at its range margin stops
+        (:func:`services.robot_sim.kernels.ik_step`).
         """
-        c, kin, S = self.control, self.kin, self._S
+        kin = self.kin
         self._kin_qpos[:] = self.q_cmd
         mujoco.mj_kinematics(self.model, kin)
         mujoco.mj_comPos(self.model, kin)
-        J = self.tcp_cmd.update()
-        v, r, n, dq_new = self._v6, self._r6, self._u7, S[_DQN]
-        gain, v_lin = c.ik_gain_1_s, self._v_lin
-        np.subtract(x_ref, self.tcp_cmd.x, out=v_lin)
-        v_lin *= gain
-        v_lin += v_ref
-        ex, ey, ez = error_to_tool_down(self.tcp_cmd.xmat)
-        self._v_ang[:] = (gain * ex, gain * ey, gain * ez)
-        np.dot(self._c_null, S, out=n)
-        np.dot(J, n, out=r)
-        np.subtract(v, r, out=r)
-        self._dls.factor(J)
-        np.dot(J.T, self._dls.solve(r), out=dq_new)
-        dq_new += n
-        np.abs(dq_new, out=n)
-        n *= self._inv_speed_limit
-        scale = _max(n)
-        if scale > 1.0:
-            dq_new /= scale  # keep the direction, respect every joint's speed
-        qn = self._q7
-        np.dot(self._c_next, S, out=qn)
-        np.abs(qn, out=n)
-        n -= self._range
-        if _max(n) > 0.0:  # a joint at its range margin stops there
-            dq_new[n > 0.0] = 0.0
-            np.clip(qn, -self._range, self._range, out=qn)
-        np.dot(self._c_ff, S, out=n)
-        self.ddq_cmd[:] = n
-        self.dq_cmd[:] = dq_new
-        self.q_cmd[:] = qn
+        cmd = self.tcp_cmd
+        mujoco.mj_jacSite(self.model, kin, cmd._jacp, cmd._jacr, cmd.site)
+        kernels.ik_step(cmd._jac, cmd.x, cmd.xmat, TOOL_DOWN, x_ref, v_ref, self._S, self._C,
+                        self.control.ik_gain_1_s, self._inv_speed_limit, self._range,
+                        IK_DAMPING)  # fmt: skip
 
-
-#: reductions without ndarray.max's Python-level wrapper
-_max = np.maximum.reduce
 
 # rows of Controller._S
-_Q, _DQ, _DDQ, _INT, _QM, _DQM, _DQN, _POSTURE = range(8)
-_ROWS = 8
+_Q, _DQ, _DDQ, _INT, _QM, _DQM, _DQN, _POSTURE = (kernels.Q, kernels.DQ, kernels.DDQ,
+    kernels.INT, kernels.QM, kernels.DQM, kernels.DQN, kernels.POSTURE)  # fmt: skip
+_ROWS = kernels.ROWS
