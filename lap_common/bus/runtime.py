@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from types import FrameType, TracebackType
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
+import pydantic_core
 import zenoh
 from pydantic import BaseModel, ValidationError
 
@@ -224,6 +225,14 @@ class TypedPublisher(Generic[MsgT]):
         if not isinstance(msg, self.message):
             raise TypeError(f"{self.key} carries {self.message.__name__}, not {type(msg).__name__}")
         self._pub.put(msgs.encode(msg))
+        self._service.counters.inc(self.key, "published")
+
+    def put_fields(self, fields: dict[str, Any]) -> None:
+        """Publish a message given as its fields (in the model's order, JSON values) without
+        building and validating the model: for a producer that computed every value itself
+        at a high rate (robot-sim's state, 250 Hz of robot time; it saves a third of the
+        cost of a state). Its tests check that what it sends decodes as the message."""
+        self._pub.put(pydantic_core.to_json(fields))
         self._service.counters.inc(self.key, "published")
 
     def undeclare(self) -> None:

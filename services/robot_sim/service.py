@@ -33,6 +33,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
@@ -81,6 +82,8 @@ MODE_NAMES = {v: k for k, v in MODES.items()}
 #: An external wrench older than this is ignored (the stream went quiet), s. A haptic
 #: device streams at 100 Hz or more; a quarter second tolerates a loaded machine.
 WRENCH_TIMEOUT_S = 0.25
+#: The robot's samples go to the Rerun recording in batches of at most this many.
+RERUN_BATCH_MAX = 1000
 #: How long a handler waits for the stepping thread to take a command, s (it takes one
 #: every 4 ms of robot time; a command not taken by then is withdrawn, never run late).
 COMMAND_TIMEOUT_S = 5.0
@@ -148,6 +151,19 @@ class WrenchInput:
             if time.monotonic() - self._stamp > WRENCH_TIMEOUT_S:
                 return self._zero
             return self._force.copy(), self._torque.copy()
+
+
+def state_fields(sim: Simulator, seq: int, stamp_s: float) -> dict[str, object]:
+    """The fields of the :class:`RobotState` of ``sim`` now, in the message's order, as
+    JSON values (published as they are, see :meth:`TypedPublisher.put_fields`)."""
+    fields: dict[str, object] = {
+        "schema_version": 1,
+        "seq": seq,
+        "stamp_s": stamp_s,
+        "mode": MODE_NAMES[sim.mode].value,
+    }
+    fields.update(sim.state_snapshot())
+    return fields
 
 
 def to_msg(rec: Recording | Trajectory) -> TrajectoryMsg:
@@ -226,13 +242,16 @@ class RobotSim:
         self._record_rerun = record
         self.sim = sim
         self.options = options or Options()
+        #: acts on the arm (is one of the simulator's wrench sources) only while fresh
         self.wrench = WrenchInput()
-        sim.wrench_sources.append(self.wrench)
-        self._commands: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
+        # handed to the stepping thread (append and popleft are atomic: no lock, and the
+        # loop's check for work, 250 times per simulated second, costs nothing)
+        self._commands: deque[tuple[Callable[[], Any], Future[Any]]] = deque()
         self._seq = 0
         self._state = svc.publisher(keys.ROBOT_STATE, RobotState)
         self._rec: rr.RecordingStream | None = None
         self._rerun_buf: list[tuple[float, np.ndarray, np.ndarray, float, bool]] = []
+        self._rerun_flushed = time.monotonic()
         self._script: WrenchSource | None = None
         #: the arm's joints, copied by the stepping thread every few steps (seeds the checks)
         self._q_now = sim.data.qpos[:7].copy()
@@ -286,7 +305,7 @@ class RobotSim:
         A command the stepping thread has not taken within ``timeout`` is withdrawn (it
         never runs after its caller gave up); one it has taken is waited for."""
         fut: Future[Any] = Future()
-        self._commands.put((fn, fut))
+        self._commands.append((fn, fut))
         try:
             return fut.result(timeout)
         except TimeoutError:
@@ -683,7 +702,7 @@ class RobotSim:
             log.warning("execution %s: %s", running.execution_id, why)
             self._log_text(f"stop: {why}", "WARN")
 
-        self._commands.put((stop_what_it_owns, Future()))
+        self._commands.append((stop_what_it_owns, Future()))
 
     # ----------------------------------------------------------- stepping
 
@@ -749,11 +768,9 @@ class RobotSim:
     def _run_commands(self) -> None:
         """Run what the handlers handed over. A RequestError is the caller's answer; any
         other exception is a fault of the robot: the caller is told, and it ends the loop."""
-        while True:
-            try:
-                fn, fut = self._commands.get_nowait()
-            except queue.Empty:
-                return
+        commands = self._commands
+        while commands:
+            fn, fut = commands.popleft()
             if not fut.set_running_or_notify_cancel():
                 continue  # withdrawn by a caller that gave up: never run late
             try:
@@ -766,11 +783,9 @@ class RobotSim:
 
     def _drain_commands(self) -> None:
         """The loop has ended: what is still queued is answered, not run."""
-        while True:
-            try:
-                _, fut = self._commands.get_nowait()
-            except queue.Empty:
-                return
+        commands = self._commands
+        while commands:
+            _, fut = commands.popleft()
             if fut.set_running_or_notify_cancel():
                 fut.set_exception(RequestError("robot-sim is shutting down; nothing was done",
                                                code=ErrorCode.BUSY))  # fmt: skip
@@ -781,8 +796,19 @@ class RobotSim:
         Nothing needs switching: free-drive holds the arm by itself once nobody pushes
         (the enabling-switch rule, :data:`~services.robot_sim.control.FREEDRIVE_RELEASE_S`
         after the last push), so a quiet stream leaves the arm where it was and a stream
-        that starts again moves it again."""
-        if self.wrench.fresh():
+        that starts again moves it again.
+
+        The input is one of the simulator's wrench sources only while a stream is fresh
+        (it starts acting within a batch, 4 ms, of its first message): an arm nobody
+        pushes spends nothing per step on it."""
+        fresh = self.wrench.fresh()
+        sources = self.sim.wrench_sources
+        if fresh != (self.wrench in sources):
+            if fresh:
+                sources.append(self.wrench)
+            else:
+                sources.remove(self.wrench)
+        if fresh:
             self.wrench.active = self.sim.mode == Mode.FREEDRIVE
         elif self.wrench.active:
             self.wrench.active = False
@@ -790,17 +816,9 @@ class RobotSim:
             self._log_text("wrench stream quiet: holding", "WARN")
 
     def _publish_state(self) -> None:
-        sim = self.sim
-        # every value comes from the simulator: construct without re-validating
-        msg = RobotState.model_construct(
-            schema_version=1,
-            seq=self._seq,
-            stamp_s=time.time(),
-            mode=MODE_NAMES[sim.mode],
-            **sim.state_snapshot(),  # type: ignore[arg-type]
-        )
+        # every value comes from the simulator: serialised without building the model
+        self._state.put_fields(state_fields(self.sim, self._seq, time.time()))
         self._seq += 1
-        self._state.put(msg)
 
     def _publish_results(self) -> None:
         while self.sim.finished:
@@ -841,11 +859,15 @@ class RobotSim:
                 sim.pen_drawing(),
             )
         )
-        if len(self._rerun_buf) >= 50:
+        # a second of robot time at least, half a second of wall time at least (unpaced,
+        # the loop runs many times faster: each flush costs about a millisecond)
+        n = len(self._rerun_buf)
+        if n >= 50 and (n >= RERUN_BATCH_MAX or time.monotonic() - self._rerun_flushed >= 0.5):
             self._flush_rerun()
 
     def _flush_rerun(self) -> None:
         buf, self._rerun_buf = self._rerun_buf, []
+        self._rerun_flushed = time.monotonic()
         if not buf or self._rec is None:
             return
         import rerun as rr

@@ -282,13 +282,13 @@ class Simulator:
         mujoco.mju_mat2Quat(quat, ctl.tcp.xmat)
         ref = self.reference
         return {
-            "q": tuple(ctl._qpos.tolist()),
-            "dq": tuple(ctl._qvel.tolist()),
-            "tau": tuple(ctl.last_tau.tolist()),
-            "ee_position": tuple(self._tcp_x.tolist()),
-            "ee_orientation": tuple(quat.tolist()),
-            "ee_velocity": tuple(ctl.twist()[:3].tolist()),
-            "external_force": tuple(self.last_wrench[0].tolist()),
+            "q": ctl._qpos.tolist(),
+            "dq": ctl._qvel.tolist(),
+            "tau": ctl.last_tau.tolist(),
+            "ee_position": self._tcp_x.tolist(),
+            "ee_orientation": quat.tolist(),
+            "ee_velocity": ctl.twist()[:3].tolist(),
+            "external_force": self.last_wrench[0].tolist(),
             "pen_force": self.pen_force(),
             "sim_time_s": float(d.time),
             "execution_id": None if ref is None else ref.execution_id,

@@ -232,3 +232,25 @@ def test_the_state_snapshot_is_the_simulator_s_state(
     assert snap["execution_id"] == "eight" and 0.0 < float(snap["progress"]) < 1.0  # type: ignore[arg-type]
     assert snap["pen_force"] == sim.pen_force() and snap["sim_time_s"] == sim.time
     assert all(isinstance(v, float) for v in snap["q"])  # type: ignore[attr-defined]
+
+
+def test_the_published_state_fields_decode_strictly_as_the_message(
+    eight10: tuple[np.ndarray, np.ndarray],
+) -> None:
+    """robot-sim sends its state as fields, not as a built model: the bytes must be the
+    message (every field, in its order, strictly valid) with the simulator's values."""
+    import pydantic_core
+
+    from lap_common.bus.messages import RobotMode, RobotState, decode, encode
+    from services.robot_sim.service import state_fields
+
+    sim = Simulator()
+    sim.execute(*eight10, "eight")
+    sim.step(1500)
+    fields = state_fields(sim, 7, 1.5)
+    assert list(fields) == list(RobotState.model_fields)
+    data = pydantic_core.to_json(fields)
+    state = decode(RobotState, data)  # strict: raises on any wrong type or missing field
+    assert state.seq == 7 and state.stamp_s == 1.5 and state.mode == RobotMode.POSITION
+    assert state.q == tuple(sim.data.qpos[:7]) and state.execution_id == "eight"
+    assert encode(state) == data  # the same bytes the model would have sent
