@@ -2,8 +2,8 @@
 
 rtf_unpaced
     simulated seconds per wall second of the running service (controller,
-    1 kHz physics, 250 Hz state publishing through a real router) while it
-    executes the eight as fast as possible.
+    1 kHz physics, 250 Hz state publishing through a real router to a client that
+    decodes every state) while it executes a 120 s eight as fast as possible.
 tracking_rms_mm
     TCP against the reference on the paper's eight (20 s) in position mode.
 pen_contact_fraction
@@ -109,7 +109,9 @@ def check_ms_20s(repeats: int = 7) -> float:
 def rtf_unpaced() -> dict[str, float]:
     """robot-sim as its own process (``--fast``) on a router; the figure from its state stream."""
     env = clean_env()
-    demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=200.0))
+    # 120 s of robot time (some seconds of wall time: long enough to average over the
+    # machine's hiccups, which a one-second run does not)
+    demo = eight_demo(EightSpec(duration_s=120.0, rate_hz=200.0))
     with router_process(env=env) as router:
         child_env = {
             "LAP_ZENOH_CONNECT": router.endpoint,
@@ -140,7 +142,7 @@ def rtf_unpaced() -> dict[str, float]:
                 )
                 request(client, keys.ROBOT_EXECUTE, req, m.ExecuteReply, timeout=60)
                 t0 = time.monotonic()
-                while not done and time.monotonic() - t0 < 120:
+                while not done and time.monotonic() - t0 < 300:
                     time.sleep(0.01)
                 res.undeclare()  # type: ignore[no-untyped-call]
                 sub.undeclare()  # type: ignore[no-untyped-call]
