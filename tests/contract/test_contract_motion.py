@@ -246,7 +246,9 @@ def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
     gap_mm = float(np.linalg.norm(position(end) - path.y[-1])) * 1e3
     driver.states.wait(lambda s: s.mode == m.RobotMode.FREE_DRIVE, what="in free-drive")
     driver.states.wait_robot_time(0.5)  # settled
-    _assert_holds(driver, 10.0)  # nobody pushes: free-drive holds still
+    # nobody pushes: free-drive holds still (3 s of an idle driver are 3 s of wall time;
+    # the 10 s holds after drawing and from idle are robot-sim's in-process tests)
+    _assert_holds(driver, 3.0)
     assert re.search(r"free.drive", result.message), result.message
     mm = re.search(r"(\d+(?:\.\d+)?) mm", result.message)
     assert mm, f"the message does not say how far from the path's end: {result.message}"

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import pytest
@@ -147,12 +148,18 @@ def _lap_status(endpoint: str, env: dict[str, str]) -> subprocess.CompletedProce
 def test_a_wrong_password_is_named_not_an_unreachable_router(router: lg.SecureRouter) -> None:
     """Issue 17, D4 (its `lap status` part): a secure router that refuses the credentials
     is not reported as unreachable."""
-    wrong = _lap_status(router.endpoint, {"LAP_ZENOH_USER": "operator",
-                                          "LAP_ZENOH_PASSWORD": "wrong"})  # fmt: skip
+    # four independent `lap status` runs, side by side (each waits on a refused session)
+    with ThreadPoolExecutor(4) as pool:
+        runs = [
+            pool.submit(_lap_status, router.endpoint,
+                        {"LAP_ZENOH_USER": "operator", "LAP_ZENOH_PASSWORD": "wrong"}),
+            pool.submit(_lap_status, router.endpoint, {}),
+            pool.submit(_lap_status, f"tcp/127.0.0.1:{free_port()}", router.env()),
+            pool.submit(_lap_status, router.endpoint, router.env()),
+        ]  # fmt: skip
+        wrong, anonymous, nobody, right = (r.result() for r in runs)
     assert wrong.returncode != 0
     assert "wrong user or password" in wrong.stderr and "cannot reach" not in wrong.stderr
-    anonymous = _lap_status(router.endpoint, {})
     assert "may require credentials" in anonymous.stderr
-    nobody = _lap_status(f"tcp/127.0.0.1:{free_port()}", router.env())
     assert "cannot reach the Zenoh router" in nobody.stderr
-    assert _lap_status(router.endpoint, router.env()).returncode == 0
+    assert right.returncode == 0, right.stderr

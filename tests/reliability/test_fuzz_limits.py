@@ -154,24 +154,17 @@ def test_absurd_impedance_gains_are_refused() -> None:
         ControlConfig(stiffness_n_m=0.0)
 
 
-def _ik(sim: Simulator):  # type: ignore[no-untyped-def]
-    def ik(target: np.ndarray, seed: np.ndarray, iterations: int) -> np.ndarray:
-        return sim.inverse_kinematics(target, seed, iterations=iterations)
-
-    return ik
-
-
 def test_production_plans_stay_below_what_the_robot_accepts(sim: Simulator) -> None:
     """Whatever margin is asked (up to 1), the executor's T passes the robot's check, its
     joints stay below the robot's speed fraction of the datasheet."""
     demo = _eight(20.0)
     seed = sim.data.qpos[:7].copy()
     for margin in (0.8, 1.0):
-        p = plan("eight", 1, demo, _ik(sim), seed, margin=margin)
+        p = plan("eight", 1, demo, None, seed, margin=margin)  # the executor's own IK
         assert p.scaling.within_limits
         sim.check_trajectory(p.trajectory.t, p.trajectory.y)  # accepted
-        q = scaling.joint_path(p.trajectory.y[::5], seed, _ik(sim))
-        qd = np.abs(np.gradient(q, p.trajectory.t[::5], axis=0)) / JOINT_SPEED
+        q = scaling.joint_path(p.trajectory.y, seed)
+        qd = np.abs(np.gradient(q, p.trajectory.t, axis=0)) / JOINT_SPEED
         assert qd.max() <= min(margin, ROBOT_SPEED_FRACTION) * 1.02, margin
 
 
@@ -182,7 +175,7 @@ def test_production_cannot_speed_up_what_its_samples_hide(sim: Simulator) -> Non
     path = Trajectory(t.copy(), y.copy())
     with pytest.raises(TrajectoryRejected, match="would move at"):
         sim.check_trajectory(path.t, path.y)
-    p = plan("wiggle", 1, path, _ik(sim), sim.data.qpos[:7].copy(), margin=1.0)
+    p = plan("wiggle", 1, path, None, sim.data.qpos[:7].copy(), margin=1.0)
     assert p.scaling.within_limits
     sim.check_trajectory(p.trajectory.t, p.trajectory.y)
 
