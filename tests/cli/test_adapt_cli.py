@@ -1,4 +1,8 @@
-"""`lap adapt` and `lap example` as a user runs them: real processes, real files."""
+"""`lap adapt` and `lap example` as a user runs them: real processes, real files.
+
+The many bad-input cases run the same ``main`` in this process (a process start costs
+most of a second, and 25 of them dominated the module); one case and every good run go
+through a real ``python -m lap_common.tools.cli`` process."""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import numpy as np
 import pytest
 
 from lap_common.core.trajectory import read_trajectory
+from lap_common.tools.cli import main
 
 
 def lap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -22,6 +27,17 @@ def lap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]
         cwd=cwd,
         check=False,
     )
+
+
+def lap_here(capsys: pytest.CaptureFixture[str], *args: str) -> subprocess.CompletedProcess[str]:
+    """``lap *args`` run by its ``main`` in this process: exit code, stdout, stderr."""
+    capsys.readouterr()  # what came before is not this command's
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's usage errors
+        code = exc.code if isinstance(exc.code, int) else 1
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["lap", *args], code, out.out, out.err)
 
 
 @pytest.fixture(scope="module")
@@ -133,12 +149,20 @@ BAD_FILES: list[tuple[str, str | bytes, str]] = [
 @pytest.mark.parametrize(("name", "content", "message"), BAD_FILES, ids=[b[0] for b in BAD_FILES])
 @pytest.mark.parametrize("role", ["--demo", "--correction"])
 def test_bad_input_files_get_one_line_naming_file_row_and_problem(
-    example: Path, tmp_path: Path, name: str, content: str | bytes, message: str, role: str
+    example: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    name: str,
+    content: str | bytes,
+    message: str,
+    role: str,
 ) -> None:
     bad = _write(tmp_path / name, content)
     files = {"--demo": str(example / "D1.csv"), "--correction": str(example / "D2.csv")}
     files[role] = str(bad)
-    proc = lap("adapt", "--demo", files["--demo"], "--correction", files["--correction"])
+    proc = lap_here(
+        capsys, "adapt", "--demo", files["--demo"], "--correction", files["--correction"]
+    )
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -158,13 +182,15 @@ def test_bad_input_files_get_one_line_naming_file_row_and_problem(
         (["--kernels", "3"], "--kernels 3"),
     ],
 )
-def test_bad_arguments_are_named(example: Path, extra: list[str], message: str) -> None:
+def test_bad_arguments_are_named(
+    example: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
     args = {"--demo": str(example / "D1.csv"), "--correction": str(example / "D2.csv")}
     flat: list[str] = []
     for key, value in args.items():
         if key not in extra:
             flat += [key, value]
-    proc = lap("adapt", *flat, *extra)
+    proc = lap_here(capsys, "adapt", *flat, *extra)
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     assert message in proc.stderr
@@ -177,6 +203,8 @@ def test_dimensions_that_differ_are_named(example: Path, tmp_path: Path) -> None
     rows = [f"{t},{x},{y}" for t, (x, y, _) in zip(d2.t, d2.y, strict=True)]
     two.write_text("t,x,y\n" + "\n".join(rows))
     proc = lap("adapt", "--demo", str(example / "D1.csv"), "--correction", str(two))
-    assert proc.returncode != 0
+    assert proc.returncode != 0  # (a real process: what a user's shell sees)
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "2 position columns" in proc.stderr
     assert str(two) in proc.stderr
