@@ -1,9 +1,10 @@
 """``lap bench robot``: the simulated robot's figures (JSON under ``"robot"``).
 
 rtf_unpaced
-    simulated seconds per wall second of the running service (controller,
-    1 kHz physics, 250 Hz state publishing through a real router to a client that
-    decodes every state) while it executes a 120 s eight as fast as possible.
+    simulated seconds per wall second of the running service (controller, 1 kHz
+    physics, 250 Hz state publishing through a real router to a client that decodes
+    every state) while it executes a 120 s eight as fast as possible: the median of
+    three runs (one with ``--quick``), each listed in ``rtf_unpaced_runs``.
 tracking_rms_mm
     TCP against the reference on the paper's eight (20 s) in position mode.
 pen_contact_fraction
@@ -154,11 +155,20 @@ def rtf_unpaced() -> dict[str, float]:
     return {"rtf_unpaced": (s1 - s0) / (w1 - w0), "states_received": float(len(run))}
 
 
+#: rtf_unpaced is the median of this many runs, each a fresh robot-sim process (a run's
+#: speed depends on where the scheduler puts the loop beside the router's threads: on
+#: this 2-core machine one run in three or four is 20-25 % slower throughout)
+RTF_RUNS = 3
+
+
 def run(quick: bool = False) -> dict[str, Any]:
-    del quick  # every figure is one run
     t0 = time.perf_counter()
     out: dict[str, Any] = {}
-    out.update(rtf_unpaced())
+    runs = [rtf_unpaced() for _ in range(1 if quick else RTF_RUNS)]
+    rates = sorted(r["rtf_unpaced"] for r in runs)
+    out["rtf_unpaced"] = float(np.median(rates))
+    out["rtf_unpaced_runs"] = rates
+    out["states_received"] = float(np.median([r["states_received"] for r in runs]))
     out.update(tracking_and_contact())
     out["operator_reach_fraction"] = operator_reach()
     out["mode_switch_jump_mm"] = switch_jump()
@@ -181,7 +191,8 @@ def format_table(result: dict[str, Any]) -> str:
         (
             "rtf_unpaced",
             f"{r['rtf_unpaced']:.1f}",
-            "eight 20 s, service + router, as fast as possible",
+            f"eight 120 s, service + router, as fast as possible; median of "
+            f"{', '.join(f'{x:.1f}' for x in r['rtf_unpaced_runs'])}",
         ),
         ("tracking_rms_mm", f"{r['tracking_rms_mm']:.3f}", f"max {r['tracking_max_mm']:.3f} mm"),
         ("pen_contact_fraction", f"{r['pen_contact_fraction']:.4f}", "marker drawing on the plate"),
