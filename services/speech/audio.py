@@ -12,6 +12,7 @@ import struct
 import wave
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,8 +61,74 @@ def check_channels(channels: int, what: str) -> None:
 _FIX = "convert with: sox IN -b 16 -c 1 -r 16000 OUT.wav"
 
 
+#: WAVE format tags (the ``fmt `` chunk's first field) and what the errors call them.
+PCM_TAG = 1
+EXTENSIBLE_TAG = 0xFFFE
+_TAG_NAMES = {3: "IEEE float", 6: "A-law", 7: "µ-law", 2: "ADPCM", 0x11: "IMA ADPCM", 0x55: "MP3"}
+#: The KSDATAFORMAT_SUBTYPE GUID's tail: a WAVE_FORMAT_EXTENSIBLE sub-format is the
+#: format tag in its first two bytes followed by these fourteen.
+_GUID_TAIL = b"\x00\x00\x00\x00\x10\x00\x80\x00\x00\xaa\x00\x38\x9b\x71"
+
+
+class _NotPcmError(Exception):
+    """The file is not a RIFF/WAVE PCM file; the message says what it is instead."""
+
+
+@dataclass(frozen=True)
+class _Format:
+    tag: int  # the PCM format tag once an extensible container is unwrapped
+    channels: int
+    rate: int
+    bits: int
+
+
+def _fmt(body: bytes) -> _Format:
+    if len(body) < 16:
+        raise _NotPcmError(f"its fmt chunk has {len(body)} bytes, a WAVE format needs 16")
+    tag, channels, rate, _, _, bits = struct.unpack("<HHIIHH", body[:16])
+    if tag == EXTENSIBLE_TAG:  # WAVE_FORMAT_EXTENSIBLE: the real format is the sub-format
+        if len(body) < 40:
+            raise _NotPcmError(f"an extensible fmt chunk of {len(body)} bytes (it needs 40)")
+        valid_bits = struct.unpack("<H", body[18:20])[0]
+        sub, tail = struct.unpack("<H", body[24:26])[0], body[26:40]
+        if tail != _GUID_TAIL:
+            raise _NotPcmError("an extensible WAV whose sub-format is not a WAVE format")
+        if valid_bits not in (0, bits):  # 12 valid bits in 16-bit containers, etc.
+            raise _NotPcmError(f"{valid_bits} valid bits in {bits}-bit samples")
+        tag = sub
+    return _Format(tag, channels, rate, bits)
+
+
+def _chunks(f: BinaryIO) -> tuple[_Format, int]:
+    """Walk the RIFF chunks up to ``data``: the format, and the data's declared size in
+    bytes (``f`` left at the data's first byte)."""
+    head = f.read(12)
+    if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+        raise _NotPcmError("no RIFF/WAVE header")
+    fmt: _Format | None = None
+    while True:
+        chunk = f.read(8)
+        if len(chunk) < 8:
+            raise _NotPcmError("no data chunk" if fmt is not None else "no fmt chunk")
+        cid, size = chunk[:4], struct.unpack("<I", chunk[4:])[0]
+        if cid == b"data":
+            if fmt is None:
+                raise _NotPcmError("the data chunk comes before the fmt chunk")
+            return fmt, size
+        if cid == b"fmt ":
+            if size > 1 << 16:
+                raise _NotPcmError(f"a fmt chunk of {size} bytes")
+            fmt = _fmt(f.read(size))
+            f.seek(size & 1, 1)  # chunks are padded to an even size
+        else:  # LIST, fact, cue, ...: skipped
+            f.seek(size + (size & 1), 1)
+
+
 def read_wav(path: str | Path) -> Audio:
-    """A mono 16-bit PCM WAV file, checked: rate, channels, sample width, length, truncation."""
+    """A mono 16-bit PCM WAV file, checked: rate, channels, sample width, length, truncation.
+
+    The plain PCM format and the WAVE_FORMAT_EXTENSIBLE container (what many recorders
+    and converters write) holding PCM are read; anything else is refused, naming it."""
     p = Path(path)
     what = str(p)
     try:
@@ -71,23 +138,26 @@ def read_wav(path: str | Path) -> Audio:
     if size == 0:
         raise AudioError(f"{what}: empty file (0 bytes), not a WAV file")
     try:
-        with wave.open(str(p), "rb") as w:
-            channels, width, rate = w.getnchannels(), w.getsampwidth(), w.getframerate()
-            declared = w.getnframes()
-            if w.getcomptype() != "NONE":
-                raise AudioError(f"{what}: compressed WAV ({w.getcompname()}); {_FIX}")
-            if width != 2:
-                raise AudioError(f"{what}: {8 * width}-bit samples; LAP needs 16-bit PCM; {_FIX}")
-            check_channels(channels, what)
-            check_rate(rate, what)
-            if declared / rate > MAX_WAV_S:
-                raise AudioError(f"{what}: {declared / rate:.0f} s long; at most {MAX_WAV_S:.0f} s")
-            data = w.readframes(declared)
-    except (wave.Error, EOFError, struct.error) as exc:
-        # 8-bit/float/extensible formats end up here too: "unknown format: 3" etc.
+        with p.open("rb") as f:
+            fmt, nbytes = _chunks(f)
+            if fmt.tag != PCM_TAG:
+                name = _TAG_NAMES.get(fmt.tag, f"format {fmt.tag}")
+                raise _NotPcmError(f"{name} samples, not PCM")
+            if fmt.bits != 16:
+                raise AudioError(f"{what}: {fmt.bits}-bit samples; LAP needs 16-bit PCM; {_FIX}")
+            check_channels(fmt.channels, what)
+            check_rate(fmt.rate, what)
+            declared = nbytes // 2
+            if declared / fmt.rate > MAX_WAV_S:
+                raise AudioError(
+                    f"{what}: {declared / fmt.rate:.0f} s long; at most {MAX_WAV_S:.0f} s"
+                )
+            data = f.read(2 * declared)
+    except (_NotPcmError, struct.error) as exc:
         raise AudioError(f"{what}: not a readable PCM WAV file ({exc}); {_FIX}") from None
     except OSError as exc:
         raise AudioError(f"{what}: {exc.strerror or exc}") from None
+    rate = fmt.rate
     got = len(data) // 2
     if got < declared:
         raise AudioError(

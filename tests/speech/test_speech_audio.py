@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import re
+import shutil
 import struct
+import subprocess
 import wave
 from pathlib import Path
 
@@ -80,3 +83,64 @@ def test_lap_transcribe_bad_files_exit_1_naming_the_file(
         assert out.err.startswith("lap transcribe: error: ") and str(path) in out.err
         assert message.split(";")[0] in out.err
         assert out.err.count("\n") == 1
+
+
+def _riff(path: Path, fmt: bytes, data: bytes, extra: bytes = b"") -> Path:
+    riff = b"WAVE" + extra + b"fmt " + struct.pack("<I", len(fmt)) + fmt
+    riff += b"data" + struct.pack("<I", len(data)) + data
+    path.write_bytes(b"RIFF" + struct.pack("<I", len(riff)) + riff)
+    return path
+
+
+_GUID_TAIL = b"\x00\x00\x00\x00\x10\x00\x80\x00\x00\xaa\x00\x38\x9b\x71"
+
+
+def _extensible(sub: int, bits: int = 16, valid: int = 16, tail: bytes = _GUID_TAIL) -> bytes:
+    """A WAVE_FORMAT_EXTENSIBLE fmt chunk (40 bytes): mono, 16 kHz, sub-format ``sub``."""
+    width = bits // 8
+    base = struct.pack("<HHIIHH", 0xFFFE, 1, 16000, 16000 * width, width, bits)
+    return base + struct.pack("<HHI", 22, valid, 0x4) + struct.pack("<H", sub) + tail
+
+
+def test_wave_format_extensible_pcm_is_read(tmp_path: Path) -> None:
+    """The container many recorders write (issue 15: it was refused, 'unknown format:
+    65534'); sox, an independent reader, agrees on what it holds."""
+    pcm = (np.sin(np.arange(4800) / 7) * 3000).astype(np.int16)
+    path = _riff(tmp_path / "ext.wav", _extensible(1), pcm.astype("<i2").tobytes())
+    audio = read_wav(path)
+    assert audio.sample_rate_hz == 16000 and np.array_equal(audio.pcm, pcm)
+    soxi = shutil.which("soxi")
+    if soxi is not None:  # the set-up installs sox
+        info = subprocess.run([soxi, str(path)], capture_output=True, text=True, check=True)
+        assert re.search(r"Sample Rate\s*:\s*16000", info.stdout), info.stdout
+        assert re.search(r"Channels\s*:\s*1\b", info.stdout), info.stdout
+        assert "4800 samples" in info.stdout, info.stdout
+
+
+def test_chunks_before_the_data_are_skipped_padding_included(tmp_path: Path) -> None:
+    pcm = np.arange(-800, 800, dtype=np.int16)
+    fmt = struct.pack("<HHIIHH", 1, 1, 16000, 32000, 2, 16)
+    odd = b"LIST" + struct.pack("<I", 5) + b"INFOx" + b"\x00"  # 5 bytes, padded to 6
+    path = _riff(tmp_path / "list.wav", fmt, pcm.astype("<i2").tobytes(), extra=odd)
+    assert np.array_equal(read_wav(path).pcm, pcm)
+
+
+@pytest.mark.parametrize(
+    ("fmt", "message"),
+    [
+        (_extensible(3, bits=32, valid=32), "IEEE float samples, not PCM"),
+        (_extensible(1, tail=b"\x01" * 14), "sub-format is not a WAVE format"),
+        (_extensible(1, valid=12), "12 valid bits in 16-bit samples"),
+        (_extensible(1)[:30], "an extensible fmt chunk of 30 bytes"),
+        (struct.pack("<HHIIHH", 7, 1, 16000, 16000, 1, 8), "µ-law samples, not PCM"),
+        (struct.pack("<HH", 1, 1), "its fmt chunk has 4 bytes"),
+    ],
+    ids=["float", "guid", "valid-bits", "short-extensible", "mu-law", "short-fmt"],
+)
+def test_other_wave_formats_are_refused_naming_them(
+    tmp_path: Path, fmt: bytes, message: str
+) -> None:
+    path = _riff(tmp_path / "x.wav", fmt, bytes(3200))
+    with pytest.raises(AudioError, match=message) as err:
+        read_wav(path)
+    assert str(path) in str(err.value) and "sox IN" in str(err.value)  # what to do about it
