@@ -232,7 +232,8 @@ class TypedPublisher(Generic[MsgT]):
         building and validating the model: for a producer that computed every value itself
         at a high rate (robot-sim's state, 250 Hz of robot time; it saves a third of the
         cost of a state). Its tests check that what it sends decodes as the message."""
-        self._pub.put(pydantic_core.to_json(fields))
+        # non-finite floats as null, as the models' serialiser writes them
+        self._pub.put(pydantic_core.to_json(fields, inf_nan_mode="null"))
         self._service.counters.inc(self.key, "published")
 
     def undeclare(self) -> None:

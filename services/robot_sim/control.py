@@ -174,6 +174,7 @@ class Controller:
         tcp_site: int,
         control: ControlConfig,
     ) -> None:
+        kernels.warm_up()  # compiled now, not in the first control step
         self.model, self.data, self.kin = model, data, kin
         self.control = control
         self.dt = float(model.opt.timestep)

@@ -41,11 +41,14 @@ C_INT, C_ACC, C_NEXT, C_FF, C_NULL = range(5)
 def compiled(fn: Callable[..., Any]) -> Any:
     """``fn`` compiled in nopython mode, its machine code cached on disk where a cache
     directory can be written (numba raises at decoration when none can)."""
+    # error_model "numpy": a division by zero gives inf/NaN like numpy's and MuJoCo's
+    # arithmetic (the simulator then stops on MuJoCo's instability warning), not an
+    # exception inside the control law
     try:
-        return njit(cache=True)(fn)
+        return njit(cache=True, error_model="numpy")(fn)
     except RuntimeError as exc:  # "cannot cache function ...: no locator available"
         log.info("compiling %s at each start: %s", fn.__name__, exc)
-        return njit(fn)
+        return njit(error_model="numpy")(fn)
 
 
 @compiled
@@ -217,3 +220,14 @@ def position_acc(
     _combine(C[C_ACC], S, out)
     for j in range(7):
         acc[j] = out[j]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, on throw-away arrays: at the
+    simulator's construction, not in its first control step (1.5 s uncached)."""
+    S, C = np.zeros((ROWS, 7)), np.zeros((5, ROWS))
+    J, out3, acc = np.eye(6, 8), np.zeros(3), np.zeros(8)
+    eye, x = np.eye(3), np.zeros(3)
+    rotation_error(eye, eye.ravel(), out3)
+    ik_step(J, x, eye.ravel(), eye, x, x, S, C, 1.0, np.ones(7), np.ones(7), 1e-4)
+    position_acc(S, np.zeros(7), np.zeros(7), C, True, 0.01, acc)

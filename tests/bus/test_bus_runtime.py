@@ -322,6 +322,28 @@ def test_publisher_checks_the_type(cfg: zenoh.Config) -> None:
         assert svc.counters.get("published", STATE) == 1
 
 
+def test_put_fields_sends_the_message_s_own_bytes(
+    cfg: zenoh.Config, session: zenoh.Session
+) -> None:
+    """A message published as its fields (robot-sim's state) arrives as the bytes the model
+    would have sent, non-finite floats included (null, as the models write them)."""
+    state = examples()[m.RobotState].model_copy(update={"pen_force": float("nan")})
+    got: list[bytes] = []
+    sub = session.declare_subscriber(STATE, lambda s: got.append(s.payload.to_bytes()))
+    try:
+        with Service("fields-test", config=cfg) as svc:
+            pub = svc.publisher(STATE, m.RobotState)
+            deadline = time.monotonic() + 5.0
+            while not got and time.monotonic() < deadline:  # until the route is in place
+                pub.put_fields(state.model_dump(mode="python"))
+                time.sleep(0.05)
+            assert svc.counters.get("published", STATE) >= 1
+    finally:
+        sub.undeclare()  # type: ignore[no-untyped-call]
+    assert got and got[0] == m.encode(state)
+    assert b'"pen_force":null' in got[0]
+
+
 def test_a_slow_subscriber_does_not_stall_the_producer(cfg: zenoh.Config) -> None:
     gate = threading.Event()
     with Service("slow-test", config=cfg, queue_size=4) as slow:
