@@ -178,6 +178,29 @@ def _writing(what: str) -> Iterator[None]:
         raise StorageError(f"cannot write {what}: {exc.strerror or exc}") from None
 
 
+@contextlib.contextmanager
+def _staged(root: Path, target: Path, what: str, *, replace: bool = False) -> Iterator[Path]:
+    """A new directory in ``root`` to write ``target``'s files into; when the block ends
+    without an error it becomes ``target`` in one rename (a reader sees the old skill or
+    the new one, never half of it), otherwise it is removed and nothing changed.
+    ``replace``: an existing ``target`` is moved aside and deleted first. OSErrors become
+    :class:`StorageError` naming ``what``."""
+    with _writing(what):
+        staging = Path(tempfile.mkdtemp(prefix=".new-", dir=root))
+    try:
+        yield staging
+        with _writing(what):
+            if replace and (target.exists() or target.is_symlink()):
+                trash = root / f".deleted-{os.getpid()}-{time.monotonic_ns()}"
+                os.replace(target, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+            os.replace(staging, target)
+            _fsync_dir(root)
+    finally:
+        if staging.exists():  # not moved into place: an error on the way
+            shutil.rmtree(staging, ignore_errors=True)
+
+
 # ================================================================ files
 
 
@@ -612,21 +635,13 @@ class SkillStore:
             info = info.model_copy(update={"demonstration": "d0001"})
         info = info.model_copy(update={"version": 1})
         skill = Skill(name, time.time(), splice or Splice.SMOOTH, n_kernels, (info,), 1, (), demos)
-        staging: Path | None = None
-        try:
-            with _writing(f"the new skill {name!r}"):
-                staging = Path(tempfile.mkdtemp(prefix=".new-", dir=self.root))
-                if demo is not None:
-                    atomic_write(staging / "demos" / "d0001.npz",
-                                 _npz_bytes(_demo_arrays(demo, "D1")))  # fmt: skip
-                atomic_write(staging / _version_file(1), _npz_bytes(_version_arrays(dmp, traj)))
-                atomic_write(staging / INDEX, skill.to_bytes())
-                os.replace(staging, d)
-                staging = None
-                _fsync_dir(self.root)
-        finally:
-            if staging is not None:
-                shutil.rmtree(staging, ignore_errors=True)
+        what = f"the new skill {name!r}"
+        with _staged(self.root, d, what) as staging, _writing(what):
+            if demo is not None:
+                atomic_write(staging / "demos" / "d0001.npz",
+                             _npz_bytes(_demo_arrays(demo, "D1")))  # fmt: skip
+            atomic_write(staging / _version_file(1), _npz_bytes(_version_arrays(dmp, traj)))
+            atomic_write(staging / INDEX, skill.to_bytes())
         self._skills[name] = skill
         self._remember((name, 1), StoredVersion(info, dmp, traj))
         return skill
@@ -848,27 +863,15 @@ class SkillStore:
         skill: Skill,
         d: Path,
     ) -> None:
-        staging: Path | None = None
-        try:
-            with _writing(f"the imported skill {skill.name!r}"):
-                staging = Path(tempfile.mkdtemp(prefix=".import-", dir=self.root))
+        what = f"the imported skill {skill.name!r}"
+        with _staged(self.root, d, what, replace=True) as staging:
             for member in sorted(needed):
                 data = _read_member(z, members[member])
                 _check_file(member, data)
-                with _writing(f"the imported skill {skill.name!r}"):
+                with _writing(what):
                     atomic_write(staging / member, data)
-            with _writing(f"the imported skill {skill.name!r}"):
+            with _writing(what):
                 atomic_write(staging / INDEX, skill.to_bytes())
-                if d.exists() or d.is_symlink():
-                    trash = self.root / f".deleted-{os.getpid()}-{time.monotonic_ns()}"
-                    os.replace(d, trash)
-                    shutil.rmtree(trash, ignore_errors=True)
-                os.replace(staging, d)
-                staging = None
-                _fsync_dir(self.root)
-        finally:
-            if staging is not None:
-                shutil.rmtree(staging, ignore_errors=True)
 
 
 def _parts(d: Path) -> list[Path]:

@@ -341,3 +341,38 @@ def test_d4_disk_full_is_named_and_changes_nothing(
     assert store.skill("eight") == before
     monkeypatch.undo()
     assert SkillStore(tmp_path).skill("eight") == before
+
+
+def test_a_write_that_fails_half_way_leaves_no_staging_and_the_old_skill(
+    tmp_path: Path, data: tuple[logic.Learned, logic.Adapted], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A new skill and an import (replacing one) are written into a staging folder that is
+    renamed into place; a disk that fills on the last file leaves neither a half skill
+    nor the staging folder, and what was there stays."""
+    import errno
+
+    from services.learning import store as store_module
+
+    store = SkillStore(tmp_path / "one")
+    _fill(store, data)
+    archive = store.export("eight")
+    other = SkillStore(tmp_path / "two")
+    other.import_(archive)
+    before = other.skill("eight")
+    real = store_module.atomic_write
+
+    def full_at_the_index(path: Path, payload: bytes) -> None:
+        if path.name == store_module.INDEX:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, payload)
+
+    monkeypatch.setattr(store_module, "atomic_write", full_at_the_index)
+    l1 = data[0]
+    with pytest.raises(StoreError, match=r"^disk full: cannot write the new skill 'new'"):
+        other.create("new", l1.dmp, l1.trajectory, l1.info, demo=l1.trajectory)
+    with pytest.raises(StoreError, match=r"^disk full: cannot write the imported skill 'eight'"):
+        other.import_(archive, replace=True)
+    monkeypatch.undo()
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["eight"]  # nothing staged
+    assert SkillStore(tmp_path / "two").skill("eight") == before
+    assert SkillStore(tmp_path / "two").names() == ["eight"]
