@@ -55,8 +55,8 @@ services:
     command: ["python", "-m", "services.executor"]
 
   # `docker compose run --rm demo`: the experiment against the services above
-  # (robot-sim then runs in real time: add LAP_SIM_FAST=1 to its environment to
-  # run it as fast as possible, as the local `lap demo` does).
+  # (robot-sim then runs in real time: add LAP_SIM_FAST=1 and LAP_SIM_MAX_RATE=8 to
+  # its environment to run it fast, as the local `lap demo` does).
   demo:
     <<: *lap
     profiles: ["demo"]

@@ -20,6 +20,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=os.environ.get("LAP_SIM_FAST") == "1",
         help="step as fast as possible instead of 1:1 with the wall clock (LAP_SIM_FAST=1)",
     )
+    p.add_argument(
+        "--max-rate",
+        type=float,  # (argparse converts a string default too, and names a bad one)
+        default=os.environ.get("LAP_SIM_MAX_RATE") or None,
+        metavar="X",
+        help="with --fast: at most X simulated seconds per wall second (LAP_SIM_MAX_RATE; "
+        "default: as fast as possible)",
+    )
     p.add_argument("--state-hz", type=float, default=250.0, help="state stream rate, Hz (<= 1000)")
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--log-level", default=None)
@@ -34,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.robot_sim.sim import Simulator
 
     try:
-        options = Options(realtime=not args.fast, state_hz=args.state_hz)
+        options = Options(realtime=not args.fast, state_hz=args.state_hz, max_rate=args.max_rate)
     except ValueError as exc:
         print(f"robot-sim: error: {exc}", file=sys.stderr)
         return 2

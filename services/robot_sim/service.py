@@ -102,15 +102,22 @@ class Options:
         simulator standing still would only burn a core the rest of the cell needs)
     state_hz : state stream rate, Hz (250 by default, up to 1000)
     rerun_hz : rate of the robot's samples on the Rerun recording, Hz
+    max_rate : not realtime: at most this many simulated seconds per wall second while
+        anything moves (None: as fast as possible). For runs that mix the robot with what
+        takes wall time, e.g. spoken commands: at 20x the 20 s eight is over in a second,
+        before a command spoken during it is recognised.
     """
 
     realtime: bool = True
     state_hz: float = 250.0
     rerun_hz: float = 50.0
+    max_rate: float | None = None
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.state_hz <= 1000.0:
             raise ValueError(f"state rate must be in [1, 1000] Hz, got {self.state_hz}")
+        if self.max_rate is not None and not 1.0 <= self.max_rate <= 1000.0:
+            raise ValueError(f"the maximum rate must be in [1, 1000], got {self.max_rate:g}")
 
 
 class WrenchInput:
@@ -723,7 +730,7 @@ class RobotSim:
         batch = 4  # steps between command checks and pacing (4 ms)
         start_wall = time.monotonic()
         start_sim = sim.time
-        was_paced = True
+        was_rate: float | None = 1.0
         steps = 0
         while not self.svc.stopping:
             self._run_commands()
@@ -739,16 +746,18 @@ class RobotSim:
             self._publish_results()
             if self.viewer is not None and steps % 16 == 0:
                 self.viewer.sync()
-            paced = opts.realtime or self._idle()
-            if paced and not was_paced:  # pace from here on
+            # simulated seconds per wall second: 1 in real time and while idle, else the
+            # cap (None: unpaced)
+            rate = 1.0 if opts.realtime or self._idle() else opts.max_rate
+            if rate != was_rate:  # pace from here on, at the new rate
                 start_wall, start_sim = time.monotonic(), sim.time
-            was_paced = paced
-            if paced:
-                ahead = (sim.time - start_sim) - (time.monotonic() - start_wall)
+            was_rate = rate
+            if rate is not None:
+                ahead = (sim.time - start_sim) / rate - (time.monotonic() - start_wall)
                 if ahead > 0:
                     time.sleep(ahead)
                 elif ahead < -0.5:  # fell behind (loaded machine): do not try to catch up
-                    start_wall = time.monotonic() - (sim.time - start_sim)
+                    start_wall = time.monotonic() - (sim.time - start_sim) / rate
 
     def _idle(self) -> bool:
         """Nothing moves or is about to: no motion (running, handed over, or accepted and

@@ -25,6 +25,8 @@ from lap_common.core.trajectory import Trajectory
 from lap_common.tools.supervisor import Router, clean_env, router_process
 
 REPO = Path(__file__).resolve().parents[2]
+#: robot-sim's speed in these stacks, simulated seconds per wall second (--max-rate)
+ROBOT_RATE = 4.0
 
 
 @dataclass
@@ -141,7 +143,10 @@ def stack(tmp: Path, services: tuple[str, ...] = ("learning", "executor")) -> It
         session = zenoh.open(client_config([router.endpoint], env={}))
         st = Stack(router, session, tmp)
         try:
-            st.start("robot-sim", "services.robot_sim", "--fast", "--state-hz", "500")
+            # commands (spoken, or queries) land during the motions: slower than a demo,
+            # so that a loaded machine's command latency is a small part of a run
+            st.start("robot-sim", "services.robot_sim", "--fast", "--max-rate",
+                     str(ROBOT_RATE), "--state-hz", "500")  # fmt: skip
             if "learning" in services:
                 st.start("learning", "services.learning")
             if "executor" in services:

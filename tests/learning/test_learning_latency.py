@@ -39,7 +39,11 @@ def test_position_to_published_for_a_20_s_trajectory(tmp_path: Path) -> None:
                 states.wait(lambda s: s.execution_id is not None and s.progress >= 0.55,
                             timeout=120)  # fmt: skip
                 st.learning(m.ActionRequest(command="impedance"))
-                states.wait(lambda s: s.progress >= 0.7, start=len(states.items), timeout=120)
+                # 15 % of the run in impedance mode, however late the switch came
+                p0 = states.wait(lambda s: True, start=len(states.items)).progress
+                until = min(0.9, max(0.7, p0 + 0.15))
+                states.wait(lambda s, u=until: s.progress >= u, start=len(states.items),
+                            timeout=120)  # fmt: skip
             finally:
                 states.close()
             k = len(events.items)

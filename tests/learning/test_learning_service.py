@@ -290,7 +290,11 @@ def test_teach_adapt_accept_produce_by_voice(
     n = len(events.items)
     st.say(V.IMPEDANCE)
     events.wait(lambda e: e.kind == "state" and e.state == "correcting", start=n)
-    states.wait(lambda s: s.progress >= 0.6, start=len(states.items))
+    # a quarter of the run in impedance mode, however late the switch came (commands take
+    # wall time, and the robot runs faster than the clock)
+    p0 = states.wait(lambda s: True, start=len(states.items)).progress
+    until = min(0.9, max(0.6, p0 + 0.25))
+    states.wait(lambda s: s.progress >= until, start=len(states.items))
     st.say(V.POSITION)
     adapted = events.wait(lambda e: e.kind == "adapted", start=n)
     operator(st, "cancel")

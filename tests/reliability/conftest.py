@@ -9,6 +9,7 @@ import pytest
 import zenoh
 
 from lap_common.bus.zenoh_config import client_config
+from lap_common.tools.demo.stack import DEMO_MAX_RATE
 from lap_common.tools.supervisor import Up, clean_env, lap_up_process
 
 
@@ -16,11 +17,12 @@ from lap_common.tools.supervisor import Up, clean_env, lap_up_process
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Up]:
     """``lap up`` on a free port with its data in a temporary directory; stopped at the end.
 
-    robot-sim runs as fast as it can (``LAP_SIM_FAST=1``), as in ``lap demo``.
+    robot-sim runs fast (``LAP_SIM_FAST=1``) at the demo's rate, as in ``lap demo``.
     """
     workdir: Path = tmp_path_factory.mktemp("lap-up")
     env = clean_env()
-    env.update(LAP_SESSION="test-reliability", LAP_SIM_FAST="1")
+    env.update(LAP_SESSION="test-reliability", LAP_SIM_FAST="1",
+               LAP_SIM_MAX_RATE=str(DEMO_MAX_RATE))  # fmt: skip
     with lap_up_process(workdir, env=env) as up:
         yield up
 

@@ -34,6 +34,7 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, request
 from lap_common.bus.security import OPERATOR, ROLES, Secrets
 from lap_common.bus.zenoh_config import ConfigError, client_config, endpoint, router_config
+from lap_common.tools.demo.stack import DEMO_MAX_RATE
 from lap_common.tools.supervisor import (
     free_port,
     lap_command,
@@ -526,6 +527,7 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(reachable_tmp: Pat
         "LAP_RECORDINGS_DIR": str(tmp_path / "recordings"),
         "LAP_SESSION": "test-access",
         "LAP_SIM_FAST": "1",
+        "LAP_SIM_MAX_RATE": str(DEMO_MAX_RATE),  # the demo trial speaks during the motion
     }
     log = tmp_path / "lap-up.log"
     # as root, one system user per service, if those users can run Python here (not when

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from lap_common.tools.demo.stack import DEMO_MAX_RATE
 from lap_common.tools.reliability import SERVICE_NAMES, faults, fuzz, load, logins, motion
 from lap_common.tools.supervisor import clean_env, lap_up_process
 
@@ -66,7 +67,8 @@ def _burst(b: load.Burst) -> dict[str, Any]:
 
 def run(quick: bool = False) -> dict[str, Any]:
     env = clean_env()
-    env.update(LAP_SESSION="bench-reliability", LAP_SIM_FAST="1")
+    env.update(LAP_SESSION="bench-reliability", LAP_SIM_FAST="1",
+               LAP_SIM_MAX_RATE=str(DEMO_MAX_RATE))  # fmt: skip
     workdir = Path(tempfile.mkdtemp(prefix="lap-bench-reliability-"))
     out: dict[str, Any] = {
         "suite": "reliability",

@@ -27,6 +27,11 @@ from lap_common.tools.supervisor import (
 
 log = logging.getLogger("lap.demo")
 
+#: robot-sim's speed in a demo (``--fast --max-rate``), simulated seconds per wall second.
+#: The spoken commands take wall time (speech, recognition: about a second): much faster
+#: than this and the 20 s eight is over before "impedance", spoken during it, is heard.
+DEMO_MAX_RATE = 8.0
+
 
 @dataclass
 class Stack:
@@ -74,7 +79,7 @@ def services(
             for entry in SERVICES:  # what lap up starts, in its order
                 name, extra = entry.name, list(entry.args)
                 if name == "robot-sim":
-                    extra += [] if realtime else ["--fast"]
+                    extra += [] if realtime else ["--fast", "--max-rate", str(DEMO_MAX_RATE)]
                     extra += ["--viewer"] if viewer else []
                 proc = spawn([sys.executable, "-m", entry.module, *extra], env)
                 procs.append(proc)
