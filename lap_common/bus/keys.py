@@ -22,7 +22,7 @@ from lap_common.bus.messages import is_name
 ROOT = "lap"
 
 # -------------------------------------------------------------- robot
-#: Robot state stream, 1 kHz (joint positions, end-effector pose, mode).
+#: Robot state stream, 250 Hz of robot time by default, up to 1 kHz (joints, tool pose, mode).
 ROBOT_STATE = "lap/robot/state"
 #: Switch control mode (position / impedance / free-drive).
 ROBOT_MODE = "lap/robot/mode"
@@ -159,7 +159,7 @@ class KeySpec:
 
 KEYS: tuple[KeySpec, ...] = (
     KeySpec(ROBOT_STATE, "pubsub", "RobotState", None, "robot-sim",
-            "learning, executor, lap status, Rerun", TELEMETRY, "robot state at 1 kHz"),
+            "learning, executor, lap status, Rerun", TELEMETRY, "robot state, 250 Hz (<= 1 kHz)"),
     KeySpec(ROBOT_MODE, "query", "ModeRequest", "ModeReply", "learning, executor",
             "robot-sim", CONTROL, "switch position / impedance / free-drive"),
     KeySpec(ROBOT_EXECUTE, "query", "ExecuteRequest", "ExecuteReply", "learning, executor",
