@@ -32,6 +32,11 @@ from tests.contract.driver import (
 
 #: The repository (the owner process runs as ``python -m tests.contract.owner``).
 REPO = Path(__file__).resolve().parents[2]
+#: robot-sim's speed under the contract suite (``--fast --max-rate``), simulated seconds
+#: per wall second. The contract is timed on the robot's clock, but some tests act during
+#: a motion (a mode switch, a stop at some progress) by a request that takes wall time:
+#: unpaced (~20x) a 10 s path can be over before a request on a loaded machine lands.
+ROBOT_SIM_RATE = 8.0
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -90,8 +95,8 @@ def driver_endpoint(
         LAP_RECORDINGS_DIR=str(tmp / "recordings"),
         LAP_DATA_DIR=str(tmp / "data"),
     )
-    proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast"], env,
-                 log_file=tmp / "robot-sim.log")  # fmt: skip
+    proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast", "--max-rate",
+                  str(ROBOT_SIM_RATE)], env, log_file=tmp / "robot-sim.log")  # fmt: skip
     try:
         wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
         yield router.endpoint

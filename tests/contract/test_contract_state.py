@@ -130,7 +130,10 @@ def test_impedance_during_an_execution_keeps_it_running_and_flags_the_samples(
     driver.execute("state-imp", eight(10.0), OWNER_A)
     driver.running("state-imp", 0.3)
     driver.mode(m.RobotMode.IMPEDANCE)
-    driver.running("state-imp", 0.5)
+    # a fifth of the path in impedance mode, however late the switch landed (the request
+    # takes wall time, which is more of a fast driver's time)
+    now = driver.states.latest()
+    driver.running("state-imp", min(0.9, max(0.5, now.progress + 0.2)))
     driver.mode(m.RobotMode.POSITION)
     result = driver.results.wait("state-imp")
     assert result.status == "completed", result.message
