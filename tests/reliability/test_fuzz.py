@@ -6,8 +6,9 @@ services up, the second measures their memory. ``-m slow``: every case, twice.
 
 Asserted: no service crashes (same pid, still answering); every query case gets an
 error reply naming the problem, or is a documented acceptance; every stream case is
-counted ``rejected`` by every consumer; resident memory grows at most
-``RSS_WARM_LIMIT`` over a pass after the first (and ``RSS_COLD_LIMIT`` over the first:
+counted ``rejected`` by every consumer; resident memory rises at most
+``RSS_WARM_LIMIT`` above its high-water mark over a pass after the first (and grows at
+most ``RSS_COLD_LIMIT`` over any pass:
 zenoh keeps a buffer for the largest message it received, 64 MiB, and allocators keep
 a high-water mark); the services still do real work afterwards.
 """
@@ -29,7 +30,10 @@ from lap_common.tools.reliability import fuzz
 from lap_common.tools.supervisor import Up
 
 FAST_PER_KEY = 20
-#: Growth of a service's resident memory over the last of several passes of bad input.
+#: How far a service's resident memory may rise above its earlier high-water mark over
+#: the last of several passes of bad input (a leak keeps raising it; RSS moving within
+#: memory the process held before is the allocators', e.g. 258 -> 316 MiB under a
+#: 440 MiB peak on a loaded machine).
 RSS_WARM_LIMIT = 50 << 20
 #: ... and over the first pass (warm-up: buffers, caches, the allocators' high water).
 RSS_COLD_LIMIT = 256 << 20
@@ -67,12 +71,15 @@ def _check(reports: list[fuzz.FuzzReport], out: Path | None = None) -> None:
                 assert k.count("error") + len(k.justified) == k.cases, k.key
             elif k.consumers:
                 assert k.count("rejected") + len(k.justified) == k.cases, k.key
-    # memory plateaus: every pass stays under the cold limit, the last under the warm one
-    # (a middle pass can still take a fresh high-water mark on a loaded machine)
+    # memory plateaus: every pass grows less than the cold limit, and the last rises less
+    # than the warm one above the high-water mark of the passes before it (a middle pass
+    # can still take a fresh high-water mark on a loaded machine)
     for rep in reports:
-        limit = RSS_WARM_LIMIT if rep is reports[-1] and len(reports) > 1 else RSS_COLD_LIMIT
         for h in rep.services:
-            assert (h.rss_growth_bytes or 0) < limit, h.as_dict()
+            assert (h.rss_growth_bytes or 0) < RSS_COLD_LIMIT, h.as_dict()
+    if len(reports) > 1:
+        for h in reports[-1].services:
+            assert (h.new_high_bytes or 0) < RSS_WARM_LIMIT, h.as_dict()
 
 
 def _still_working(client: zenoh.Session) -> None:

@@ -190,6 +190,9 @@ def test_the_report_is_json() -> None:
     assert d["keys"][0]["justified"] == 1
     assert d["keys"][1]["accepted"] == 1
     assert d["services"][0]["rss_growth_bytes"] == 20 << 20
+    assert d["services"][0]["new_high_bytes"] == 20 << 20  # peak 110 -> 130 MiB
+    within = fuzz.ServiceHealth("executor", 1, 1, 258 << 20, 316 << 20, 440 << 20, 440 << 20)
+    assert within.rss_growth_bytes == 58 << 20 and within.new_high_bytes == 0  # within the peak
     problems = report.problems(rss_limit_bytes=10 << 20)
     assert any("q1 at 10 rad" in p for p in problems)
     assert any("resident memory grew 20.0 MiB" in p for p in problems)

@@ -1188,8 +1188,19 @@ class ServiceHealth:
             return None
         return self.rss_after - self.rss_before
 
+    @property
+    def new_high_bytes(self) -> int | None:
+        """How far the resident memory rose above its earlier high-water mark (0 when it
+        stayed within memory the process had held before: the allocators keep freed
+        memory, so RSS moves within that range with the load, which is not growth)."""
+        if self.rss_after is None or self.peak_rss_before is None or self.peak_rss_after is None:
+            return None
+        return max(self.peak_rss_after, self.rss_after) - self.peak_rss_before
+
     def as_dict(self) -> dict[str, Any]:
-        return {**self.__dict__, "crashed": self.crashed, "rss_growth_bytes": self.rss_growth_bytes}
+        return {**self.__dict__, "crashed": self.crashed,
+                "rss_growth_bytes": self.rss_growth_bytes,
+                "new_high_bytes": self.new_high_bytes}  # fmt: skip
 
 
 @dataclass
