@@ -26,7 +26,7 @@ from lap_common.tools.supervisor import Router, clean_env, router_process
 
 REPO = Path(__file__).resolve().parents[2]
 #: robot-sim's speed in these stacks, simulated seconds per wall second (--max-rate)
-ROBOT_RATE = 4.0
+ROBOT_RATE = 2.0
 
 
 @dataclass
