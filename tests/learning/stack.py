@@ -25,8 +25,12 @@ from lap_common.core.trajectory import Trajectory
 from lap_common.tools.supervisor import Router, clean_env, router_process
 
 REPO = Path(__file__).resolve().parents[2]
-#: robot-sim's speed in these stacks, simulated seconds per wall second (--max-rate)
-ROBOT_RATE = 2.0
+#: robot-sim's speed in these stacks, simulated seconds per wall second (--max-rate): a
+#: demo's, as commands (spoken, or queries) land during the motions ...
+ROBOT_RATE = 8.0
+#: ... and slower where a test corrects a run between two commands, so that a loaded
+#: machine's command latency stays a small part of the correction
+CORRECTION_RATE = 2.0
 
 
 @dataclass
@@ -138,15 +142,18 @@ class Stack:
 
 
 @contextmanager
-def stack(tmp: Path, services: tuple[str, ...] = ("learning", "executor")) -> Iterator[Stack]:
+def stack(
+    tmp: Path,
+    services: tuple[str, ...] = ("learning", "executor"),
+    *,
+    robot_rate: float = ROBOT_RATE,
+) -> Iterator[Stack]:
     with router_process(env=clean_env()) as router:
         session = zenoh.open(client_config([router.endpoint], env={}))
         st = Stack(router, session, tmp)
         try:
-            # commands (spoken, or queries) land during the motions: slower than a demo,
-            # so that a loaded machine's command latency is a small part of a run
             st.start("robot-sim", "services.robot_sim", "--fast", "--max-rate",
-                     str(ROBOT_RATE), "--state-hz", "500")  # fmt: skip
+                     str(robot_rate), "--state-hz", "500")  # fmt: skip
             if "learning" in services:
                 st.start("learning", "services.learning")
             if "executor" in services:

@@ -16,12 +16,12 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
-from tests.learning.stack import Collector, operator, stack
+from tests.learning.stack import CORRECTION_RATE, Collector, operator, stack
 
 
 @pytest.mark.slow
 def test_position_to_published_for_a_20_s_trajectory(tmp_path: Path) -> None:
-    with stack(tmp_path, services=("learning",)) as st:
+    with stack(tmp_path, services=("learning",), robot_rate=CORRECTION_RATE) as st:
         events = Collector(st.session, keys.LEARNING_EVENT, m.LearningEvent)
         demo = eight_demo(EightSpec(duration_s=20.0, rate_hz=500.0))
         l1 = st.learning(

@@ -22,14 +22,14 @@ from lap_common.bus.recording import entity, read_rrd
 from lap_common.bus.runtime import RemoteError
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
 from lap_common.core.trajectory import Trajectory
-from tests.learning.stack import Collector, Stack, operator, stack
+from tests.learning.stack import CORRECTION_RATE, Collector, Stack, operator, stack
 
 V = m.VoiceCommand
 
 
 @pytest.fixture(scope="module")
 def st(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    with stack(tmp_path_factory.mktemp("learning")) as s:
+    with stack(tmp_path_factory.mktemp("learning"), robot_rate=CORRECTION_RATE) as s:
         yield s
 
 
