@@ -135,9 +135,14 @@ class SiteJacobian:
 
     def update(self) -> np.ndarray:
         """The Jacobian at the data's current kinematics (``mj_kinematics`` + ``mj_comPos``)."""
-        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
+        self.update_full()
         np.copyto(self.J, self._jac7)
         return self.J
+
+    def update_full(self) -> np.ndarray:
+        """:meth:`update`'s Jacobian over every dof (6, nv), the buffer itself (no copy)."""
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
+        return self._jac
 
 
 class DampedSolver:
@@ -450,10 +455,9 @@ class Controller:
         mujoco.mj_kinematics(self.model, kin)
         mujoco.mj_comPos(self.model, kin)
         cmd = self.tcp_cmd
-        mujoco.mj_jacSite(self.model, kin, cmd._jacp, cmd._jacr, cmd.site)
-        kernels.ik_step(cmd._jac, cmd.x, cmd.xmat, TOOL_DOWN, x_ref, v_ref, self._S, self._C,
-                        self.control.ik_gain_1_s, self._inv_speed_limit, self._range,
-                        IK_DAMPING)  # fmt: skip
+        kernels.ik_step(cmd.update_full(), cmd.x, cmd.xmat, TOOL_DOWN, x_ref, v_ref,
+                        self._S, self._C, self.control.ik_gain_1_s, self._inv_speed_limit,
+                        self._range, IK_DAMPING)  # fmt: skip
 
 
 # rows of Controller._S
