@@ -271,7 +271,7 @@ class Simulator:
     def state_snapshot(self) -> dict[str, object]:
         """The robot state now as plain Python values (SI units), for a state message.
 
-        q, dq, tau (7-tuples: rad, rad/s, N·m), ee_position (m), ee_orientation (w, x, y,
+        q, dq, tau (7-lists: rad, rad/s, N·m), ee_position (m), ee_orientation (w, x, y,
         z quaternion), ee_velocity (m/s), external_force (N, the hand's), pen_force (N),
         sim_time_s, execution_id (None when idle) and progress (0..1). Built with
         ``tolist`` (a fifth of the cost of converting element by element: at 250 Hz

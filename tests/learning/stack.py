@@ -22,12 +22,13 @@ from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.trajectory import Trajectory
+from lap_common.tools.demo.stack import DEMO_MAX_RATE
 from lap_common.tools.supervisor import Router, clean_env, router_process
 
 REPO = Path(__file__).resolve().parents[2]
 #: robot-sim's speed in these stacks, simulated seconds per wall second (--max-rate): a
 #: demo's, as commands (spoken, or queries) land during the motions ...
-ROBOT_RATE = 8.0
+ROBOT_RATE = DEMO_MAX_RATE
 #: ... and slower where a test corrects a run between two commands, so that a loaded
 #: machine's command latency stays a small part of the correction
 CORRECTION_RATE = 2.0
