@@ -264,7 +264,8 @@ class BoolArray(_EncodedArray):
 
 
 class TrajectoryMsg(BaseModel):
-    """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags.
+    """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags,
+    orientation (n, 4) (unit quaternions, scalar last: qx, qy, qz, qw) and ``ref_t`` (n,) s.
 
     Converts to and from :class:`lap_common.core.trajectory.Trajectory`, which
     validates it (strictly increasing time from 0, at least 20 samples, finite values);
@@ -279,6 +280,16 @@ class TrajectoryMsg(BaseModel):
     impedance: BoolArray | None = Field(
         default=None, description="1 where the sample was recorded in impedance mode, shape (n,)"
     )
+    orientation: Float64Array | None = Field(
+        default=None,
+        description="tool orientation, unit quaternions (qx, qy, qz, qw), scalar last, "
+        "shape (n, 4)",
+    )
+    ref_t: Float64Array | None = Field(
+        default=None,
+        description="time of the executed trajectory tracked at each sample, s, its own clock, "
+        "non-decreasing, shape (n,)",
+    )
 
     @model_validator(mode="after")
     def _valid(self) -> Self:
@@ -291,14 +302,19 @@ class TrajectoryMsg(BaseModel):
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, TrajectoryMsg):
             return NotImplemented
-        return (self.t, self.y, self.impedance) == (other.t, other.y, other.impedance)
+        return self._fields() == other._fields()
 
     def __hash__(self) -> int:
-        return hash((self.t, self.y, self.impedance))
+        return hash(self._fields())
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.t, self.y, self.impedance, self.orientation, self.ref_t)
 
     @cached_property
     def trajectory(self) -> Trajectory:
         imp = None if self.impedance is None else self.impedance.array.astype(bool)
+        quat = None if self.orientation is None else self.orientation.array
+        ref = None if self.ref_t is None else self.ref_t.array
         t, y = self.t.array, self.y.array
         if t.ndim == 1 and t.shape[0] > MAX_SAMPLES:
             raise TrajectoryError(f"{t.shape[0]} samples; at most {MAX_SAMPLES} (the limit)")
@@ -306,7 +322,10 @@ class TrajectoryMsg(BaseModel):
             raise TrajectoryError(f"{y.shape[1]} position columns; at most {MAX_DIMS}")
         if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
             raise TrajectoryError(f"time must start at 0 s, starts at {t[0]!r} s")
-        traj = Trajectory(t, y, imp)
+        if quat is None:
+            traj = Trajectory(t, y, imp, None, ref)
+        else:  # normalised and made sign-continuous
+            traj = Trajectory.from_arrays(t, y, imp, orientation=quat, ref_t=ref)
         if traj.duration_s > MAX_DURATION_S:
             raise TrajectoryError(
                 f"duration {traj.duration_s:g} s; at most {MAX_DURATION_S:g} s (the limit)"
@@ -329,6 +348,8 @@ class TrajectoryMsg(BaseModel):
             t=Float64Array.encode(traj.t),
             y=Float64Array.encode(traj.y),
             impedance=None if traj.impedance is None else BoolArray.encode(traj.impedance),
+            orientation=None if traj.orientation is None else Float64Array.encode(traj.orientation),
+            ref_t=None if traj.ref_t is None else Float64Array.encode(traj.ref_t),
         )
         out.__dict__["trajectory"] = traj
         return out

@@ -43,6 +43,29 @@ vanish at the cuts, hence
 L(n+1) equals L(n) outside the segment, is continuous in position, velocity
 and acceleration at the cuts, and follows D2 inside. Timing is L(n)'s.
 Adaptations compose: each adds one edit to the forcing term.
+
+Full pose
+---------
+A pose DMP (:mod:`.dmp`) adapts in its own coordinates: D2's orientation is
+expressed in L(n)'s chart (the rotation vector relative to L(n)'s goal
+orientation) and the six coordinates are re-learned and spliced together.
+The smooth splice's correction is then an edit of the orientation in the
+tangent space, with the same C² taper: outside the segment L(n+1)'s chart
+coordinates, hence its orientation, equal L(n)'s exactly; its angular
+velocity ``J_l(r) r'`` and acceleration are continuous at the cuts because
+``r``, ``r'`` and ``r''`` are. The hard splice applies to the orientation
+coordinates as to the position ones. DTW compares poses with a degree
+weighing as much as a millimetre (:data:`~.defaults.ORIENTATION_WEIGHT_M_PER_RAD`);
+the automatic segment is where the position departs by more than
+``threshold_m`` *or* the orientation by more than ``threshold_deg``.
+
+Alignment from the robot's clock
+--------------------------------
+A correction run recorded by the robot carries ``ref_t``: for every sample,
+the time of the executed trajectory (L(n)) the robot was tracking. Then the
+alignment is exact and needs no DTW: L(n)'s sample at time ``t`` is matched
+to D2's samples whose ``ref_t`` is ``t`` (their mean where the robot stood
+still), however the robot's progress speed varied during the correction.
 """
 
 from __future__ import annotations
@@ -54,12 +77,14 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lap_common.core.alignment import Alignment, align, retime_linear
+from lap_common.core.alignment import Alignment, align, resample_at, retime_linear
 from lap_common.core.approximators import LWR, BSplineLS, LWRFunction, SplineFunction
 from lap_common.core.defaults import (
+    DEFAULT_THRESHOLD_DEG,
     DEFAULT_THRESHOLD_M,
     DEFAULT_TRANSITION_FRACTION,
     DEFAULT_WINDOW,
+    ORIENTATION_WEIGHT_M_PER_RAD,
     SPLICES,
     Splice,
 )
@@ -72,7 +97,14 @@ from lap_common.core.dmp import (
     forcing_target,
     min_jerk,
 )
-from lap_common.core.metrics import deviation_mm, jumps_at, mse_mm2
+from lap_common.core.metrics import (
+    OrientationMetrics,
+    deviation_mm,
+    jumps_at,
+    mse_mm2,
+    orientation_metrics,
+)
+from lap_common.core.rotation import from_chart, geodesic_deg
 from lap_common.core.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -96,8 +128,9 @@ class Segment:
     t_end: float
     source: Literal["region", "impedance", "auto"]
     #: (i0, i1, j0, j1): L(n)'s samples i0..i1 are mapped linearly onto D2's
-    #: (fractional) samples j0..j1, where the robot ran slowed and corrected
-    retime: tuple[int, int, float, float]
+    #: (fractional) samples j0..j1, where the robot ran slowed and corrected;
+    #: None when the alignment is the robot's own clock (``ref_t``)
+    retime: tuple[int, int, float, float] | None
 
 
 # ------------------------------------------------------------------ edits
@@ -168,8 +201,17 @@ def find_segment(
     *,
     region: tuple[float, float] | None = None,
     threshold_m: float = DEFAULT_THRESHOLD_M,
+    threshold_deg: float = DEFAULT_THRESHOLD_DEG,
+    orientation_goal: FloatArray | None = None,
+    exact: bool = False,
 ) -> Segment:
-    """The corrected segment on the reference grid ``t`` (n,), by the precedence above."""
+    """The corrected segment on the reference grid ``t`` (n,), by the precedence above.
+
+    ``reference`` (n, d) and the alignment are in the DMP's coordinates; with
+    ``orientation_goal`` (4,) their last three are the orientation chart.
+    ``exact``: the alignment is the robot's own clock (``ref_t``); the cuts are
+    mapped through it and nothing is retimed.
+    """
     index = alignment.query_index
     source: Literal["region", "impedance", "auto"]
     if region is not None:
@@ -190,17 +232,30 @@ def find_segment(
     else:
         if not (np.isfinite(threshold_m) and threshold_m > 0):
             raise AdaptationError(f"threshold must be > 0 m, got {threshold_m}")
-        dist = np.linalg.norm(alignment.aligned - reference, axis=1)
+        if not (np.isfinite(threshold_deg) and threshold_deg > 0):
+            raise AdaptationError(f"orientation threshold must be > 0 degrees, got {threshold_deg}")
+        # deviation in units of the threshold: position, or orientation if larger
+        if orientation_goal is None:
+            dist = np.linalg.norm(alignment.aligned - reference, axis=1) / threshold_m
+        else:
+            dist = np.linalg.norm(alignment.aligned[:, :-3] - reference[:, :-3], axis=1)
+            angle = geodesic_deg(
+                from_chart(alignment.aligned[:, -3:], orientation_goal),
+                from_chart(reference[:, -3:], orientation_goal),
+            )
+            dist = np.maximum(dist / threshold_m, angle / threshold_deg)
         k = max(1, round(0.025 / float(t[1] - t[0])))
         dist = np.convolve(dist, np.ones(k) / k, mode="same")
-        above = np.flatnonzero(dist > threshold_m)
+        above = np.flatnonzero(dist > 1.0)
         if above.size == 0:
+            by = f"{threshold_m * 1000:.2f} mm"
+            if orientation_goal is not None:
+                by += f" or {threshold_deg:g}°"
             raise AdaptationError(
                 f"no correction found: the correction run never departs from the learned "
-                f"trajectory by more than {threshold_m * 1000:.2f} mm; give --region or "
-                "an impedance column"
+                f"trajectory by more than {by}; give --region or an impedance column"
             )
-        quiet = dist < threshold_m / 4
+        quiet = dist < 0.25
         quiet_before = np.flatnonzero(quiet[: above[0]])
         quiet_after = np.flatnonzero(quiet[above[-1] :])
         i0 = int(quiet_before[-1]) if quiet_before.size else 0
@@ -208,10 +263,15 @@ def find_segment(
         # D2 is retimed linearly where it departs from L(n); the segment is
         # padded into quiet territory so that it holds the whole onset and
         # release, and there DTW's map is exact and kept.
-        retime = (i0, i1, float(index[i0]), float(index[i1]))
+        retime = None if exact else (i0, i1, float(index[i0]), float(index[i1]))
         pad = max(round(AUTO_PAD_S / float(t[1] - t[0])), (i1 - i0) // 10)
         i0, i1 = max(0, i0 - pad), min(len(t) - 1, i1 + pad)
         return _segment(t, i0, i1, "auto", retime)
+    if exact:
+        # The robot's clock: L(n)'s sample of D2's sample j is where index reaches j.
+        i0 = int(np.clip(np.searchsorted(index, j0), 0, len(t) - 1))
+        i1 = int(np.clip(np.searchsorted(index, j1, side="right") - 1, 0, len(t) - 1))
+        return _segment(t, i0, i1, source, None)
     # Map the cuts through the clock offsets measured just outside the segment,
     # where D2 follows L(n) and DTW is exact; inside and near the segment the
     # shapes differ and DTW slides along the path.
@@ -253,7 +313,7 @@ def _segment(
     i0: int,
     i1: int,
     source: Literal["region", "impedance", "auto"],
-    retime: tuple[int, int, float, float],
+    retime: tuple[int, int, float, float] | None,
 ) -> Segment:
     if i1 - i0 + 1 < MIN_SEGMENT_SAMPLES:
         raise AdaptationError(
@@ -261,6 +321,26 @@ def _segment(
             f"learned trajectory; at least {MIN_SEGMENT_SAMPLES} are needed"
         )
     return Segment(i0, i1, float(t[i0]), float(t[i1]), source, retime)
+
+
+def align_by_clock(t: FloatArray, query: FloatArray, ref_t: FloatArray) -> Alignment:
+    """Exact alignment from the robot's clock.
+
+    t : (n,) s, the reference's (L(n)'s) sample times; query : (m, d) D2 in the
+    DMP's coordinates; ref_t : (m,) s, for each D2 sample the time of L(n) the
+    robot was tracking (non-decreasing). Samples with one ``ref_t`` (the robot
+    held still) count as their mean index; L(n)'s times outside D2's span map
+    to D2's ends.
+    """
+    values, inverse = np.unique(ref_t, return_inverse=True)
+    idx = np.arange(ref_t.size, dtype=np.float64)
+    mean = np.bincount(inverse, weights=idx) / np.bincount(inverse)
+    if values.size < 2:
+        raise AdaptationError(
+            "the correction run's ref_t does not advance: the robot never tracked L(n)"
+        )
+    index = np.interp(t, values, mean)
+    return Alignment(index, resample_at(query, index))
 
 
 def window_samples(window: int | float, dt_s: float) -> int:
@@ -325,10 +405,12 @@ def splice_smooth(
 class AdaptMetrics:
     """The paper's Tables 1-2 and the splice's own figures.
 
-    mse_* : (d,) mm² per axis against the aligned D2, over the whole trajectory
-        and inside the segment; outside_* : distance of L(n+1) from L(n)
-        outside the segment, mm; cut_*_jump : largest sample-to-sample change
-        of velocity (m/s) and acceleration (m/s²) of L(n+1) at the cuts.
+    mse_* : (d,) mm² per position axis against the aligned D2, over the whole
+        trajectory and inside the segment; outside_* : distance of L(n+1) from
+        L(n) outside the segment, mm; cut_*_jump : largest sample-to-sample change
+        of velocity (m/s) and acceleration (m/s²) of L(n+1) at the cuts (for a
+        pose, also of the angular velocity, rad/s, and acceleration, rad/s²).
+    orientation : the orientation errors, degrees (:class:`~.metrics.OrientationMetrics`).
     """
 
     mse_before_full: FloatArray
@@ -339,6 +421,8 @@ class AdaptMetrics:
     outside_max_mm: float
     cut_velocity_jump: float
     cut_acceleration_jump: float
+    #: of a pose DMP: geodesic angles, degrees (None for a position-only skill)
+    orientation: OrientationMetrics | None = None
 
     def tables(self) -> dict[str, dict[str, list[float]]]:
         """The paper's Tables 1-2, mm² per axis: ``{which: {"full", "segment"}}``.
@@ -382,12 +466,14 @@ def adapt(
     window: int | float = DEFAULT_WINDOW,
     transition_s: float | None = None,
     threshold_m: float = DEFAULT_THRESHOLD_M,
+    threshold_deg: float = DEFAULT_THRESHOLD_DEG,
     before_rollout: Rollout | None = None,
 ) -> AdaptResult:
     """Adapt L(n) to the correction run ``d2``: returns L(n+1) and its metrics.
 
     ``window`` is the extension at both ends: an int in samples of L(n)'s
-    grid, a float in seconds.
+    grid, a float in seconds. A D2 with ``ref_t`` is aligned by it (exact),
+    otherwise by DTW.
     """
     if splice not in SPLICES:
         raise AdaptationError(f"unknown splice {splice!r}; choose smooth or hard")
@@ -395,12 +481,41 @@ def adapt(
         raise AdaptationError(
             f"the correction has {d2.dims} position columns, the learned trajectory {ln.dims}"
         )
+    if ln.is_pose and d2.orientation is None:
+        raise AdaptationError(
+            "the learned trajectory has orientation, the correction has none (qx,qy,qz,qw)"
+        )
+    if not ln.is_pose and d2.orientation is not None:
+        raise AdaptationError(
+            "the correction has orientation (qx,qy,qz,qw), the learned trajectory has none"
+        )
     t_start = time.perf_counter()
     roll = before_rollout or ln.rollout()
     win = window_samples(window, ln.dt_s)
-    al = align(roll.y, d2.y)
-    seg = find_segment(roll.t, roll.y, d2, al, region=region, threshold_m=threshold_m)
-    al = retime_linear(al, d2.y, *seg.retime)
+    d2c = ln.to_coordinates(d2)
+    exact = d2.ref_t is not None
+    if d2.ref_t is not None:
+        al = align_by_clock(roll.t, d2c, d2.ref_t)
+    elif ln.is_pose:
+        w = np.ones(d2c.shape[1])
+        w[-3:] = ORIENTATION_WEIGHT_M_PER_RAD
+        index = align(roll.y * w, d2c * w).query_index
+        al = Alignment(index, resample_at(d2c, index))
+    else:
+        al = align(roll.y, d2c)
+    seg = find_segment(
+        roll.t,
+        roll.y,
+        d2,
+        al,
+        region=region,
+        threshold_m=threshold_m,
+        threshold_deg=threshold_deg,
+        orientation_goal=ln.orientation_goal,
+        exact=exact,
+    )
+    if seg.retime is not None:
+        al = retime_linear(al, d2c, *seg.retime)
     t_aligned = time.perf_counter()
     if splice == "smooth":
         after = splice_smooth(ln, roll, al.aligned, seg, win, transition_s)
@@ -411,17 +526,33 @@ def adapt(
 
     inside = np.zeros(roll.t.size, dtype=bool)
     inside[seg.i0 : seg.i1 + 1] = True
-    out_rms, out_max = deviation_mm(roll2.y, roll.y, ~inside)
+    pos = slice(0, ln.dims)
+    d2_pos = al.aligned[:, pos]
+    out_rms, out_max = deviation_mm(roll2.position, roll.position, ~inside)
     cuts = [seg.i0, seg.i1 + 1]
+    ori = None
+    if ln.orientation_goal is not None:
+        assert roll.orientation is not None and roll2.orientation is not None
+        ori = orientation_metrics(
+            roll.orientation,
+            roll2.orientation,
+            from_chart(al.aligned[:, -3:], ln.orientation_goal),
+            inside,
+        )
+    v_jump, a_jump = jumps_at(roll2.velocity, cuts), jumps_at(roll2.acceleration, cuts)
+    if roll2.omega is not None and roll2.omega_dot is not None:
+        v_jump = max(v_jump, jumps_at(roll2.omega, cuts))
+        a_jump = max(a_jump, jumps_at(roll2.omega_dot, cuts))
     metrics = AdaptMetrics(
-        mse_before_full=mse_mm2(roll.y, al.aligned),
-        mse_before_segment=mse_mm2(roll.y, al.aligned, inside),
-        mse_after_full=mse_mm2(roll2.y, al.aligned),
-        mse_after_segment=mse_mm2(roll2.y, al.aligned, inside),
+        mse_before_full=mse_mm2(roll.position, d2_pos),
+        mse_before_segment=mse_mm2(roll.position, d2_pos, inside),
+        mse_after_full=mse_mm2(roll2.position, d2_pos),
+        mse_after_segment=mse_mm2(roll2.position, d2_pos, inside),
         outside_rms_mm=out_rms,
         outside_max_mm=out_max,
-        cut_velocity_jump=jumps_at(roll2.yd, cuts),
-        cut_acceleration_jump=jumps_at(roll2.ydd, cuts),
+        cut_velocity_jump=v_jump,
+        cut_acceleration_jump=a_jump,
+        orientation=ori,
     )
     return AdaptResult(
         before=ln,

@@ -17,3 +17,9 @@ DEFAULT_TRANSITION_FRACTION = 0.03
 APPROXIMATOR_NAMES: tuple[str, ...] = ("bspline", "lwr")
 #: Basis functions (kernels) of a learned DMP.
 DEFAULT_KERNELS = 100
+#: Orientation deviation that marks a correction (with DEFAULT_THRESHOLD_M, whichever is
+#: crossed first), degrees: as many degrees as the position threshold has millimetres.
+DEFAULT_THRESHOLD_DEG = 1.5
+#: DTW on a pose compares positions (m) and orientations (rotation vector, rad) weighted
+#: so that a degree counts as much as a millimetre: 1 mm / (pi / 180 rad), m/rad.
+ORIENTATION_WEIGHT_M_PER_RAD = 0.001 * 180.0 / 3.141592653589793

@@ -40,6 +40,22 @@ Why this form:
 The forcing term vanishes beyond ``u = 1`` (phase below ``exp(-alpha_x)``),
 which is the role of the paper's gating term: the system then rests at the
 goal.
+
+Full pose
+---------
+A demonstration with orientation is learned as one DMP over six
+coordinates, the position and the orientation's rotation vector relative to
+the goal orientation, ``r = Log(q ⊗ q̄_g)`` (:mod:`.rotation`; Koutras &
+Doulgeri 2020). Why this formulation rather than Ude et al.'s (2014)
+quaternion DMP: in these coordinates the orientation part is the same
+linear system as the position part, so everything above holds for it
+unchanged: one canonical system for the whole pose, the exact rollout, exact
+temporal scaling, a new goal pose (a new chart origin, the attractor then
+runs from the new start to 0), and every segment edit of an adaptation; the
+goal is reached at rest and the quaternion is unit by construction
+(``Exp``). Koutras & Doulgeri show that Ude's formulation does not converge
+to the goal for every initial orientation, and that this one does. The chart
+covers rotations up to a half turn from the goal without a singularity.
 """
 
 from __future__ import annotations
@@ -52,6 +68,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lap_common.core.approximators import BSplineLS, FittedFunction, FunctionApproximator, Target
+from lap_common.core.rotation import angular_velocity, from_chart, to_chart
 from lap_common.core.trajectory import Trajectory, resample_uniform
 
 FloatArray = NDArray[np.float64]
@@ -279,7 +296,11 @@ class Rollout:
     """A DMP rollout on a uniform time grid.
 
     t : (n,) s; u : (n,) normalised time; x : (n,) phase;
-    y : (n, d) m; yd : (n, d) m/s; ydd : (n, d) m/s²; f : (n, d) forcing term.
+    y : (n, d) the DMP's coordinates (m; for a pose DMP the last three are the
+    orientation's chart, rad); yd : (n, d) /s; ydd : (n, d) /s²; f : (n, d)
+    forcing term. For a pose DMP also orientation (n, 4) unit quaternions
+    (x, y, z, w), omega (n, 3) world-frame angular velocity, rad/s, and
+    omega_dot (n, 3) its derivative, rad/s² (central differences of omega).
     """
 
     t: FloatArray
@@ -289,9 +310,27 @@ class Rollout:
     yd: FloatArray
     ydd: FloatArray
     f: FloatArray
+    orientation: FloatArray | None = None
+    omega: FloatArray | None = None
+    omega_dot: FloatArray | None = None
+
+    @property
+    def position(self) -> FloatArray:
+        """Positions (n, 3) m of a pose rollout; all of ``y`` otherwise."""
+        return self.y if self.orientation is None else self.y[:, :-3]
+
+    @property
+    def velocity(self) -> FloatArray:
+        """Linear velocity (n, 3) m/s (see :attr:`position`)."""
+        return self.yd if self.orientation is None else self.yd[:, :-3]
+
+    @property
+    def acceleration(self) -> FloatArray:
+        """Linear acceleration (n, 3) m/s² (see :attr:`position`)."""
+        return self.ydd if self.orientation is None else self.ydd[:, :-3]
 
     def as_trajectory(self) -> Trajectory:
-        return Trajectory(self.t, self.y)
+        return Trajectory(self.t, self.position, orientation=self.orientation)
 
 
 @dataclass(frozen=True)
@@ -299,7 +338,9 @@ class DMP:
     """A learned movement primitive.
 
     y0, goal : (d,) m; duration_s : tau, s; dt_s : sampling interval of the
-    demonstration, the default rollout step, s.
+    demonstration, the default rollout step, s. orientation_goal : (4,) unit
+    quaternion (x, y, z, w) for a pose DMP, whose last three coordinates are
+    then the orientation's chart relative to it (rad; the goal's is 0), or None.
     """
 
     y0: FloatArray
@@ -308,10 +349,24 @@ class DMP:
     dt_s: float
     forcing: ForcingTerm
     params: DMPParams = field(default_factory=DMPParams)
+    orientation_goal: FloatArray | None = None
 
     @property
     def dims(self) -> int:
-        return int(self.y0.shape[0])
+        """Position dimensions (3 for a pose DMP, whose state has 3 more)."""
+        return int(self.y0.shape[0]) - (3 if self.is_pose else 0)
+
+    @property
+    def is_pose(self) -> bool:
+        return self.orientation_goal is not None
+
+    def to_coordinates(self, traj: Trajectory) -> FloatArray:
+        """A trajectory in this DMP's coordinates, (n, d): positions, then the chart (pose)."""
+        if self.orientation_goal is None:
+            return traj.y
+        if traj.orientation is None:
+            raise ValueError("a pose DMP needs a trajectory with orientation")
+        return np.hstack([traj.y, to_chart(traj.orientation, self.orientation_goal)])
 
     def forcing_term(self, u: FloatArray) -> FloatArray:
         """Forcing term over normalised time ``u`` (phase ``exp(-alpha_x u)``), (n, d)."""
@@ -326,6 +381,7 @@ class DMP:
             self.dt_s,
             self.forcing.with_edit(edit),
             self.params,
+            self.orientation_goal,
         )
 
     def rollout(
@@ -334,6 +390,7 @@ class DMP:
         duration_s: float | None = None,
         dt_s: float | None = None,
         goal: FloatArray | None = None,
+        goal_orientation: FloatArray | None = None,
         n: int | None = None,
     ) -> Rollout:
         """Integrate the DMP exactly on a uniform grid.
@@ -341,7 +398,11 @@ class DMP:
         duration_s : execution time (default: the demonstration's); a shorter
             one runs faster (temporal scaling), the path is unchanged.
         dt_s / n : grid step or sample count (default: the demonstration's step).
-        goal : (d,) new goal, m (default: the demonstration's).
+        goal : new goal position, (d,) m (default: the demonstration's); for a
+            pose DMP its 3 positions or all 6 coordinates.
+        goal_orientation : (4,) new goal orientation of a pose DMP, unit
+            quaternion (x, y, z, w): the start is re-expressed in the chart of
+            the new goal, the shape is kept.
         """
         tau = self.duration_s if duration_s is None else float(duration_s)
         if not (np.isfinite(tau) and tau > 0):
@@ -354,8 +415,23 @@ class DMP:
         if n < 2:
             raise ValueError(f"a rollout needs at least 2 samples, got n={n}")
         g = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
+        if self.is_pose and g.shape == (self.dims,):
+            g = np.concatenate([g, self.goal[self.dims :]])
         if g.shape != self.goal.shape or not np.isfinite(g).all():
             raise ValueError(f"goal must be {self.dims} finite numbers, got {goal!r}")
+        y0, q_goal = self.y0, self.orientation_goal
+        if goal_orientation is not None:
+            if q_goal is None:
+                raise ValueError("goal_orientation given, but this DMP has no orientation")
+            qg = np.asarray(goal_orientation, dtype=np.float64)
+            if qg.shape != (4,) or not np.isfinite(qg).all() or abs(np.linalg.norm(qg) - 1) > 1e-3:
+                raise ValueError(
+                    f"goal_orientation must be a unit quaternion, got {goal_orientation!r}"
+                )
+            qg = qg / np.linalg.norm(qg)
+            q_start = from_chart(self.y0[None, -3:], q_goal)
+            y0 = np.concatenate([self.y0[:-3], to_chart(q_start, qg)[0]])
+            q_goal = qg
         t = np.linspace(0.0, tau, n)
         u = t / tau
         parts = self.forcing.parts(u, self.params)
@@ -376,15 +452,24 @@ class DMP:
             e = e + r_e
             e1 = e1 + r_e1
             e2 = f - self.params.alpha_z * e1 - self.params.stiffness * e
-        p, p1, p2 = attractor(u, self.y0, g)
+        p, p1, p2 = attractor(u, y0, g)
+        y, yd, ydd = p + e, (p1 + e1) / tau, (p2 + e2) / tau**2
+        quat = omega = omega_dot = None
+        if q_goal is not None:
+            quat = from_chart(y[:, -3:], q_goal)
+            omega = angular_velocity(y[:, -3:], yd[:, -3:])
+            omega_dot = np.gradient(omega, t, axis=0)
         return Rollout(
             t=t,
             u=u,
             x=phase(u, self.params),
-            y=p + e,
-            yd=(p1 + e1) / tau,
-            ydd=(p2 + e2) / tau**2,
+            y=y,
+            yd=yd,
+            ydd=ydd,
             f=f,
+            orientation=quat,
+            omega=omega,
+            omega_dot=omega_dot,
         )
 
 
@@ -396,18 +481,26 @@ def learn(
     """Learn a DMP from one demonstration (any rate, any length; resampled to uniform).
 
     ``approximator`` defaults to :class:`BSplineLS` with 100 basis functions.
+    A demonstration with orientation gives a pose DMP (see the module docstring),
+    whose orientation goal is the demonstration's last orientation.
     """
     approx: FunctionApproximator = approximator or BSplineLS()
     params = params or DMPParams()
     demo = resample_uniform(demo)
     tau = demo.duration_s
     u = demo.t / tau
-    y0, goal = demo.y[0].copy(), demo.y[-1].copy()
+    q_goal = None if demo.orientation is None else demo.orientation[-1].copy()
+    y = demo.y
+    if demo.orientation is not None and q_goal is not None:
+        y = np.hstack([demo.y, to_chart(demo.orientation, q_goal)])
+    y0, goal = y[0].copy(), y[-1].copy()
+    if q_goal is not None:
+        goal[-3:] = 0.0  # exactly: the chart's origin is the goal orientation
     if approx.target == "position":
         p, _, _ = attractor(u, y0, goal)
-        base = approx.fit(u, demo.y - p, alpha_x=params.alpha_x, clamp=True)
+        base = approx.fit(u, y - p, alpha_x=params.alpha_x, clamp=True)
     else:
-        f = forcing_target(u, demo.y, y0, goal, params)
+        f = forcing_target(u, y, y0, goal, params)
         base = approx.fit(u, f, alpha_x=params.alpha_x)
     forcing = ForcingTerm(base, approx.target, approx.n_basis)
-    return DMP(y0, goal, tau, tau / (demo.n - 1), forcing, params)
+    return DMP(y0, goal, tau, tau / (demo.n - 1), forcing, params, q_goal)

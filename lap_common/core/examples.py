@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lap_common.core.dmp import min_jerk
+from lap_common.core.rotation import quat_exp, quat_multiply
 from lap_common.core.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -63,13 +64,60 @@ def eight_path(theta: FloatArray, spec: EightSpec, lower_scale: FloatArray | flo
     return np.column_stack([x, y, z])
 
 
-def eight_demo(spec: EightSpec | None = None) -> Trajectory:
-    """D1: the wrong eight (lower loop ``spec.lower_scale`` too big), rest to rest."""
+#: The pen pointing straight down onto the plate: a half turn about the world y axis
+#: (the robot's ``TOOL_DOWN``), quaternion (x, y, z, w).
+PEN_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+@dataclass(frozen=True)
+class TiltSpec:
+    """How the pen is held on the eight (the ``tilt`` task), degrees.
+
+    tilt_deg : on the lower loop the demonstration tilts the pen this far from the
+        plate normal, about the world x axis (the wrong tilt; smooth onset and release)
+    yaw_deg : the pen also turns about its own axis along the path, ``yaw_deg sin(theta)``
+        (so that all three rotation axes move)
+    """
+
+    tilt_deg: float = 20.0
+    yaw_deg: float = 15.0
+
+
+def pen_orientation(
+    theta: FloatArray, spec: TiltSpec, tilt_scale: FloatArray | float
+) -> FloatArray:
+    """The pen's orientation at curve parameter ``theta`` (n,), quaternions (n, 4).
+
+    ``tilt_scale`` (scalar or per sample) multiplies the lower loop's tilt
+    (1: the demonstration's, 0: upright).
+    """
+    lower = _smooth_bump((np.asarray(theta) - np.pi) / np.pi, 0.25)
+    tilt = np.radians(spec.tilt_deg) * lower * tilt_scale
+    yaw = np.radians(spec.yaw_deg) * np.sin(theta)
+    n = np.size(theta)
+    r_tilt = np.zeros((n, 3))
+    r_tilt[:, 0] = tilt
+    r_yaw = np.zeros((n, 3))
+    r_yaw[:, 2] = yaw
+    # world-frame tilt after the yaw about the pen's own (down-pointing) axis
+    q_pen = quat_multiply(PEN_DOWN[None, :], quat_exp(r_yaw))
+    return quat_multiply(quat_exp(r_tilt), q_pen)
+
+
+def eight_demo(spec: EightSpec | None = None, tilt: TiltSpec | None = None) -> Trajectory:
+    """D1: the wrong eight (lower loop ``spec.lower_scale`` too big), rest to rest.
+
+    With ``tilt`` it is a full pose: the pen held wrongly tilted on the lower loop.
+    """
     spec = spec or EightSpec()
     n = round(spec.duration_s * spec.rate_hz) + 1
     t = np.linspace(0.0, spec.duration_s, n)
     b, _, _ = min_jerk(t / spec.duration_s)
-    return Trajectory(t, eight_path(2 * np.pi * b, spec, spec.lower_scale))
+    theta = 2 * np.pi * b
+    y = eight_path(theta, spec, spec.lower_scale)
+    if tilt is None:
+        return Trajectory(t, y)
+    return Trajectory.from_arrays(t, y, orientation=pen_orientation(theta, tilt, 1.0))
 
 
 @dataclass(frozen=True)
@@ -83,6 +131,11 @@ class CorrectionSpec:
     rate_hz : sampling rate of the recording, Hz
     target_scale : the lower loop's size the operator wants
     seed : noise seed
+    speed_wobble : the robot's progress speed inside the segment varies by this
+        fraction around ``slowdown`` (an operator pushing along the path), 0 to < 1
+    target_tilt : with a :class:`TiltSpec`, the fraction of the lower loop's tilt
+        the operator leaves (0: holds the pen upright)
+    noise_deg : orientation sensor noise, degrees (standard deviation per axis)
     """
 
     theta_start: float = 1.15 * np.pi
@@ -92,10 +145,17 @@ class CorrectionSpec:
     rate_hz: float = 1000.0
     target_scale: float = 1.0
     seed: int = 0
+    speed_wobble: float = 0.0
+    target_tilt: float = 0.0
+    noise_deg: float = 0.02
 
 
 def eight_correction(
-    spec: EightSpec | None = None, corr: CorrectionSpec | None = None
+    spec: EightSpec | None = None,
+    corr: CorrectionSpec | None = None,
+    tilt: TiltSpec | None = None,
+    *,
+    ref_t: bool = False,
 ) -> tuple[Trajectory, Trajectory]:
     """D2, the recorded correction run, and the operator's intended path on D1's timing.
 
@@ -105,12 +165,16 @@ def eight_correction(
     smooth onset and release). Returns ``(d2, intended)``: D2 sampled at
     ``corr.rate_hz`` with sensor noise and the ``impedance`` flag, and the
     noise-free corrected path on D1's time grid (the ground truth of an
-    alignment).
+    alignment). With ``tilt`` both have orientation (the operator also turns
+    the pen to ``corr.target_tilt`` of its tilt); ``ref_t`` gives D2 the D1
+    time the robot tracked at each sample (as robot-sim records it).
     """
     spec = spec or EightSpec()
     corr = corr or CorrectionSpec()
     if not 0 < corr.slowdown <= 1:
         raise ValueError(f"slowdown must be in (0, 1], got {corr.slowdown}")
+    if not 0 <= corr.speed_wobble < 1:
+        raise ValueError(f"speed_wobble must be in [0, 1), got {corr.speed_wobble}")
     T = spec.duration_s
 
     # Curve parameter as a function of D1's time, and its inverse.
@@ -129,21 +193,38 @@ def eight_correction(
     T2 = T + seg - (t1 - t0)
     n2 = round(T2 * corr.rate_hz) + 1
     t2 = np.linspace(0.0, T2, n2)
+    # Inside, progress follows sigma + wobble/(4 pi) sin(4 pi sigma): its speed varies
+    # by +-wobble around the mean and the segment still takes ``seg``.
+    sigma = np.clip((t2 - t0) / seg, 0.0, 1.0)
+    warped = sigma + corr.speed_wobble / (4 * np.pi) * np.sin(4 * np.pi * sigma)
     tau = np.where(
         t2 < t0,
         t2,
-        np.where(t2 < t0 + seg, t0 + (t2 - t0) * corr.slowdown, t2 - seg + (t1 - t0)),
+        np.where(t2 < t0 + seg, t0 + warped * (t1 - t0), t2 - seg + (t1 - t0)),
     )
     theta2 = np.interp(tau, t_fine, theta_fine)
     rng = np.random.default_rng(corr.seed)
     y2 = eight_path(theta2, spec, scale_at(theta2)) + rng.normal(0.0, corr.noise_m, (n2, 3))
     imp = (t2 >= t0) & (t2 < t0 + seg)
-    d2 = Trajectory(t2, y2, imp)
+
+    def tilt_at(theta: FloatArray) -> FloatArray:
+        s = (theta - corr.theta_start) / (corr.theta_end - corr.theta_start)
+        out: FloatArray = 1.0 + (corr.target_tilt - 1.0) * _smooth_bump(s, 0.25)
+        return out
+
+    q2 = None
+    if tilt is not None:
+        noise = rng.normal(0.0, np.radians(corr.noise_deg), (n2, 3))
+        q2 = quat_multiply(quat_exp(noise), pen_orientation(theta2, tilt, tilt_at(theta2)))
+    d2 = Trajectory.from_arrays(t2, y2, imp, orientation=q2, ref_t=tau if ref_t else None)
 
     n1 = round(T * spec.rate_hz) + 1
     t_1 = np.linspace(0.0, T, n1)
     theta1 = 2 * np.pi * min_jerk(t_1 / T)[0]
-    intended = Trajectory(t_1, eight_path(theta1, spec, scale_at(theta1)))
+    q1 = None if tilt is None else pen_orientation(theta1, tilt, tilt_at(theta1))
+    intended = Trajectory.from_arrays(
+        t_1, eight_path(theta1, spec, scale_at(theta1)), orientation=q1
+    )
     return d2, intended
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -50,3 +52,70 @@ def jumps_at(signal: FloatArray, cuts: list[int]) -> float:
         return 0.0
     idx = np.asarray(valid)
     return float(np.abs(signal[idx] - signal[idx - 1]).max())
+
+
+@dataclass(frozen=True)
+class AngleStats:
+    """Geodesic angle statistics, degrees: mean, root mean square and maximum."""
+
+    mean: float
+    rms: float
+    max: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"mean": self.mean, "rms": self.rms, "max": self.max}
+
+
+def angle_stats(angle_deg: FloatArray) -> AngleStats:
+    """Statistics of angles (n,), degrees; all 0 when there are none."""
+    if angle_deg.size == 0:
+        return AngleStats(0.0, 0.0, 0.0)
+    return AngleStats(
+        float(angle_deg.mean()), float(np.sqrt(np.mean(angle_deg**2))), float(angle_deg.max())
+    )
+
+
+@dataclass(frozen=True)
+class OrientationMetrics:
+    """Orientation errors of an adaptation, geodesic angles in degrees.
+
+    before_full / before_segment : L(n) vs the aligned D2, whole run and segment;
+    after_full / after_segment : L(n+1) vs the aligned D2; drift_outside :
+    L(n+1) vs L(n) outside the segment (0 to machine precision for the smooth splice).
+    """
+
+    before_full: AngleStats
+    before_segment: AngleStats
+    after_full: AngleStats
+    after_segment: AngleStats
+    drift_outside: AngleStats
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        """``{"L1_vs_D2": {"full", "segment"}, "L2_vs_D2": ..., "drift_outside"}`` in degrees."""
+        return {
+            "L1_vs_D2_full": self.before_full.as_dict(),
+            "L1_vs_D2_segment": self.before_segment.as_dict(),
+            "L2_vs_D2_full": self.after_full.as_dict(),
+            "L2_vs_D2_segment": self.after_segment.as_dict(),
+            "drift_outside": self.drift_outside.as_dict(),
+        }
+
+
+def orientation_metrics(
+    before: FloatArray, after: FloatArray, d2: FloatArray, inside: BoolArray
+) -> OrientationMetrics:
+    """Errors of L(n) ``before`` and L(n+1) ``after`` vs D2 ``d2`` (each (n, 4)), degrees.
+
+    ``inside`` (n,) marks the segment.
+    """
+    from lap_common.core.rotation import geodesic_deg
+
+    e_before, e_after = geodesic_deg(before, d2), geodesic_deg(after, d2)
+    drift = geodesic_deg(after, before)
+    return OrientationMetrics(
+        before_full=angle_stats(e_before),
+        before_segment=angle_stats(e_before[inside]),
+        after_full=angle_stats(e_after),
+        after_segment=angle_stats(e_after[inside]),
+        drift_outside=angle_stats(drift[~inside]),
+    )

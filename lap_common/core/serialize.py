@@ -9,7 +9,8 @@ Layout (``<p>`` is a prefix): ``meta`` is a JSON string (uint8 bytes) naming the
 kinds of the base and of each edit; arrays: ``y0``, ``goal``, ``scalars`` (duration_s,
 dt_s, alpha_z, beta_z, alpha_x), ``base/...`` and ``edit<i>/...``. A B-spline is its
 knots ``t``, coefficients ``c`` and degree; an LWR function is ``centres``, ``widths``,
-``weights`` and ``alpha_x``.
+``weights`` and ``alpha_x``. A pose DMP also has ``orientation_goal`` (4,), the unit
+quaternion (x, y, z, w) its orientation chart is relative to.
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ def dmp_to_arrays(dmp: DMP) -> Arrays:
             dtype=np.float64,
         ),
     }
+    if dmp.orientation_goal is not None:
+        out["orientation_goal"] = np.asarray(dmp.orientation_goal, dtype=np.float64)
     edits: list[dict[str, Any]] = []
     meta: dict[str, Any] = {
         "format": FORMAT,
@@ -148,11 +151,20 @@ def dmp_from_arrays(arrays: Arrays) -> DMP:
         int(meta["n_basis"]),
         tuple(edits),
     )
+    y0 = _get(arrays, "y0").astype(np.float64)
+    q_goal = None
+    if "orientation_goal" in arrays:
+        q_goal = _get(arrays, "orientation_goal").astype(np.float64)
+        if q_goal.shape != (4,) or abs(float(np.linalg.norm(q_goal)) - 1.0) > 1e-6:
+            raise SerializeError(f"orientation_goal must be a unit quaternion, got {q_goal!r}")
+        if y0.shape[0] < 4:
+            raise SerializeError(f"a pose DMP needs 3 orientation coordinates, y0 is {y0.shape}")
     return DMP(
-        _get(arrays, "y0").astype(np.float64),
+        y0,
         _get(arrays, "goal").astype(np.float64),
         float(scalars[0]),
         float(scalars[1]),
         forcing,
         params,
+        q_goal,
     )

@@ -108,13 +108,51 @@ def _good_rows(n: int = 30) -> list[str]:
     return [f"{i * 0.01:.2f},{0.5 + 0.001 * i},{0.0},{0.1}" for i in range(n)]
 
 
+def _rows() -> enumerate[str]:
+    return enumerate(_good_rows())
+
+
 BAD_FILES: list[tuple[str, str | bytes, str]] = [
     (
         "missing_t.csv",
         "x,y,z\n" + "\n".join(r.split(",", 1)[1] for r in _good_rows()),
         "missing column 't'",
     ),
-    ("missing_z.csv", "t,x,y,q\n" + "\n".join(_good_rows()), "missing column 'z'"),
+    (
+        "missing_z.csv",
+        "t,x,y\n" + "\n".join(r.rsplit(",", 1)[0] for r in _good_rows()),
+        "row 0: missing column 'z'",
+    ),
+    ("unknown_column.csv", "t,x,y,q\n" + "\n".join(_good_rows()), "row 0: unknown column 'q'"),
+    (
+        "three_quaternion_columns.csv",
+        "t,x,y,z,qx,qy,qz\n" + "\n".join(r + ",0,0,0" for r in _good_rows()),
+        "orientation needs all four columns qx,qy,qz,qw; qw missing",
+    ),
+    (
+        "zero_quaternion.csv",
+        "t,x,y,z,qx,qy,qz,qw\n"
+        + "\n".join(r + (",0,0,0,0" if i == 4 else ",1,0,0,0") for i, r in _rows()),
+        "row 5: the quaternion is zero",
+    ),
+    (
+        "non_unit_quaternion.csv",
+        "t,x,y,z,qx,qy,qz,qw\n"
+        + "\n".join(r + (",0.5,0,0,0" if i == 7 else ",1,0,0,0") for i, r in _rows()),
+        "row 8: the quaternion has norm 0.5, not a unit quaternion",
+    ),
+    (
+        "nan_quaternion.csv",
+        "t,x,y,z,qx,qy,qz,qw\n"
+        + "\n".join(r + (",0,0,0,nan" if i == 2 else ",0,0,0,1") for i, r in _rows()),
+        "row 3: qw is 'nan', not a finite number",
+    ),
+    (
+        "ref_t_back.csv",
+        "t,x,y,z,ref_t\n"
+        + "\n".join(f"{r},{0.01 * i if i != 9 else 0.0}" for i, r in enumerate(_good_rows())),
+        "row 10: ref_t 0 s goes back",
+    ),
     (
         "non_numeric.csv",
         "t,x,y,z\n" + "\n".join([*_good_rows(5), "0.05,abc,0,0.1", *_good_rows(30)[6:]]),
@@ -206,5 +244,5 @@ def test_dimensions_that_differ_are_named(example: Path, tmp_path: Path) -> None
     assert proc.returncode != 0  # (a real process: what a user's shell sees)
     assert "Traceback" not in proc.stderr and proc.stdout == ""
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
-    assert "2 position columns" in proc.stderr
+    assert "missing column 'z'" in proc.stderr
     assert str(two) in proc.stderr
