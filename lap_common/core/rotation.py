@@ -129,7 +129,10 @@ def to_chart(q: FloatArray, q_ref: FloatArray) -> FloatArray:
     """Chart coordinates ``r = Log(q ⊗ q̄_ref)`` (n, 3), rad, of orientations ``q`` (n, 4).
 
     ``q`` needs not be sign-continuous; ``q_ref`` (4,) is a unit quaternion.
-    The result is continuous along the path (see the module docstring).
+    The result is continuous along the path (see the module docstring): each
+    sample is the shortest rotation from ``q_ref``, except where a path passes
+    a half turn from it; there the earlier samples are unwrapped (angle beyond
+    π) so that the path stays continuous back from its last sample.
     """
     rel = quat_multiply(np.asarray(q, dtype=np.float64), quat_conjugate(q_ref)[None, :])
     # Shortest rotation per sample (w >= 0), then undo the choice where it
@@ -139,7 +142,8 @@ def to_chart(q: FloatArray, q_ref: FloatArray) -> FloatArray:
     if r.shape[0] > 1:
         step = np.linalg.norm(np.diff(r, axis=0), axis=1)
         if (step > np.pi).any():
-            r = _wrap_continuous(r)
+            # anchored at the end: the chart's origin is the goal, where r is 0
+            r = _wrap_continuous(r[::-1])[::-1].copy()
     return r
 
 

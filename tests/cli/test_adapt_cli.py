@@ -246,3 +246,52 @@ def test_dimensions_that_differ_are_named(example: Path, tmp_path: Path) -> None
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "missing column 'z'" in proc.stderr
     assert str(two) in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def tilt_example(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("tilt")
+    proc = lap(
+        "example", "--task", "tilt", "--ref-t", "--wobble", "0.5", "--out", str(out),
+        "--duration", "8", "--d2-rate", "500",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert read_trajectory(out / "D2.csv").ref_t is not None
+    return out
+
+
+def test_adapt_learns_and_corrects_full_poses(tilt_example: Path, tmp_path: Path) -> None:
+    out = tmp_path / "L2.csv"
+    files = ["--demo", str(tilt_example / "D1.csv"), "--correction", str(tilt_example / "D2.csv")]
+    proc = lap("adapt", *files, "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    o = report["orientation_deg"]
+    assert o["L1_vs_D2_segment"]["rms"] > 10.0  # the 20° wrong tilt
+    assert o["L2_vs_D2_segment"]["rms"] < 0.2
+    assert o["drift_outside"]["max"] < 1e-6
+    l2 = read_trajectory(out)
+    assert l2.orientation is not None
+    intended = read_trajectory(tilt_example / "intended.csv")
+    from lap_common.core.rotation import geodesic_deg
+
+    assert geodesic_deg(l2.orientation, intended.orientation).max() < 0.3  # type: ignore[arg-type]
+    table = lap("adapt", *files)
+    assert "Table 3. Orientation error" in table.stdout
+    assert "L2's orientation outside the segment" in table.stdout
+
+
+def test_orientation_in_one_file_only_is_named(
+    example: Path, tilt_example: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    proc = lap_here(
+        capsys,
+        "adapt",
+        "--demo",
+        str(tilt_example / "D1.csv"),
+        "--correction",
+        str(example / "D2.csv"),
+    )
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert f"{example / 'D2.csv'}: no orientation columns (qx,qy,qz,qw)" in proc.stderr

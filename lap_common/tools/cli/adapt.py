@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 from lap_common.core.defaults import (
     APPROXIMATOR_NAMES,
     DEFAULT_KERNELS,
+    DEFAULT_THRESHOLD_DEG,
     DEFAULT_THRESHOLD_M,
     DEFAULT_WINDOW,
     SPLICES,
@@ -27,7 +28,9 @@ def register(sub: SubParsers) -> None:
         description=(
             "Learn a DMP (L1) from the demonstration D1, align the correction run D2 to it, "
             "re-learn the corrected segment and splice it in (L2). Files: CSV with header "
-            "t,x,y,z and optional impedance column (0/1), or .npz."
+            "t,x,y,z, optional orientation qx,qy,qz,qw (a unit quaternion, scalar last; all "
+            "four or none: then the whole pose is learned), impedance (0/1) and ref_t (the "
+            "time of L1 the robot tracked: exact alignment), or .npz with the same arrays."
         ),
     )
     p.add_argument("--demo", required=True, metavar="D1.csv", help="the demonstration D1")
@@ -59,6 +62,14 @@ def register(sub: SubParsers) -> None:
         metavar="M",
         help=f"automatic segment: deviation that marks a correction, m "
         f"(default {DEFAULT_THRESHOLD_M})",
+    )
+    p.add_argument(
+        "--threshold-deg",
+        type=float,
+        default=DEFAULT_THRESHOLD_DEG,
+        metavar="DEG",
+        help=f"automatic segment of a pose: orientation deviation that marks a correction, "
+        f"degrees (default {DEFAULT_THRESHOLD_DEG})",
     )
     p.add_argument("--approximator", choices=APPROXIMATOR_NAMES, default=APPROXIMATOR_NAMES[0])
     p.add_argument(
@@ -123,6 +134,19 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(
             f"{args.correction}: {d2.dims} position columns, but {args.demo} has {d1.dims}"
         )
+    if d1.has_orientation != d2.has_orientation:
+        with_, without = (
+            (args.demo, args.correction)
+            if d1.has_orientation
+            else (
+                args.correction,
+                args.demo,
+            )
+        )
+        raise CommandError(
+            f"{without}: no orientation columns (qx,qy,qz,qw), but {with_} has them; "
+            "give both or neither"
+        )
     t0 = time.perf_counter()
     try:
         l1 = dmp.learn(d1, make_approximator(args.approximator, args.kernels))
@@ -139,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
             window=window,
             transition_s=args.transition,
             threshold_m=args.threshold,
+            threshold_deg=args.threshold_deg,
             before_rollout=l1_roll,
         )
     except AdaptationError as exc:
@@ -160,7 +185,7 @@ def to_report(result: AdaptResult, learn_ms: float) -> dict[str, Any]:
     """The JSON object of ``lap adapt --json``."""
     m = result.metrics
     seg = result.segment
-    return {
+    out: dict[str, Any] = {
         "splice": result.splice,
         "segment": {
             "t_start": seg.t_start,
@@ -181,6 +206,9 @@ def to_report(result: AdaptResult, learn_ms: float) -> dict[str, Any]:
             "relearn": result.timings_ms["relearn"],
         },
     }
+    if m.orientation is not None:
+        out["orientation_deg"] = m.orientation.as_dict()
+    return out
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -194,7 +222,7 @@ def format_report(r: dict[str, Any]) -> str:
     def table(title: str, key: str) -> list[str]:
         head = f"{'':12}" + "".join(f"{'MSE ' + n:>12}" for n in names)
         rows = [
-            f"{label:12}" + "".join(f"{v:12.3f}" for v in r["mse_mm2"][which][key])
+            f"{label:12}" + "".join(f" {v:11.3f}" for v in r["mse_mm2"][which][key])
             for label, which in (("L1 vs D2", "L1_vs_D2"), ("L2 vs D2", "L2_vs_D2"))
         ]
         return [title, head, *rows, ""]
@@ -211,7 +239,31 @@ def format_report(r: dict[str, Any]) -> str:
         f"{r['outside_max_mm']:.3g} mm max from L1",
         f"at the cuts: velocity jump {cuts['velocity_m_s']:.2e} m/s, "
         f"acceleration jump {cuts['acceleration_m_s2']:.2e} m/s²",
+        *orientation_table(r.get("orientation_deg")),
         f"time: learn {t['learn']:.1f} ms, align {t['align']:.1f} ms, "
         f"relearn {t['relearn']:.1f} ms",
     ]
     return "\n".join(lines)
+
+
+def orientation_table(o: dict[str, dict[str, float]] | None) -> list[str]:
+    """Table 3 (orientation, degrees) as lines; none for a position-only skill."""
+    if o is None:
+        return []
+    head = f"{'':12}" + "".join(
+        f"{h:>12}" for h in ("mean", "RMS", "max", "seg. mean", "seg. RMS", "seg. max")
+    )
+    rows = []
+    for label, key in (("L1 vs D2", "L1_vs_D2"), ("L2 vs D2", "L2_vs_D2")):
+        full, segment = o[f"{key}_full"], o[f"{key}_segment"]
+        values = [full["mean"], full["rms"], full["max"], *segment.values()]
+        rows.append(f"{label:12}" + "".join(f" {v:11.3f}" for v in values))
+    drift = o["drift_outside"]
+    return [
+        "",
+        "Table 3. Orientation error, geodesic angle (degrees): whole trajectory, segment",
+        head,
+        *rows,
+        f"L2's orientation outside the segment: {drift['rms']:.3g}° RMS, "
+        f"{drift['max']:.3g}° max from L1",
+    ]

@@ -16,8 +16,28 @@ def register(sub: SubParsers) -> None:
             "The paper's experiment, generated: D1 is an eight whose lower half is 1.5x too "
             "big; D2 is the run in which the operator shrinks the middle of the lower loop "
             "while the robot moves at half speed in impedance mode (impedance column set), "
-            "with 0.2 mm sensor noise. intended.csv is the corrected path on D1's timing."
+            "with 0.2 mm sensor noise. intended.csv is the corrected path on D1's timing. "
+            "--task tilt: full poses (qx,qy,qz,qw columns); D1 also holds the pen tilted "
+            "20 degrees on the lower loop, which D2 corrects too."
         ),
+    )
+    p.add_argument(
+        "--task",
+        choices=("eight", "tilt"),
+        default="eight",
+        help="eight: positions only (default); tilt: full poses with a wrong tilt",
+    )
+    p.add_argument(
+        "--ref-t",
+        action="store_true",
+        help="give D2 a ref_t column (the D1 time the robot tracked, as robot-sim records it)",
+    )
+    p.add_argument(
+        "--wobble",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="the robot's speed during the correction varies by this fraction (0 to < 1)",
     )
     p.add_argument("--out", default="out/example", metavar="DIR", help="default: out/example")
     p.add_argument("--duration", type=float, default=20.0, metavar="S", help="D1's duration, s")
@@ -29,7 +49,13 @@ def register(sub: SubParsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+    from lap_common.core.examples import (
+        CorrectionSpec,
+        EightSpec,
+        TiltSpec,
+        eight_correction,
+        eight_demo,
+    )
     from lap_common.core.trajectory import write_trajectory
 
     for name in ("duration", "rate", "d2_rate"):
@@ -37,13 +63,18 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"--{name.replace('_', '-')} must be > 0")
     if not args.noise >= 0:
         raise CommandError("--noise must be >= 0")
+    if not 0 <= args.wobble < 1:
+        raise CommandError(f"--wobble {args.wobble}: must be in [0, 1)")
     spec = EightSpec(duration_s=args.duration, rate_hz=args.rate)
-    corr = CorrectionSpec(noise_m=args.noise, rate_hz=args.d2_rate, seed=args.seed)
+    corr = CorrectionSpec(
+        noise_m=args.noise, rate_hz=args.d2_rate, seed=args.seed, speed_wobble=args.wobble
+    )
+    tilt = TiltSpec() if args.task == "tilt" else None
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        d2, intended = eight_correction(spec, corr)
-        write_trajectory(out / "D1.csv", eight_demo(spec))
+        d2, intended = eight_correction(spec, corr, tilt, ref_t=args.ref_t)
+        write_trajectory(out / "D1.csv", eight_demo(spec, tilt))
         write_trajectory(out / "D2.csv", d2)
         write_trajectory(out / "intended.csv", intended)
     except OSError as exc:
