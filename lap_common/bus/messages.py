@@ -778,6 +778,16 @@ class VersionMetrics(BaseModel):
     outside_max_mm: float | None = None
     fit_rmse_mm: float | None = Field(default=None, description="L1 vs D1 (learning)")
     compute_ms: float | None = Field(default=None, description="learning / adaptation time")
+    orientation: bool = Field(default=False, description="a full-pose skill (orientation too)")
+    fit_rmse_deg: float | None = Field(
+        default=None, description="L1 vs D1, geodesic angle RMS, degrees (a full-pose skill)"
+    )
+    orientation_deg: dict[str, dict[str, float]] | None = Field(
+        default=None,
+        description="orientation errors, geodesic degrees {mean, rms, max}: L1_vs_D2_full, "
+        "L1_vs_D2_segment, L2_vs_D2_full, L2_vs_D2_segment, drift_outside (L(n+1) vs L(n) "
+        "outside the segment)",
+    )
 
 
 class VersionInfo(BaseModel):

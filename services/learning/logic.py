@@ -15,6 +15,7 @@ from lap_common.bus.messages import RobotState, Splice, VersionInfo, VersionMetr
 from lap_common.core import adaptation
 from lap_common.core.approximators import BSplineLS
 from lap_common.core.dmp import DMP, Rollout, learn
+from lap_common.core.rotation import geodesic_deg
 from lap_common.core.trajectory import Trajectory, resample_uniform
 from lap_common.robot.iiwa14 import ENVELOPE_M
 from lap_common.robot.iiwa14 import implausible_state as _implausible
@@ -84,7 +85,7 @@ def learn_version(demo: Trajectory, demo_id: str, n_kernels: int | None = None) 
         raise LearningError(
             f"the demonstration lasts {demo.duration_s:.3f} s; at least {MIN_DURATION_S:g} s"
         )
-    demo = Trajectory(demo.t - demo.t[0], demo.y)
+    demo = demo.replace(t=demo.t - demo.t[0])
     n_basis = n_kernels or 100
     n_basis = max(10, min(n_basis, demo.n // 2))
     try:
@@ -94,13 +95,21 @@ def learn_version(demo: Trajectory, demo_id: str, n_kernels: int | None = None) 
     traj = rollout_trajectory(dmp)
     ref = resample_uniform(demo, traj.n)
     rmse = float(np.sqrt(np.mean(np.sum((traj.y - ref.y) ** 2, axis=1)))) * 1000.0
+    rmse_deg = None
+    if traj.orientation is not None and ref.orientation is not None:
+        rmse_deg = float(np.sqrt(np.mean(geodesic_deg(traj.orientation, ref.orientation) ** 2)))
     ms = (time.perf_counter() - t0) * 1000.0
     info = VersionInfo(
         version=1,
         created_s=time.time(),
         demonstration=demo_id,
         duration_s=dmp.duration_s,
-        metrics=VersionMetrics(fit_rmse_mm=rmse, compute_ms=ms),
+        metrics=VersionMetrics(
+            fit_rmse_mm=rmse,
+            compute_ms=ms,
+            orientation=dmp.is_pose,
+            fit_rmse_deg=rmse_deg,
+        ),
     )
     return Learned(dmp, traj, info)
 
@@ -148,6 +157,8 @@ def adapt_version(
             outside_rms_mm=float(mt.outside_rms_mm),
             outside_max_mm=float(mt.outside_max_mm),
             compute_ms=ms,
+            orientation=res.after.is_pose,
+            orientation_deg=None if mt.orientation is None else mt.orientation.as_dict(),
         ),
     )
     return Adapted(res.after, traj, info, res)
@@ -155,26 +166,45 @@ def adapt_version(
 
 @dataclass
 class RunSamples:
-    """The robot-state samples of one adaptation run: sim time, TCP, impedance, progress."""
+    """The robot-state samples of one adaptation run: sim time, TCP position, impedance,
+    progress, and the TCP orientation (x, y, z, w: scalar last, as trajectories hold it)."""
 
     t: list[float]
     y: list[tuple[float, float, float]]
     impedance: list[bool]
     progress: list[float]
+    orientation: list[tuple[float, float, float, float]]
 
     @classmethod
     def empty(cls) -> RunSamples:
-        return cls([], [], [], [])
+        return cls([], [], [], [], [])
+
+    def copy(self) -> RunSamples:
+        return RunSamples(
+            list(self.t),
+            list(self.y),
+            list(self.impedance),
+            list(self.progress),
+            list(self.orientation),
+        )
 
     def append(
-        self, t: float, y: tuple[float, float, float], impedance: bool, progress: float
+        self,
+        t: float,
+        y: tuple[float, float, float],
+        impedance: bool,
+        progress: float,
+        orientation_wxyz: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 0.0),
     ) -> None:
+        """One state; its orientation as the robot state gives it, scalar first."""
         if self.t and t <= self.t[-1]:
             return  # a duplicate or out-of-order sample
         self.t.append(t)
         self.y.append(y)
         self.impedance.append(impedance)
         self.progress.append(progress)
+        w, x, y_, z = orientation_wxyz
+        self.orientation.append((x, y_, z, w))
 
 
 def assemble_d2(samples: RunSamples, reference: Trajectory, complete: bool = False) -> Trajectory:
@@ -184,6 +214,10 @@ def assemble_d2(samples: RunSamples, reference: Trajectory, complete: bool = Fal
     the run is not complete (the operator has just said ``position``; the robot goes on
     following ``reference`` in position mode), the rest of ``reference`` from the last
     sample's progress on is appended, so that D2 covers the whole of L(n).
+
+    D2 carries ``ref_t``, the time of ``reference`` the robot tracked (its progress
+    × the duration: robot-sim's progress is path time), so that the adaptation aligns
+    it exactly; and the orientation when ``reference`` has one (a full-pose skill).
     """
     t = np.asarray(samples.t, dtype=np.float64)
     if t.size < 2:
@@ -191,11 +225,14 @@ def assemble_d2(samples: RunSamples, reference: Trajectory, complete: bool = Fal
     y = np.asarray(samples.y, dtype=np.float64)
     imp = np.asarray(samples.impedance, dtype=bool)
     prog = np.asarray(samples.progress, dtype=np.float64)
+    quat = np.asarray(samples.orientation, dtype=np.float64).reshape(-1, 4)
     moving = np.flatnonzero(prog > 0.0)
     if moving.size == 0:
         raise LearningError("the robot has not started along the trajectory yet")
     start = max(0, int(moving[0]) - 1)
     t, y, imp, prog = t[start:] - t[start], y[start:], imp[start:], prog[start:]
+    quat = quat[start:]
+    ref_t = np.maximum.accumulate(prog * reference.duration_s)
     if not complete:
         s_now = float(prog[-1]) * reference.duration_s
         rest = reference.t > s_now + 1e-9
@@ -204,4 +241,8 @@ def assemble_d2(samples: RunSamples, reference: Trajectory, complete: bool = Fal
             t = np.concatenate([t, t_rest])
             y = np.vstack([y, reference.y[rest]])
             imp = np.concatenate([imp, np.zeros(int(rest.sum()), dtype=bool)])
-    return Trajectory(t, y, imp)
+            ref_t = np.concatenate([ref_t, reference.t[rest]])
+            if reference.orientation is not None:
+                quat = np.vstack([quat, reference.orientation[rest]])
+    orientation = quat if reference.orientation is not None else None
+    return Trajectory.from_arrays(t, y, imp, orientation=orientation, ref_t=ref_t)

@@ -83,7 +83,8 @@ class Learning:
         why = logic.implausible_state(st)
         if why is None:
             why = self.flow.add_state(st.execution_id, st.sim_time_s, st.ee_position,
-                                      st.mode == m.RobotMode.IMPEDANCE, st.progress)  # fmt: skip
+                                      st.mode == m.RobotMode.IMPEDANCE, st.progress,
+                                      st.ee_orientation)  # fmt: skip
         if why is not None:
             raise RequestError(f"robot state refused: {why}")  # counted as rejected
 

@@ -4,7 +4,7 @@ Layout::
 
     <data>/skills/<name>/skill.json           index: settings, versions, current, redo stack
     <data>/skills/<name>/v0001.npz            L1: DMP arrays + rollout (t, y) + forcing term
-    <data>/skills/<name>/demos/d0001.npz      D1, D2, ... (t, y, impedance)
+    <data>/skills/<name>/demos/d0001.npz      D1, D2, ... (t, y[, orientation, impedance, ref_t])
 
 Every file is written to a temporary file in the same directory, fsync'ed, and
 renamed over the target (``os.replace``), then the directory is fsync'ed. A
@@ -251,21 +251,36 @@ def _version_file(n: int) -> str:
 def _decode_version(arrays: dict[str, NDArray[Any]]) -> tuple[DMP, Trajectory]:
     """A version file's arrays → (DMP, rollout); raises (ValueError, KeyError) if not one."""
     dmp = dmp_from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("dmp/")})
-    return dmp, Trajectory(arrays["traj/t"], arrays["traj/y"])
+    quat = arrays.get("traj/orientation")
+    return dmp, Trajectory(arrays["traj/t"], arrays["traj/y"], orientation=quat)
 
 
 def _demo_arrays(traj: Trajectory, kind: str) -> dict[str, NDArray[Any]]:
     arrays: dict[str, NDArray[Any]] = {"t": traj.t, "y": traj.y}
     if traj.impedance is not None:
         arrays["impedance"] = traj.impedance.astype(np.uint8)
+    if traj.orientation is not None:
+        arrays["orientation"] = traj.orientation
+    if traj.ref_t is not None:
+        arrays["ref_t"] = traj.ref_t
     arrays["kind"] = np.frombuffer(kind.encode(), dtype=np.uint8).copy()
     return arrays
+
+
+def _demo_from_arrays(a: dict[str, NDArray[Any]]) -> Trajectory:
+    """A demonstration file's arrays → Trajectory; raises (ValueError, KeyError) if not one."""
+    imp = a["impedance"].astype(bool) if "impedance" in a else None
+    quat = a["orientation"].astype(np.float64) if "orientation" in a else None
+    ref = a["ref_t"].astype(np.float64) if "ref_t" in a else None
+    return Trajectory.from_arrays(a["t"], a["y"], imp, orientation=quat, ref_t=ref)
 
 
 def _version_arrays(dmp: DMP, traj: Trajectory) -> dict[str, NDArray[Any]]:
     arrays = {f"dmp/{k}": v for k, v in dmp_to_arrays(dmp).items()}
     arrays["traj/t"] = traj.t
     arrays["traj/y"] = traj.y
+    if traj.orientation is not None:
+        arrays["traj/orientation"] = traj.orientation
     u = np.linspace(0.0, 1.0, FORCING_SAMPLES)
     arrays["forcing/u"] = u
     arrays["forcing/f"] = dmp.forcing_term(u)
@@ -540,9 +555,7 @@ class SkillStore:
         if not _MEMBER.fullmatch(f"demos/{demo_id}.npz"):
             raise NotFoundError(f"skill {name!r} has no demonstration {demo_id!r}")
         try:
-            a = _load_npz(path)
-            imp = a["impedance"].astype(bool) if "impedance" in a else None
-            return Trajectory(a["t"], a["y"], imp)
+            return _demo_from_arrays(_load_npz(path))
         except FileNotFoundError:
             raise NotFoundError(f"skill {name!r} has no demonstration {demo_id!r}") from None
         except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
@@ -950,7 +963,7 @@ def _check_file(member: str, data: bytes) -> None:
                              f"{MAX_MEMBER_BYTES / 2**20:.0f} MiB (a zip bomb?)")  # fmt: skip
         arrays = _load_npz(io.BytesIO(data))
         if member.startswith("demos/"):
-            Trajectory(arrays["t"], arrays["y"])
+            _demo_from_arrays(arrays)
         else:
             _decode_version(arrays)
     except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:

@@ -206,7 +206,7 @@ class Workflow:
         if rec.recording is None:
             raise logic.LearningError("the robot returned no recording")
         traj = rec.recording.trajectory
-        return self._learn(name, Trajectory(traj.t - traj.t[0], traj.y), n_kernels)
+        return self._learn(name, traj.replace(t=traj.t - traj.t[0]), n_kernels)
 
     # ================================================================ phase 2
 
@@ -302,7 +302,7 @@ class Workflow:
                  (t_mode - t_command) * 1000, (time.monotonic() - t_mode) * 1000)  # fmt: skip
         with self.samples_lock:
             r = run.samples
-            samples = logic.RunSamples(list(r.t), list(r.y), list(r.impedance), list(r.progress))
+            samples = r.copy()
         d2 = logic.assemble_d2(samples, run.reference)
         skill = self.store.skill(run.skill)
         return self._adapt(run.skill, run.version, d2, skill.splice, None, t_command)
@@ -319,7 +319,9 @@ class Workflow:
             time.sleep(0.002)
 
     def add_state(self, execution_id: str | None, t: float, y: tuple[float, float, float],
-                  impedance: bool, progress: float) -> str | None:  # fmt: skip
+                  impedance: bool, progress: float,
+                  orientation_wxyz: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 0.0),
+                  ) -> str | None:  # fmt: skip
         """A robot state: appended to the run it belongs to. Returns why it is refused
         (a jump far ahead of the run's previous state), or None."""
         run = self.run
@@ -330,7 +332,7 @@ class Workflow:
             if last is not None and t > last + MAX_STATE_GAP_S:
                 return (f"robot time {t:.6g} s is {t - last:.3g} s after the run's previous "
                         "state")  # fmt: skip
-            run.samples.append(t, y, impedance, progress)
+            run.samples.append(t, y, impedance, progress, orientation_wxyz)
         return None
 
     def finished(self, res: m.ExecutionResult) -> None:

@@ -447,3 +447,57 @@ def test_d3_a_big_export_imports_in_parts_over_the_bus(rig: Rig) -> None:
     np.testing.assert_array_equal(rig.store.demonstration("copy", "d0003").y,
                                   rig.store.demonstration("big", "d0003").y)  # fmt: skip
     assert sorted(p.name for p in rig.root.iterdir()) == ["big", "copy", "eight"]
+
+
+# ---------------------------------------------------------------- full-pose skills
+
+
+def test_a_full_pose_skill_is_learned_adapted_stored_and_reloaded(rig: Rig) -> None:
+    from lap_common.core.examples import CorrectionSpec, TiltSpec
+    from lap_common.core.rotation import geodesic_deg
+
+    d1 = eight_demo(SPEC, TiltSpec())
+    d2, intended = eight_correction(SPEC, CorrectionSpec(rate_hz=100.0), TiltSpec(), ref_t=True)
+    learned = rig.ask(
+        m.LearnRequest(skill="pen", demonstration=m.TrajectoryMsg.from_trajectory(d1))
+    )
+    v1 = learned.skills[0].versions[-1]
+    assert v1.metrics.orientation and v1.metrics.fit_rmse_deg is not None
+    assert v1.metrics.fit_rmse_deg < 0.5
+    assert learned.trajectory is not None and learned.trajectory.orientation is not None
+    adapted = rig.ask(m.AdaptRequest(skill="pen", correction=m.TrajectoryMsg.from_trajectory(d2)))
+    o = adapted.skills[0].versions[-1].metrics.orientation_deg
+    assert o is not None
+    assert o["L1_vs_D2_segment"]["rms"] > 10.0 and o["L2_vs_D2_segment"]["rms"] < 0.3
+    assert o["drift_outside"]["max"] < 1e-6
+    # what a restart loads: the version rolls out with its orientation, the demo keeps ref_t
+    store = SkillStore(rig.root)
+    l2 = store.get("pen", 2)
+    assert l2.trajectory.orientation is not None
+    roll = l2.dmp.rollout()
+    assert roll.orientation is not None
+    err = geodesic_deg(roll.orientation, intended.orientation)  # type: ignore[arg-type]
+    assert np.sqrt(np.mean(err**2)) < 0.3 and err.max() < 1.5  # (100 Hz: coarse at the cuts)
+    info = store.skill("pen").info()
+    demo_id = info.versions[-1].demonstration
+    assert store.demonstration("pen", demo_id).ref_t is not None
+
+
+def test_assemble_d2_carries_the_robots_clock_and_orientation() -> None:
+    from lap_common.core.examples import TiltSpec
+
+    ref = eight_demo(SPEC, TiltSpec())
+    assert ref.orientation is not None
+    samples = logic.RunSamples.empty()
+    # the robot at half speed over the first half of the reference, then position mode
+    for k in range(60):
+        s = 0.5 * k * 0.02
+        i = int(round(s / (ref.t[1] - ref.t[0])))
+        x, y, z, w = ref.orientation[i]
+        samples.append(10.0 + 0.02 * k, tuple(ref.y[i]), True, s / ref.duration_s, (w, x, y, z))  # type: ignore[arg-type]
+    d2 = logic.assemble_d2(samples, ref)
+    assert d2.ref_t is not None and d2.orientation is not None
+    assert np.all(np.diff(d2.ref_t) >= 0) and d2.ref_t[-1] == pytest.approx(ref.duration_s)
+    half = d2.t < 0.02 * 59
+    assert np.allclose(np.diff(d2.ref_t[half]), 0.01, atol=1e-9)  # half speed: 10 ms per 20 ms
+    assert np.allclose(d2.orientation[-1], ref.orientation[-1])
