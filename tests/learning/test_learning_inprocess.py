@@ -492,7 +492,7 @@ def test_assemble_d2_carries_the_robots_clock_and_orientation() -> None:
     # the robot at half speed over the first half of the reference, then position mode
     for k in range(60):
         s = 0.5 * k * 0.02
-        i = int(round(s / (ref.t[1] - ref.t[0])))
+        i = round(float(s / (ref.t[1] - ref.t[0])))
         x, y, z, w = ref.orientation[i]
         samples.append(10.0 + 0.02 * k, tuple(ref.y[i]), True, s / ref.duration_s, (w, x, y, z))  # type: ignore[arg-type]
     d2 = logic.assemble_d2(samples, ref)
