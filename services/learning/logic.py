@@ -6,7 +6,7 @@ No Zenoh here: functions over numpy arrays and the core, tested on their own.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -173,7 +173,7 @@ class RunSamples:
     y: list[tuple[float, float, float]]
     impedance: list[bool]
     progress: list[float]
-    orientation: list[tuple[float, float, float, float]]
+    orientation: list[tuple[float, float, float, float]] = field(default_factory=list)
 
     @classmethod
     def empty(cls) -> RunSamples:
