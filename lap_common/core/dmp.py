@@ -175,18 +175,27 @@ def forcing_target(
     *,
     window: int = 0,
 ) -> FloatArray:
-    """Forcing term that reproduces ``y`` (shape (n, d)) sampled at uniform ``u``.
+    """Forcing term that reproduces ``y`` (shape (n, d), m) sampled at uniform ``u``.
 
-    Derivatives are taken with a cubic Savitzky-Golay filter over ``window``
-    samples (odd; 0 picks about 1 % of the samples, at least 7): the classic
-    recipe for an LWR fit, which needs the twice-differentiated trajectory.
+    ``u`` (n,) may be a part of the movement (a segment of it, as the hard
+    splice passes). Derivatives are taken with a cubic Savitzky-Golay filter
+    over ``window`` samples (odd; 0 picks about 1 % of the *movement's*
+    duration, i.e. ``0.01 / du`` samples, at least 7): the classic recipe for
+    an LWR fit, which needs the twice-differentiated trajectory. The default
+    is a time scale of the movement, not a fraction of the samples given: on a
+    short segment 1 % of its samples would be a few samples, and the second
+    derivative of 0.1 mm of sensor noise over 7 samples at 250 Hz is ±150
+    (1/u²), a hundred times the forcing term of a 10 mm correction.
+    Returns (n, d), 1/u² (the forcing term in normalised time).
     """
     import scipy.signal  # imported here: see _filters
 
     n = y.shape[0]
     du = float(u[1] - u[0])
     if window <= 0:
-        window = max(7, n // 100)
+        # the samples the whole movement has on this grid, // 100: for a whole
+        # movement this is n // 100
+        window = max(7, (round(1.0 / du) + 1) // 100)
     window = min(window | 1, n - 1 if n % 2 == 0 else n)
     p, _p1, _p2 = attractor(u, y0, goal)
     e = y - p

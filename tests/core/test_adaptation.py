@@ -247,3 +247,52 @@ def test_taper_is_c2_and_flat_inside() -> None:
     assert s[(u < 0.2) | (u > 0.8)].max() == 0.0
     np.testing.assert_allclose(np.gradient(s, u), s1, atol=1e-2)
     np.testing.assert_allclose(np.gradient(s1, u), s2, atol=5.0)
+
+
+SMALL = EightSpec(duration_s=10.0, rate_hz=500.0, width_m=0.08, height_m=0.05)
+
+
+@pytest.fixture(scope="module")
+def small_eight() -> tuple[dmp.DMP, dmp.DMP]:
+    """L1 of the learning service's 10 s eight at 500 Hz, and L2: L1 smoothly corrected."""
+    l1 = dmp.learn(eight_demo(SMALL))
+    d2, _ = eight_correction(SMALL, CorrectionSpec(noise_m=1e-4))
+    return l1, adapt(l1, d2).after
+
+
+@pytest.mark.parametrize("start", [1.5, 3.5, 4.5])
+def test_hard_splice_does_not_learn_differentiated_sensor_noise(
+    small_eight: tuple[dmp.DMP, dmp.DMP], start: float
+) -> None:
+    # A run that corrects nothing, with 0.1 mm of sensor noise, spliced in hard on a
+    # 1.5 s region. The forcing target's derivatives were taken over 1 % of the
+    # *segment's* samples (7 at 500 Hz): ±150 1/u² of noise, and L2 drifted 7-14 mm
+    # RMS (17-32 mm at most) outside the segment. Over 1 % of the movement: < 1.1 mm.
+    l1, _ = small_eight
+    base = l1.rollout().as_trajectory()
+    noise = np.random.default_rng(0).normal(0.0, 1e-4, base.y.shape)
+    r = adapt(l1, Trajectory(base.t, base.y + noise), splice="hard", region=(start, start + 1.5))
+    assert r.metrics.outside_rms_mm < 1.5
+    assert r.metrics.outside_max_mm < 3.5
+
+
+@pytest.mark.parametrize("t0", [2.0, 5.0])
+def test_hard_splice_on_a_later_version_drifts_as_on_l1(
+    small_eight: tuple[dmp.DMP, dmp.DMP], t0: float
+) -> None:
+    # The same 8 mm correction, with sensor noise, spliced in hard on L1 and on L2 (whose
+    # smooth edit covers 5.3-7.8 s: the segment from 5 s overlaps it): the paper's drift,
+    # the same on both versions, a few mm.
+    out = []
+    for ln in small_eight:
+        base = ln.rollout().as_trajectory()
+        d3 = _bump_correction(base, t0, t0 + 1.5, np.array([0.0, 0.008, 0.0]), 0.5, 500.0)
+        noise = np.random.default_rng(1).normal(0.0, 1e-4, d3.y.shape)
+        d3 = Trajectory(d3.t, d3.y + noise, d3.impedance)
+        m = adapt(ln, d3, splice="hard").metrics
+        assert m.mse_after_segment[1] < m.mse_before_segment[1] / 5
+        out.append((m.outside_rms_mm, m.outside_max_mm))
+    (rms1, max1), (rms2, max2) = out
+    assert max(rms1, rms2) < 2.0
+    assert max(max1, max2) < 5.0
+    assert abs(rms2 - rms1) < 0.5
