@@ -76,7 +76,8 @@ from lap_common.core.metrics import deviation_mm, jumps_at, mse_mm2
 from lap_common.core.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
-#: The default taper is lengthened so that it adds at most about this acceleration, m/s².
+#: The default taper is lengthened so that it adds at most about this acceleration, m/s²
+#: (or L(n)'s own peak acceleration, if lower).
 TAPER_ACCEL_M_S2 = 1.0
 #: Fewest samples of L(n) a segment may cover.
 MIN_SEGMENT_SAMPLES = 10
@@ -306,9 +307,13 @@ def splice_smooth(
     )
     if transition_s is None:
         # Short where the correction has faded at the cuts; longer where the
-        # operator still pushed, so the taper adds at most TAPER_ACCEL_M_S2.
+        # operator still pushed (at the end the taper must take the correction
+        # back to the goal), so the taper adds at most 0.58 x the smaller of
+        # TAPER_ACCEL_M_S2 and L(n)'s own peak acceleration (m/s²): L(n+1) stays
+        # within 2x the demonstration's. A fixed 1 m/s² was 5-6x a slow one's.
         at_cuts = float(np.abs(shape(np.array([u0, u1]))).max())
-        ramp_acc = np.sqrt(10.0 * at_cuts / (TAPER_ACCEL_M_S2 * ln.duration_s**2))
+        accel = min(TAPER_ACCEL_M_S2, float(np.abs(roll.ydd).max()))
+        ramp_acc = np.sqrt(10.0 * at_cuts / (max(accel, 1e-9) * ln.duration_s**2))
         ramp = min(max(DEFAULT_TRANSITION_FRACTION * (u1 - u0), ramp_acc), (u1 - u0) / 2)
     else:
         if not (np.isfinite(transition_s) and transition_s > 0):

@@ -296,3 +296,52 @@ def test_hard_splice_on_a_later_version_drifts_as_on_l1(
     assert max(rms1, rms2) < 2.0
     assert max(max1, max2) < 5.0
     assert abs(rms2 - rms1) < 0.5
+
+
+def _peak_acceleration(traj: Trajectory) -> float:
+    """Largest |acceleration| of a sampled trajectory, m/s² (second differences)."""
+    acc = np.gradient(np.gradient(traj.y, traj.t, axis=0), traj.t, axis=0)
+    return float(np.abs(acc).max())
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    duration=st.sampled_from([4.0, 10.0, 30.0]),
+    rate=st.sampled_from([200.0, 500.0]),
+    end_offset_mm=st.floats(0.3, 15.0),
+    at_end=st.booleans(),
+)
+def test_accelerations_stay_within_twice_the_demonstrations(
+    seed: int, duration: float, rate: float, end_offset_mm: float, at_end: bool
+) -> None:
+    # A demonstration ending at rest, L1, and L2 corrected over a segment that reaches
+    # the start, or the end while the operator still pushes there: the goal stays L1's, so
+    # the taper takes the correction back to it. Its length was set for a fixed 1 m/s²
+    # (0.58 m/s² added), 5-6x a slow demonstration's peak, in the last ~12 ms.
+    rng = np.random.default_rng(seed)
+    d1 = random_rest_to_rest(rng, duration_s=duration, rate_hz=rate, amplitude_m=0.05)
+    limit = 2.0 * _peak_acceleration(d1)
+    l1 = dmp.learn(d1)
+    r1 = l1.rollout()
+    assert np.abs(r1.ydd).max() <= limit
+    t = r1.t
+    direction = rng.normal(size=3)
+    rise = 0.2 * duration
+    # a correction whose own acceleration is at most a quarter of the demonstration's
+    size = min(end_offset_mm / 1000.0, 0.25 * limit / 2 / (2 * (np.pi / (1.5 * rise)) ** 2))
+    offset = direction / np.linalg.norm(direction) * size
+    if at_end:  # pushed from 70 % on, still pushing at the end
+        s, flags = np.clip((t - 0.7 * duration) / rise, 0, 1), t >= 0.7 * duration
+        s = dmp.min_jerk(s)[0]
+    else:  # from the start (where L1 starts) until 30 %, let go by then
+        flags = t <= 0.3 * duration
+        s = np.where(flags, np.sin(np.pi * t / (1.5 * rise)) ** 2, 0.0)
+    d2 = Trajectory(t, r1.y + s[:, None] * offset, flags)
+    r2 = adapt(l1, d2)
+    assert (r2.segment.i1 == t.size - 1) if at_end else (r2.segment.i0 == 0)
+    ydd = np.abs(r2.after_rollout.ydd).max(axis=1)
+    k = max(3, round(0.012 * rate))  # the first and last 12 ms, and everywhere
+    assert ydd[:k].max() <= limit
+    assert ydd[-k:].max() <= limit
+    assert ydd.max() <= limit
