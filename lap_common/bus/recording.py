@@ -12,6 +12,10 @@
 
   ``displacement/<axis>/<name>``   position per axis over ``time`` (s), e.g. D1, L1, D2, L2, T
   ``displacement/<axis>/segment``  markers at the corrected segment and window boundaries
+  ``displacement/r<axis>/<name>``  a full pose's orientation per axis over ``time``: the
+                                   rotation vector from the tool pointing down, degrees
+  ``path3d/<name> tool``           a full pose's tool frame (x red, y green, z blue) along
+                                   the 3-D path, every 1/40 of it
   ``forcing/<axis>/<name>``        forcing term per axis over the ``phase`` step
   ``shape2d/<name>``, ``path3d/<name>``   the drawn shape (x, y) and the 3-D path
   ``mse/<label>/<axis>``           MSE per axis (m²) over the ``iteration`` sequence
@@ -37,6 +41,7 @@ from numpy.typing import NDArray
 from rerun.chunk import RrdReader
 
 from lap_common.bus.messages import is_name
+from lap_common.core.rotation import quat_to_matrix, to_chart
 from lap_common.core.trajectory import AXES, Trajectory
 
 log = logging.getLogger(__name__)
@@ -46,6 +51,13 @@ TIME = "time"
 PHASE = "phase"
 ITERATION = "iteration"
 COMMANDS = "commands"
+#: Orientation axes of the displacement views: rotation vector components.
+ROTATION_AXES = tuple(f"r{a}" for a in AXES)
+#: The reference of the logged rotation vectors: the tool pointing down (x, y, z, w).
+TOOL_DOWN_XYZW = np.array([0.0, 1.0, 0.0, 0.0])
+#: Tool frames drawn along a 3-D path, and their axis length, m.
+TOOL_TRIADS = 40
+TOOL_AXIS_M = 0.02
 
 FloatArray = NDArray[np.float64]
 
@@ -147,9 +159,16 @@ def default_blueprint() -> rrb.Blueprint:
         rrb.TimeSeriesView(origin=f"/displacement/{a}", name=f"displacement {a} (m)") for a in AXES
     ]
     forcing = [rrb.TimeSeriesView(origin=f"/forcing/{a}", name=f"forcing term {a}") for a in AXES]
+    rot = [
+        rrb.TimeSeriesView(origin=f"/displacement/{a}", name=f"orientation {a} (°)")
+        for a in ROTATION_AXES
+    ]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(*disp, name="Fig. 5 top: displacement per axis"),
+            rrb.Tabs(
+                rrb.Horizontal(*disp, name="Fig. 5 top: displacement per axis"),
+                rrb.Horizontal(*rot, name="orientation per axis (full-pose skills)"),
+            ),
             rrb.Horizontal(*forcing, name="Fig. 5 bottom: forcing term over phase"),
             rrb.Horizontal(
                 rrb.Spatial2DView(origin="/shape2d", name="drawn shape (x, y)"),
@@ -188,6 +207,31 @@ def log_trajectory(rec: rr.RecordingStream, name: str, traj: Trajectory) -> None
         rec.log(entity("shape2d", name), rr.LineStrips2D([traj.y[:, :2]]), static=True)
     if traj.dims >= 3:
         rec.log(entity("path3d", name), rr.LineStrips3D([traj.y[:, :3]]), static=True)
+    if traj.orientation is not None:
+        r_deg = np.degrees(to_chart(traj.orientation, TOOL_DOWN_XYZW))
+        for j, axis in enumerate(ROTATION_AXES):
+            rec.send_columns(
+                entity("displacement", axis, name),
+                indexes=[times],
+                columns=rr.Scalars.columns(scalars=r_deg[:, j]),
+            )
+        if traj.dims == 3:
+            log_tool_frames(rec, name, traj)
+
+
+def log_tool_frames(rec: rr.RecordingStream, name: str, traj: Trajectory) -> None:
+    """The tool frame (arrows: x red, y green, z blue) at :data:`TOOL_TRIADS` samples."""
+    assert traj.orientation is not None
+    idx = np.unique(np.linspace(0, traj.n - 1, TOOL_TRIADS).round().astype(int))
+    R = quat_to_matrix(traj.orientation[idx])  # (k, 3, 3): columns are the tool's axes
+    origins = np.repeat(traj.y[idx, :3], 3, axis=0)
+    vectors = np.transpose(R, (0, 2, 1)).reshape(-1, 3) * TOOL_AXIS_M
+    colors = np.tile(np.array([[230, 60, 60], [60, 190, 60], [60, 110, 230]]), (idx.size, 1))
+    rec.log(
+        entity("path3d", f"{name} tool"),
+        rr.Arrows3D(vectors=vectors, origins=origins, colors=colors, radii=0.0008),
+        static=True,
+    )
 
 
 def log_segment(

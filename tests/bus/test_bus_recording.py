@@ -70,6 +70,23 @@ def test_helpers_log_what_the_blueprint_shows(tmp_path: Path) -> None:
     assert recording.default_blueprint() is not None
 
 
+def test_a_full_pose_is_recorded_with_its_orientation(tmp_path: Path) -> None:
+    from lap_common.core.examples import EightSpec, TiltSpec, eight_demo
+
+    d1 = eight_demo(EightSpec(duration_s=4.0, rate_hz=100.0), TiltSpec(tilt_deg=20.0, yaw_deg=0))
+    rec = recording.open_recording("pose", session="p-1", root=tmp_path)
+    recording.log_trajectory(rec, "D1", d1)
+    recording.close_recording(rec)
+    data = recording.read_rrd([tmp_path / "p-1" / "pose.rrd"])
+    rx = data.scalars(recording.entity("displacement", "rx", "D1"))
+    np.testing.assert_allclose(rx.index, d1.t, atol=1e-9)
+    # the tilt about world x, from the tool pointing down: 0 on the upper loop, 20° below
+    assert abs(rx.values[: d1.n // 4, 0]).max() < 1e-6
+    assert rx.values[:, 0].max() == pytest.approx(20.0, abs=0.05)
+    assert abs(data.scalars(recording.entity("displacement", "ry", "D1")).values).max() < 1e-6
+    assert recording.entity("path3d", "D1 tool") in data.entities
+
+
 def test_reader_refuses_mixed_recordings(tmp_path: Path) -> None:
     for sid in ("one", "two"):
         rec = recording.open_recording("svc", session=sid, root=tmp_path, blueprint=False)
