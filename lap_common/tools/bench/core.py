@@ -26,7 +26,14 @@ from lap_common.core import dmp
 from lap_common.core.adaptation import adapt
 from lap_common.core.alignment import align, resample_at
 from lap_common.core.approximators import LWR
-from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+from lap_common.core.examples import (
+    CorrectionSpec,
+    EightSpec,
+    TiltSpec,
+    eight_correction,
+    eight_demo,
+)
+from lap_common.core.rotation import geodesic_deg
 from lap_common.core.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -103,6 +110,108 @@ def bench_dmp(duration_s: float, repeat: int) -> dict[str, float]:
     peers = [out["movement_primitives_ms"], out["pydmps_ms"]]
     out["speedup_vs_fastest_peer"] = min(peers) / out["lap_ms"]
     return out
+
+
+# ------------------------------------------------------------- pose DMP
+
+
+def _timed(
+    fn: Callable[[], tuple[FloatArray, FloatArray]], repeat: int, *, warm_up: bool = True
+) -> tuple[float, tuple[FloatArray, FloatArray]]:
+    """Median ms of ``repeat`` calls, and the (deterministic) result of the last one.
+
+    Like :func:`_median_ms`, but the result is kept: the peer's 60 s pose case
+    takes tens of seconds, so an extra call just for the errors would double it.
+    """
+    out = fn() if warm_up else None
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    assert out is not None
+    return statistics.median(times) * 1000.0, out
+
+
+def _rmse_deg(a: FloatArray, b: FloatArray) -> float:
+    """RMS of the geodesic angle between orientations (n, 4), x y z w, degrees."""
+    n = min(a.shape[0], b.shape[0])
+    return float(np.sqrt(np.mean(geodesic_deg(a[:n], b[:n]) ** 2)))
+
+
+def _lap_pose(demo: Trajectory) -> tuple[FloatArray, FloatArray]:
+    r = dmp.learn(demo).rollout()
+    assert r.orientation is not None
+    return r.position, r.orientation
+
+
+def _movement_primitives_pose(demo: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """CartesianDMP (Ude et al. 2014 for the orientation): poses (n, 7) with w x y z."""
+    from movement_primitives.dmp import CartesianDMP
+
+    assert demo.orientation is not None
+    mp = CartesianDMP(
+        execution_time=demo.duration_s,
+        dt=float(demo.t[1] - demo.t[0]),
+        n_weights_per_dim=KERNELS,
+    )
+    poses = np.hstack([demo.y, demo.orientation[:, [3, 0, 1, 2]]])  # x y z w -> w x y z
+    mp.imitate(demo.t, poses)
+    mp.configure(start_y=poses[0], goal_y=poses[-1])
+    _, y = mp.open_loop()
+    y = np.asarray(y)
+    return y[:, :3], y[:, [4, 5, 6, 3]]  # back to x y z w
+
+
+POSE_LIBS: dict[str, Callable[[Trajectory], tuple[FloatArray, FloatArray]]] = {
+    "lap": _lap_pose,
+    "movement_primitives": _movement_primitives_pose,
+}
+
+
+def bench_pose(duration_s: float, repeat: int, *, peer_warm_up: bool = True) -> dict[str, float]:
+    """Learn + rollout of the tilted eight (position and orientation) at 1 kHz.
+
+    ``peer_warm_up=False`` skips the peer's untimed first call (``run`` does on
+    the 60 s case: the 10 s case has already warmed it in this process, and one
+    call takes about half a minute).
+    """
+    demo = eight_demo(EightSpec(duration_s=duration_s, rate_hz=1000.0), tilt=TiltSpec())
+    assert demo.orientation is not None
+    out: dict[str, float] = {"samples": demo.n}
+    for name, fn in POSE_LIBS.items():
+        lap = name.startswith("lap")
+        reps = repeat if lap else max(1, repeat // 3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ms, (pos, quat) = _timed(functools.partial(fn, demo), reps, warm_up=lap or peer_warm_up)
+        out[f"{name}_ms"] = ms
+        out[f"{name}_rmse_mm"] = _rmse_mm(pos, demo.y)
+        out[f"{name}_rmse_deg"] = _rmse_deg(quat, demo.orientation)
+    out["speedup_vs_movement_primitives"] = out["movement_primitives_ms"] / out["lap_ms"]
+    return out
+
+
+def format_pose(p10: dict[str, Any], p60: dict[str, Any]) -> list[str]:
+    """The pose rows of the table: one line per library, 10 s and 60 s side by side."""
+    lines = [
+        f"Pose DMP learn + rollout, {KERNELS} kernels, tilted eight at 1 kHz "
+        "(position RMSE mm, orientation RMSE deg)",
+        f"{'library':22}{'10 s: ms':>12}{'mm':>9}{'deg':>9}{'60 s: ms':>12}{'mm':>9}{'deg':>9}",
+    ]
+    for name in POSE_LIBS:
+        lines.append(
+            f"{name:22}"
+            + "".join(
+                f"{p[name + '_ms']:12.2f}{p[name + '_rmse_mm']:9.4f}{p[name + '_rmse_deg']:9.5f}"
+                for p in (p10, p60)
+            )
+        )
+    lines.append(
+        f"lap is {p10['speedup_vs_movement_primitives']:.0f}x (10 s) and "
+        f"{p60['speedup_vs_movement_primitives']:.0f}x (60 s) faster than movement_primitives"
+    )
+    return lines
 
 
 # ------------------------------------------------------------------ DTW
@@ -218,10 +327,18 @@ def run(quick: bool = False) -> dict[str, Any]:
     rep = 5 if quick else 15
     dmp10 = bench_dmp(10.0, rep)
     dmp60 = bench_dmp(60.0, max(3, rep // 3))
+    pose10 = bench_pose(10.0, rep)
+    pose60 = bench_pose(60.0, max(3, rep // 3), peer_warm_up=False)
     dtw100 = bench_dtw(100.0, slow_peers=not quick)
     dtw1k = bench_dtw(1000.0, slow_peers=False)
     result: dict[str, Any] = {
         "dmp": {**dmp10, "kernels": KERNELS, "case": "eight, 10 s at 1 kHz, 3-D", "60s": dmp60},
+        "pose": {
+            **pose10,
+            "kernels": KERNELS,
+            "case": "tilted eight (TiltSpec), 10 s at 1 kHz, position + orientation",
+            "60s": pose60,
+        },
         "dtw": {**dtw1k, "case": "eight with correction, 20 s at 1 kHz", "100hz": dtw100},
         "adapt": bench_adapt(rep),
         "peak_rss_mb": bench_peak_rss(),
@@ -235,6 +352,12 @@ def run(quick: bool = False) -> dict[str, Any]:
             f"learn + rollout with {KERNELS} kernels per dimension for every library; "
             "peers called as their documentation recommends: movement_primitives "
             "DMP.imitate + open_loop (rk4-cython), pydmps DMPs_discrete.imitate_path + rollout",
+            "pose: lap's pose DMP (one linear system over position and the rotation vector "
+            "relative to the goal, Koutras & Doulgeri) vs movement_primitives CartesianDMP "
+            "(Ude et al.'s quaternion DMP, imitate + open_loop: rk4-cython for the position, "
+            "its cython quaternion Euler step for the orientation; quaternions given scalar "
+            "first as it expects); *_rmse_deg is the RMS of the geodesic angle to the "
+            "demonstration; the peer's 60 s case is timed once, without a warm-up call",
             "dtw: lap's multiscale banded DTW (dtaidistance C at every level) vs dtaidistance "
             "warping_path with use_c=True and with its default (pure Python), and fastdtw "
             "(radius 1); *_rmse_mm is the aligned D2 against the true corrected path: raw DTW "
@@ -263,6 +386,8 @@ def format_table(r: dict[str, Any]) -> str:
     lines += [
         f"lap is {d['speedup_vs_fastest_peer']:.0f}x (10 s) and "
         f"{d60['speedup_vs_fastest_peer']:.0f}x (60 s) faster than the fastest peer",
+        "",
+        *format_pose(r["pose"], r["pose"]["60s"]),
         "",
         "DTW alignment of the correction run onto L1 (eight, 20 s)",
         f"{'method':22}{'100 Hz: ms':>12}{'RMSE mm':>10}{'1 kHz: ms':>12}{'RMSE mm':>10}",
