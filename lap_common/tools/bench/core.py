@@ -1,8 +1,9 @@
 """``lap bench core``: LAP's numerical core against its open peers, side by side, one run.
 
 Every case runs on the same generated trajectories in this process, after one
-untimed warm-up call per library; the figure is the median of several
-repetitions. Peers are called the way their documentation recommends, with
+untimed warm-up call per library (the pose peer's 60 s case relies on its
+10 s case's: one call takes tens of seconds); the figure is the median of
+several repetitions. Peers are called the way their documentation recommends, with
 the same number of kernels. Peak memory of the 60 s case is measured in a
 fresh child process (its ``ru_maxrss``), so no other case inflates it.
 """
