@@ -181,7 +181,14 @@ def skew(v: FloatArray) -> FloatArray:
 
 def angular_velocity(r: FloatArray, r_dot: FloatArray) -> FloatArray:
     """World-frame angular velocity (n, 3), rad/s, from chart ``r`` (n, 3) and ``r_dot`` (n, 3)."""
-    out: FloatArray = np.einsum("nij,nj->ni", left_jacobian(r), r_dot)
+    # J_l(r) v = v + a (r x v) + b (r x (r x v)), without forming the (n, 3, 3) matrices
+    theta = np.linalg.norm(r, axis=1)
+    small = theta < 1e-4
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)[:, None]
+    b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (th - np.sin(th)) / th**3)[:, None]
+    rxv = np.cross(r, r_dot)
+    out: FloatArray = r_dot + a * rxv + b * np.cross(r, rxv)
     return out
 
 

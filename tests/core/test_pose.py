@@ -296,3 +296,21 @@ def test_a_turn_beyond_a_half_turn_from_the_goal_stays_continuous() -> None:
     roll = dmp.rollout()
     assert roll.orientation is not None
     assert geodesic_deg(roll.orientation, demo.orientation).max() < 0.2  # type: ignore[arg-type]
+
+
+def test_angular_velocity_is_the_left_jacobian_and_matches_finite_differences() -> None:
+    from lap_common.core.rotation import angular_velocity, left_jacobian
+
+    rng = np.random.default_rng(3)
+    r, v = rng.uniform(-2, 2, (50, 3)), rng.uniform(-1, 1, (50, 3))
+    r[0] = 1e-6  # the series branch
+    np.testing.assert_allclose(
+        angular_velocity(r, v), np.einsum("nij,nj->ni", left_jacobian(r), v), atol=1e-12
+    )
+    # omega of q(t) = Exp(r + t v): (q(h) q(-h)^-1) ≈ Exp(2 h omega)
+    h = 1e-6
+    qp, qm = quat_exp(r + h * v), quat_exp(r - h * v)
+    from lap_common.core.rotation import quat_conjugate
+
+    fd = quat_log(quat_multiply(qp, quat_conjugate(qm))) / (2 * h)
+    np.testing.assert_allclose(angular_velocity(r, v), fd, atol=1e-6)
