@@ -12,9 +12,12 @@ linear rows first (m/rad), then the angular ones (rad/rad), in the world frame.
 (Internally the samples run along the last axis, so that every operation is one
 contiguous pass over them.)
 
-Inverse kinematics keeps the tool pointing down (:data:`TOOL_DOWN`) and resolves the
-arm's one redundant degree of freedom (the elbow's swivel) toward ``posture``
-(default :data:`~lap_common.robot.iiwa14.HOME_POSTURE`):
+Inverse kinematics puts the tool in a full pose: the position and an orientation (by
+default the tool pointing down, :data:`TOOL_DOWN`; a full-pose path gives one per
+sample, unit quaternions scalar last ``(x, y, z, w)`` as in
+:mod:`lap_common.core.rotation`), and resolves the arm's one redundant degree of
+freedom (the elbow's swivel) toward ``posture`` (default
+:data:`~lap_common.robot.iiwa14.HOME_POSTURE`):
 
 - :func:`inverse_kinematics`, one target: damped least squares with a null-space pull
   toward the posture, clamped inside the ranges (robot-sim's IK, e.g. for its start pose).
@@ -33,6 +36,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from lap_common.core.rotation import quat_to_matrix
 from lap_common.robot.iiwa14 import (
     AXES,
     FLANGE_OFFSET,
@@ -74,6 +78,9 @@ PATH_DAMPING = 1e-10
 PATH_TOLERANCE_RAD = 1e-6
 #: ... and at a coarse sample (polished again with the finer ones), rad.
 COARSE_TOLERANCE_RAD = 1e-4
+#: Path length a radian of the tool's rotation counts for when the path IK spaces its
+#: samples (a pose path that only turns the tool still gets coarse samples), m/rad.
+ROTATION_LENGTH_M = 0.1
 #: Iterations of the path IK at most, per sample.
 PATH_ITERATIONS = 30
 #: The batched iterations run over this many samples at a time (the arrays stay in the
@@ -223,8 +230,8 @@ def orientation_error(R: FloatArray, R_ref: FloatArray = TOOL_DOWN) -> FloatArra
     ----------
     R : array, shape (n, 3, 3)
         Orientations (axes as columns).
-    R_ref : array, shape (3, 3)
-        The orientation wanted (default: the tool pointing down).
+    R_ref : array, shape (3, 3) or (n, 3, 3)
+        The orientation wanted (default: the tool pointing down), or one per sample.
 
     Returns
     -------
@@ -234,14 +241,41 @@ def orientation_error(R: FloatArray, R_ref: FloatArray = TOOL_DOWN) -> FloatArra
     R = np.asarray(R, dtype=float)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
         raise ValueError(f"expected rotations of shape (n, 3, 3), got {R.shape}")
-    E = np.einsum("ak,nbk->abn", np.asarray(R_ref, dtype=float), R)  # R_ref R^T
+    R_ref = np.asarray(R_ref, dtype=float)
+    if R_ref.ndim == 3:
+        E = np.einsum("nak,nbk->abn", R_ref, R)  # R_ref R^T per sample
+    else:
+        E = np.einsum("ak,nbk->abn", R_ref, R)
     return np.ascontiguousarray(_orientation_error_t(E).T)
 
 
-def _tool_down_error_t(X: FloatArray, Y: FloatArray, Z: FloatArray) -> FloatArray:
-    """(3, n) orientation error of the TCP frames (X, Y, Z) to :data:`TOOL_DOWN`."""
-    E = np.einsum("ak,kbn->abn", TOOL_DOWN, np.stack([X, Y, Z]))
+def _tool_down_error_t(
+    X: FloatArray, Y: FloatArray, Z: FloatArray, Rt: FloatArray | None = None
+) -> FloatArray:
+    """(3, n) orientation error of the TCP frames (X, Y, Z) to :data:`TOOL_DOWN`, or to
+    the orientations ``Rt`` (3, 3, n) (samples last) of a full-pose path."""
+    if Rt is None:
+        E = np.einsum("ak,kbn->abn", TOOL_DOWN, np.stack([X, Y, Z]))
+    else:
+        E = np.einsum("akn,kbn->abn", Rt, np.stack([X, Y, Z]))
     return _orientation_error_t(E)
+
+
+def orientation_matrices(orientation: FloatArray, n: int) -> FloatArray:
+    """Rotation matrices (n, 3, 3) of a path's orientations (n, 4), unit quaternions
+    scalar last (x, y, z, w); normalised here. Raises ValueError on a bad shape, a
+    non-finite value or a quaternion of (nearly) zero norm."""
+    quat = np.asarray(orientation, dtype=float)
+    if quat.shape != (n, 4):
+        raise ValueError(
+            f"expected orientations of shape ({n}, 4) (qx, qy, qz, qw), got {quat.shape}"
+        )
+    if not np.isfinite(quat).all():
+        raise ValueError("NaN or infinite value in the orientations")
+    norm = np.linalg.norm(quat, axis=1)
+    if (norm < 1e-6).any():
+        raise ValueError(f"orientation {int(np.argmax(norm < 1e-6))} is not a unit quaternion")
+    return quat_to_matrix(quat / norm[:, None])
 
 
 # ------------------------------------------------------------------- inverse kinematics
@@ -251,10 +285,11 @@ _TOOL_DOWN_ROWS = [[float(v) for v in row] for row in TOOL_DOWN]
 
 
 def _error_and_jacobian(
-    q: FloatArray, goal: FloatArray, holder_length_m: float
+    q: FloatArray, goal: FloatArray, holder_length_m: float, R_ref: FloatArray | None = None
 ) -> tuple[FloatArray, FloatArray]:
     """One configuration in Python floats (a tenth of the time of numpy calls on arrays
-    of 3): the pose error (6,) to ``goal`` with the tool down and the Jacobian (6, 7)."""
+    of 3): the pose error (6,) to ``goal`` with the tool down (or in the orientation
+    ``R_ref`` (3, 3)) and the Jacobian (6, 7)."""
     px, py, pz = 0.0, 0.0, 0.0
     X, Y, Z = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
     origins: list[tuple[float, float, float]] = []
@@ -283,7 +318,7 @@ def _error_and_jacobian(
         rx, ry, rz = x[0] - ox, x[1] - oy, x[2] - oz
         J[:, i] = (ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx, ax, ay, az)
     cols = (X, Y, Z)
-    T = _TOOL_DOWN_ROWS
+    T = _TOOL_DOWN_ROWS if R_ref is None else [[float(v) for v in row] for row in R_ref]
     E = [[sum(T[a][k] * cols[k][b] for k in range(3)) for b in range(3)] for a in range(3)]
     vee = (
         0.5 * (E[2][1] - E[1][2]),
@@ -311,8 +346,10 @@ def inverse_kinematics(
     *,
     posture: FloatArray = HOME_POSTURE,
     holder_length_m: float = HOLDER_LENGTH_M,
+    R_ref: FloatArray | None = None,
 ) -> FloatArray:
-    """Joint angles putting the TCP at ``target`` with the tool pointing down.
+    """Joint angles putting the TCP at ``target`` with the tool pointing down (or in the
+    orientation ``R_ref``).
 
     Damped least squares from ``seed``: each iteration steps
     ``J^T (J J^T + λ² I)^-1 e`` on the pose error ``e`` (λ² = :data:`IK_DAMPING`: bounded
@@ -333,6 +370,8 @@ def inverse_kinematics(
         Where the redundant joint is pulled, rad.
     holder_length_m : float
         Flange → TCP, m.
+    R_ref : array, shape (3, 3), optional
+        The tool's orientation (axes as columns); default :data:`TOOL_DOWN`.
 
     Returns
     -------
@@ -344,7 +383,7 @@ def inverse_kinematics(
     posture = np.asarray(posture, dtype=float)
     hi = JOINT_RANGE - IK_RANGE_MARGIN_RAD
     for _ in range(iterations):
-        err, J = _error_and_jacobian(q, goal, holder_length_m)
+        err, J = _error_and_jacobian(q, goal, holder_length_m, R_ref)
         if np.linalg.norm(err) < IK_TOLERANCE:
             break
         JJt = J @ J.T
@@ -401,7 +440,11 @@ def _least_distance_step(J: FloatArray, e: FloatArray, d: FloatArray) -> FloatAr
 
 
 def _nearest_step(
-    qt: FloatArray, yt: FloatArray, posture: FloatArray, holder_length_m: float
+    qt: FloatArray,
+    yt: FloatArray,
+    posture: FloatArray,
+    holder_length_m: float,
+    Rt: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """One Gauss-Newton step toward the configuration nearest ``posture`` that puts the
     TCP at ``yt`` with the tool down: the least-distance solution of the linearised
@@ -410,13 +453,14 @@ def _nearest_step(
     take out of its range is held at the bound and the others solve without it (so a
     target reachable with that joint at its bound is still reached).
 
-    Samples last: ``qt`` (7, m) rad, ``yt`` (3, m) m. Returns the new ``qt`` (the step
+    Samples last: ``qt`` (7, m) rad, ``yt`` (3, m) m, ``Rt`` (3, 3, m) the orientations
+    (None: the tool down). Returns the new ``qt`` (the step
     limited to :data:`MAX_STEP_RAD`, clamped inside the ranges) and each sample's step
     size (m,), rad.
     """
     x, X, Y, Z, origins, axes = _chain(qt, holder_length_m)
     J = _jacobian_t(x, origins, axes)
-    e = np.concatenate([yt - x, _tool_down_error_t(X, Y, Z)])
+    e = np.concatenate([yt - x, _tool_down_error_t(X, Y, Z, Rt)])
     d = posture[:, None] - qt
     step = _least_distance_step(J, e, d)
     hi = (JOINT_RANGE - IK_RANGE_MARGIN_RAD)[:, None]
@@ -443,12 +487,14 @@ def _nearest_one(
     holder_length_m: float,
     iterations: int,
     tolerance_rad: float,
+    R_ref: FloatArray | None = None,
 ) -> FloatArray:
-    """:func:`_nearest_step` iterated for one sample ``q`` (7,) to ``goal`` (3,), with the
-    kinematics in Python floats (the sequential part of :func:`joint_path`)."""
+    """:func:`_nearest_step` iterated for one sample ``q`` (7,) to ``goal`` (3,) (in the
+    orientation ``R_ref``, default the tool down), with the kinematics in Python floats
+    (the sequential part of :func:`joint_path`)."""
     hi = JOINT_RANGE - IK_RANGE_MARGIN_RAD
     for _ in range(iterations):
-        e, J = _error_and_jacobian(q, goal, holder_length_m)
+        e, J = _error_and_jacobian(q, goal, holder_length_m, R_ref)
         d = posture - q
         step = d + J.T @ np.linalg.solve(J @ J.T + PATH_DAMPING * _I6, e - J @ d)
         out = np.abs(q + step) > hi
@@ -477,14 +523,19 @@ def _nearest(
     holder_length_m: float,
     iterations: int = PATH_ITERATIONS,
     tolerance_rad: float = PATH_TOLERANCE_RAD,
+    Rt: FloatArray | None = None,
 ) -> FloatArray:
     """Iterate :func:`_nearest_step` on seeds ``qt`` (7, m) for targets ``yt`` (3, m)
-    until each one's step is below ``tolerance_rad`` (or ``iterations`` ran)."""
+    (orientations ``Rt`` (3, 3, m), None: the tool down) until each one's step is below
+    ``tolerance_rad`` (or ``iterations`` ran)."""
     qt = qt.copy()
     for start in range(0, qt.shape[1], CHUNK):
         active = np.arange(start, min(start + CHUNK, qt.shape[1]))
         for _ in range(iterations):
-            q_new, size = _nearest_step(qt[:, active], yt[:, active], posture, holder_length_m)
+            R_active = None if Rt is None else Rt[:, :, active]
+            q_new, size = _nearest_step(
+                qt[:, active], yt[:, active], posture, holder_length_m, R_active
+            )
             qt[:, active] = q_new
             active = active[size > tolerance_rad]
             if active.size == 0:
@@ -532,8 +583,10 @@ def joint_path(
     *,
     posture: FloatArray = HOME_POSTURE,
     holder_length_m: float = HOLDER_LENGTH_M,
+    orientation: FloatArray | None = None,
 ) -> FloatArray:
-    """Joint angles along a TCP path with the tool pointing down, all samples at once.
+    """Joint angles along a TCP path with the tool pointing down (or along a full-pose
+    path: ``orientation`` per sample), all samples at once.
 
     At every sample, the configuration nearest ``posture`` (Euclidean, in joint space)
     among those putting the TCP there with the tool down, on the branch reached from
@@ -559,6 +612,11 @@ def joint_path(
         The posture the redundancy is resolved toward, rad.
     holder_length_m : float
         Flange → TCP, m.
+    orientation : array, shape (n, 4), optional
+        The tool's orientation at each sample: unit quaternions, scalar last
+        (x, y, z, w). Default: the tool pointing down throughout. Samples are spaced
+        for the sequential pass by path length plus :data:`ROTATION_LENGTH_M` per
+        radian the tool turns.
 
     Returns
     -------
@@ -576,6 +634,8 @@ def joint_path(
         raise ValueError("NaN or infinite value in the path or the seed")
     posture = np.asarray(posture, dtype=float)
     n = y.shape[0]
+    R = None if orientation is None else orientation_matrices(orientation, n)
+    Rt = None if R is None else np.ascontiguousarray(R.transpose(1, 2, 0))
     yt = np.ascontiguousarray(y.T)
     qt = np.empty((7, n))
     done = np.zeros(n, dtype=bool)
@@ -586,17 +646,21 @@ def joint_path(
         iterations: int = PATH_ITERATIONS,
         tolerance_rad: float = PATH_TOLERANCE_RAD,
     ) -> None:
+        R_idx = None if Rt is None else Rt[:, :, idx]
         qt[:, idx] = _nearest(
-            seeds, yt[:, idx], posture, holder_length_m, iterations, tolerance_rad
+            seeds, yt[:, idx], posture, holder_length_m, iterations, tolerance_rad, R_idx
         )
         done[idx] = True
 
     def solve_one(i: int, seed_q: FloatArray, iterations: int, tolerance_rad: float) -> bool:
         """Solve sample ``i`` from ``seed_q``; False if it misses the sample."""
-        q = _nearest_one(seed_q, y[i], posture, holder_length_m, iterations, tolerance_rad)
+        R_i = None if R is None else R[i]
+        q = _nearest_one(seed_q, y[i], posture, holder_length_m, iterations, tolerance_rad, R_i)
         qt[:, i] = q
         done[i] = True
-        x, _ = forward_kinematics(q[None], holder_length_m)
+        x, Rq = forward_kinematics(q[None], holder_length_m)
+        if R_i is not None and float(np.linalg.norm(orientation_error(Rq, R_i))) > 1e-3:
+            return False
         return bool(np.linalg.norm(x[0] - y[i]) <= 1e-4)
 
     reached = solve_one(0, seed, 100, PATH_TOLERANCE_RAD)
@@ -605,9 +669,19 @@ def joint_path(
             break
         # far from the seed (Gauss-Newton's steps pulled toward the posture fail there):
         # the robust IK first, from the seed, else (e.g. after free-drive) the posture
-        q0 = inverse_kinematics(y[0], start, posture=posture, holder_length_m=holder_length_m)
+        q0 = inverse_kinematics(
+            y[0],
+            start,
+            posture=posture,
+            holder_length_m=holder_length_m,
+            R_ref=None if R is None else R[0],
+        )
         reached = solve_one(0, q0, 100, PATH_TOLERANCE_RAD)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(y, axis=0), axis=1))])
+    steps = np.linalg.norm(np.diff(y, axis=0), axis=1)
+    if R is not None:  # the angle turned between samples: acos((tr(R_i^T R_i+1) - 1) / 2)
+        tr = np.einsum("nab,nab->n", R[:-1], R[1:])
+        steps = steps + ROTATION_LENGTH_M * np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
     step = max(COARSE_STEP_M, float(arc[-1]) / MAX_COARSE)
     coarse = _marks(arc, step)
     for k in range(1, coarse.size):
