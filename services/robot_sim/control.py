@@ -4,14 +4,18 @@ position
     Stiff Cartesian tracking in two stages. A differential IK integrates the
     *commanded* joints ``q_cmd`` (not the measured ones: the joint loop's small
     tracking error must not feed back into the Cartesian command) toward the TCP
-    reference; a computed-torque law ``M (ddq_c + Kp e + Ki ∫e + Kd de) + bias``
+    reference, the full pose: position and orientation (6 of the iiwa's 7 degrees of
+    freedom; the seventh, the elbow's swivel, is pulled toward a posture in the null
+    space of the Jacobian); a computed-torque law ``M (ddq_c + Kp e + Ki ∫e + Kd de) + bias``
     makes the arm follow ``q_cmd``. Multiplying by the mass matrix M decouples the
     joints, so one bandwidth holds for the whole arm whatever its posture.
 impedance
-    Cartesian impedance ``J^T [K (x_ref - x) + D (v_ref - v); K_r e_R - D_r w]``
+    Cartesian impedance ``J^T [K (x_ref - x) + D (v_ref - v); K_r e_R + D_r (w_ref - w)]``
     plus gravity and Coriolis compensation and a null-space posture term: the
     TCP behaves like a mass on a spring toward the reference, so the operator
-    can push it off (the paper's "low speed and stiffness").
+    can push it off (the paper's "low speed and stiffness"); ``e_R`` is the rotation
+    (axis times angle) from the tool's orientation to the reference's, so a torque
+    ``tau`` turns the tool by about ``tau / K_r`` rad.
 free-drive
     Gravity and Coriolis compensation and a little joint damping: the arm floats
     where the hand takes it. A weak spring holds the elbow (the redundant joint)
@@ -44,7 +48,6 @@ from lap_common.robot.iiwa14 import (
     JOINT_RANGE,
     JOINT_SPEED,
     JOINT_TORQUE,
-    TOOL_DOWN,
 )
 from services.robot_sim import kernels
 
@@ -76,8 +79,11 @@ class ControlConfig:
     range_margin_rad : the IK keeps this far inside the joint ranges
     null_gain_1_s : pull of the redundant joint toward the posture, 1/s
     stiffness_n_m : impedance-mode translational stiffness, N/m (low: 100..1000)
-    rot_stiffness_nm_rad : impedance-mode rotational stiffness, N·m/rad
-    damping_ratio : impedance-mode damping ratio; apparent_mass_kg : for it
+    rot_stiffness_nm_rad : impedance-mode rotational stiffness, N·m/rad, about the
+        reference orientation (low: a hand turns the tool by torque / stiffness)
+    damping_ratio : impedance-mode damping ratio; apparent_mass_kg,
+        apparent_inertia_kgm2 : the mass and rotational inertia it is computed for
+        (damping ``2 ζ sqrt(K m)``, N·s/m, and ``2 ζ sqrt(K_r I)``, N·m·s/rad)
     impedance_speed : the reference's speed in impedance mode, fraction of normal
     freedrive_damping_nms_rad : extra joint damping in free-drive
     switch_blend_s : torque blend on a mode switch, s
@@ -91,9 +97,10 @@ class ControlConfig:
     range_margin_rad: float = 0.05
     null_gain_1_s: float = 2.0
     stiffness_n_m: float = 300.0
-    rot_stiffness_nm_rad: float = 40.0
+    rot_stiffness_nm_rad: float = 20.0
     damping_ratio: float = 0.8
     apparent_mass_kg: float = 3.0
+    apparent_inertia_kgm2: float = 0.05
     impedance_speed: float = 0.5
     freedrive_damping_nms_rad: float = 1.0
     switch_blend_s: float = 0.05
@@ -108,6 +115,7 @@ class ControlConfig:
             ("damping_ratio", 0.05, 3.0),
             ("stop_time_s", 0.001, 0.1),
             ("rot_stiffness_nm_rad", 0.0, 300.0),
+            ("apparent_inertia_kgm2", 1e-4, 10.0),
         ):
             value = getattr(self, name)
             if not lo <= value <= hi:
@@ -331,19 +339,22 @@ class Controller:
 
     # ---------------------------------------------------------------- step
 
-    def torque(self, x_ref: np.ndarray, v_ref: np.ndarray) -> np.ndarray:
-        """Actuator torques (7,) N·m for the reference ``x_ref`` (3,) m, ``v_ref`` (3,) m/s.
+    def torque(
+        self, x_ref: np.ndarray, v_ref: np.ndarray, R_ref: np.ndarray, w_ref: np.ndarray
+    ) -> np.ndarray:
+        """Actuator torques (7,) N·m for the reference pose: ``x_ref`` (3,) m, ``v_ref``
+        (3,) m/s, ``R_ref`` (3, 3) (the tool frame's axes as columns), ``w_ref`` (3,) rad/s.
 
         Call after ``mj_step1`` (kinematics, mass matrix and its factor, bias forces of
         the current state). The result is clipped to the datasheet torques.
         """
         blend = self.blend_from
         if self.mode == Mode.POSITION or blend == Mode.POSITION:
-            self._update_joint_targets(x_ref, v_ref)
-        tau = self._law(self.mode, x_ref, v_ref, self._tau)
+            self._update_joint_targets(x_ref, v_ref, R_ref, w_ref)
+        tau = self._law(self.mode, x_ref, v_ref, R_ref, w_ref, self._tau)
         if blend is not None:
             w = 1.0 - self.blend_left / self.control.switch_blend_s
-            old = self._law(blend, x_ref, v_ref, self._old)
+            old = self._law(blend, x_ref, v_ref, R_ref, w_ref, self._old)
             tau *= w
             old *= 1.0 - w
             tau += old
@@ -355,11 +366,19 @@ class Controller:
         np.maximum(tau, self._neg_torque, out=self.last_tau)
         return self.last_tau
 
-    def _law(self, mode: Mode, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _law(
+        self,
+        mode: Mode,
+        x_ref: np.ndarray,
+        v_ref: np.ndarray,
+        R_ref: np.ndarray,
+        w_ref: np.ndarray,
+        out: np.ndarray,
+    ) -> np.ndarray:
         if mode == Mode.POSITION:
             return self._position(out)
         if mode == Mode.IMPEDANCE:
-            return self._impedance(x_ref, v_ref, out)
+            return self._impedance(x_ref, v_ref, R_ref, w_ref, out)
         return self._freedrive(out)
 
     def _position(self, out: np.ndarray) -> np.ndarray:
@@ -373,20 +392,27 @@ class Controller:
         np.add(self._macc7, self._bias, out=out)
         return out
 
-    def _impedance(self, x_ref: np.ndarray, v_ref: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _impedance(
+        self,
+        x_ref: np.ndarray,
+        v_ref: np.ndarray,
+        R_ref: np.ndarray,
+        w_ref: np.ndarray,
+        out: np.ndarray,
+    ) -> np.ndarray:
         c = self.control
         J = self.jacobian()
         twist = self.twist()
         k = c.stiffness_n_m
         d_lin = 2 * c.damping_ratio * math.sqrt(k * c.apparent_mass_kg)
         kr = c.rot_stiffness_nm_rad
-        d_rot = 2 * c.damping_ratio * math.sqrt(kr * 0.05)
+        d_rot = 2 * c.damping_ratio * math.sqrt(kr * c.apparent_inertia_kgm2)
         q, dq = self._qpos, self._qvel
         wrench = self._v6
         wrench[:3] = k * (x_ref - self.tcp.x) + d_lin * (v_ref - twist[:3]) + self.hold_force
-        kernels.rotation_error(TOOL_DOWN, self.tcp.xmat, self._e3)
+        kernels.rotation_error(R_ref, self.tcp.xmat, self._e3)
         np.multiply(self._e3, kr, out=wrench[3:])
-        wrench[3:] -= d_rot * twist[3:]
+        wrench[3:] += d_rot * (w_ref - twist[3:])
         # posture: (I - J^+ J) z with the damped pseudo-inverse J^+ = J^T (J J^T + λ² I)^-1
         z = 20.0 * (self.posture - q) - 2.0 * dq
         self._dls.factor(J)
@@ -440,12 +466,16 @@ class Controller:
         np.add(self._macc7, self._bias, out=out)
         return out
 
-    def _update_joint_targets(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
+    def _update_joint_targets(
+        self, x_ref: np.ndarray, v_ref: np.ndarray, R_ref: np.ndarray, w_ref: np.ndarray
+    ) -> None:
         """One step of differential IK on the commanded joints.
 
-        ``dq = n + J^+ (v - J n)``: the Cartesian velocity ``v = v_ref + K (x_ref - x)``
-        (feedforward plus a pull onto the path), and the posture pull ``n`` kept to the
-        motions that do not move the TCP; ``J^+`` damped least squares (bounded near
+        ``dq = n + J^+ (v - J n)``: the Cartesian twist ``v = [v_ref + K (x_ref - x);
+        w_ref + K e_R]`` (feedforward plus a pull onto the path, in position and in
+        orientation: ``e_R`` the rotation from the commanded tool to ``R_ref``), and the
+        posture pull ``n`` kept to the motions that do not move the TCP (the elbow's
+        swivel, the seventh degree of freedom); ``J^+`` damped least squares (bounded near
         singularities). Then the speeds are scaled down together (the direction kept) to
         ``velocity_margin`` of the datasheet and a joint at its range margin stops
         (:func:`services.robot_sim.kernels.ik_step`).
@@ -455,7 +485,7 @@ class Controller:
         mujoco.mj_kinematics(self.model, kin)
         mujoco.mj_comPos(self.model, kin)
         cmd = self.tcp_cmd
-        kernels.ik_step(cmd.update_full(), cmd.x, cmd.xmat, TOOL_DOWN, x_ref, v_ref,
+        kernels.ik_step(cmd.update_full(), cmd.x, cmd.xmat, R_ref, x_ref, v_ref, w_ref,
                         self._S, self._C, self.control.ik_gain_1_s, self._inv_speed_limit,
                         self._range, IK_DAMPING)  # fmt: skip
 

@@ -91,6 +91,40 @@ def rotation_error(R_ref: np.ndarray, xmat: np.ndarray, out: np.ndarray) -> None
 
 
 @compiled
+def slerp_into(
+    q0: np.ndarray, omega: np.ndarray, tau: float, rate: float, R: np.ndarray, w: np.ndarray
+) -> None:
+    """The orientation ``Exp(omega tau) ⊗ q0`` as a rotation matrix into ``R`` (3, 3), and
+    the angular velocity ``omega rate`` into ``w`` (3,): a slerp segment of a reference.
+
+    q0 (4,) a unit quaternion, scalar last (x, y, z, w); omega (3,) rad/s the segment's
+    world-frame angular velocity; tau s into the segment; rate the reference's ds/dt.
+    """
+    rx, ry, rz = omega[0] * tau, omega[1] * tau, omega[2] * tau
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    k = 0.5 - angle * angle / 48.0 if angle < 1e-8 else math.sin(0.5 * angle) / angle
+    ex, ey, ez, ew = rx * k, ry * k, rz * k, math.cos(0.5 * angle)
+    bx, by, bz, bw = q0[0], q0[1], q0[2], q0[3]
+    x = ew * bx + ex * bw + ey * bz - ez * by
+    y = ew * by - ex * bz + ey * bw + ez * bx
+    z = ew * bz + ex * by - ey * bx + ez * bw
+    qw = ew * bw - ex * bx - ey * by - ez * bz
+    n = 1.0 / math.sqrt(x * x + y * y + z * z + qw * qw)
+    x, y, z, qw = x * n, y * n, z * n, qw * n
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - z * qw)
+    R[0, 2] = 2.0 * (x * z + y * qw)
+    R[1, 0] = 2.0 * (x * y + z * qw)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - x * qw)
+    R[2, 0] = 2.0 * (x * z - y * qw)
+    R[2, 1] = 2.0 * (y * z + x * qw)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    for i in range(3):
+        w[i] = omega[i] * rate
+
+
+@compiled
 def ik_step(
     J: np.ndarray,
     x_cmd: np.ndarray,
@@ -98,6 +132,7 @@ def ik_step(
     R_ref: np.ndarray,
     x_ref: np.ndarray,
     v_ref: np.ndarray,
+    w_ref: np.ndarray,
     S: np.ndarray,
     C: np.ndarray,
     gain: float,
@@ -108,7 +143,7 @@ def ik_step(
     """One step of differential IK on the commanded joints, into ``S`` (8, 7).
 
     ``dq = n + J^T (J J^T + λ² I)^-1 (v - J n)`` with the Cartesian velocity
-    ``v = [v_ref + gain (x_ref - x_cmd); gain e_rot]`` and the posture pull
+    ``v = [v_ref + gain (x_ref - x_cmd); w_ref + gain e_rot]`` and the posture pull
     ``n = C[C_NULL] @ S``; then the speeds scaled down together (the direction kept) so
     that ``|dq| <= 1 / inv_speed_limit``, the next command ``C[C_NEXT] @ S`` with a joint
     at its range (``|q| <= joint_range``) stopped there, and the feedforward
@@ -117,7 +152,8 @@ def ik_step(
     J (6, nv >= 7) the commanded joints' TCP Jacobian (linear rows first; its first seven
     columns are the arm's); x_cmd (3,) m their TCP, xmat_cmd (9,) its orientation
     (row-major); R_ref (3, 3) the wanted orientation (e_rot: :func:`rotation_error`); x_ref
-    (3,) m, v_ref (3,) m/s the reference; C (5, 8) coefficients (see :data:`C_INT`);
+    (3,) m, v_ref (3,) m/s, w_ref (3,) rad/s the reference (its angular velocity: the
+    feedforward of a turning tool); C (5, 8) coefficients (see :data:`C_INT`);
     gain 1/s; inv_speed_limit (7,) s/rad; joint_range (7,) rad; damping λ² (m/s)².
     """
     e_rot = np.empty(3)
@@ -125,7 +161,7 @@ def ik_step(
     v = np.empty(6)
     for i in range(3):
         v[i] = v_ref[i] + gain * (x_ref[i] - x_cmd[i])
-        v[3 + i] = gain * e_rot[i]
+        v[3 + i] = w_ref[i] + gain * e_rot[i]
     n = np.empty(7)
     _combine(C[C_NULL], S, n)
     # r = v - J n;  A = J J^T + λ² I
@@ -229,5 +265,6 @@ def warm_up() -> None:
     J, out3, acc = np.eye(6, 8), np.zeros(3), np.zeros(8)
     eye, x = np.eye(3), np.zeros(3)
     rotation_error(eye, eye.ravel(), out3)
-    ik_step(J, x, eye.ravel(), eye, x, x, S, C, 1.0, np.ones(7), np.ones(7), 1e-4)
+    ik_step(J, x, eye.ravel(), eye, x, x, x, S, C, 1.0, np.ones(7), np.ones(7), 1e-4)
+    slerp_into(np.array([0.0, 1.0, 0.0, 0.0]), x, 0.0, 1.0, np.empty((3, 3)), out3)
     position_acc(S, np.zeros(7), np.zeros(7), C, True, 0.01, acc)

@@ -1,8 +1,12 @@
 """What the robot did: TCP samples of a demonstration, and of each execution.
 
-Two streams of the same 500 Hz samples: the recording an operator starts and stops
-(a free-drive demonstration, a correction run) and the samples of the running
-execution (from the end of its approach), which go with its result. Both are
+A sample is the TCP's position, its orientation (a unit quaternion, scalar last
+``(x, y, z, w)``, as trajectories carry it; MuJoCo and RobotState write ``(w, x, y,
+z)``), the impedance flag and, while an execution runs, ``ref_t``: the time on the
+executed trajectory's own clock (before its speed scale) that the controller was
+tracking at that sample. Two streams of the same 500 Hz samples: the recording an
+operator starts and stops (a free-drive demonstration, a correction run) and the samples
+of the running execution (from the end of its approach), which go with its result. Both are
 bounded: a recording keeps its first :data:`MAX_RECORDING_S`.
 """
 
@@ -15,16 +19,21 @@ import numpy as np
 #: A recording keeps at most this long (the first 15 minutes), s: bounded memory.
 MAX_RECORDING_S = 900.0
 
-Sample = tuple[float, list[float], bool]
+#: (t s, position m, orientation x y z w, impedance, ref_t s or -1 outside an execution)
+Sample = tuple[float, list[float], list[float], bool, float]
 
 
 @dataclass(frozen=True)
 class Recording:
-    """TCP samples: t (n,) s from the first sample, y (n, 3) m, impedance (n,) bool."""
+    """TCP samples: t (n,) s from the first sample, y (n, 3) m, impedance (n,) bool,
+    orientation (n, 4) unit quaternions (x, y, z, w), ref_t (n,) s (an execution's samples:
+    the time on its trajectory's clock tracked at each; None for an operator's recording)."""
 
     t: np.ndarray
     y: np.ndarray
     impedance: np.ndarray
+    orientation: np.ndarray | None = None
+    ref_t: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -41,12 +50,17 @@ class Finished:
     message: str = ""
 
 
-def to_recording(samples: list[Sample]) -> Recording:
+def to_recording(samples: list[Sample], with_ref_t: bool = False) -> Recording:
     if not samples:
-        return Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool))
+        return Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool), np.zeros((0, 4)),
+                         np.zeros(0) if with_ref_t else None)  # fmt: skip
     t = np.array([s[0] for s in samples])
     return Recording(
-        t - t[0], np.array([s[1] for s in samples]), np.array([s[2] for s in samples], dtype=bool)
+        t - t[0],
+        np.array([s[1] for s in samples]),
+        np.array([s[3] for s in samples], dtype=bool),
+        np.array([s[2] for s in samples]),
+        np.array([s[4] for s in samples]) if with_ref_t else None,
     )
 
 
@@ -70,10 +84,19 @@ class Recorder:
         samples, self._recording = self._recording or [], None
         return to_recording(samples)
 
-    def sample(self, t: float, x: np.ndarray, impedance: bool, executing: bool) -> None:
-        """One TCP sample at time ``t`` s, ``x`` (3,) m; ``executing``: part of the
-        running execution's result."""
-        sample = (t, x.tolist(), impedance)
+    def sample(
+        self,
+        t: float,
+        x: np.ndarray,
+        quat: list[float],
+        impedance: bool,
+        executing: bool,
+        ref_t: float = -1.0,
+    ) -> None:
+        """One TCP sample at time ``t`` s, ``x`` (3,) m, orientation ``quat`` (x, y, z, w);
+        ``executing``: part of the running execution's result, tracking ``ref_t`` s of its
+        trajectory's clock."""
+        sample = (t, x.tolist(), quat, impedance, ref_t)
         rec = self._recording
         if rec is not None and len(rec) < self.max_samples:
             rec.append(sample)
@@ -83,4 +106,4 @@ class Recorder:
     def take_executed(self) -> Recording:
         """The running execution's samples so far; the next execution starts empty."""
         samples, self._executed = self._executed, []
-        return to_recording(samples)
+        return to_recording(samples, with_ref_t=True)

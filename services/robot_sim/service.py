@@ -174,8 +174,12 @@ def state_fields(sim: Simulator, seq: int, stamp_s: float) -> dict[str, object]:
 
 
 def to_msg(rec: Recording | Trajectory) -> TrajectoryMsg:
+    """A recording as a message: positions, impedance flags, orientations (x, y, z, w) and,
+    for an execution's samples, ``ref_t``."""
     if isinstance(rec, Recording):
-        rec = Trajectory.from_arrays(rec.t, rec.y, rec.impedance)
+        rec = Trajectory.from_arrays(
+            rec.t, rec.y, rec.impedance, orientation=rec.orientation, ref_t=rec.ref_t
+        )
     return TrajectoryMsg.from_trajectory(rec)
 
 
@@ -486,17 +490,19 @@ class RobotSim:
         bound_duration(traj, req.speed_scale, "trajectory")
         mode = MODES[req.mode]
         eid = req.execution_id
+        quat = traj.orientation  # None: the tool pointing down
 
         def check() -> Start:  # checker thread
             try:
                 t, y = self.sim.check_trajectory(
-                    traj.t, traj.y, req.speed_scale, q_start=self._q_now
+                    traj.t, traj.y, req.speed_scale, q_start=self._q_now, orientation=quat
                 )
             except TrajectoryRejected as exc:
                 raise RequestError(f"trajectory rejected: {exc}", field="trajectory") from None
 
             def start() -> ExecuteReply | None:  # stepping thread
-                duration = self._start_motion(job, t, y, mode)
+                duration = self._start_motion(job, t, y, mode, orientation=quat,
+                                              clock_scale=req.speed_scale)  # fmt: skip
                 if duration is None:
                     return None
                 return ExecuteReply(execution_id=eid, result_key=keys.robot_execution(eid),
@@ -508,11 +514,21 @@ class RobotSim:
         return self._admit(job, req.preempt)
 
     def _start_motion(
-        self, job: Job, t: np.ndarray, y: np.ndarray, mode: Mode, hand_off: bool = False
+        self,
+        job: Job,
+        t: np.ndarray,
+        y: np.ndarray,
+        mode: Mode,
+        hand_off: bool = False,
+        *,
+        orientation: np.ndarray | None = None,
+        clock_scale: float = 1.0,
     ) -> float | None:
         """Start a checked motion (stepping thread): its duration, s, or None if it was
         cancelled meanwhile. The owner's token is checked again here: nothing starts that
-        its owner no longer wants. ``hand_off``: the simulated operator lets go first."""
+        its owner no longer wants. ``hand_off``: the simulated operator lets go first.
+        ``orientation``: the path's (as checked); ``clock_scale``: its speed scale (``t``
+        is divided by it already), for the executed samples' ``ref_t``."""
         assert job.motion_id is not None and job.owner is not None
         previous: Running | None = None
         lost: str | None = None
@@ -533,7 +549,8 @@ class RobotSim:
         if before != mode:
             self.sim.set_mode(mode)
         try:
-            ref = self.sim.execute(t, y, job.motion_id)
+            ref = self.sim.execute(t, y, job.motion_id, orientation=orientation,
+                                   clock_scale=clock_scale)  # fmt: skip
         except TrajectoryRejected as exc:  # planned from where the arm is now, and refused
             if before != mode:
                 self.sim.set_mode(before)

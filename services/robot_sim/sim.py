@@ -5,8 +5,9 @@
 - the model (:mod:`services.robot_sim.model`): the MJCF of the iiwa 14, marker and plate;
 - the control laws (:mod:`services.robot_sim.control`): position (computed torque on a
   differential IK), Cartesian impedance, free-drive, and the blend between them;
-- the motion (:mod:`services.robot_sim.motion`): the TCP reference, the approach to a
-  path's first point, stop and hand-over decelerations;
+- the motion (:mod:`services.robot_sim.motion`): the TCP reference (the full pose: a
+  path's orientation, unit quaternions scalar last ``(x, y, z, w)``, or the tool pointing
+  down), the approach to a path's first pose, stop and hand-over decelerations;
 - the recorder (:mod:`services.robot_sim.recorder`): the operator's recordings and each
   execution's samples;
 - the trajectory checks (here, for now): a path is refused before any motion if the arm
@@ -29,6 +30,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from lap_common.core.rotation import quat_to_matrix
 from lap_common.robot import kinematics
 from lap_common.robot.checks import MAX_EXECUTION_S as MAX_EXECUTION_S  # re-exported
 from lap_common.robot.checks import TrajectoryRejected as TrajectoryRejected  # re-exported
@@ -42,7 +44,7 @@ from services.robot_sim.control import (
     Mode,
 )
 from services.robot_sim.model import ModelSpec, mjcf
-from services.robot_sim.motion import APPROACH_DWELL_S, Reference, plan_approach
+from services.robot_sim.motion import APPROACH_DWELL_S, Reference, plan_pose_approach
 from services.robot_sim.recorder import MAX_RECORDING_S, Finished, Recorder, Recording
 
 __all__ = [
@@ -99,8 +101,9 @@ class Simulator:
         self.model = mujoco.MjModel.from_xml_string(mjcf(self.spec))
         self.data = mujoco.MjData(self.model)
         self.kin = mujoco.MjData(self.model)  # kinematics of the commanded joints
-        #: (t, y) check_trajectory returned last: execute() need not check them again
-        self._checked: tuple[np.ndarray, np.ndarray] | None = None
+        #: (t, y) check_trajectory returned last and the orientation it was given:
+        #: execute() need not check them again
+        self._checked: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self.dt = float(self.model.opt.timestep)
         site = mujoco.mjtObj.mjOBJ_SITE
         self.tcp_site = mujoco.mj_name2id(self.model, site, "tcp")
@@ -121,6 +124,8 @@ class Simulator:
         self._freedrive_stop: Reference | None = None
         self._pending_mode: Mode | None = None
         self.hold = np.zeros(3)
+        #: the orientation held while idle (3, 3): the tool frame's axes as columns
+        self.hold_R = TOOL_DOWN.copy()
         self.wrench_sources: list[WrenchSource] = []
         self._no_wrench: Wrench = (np.zeros(3), np.zeros(3))
         self.last_wrench: Wrench = self._no_wrench
@@ -131,6 +136,8 @@ class Simulator:
         self._quat = np.zeros(4)
         self._x_ref = np.zeros(3)
         self._v_ref = np.zeros(3)
+        self._R_ref = TOOL_DOWN.copy()
+        self._w_ref = np.zeros(3)
         self._zero3 = np.zeros(3)
         self._tcp_x = self.data.site_xpos[self.tcp_site]  # live view
         self._warnings = self.data.warning.number  # live view of MuJoCo's warning counters
@@ -163,6 +170,7 @@ class Simulator:
         self._freedrive_stop = None
         self._pending_mode = None
         self.hold = self.tcp_position()
+        self.hold_R = TOOL_DOWN.copy()
 
     def inverse_kinematics(
         self, target: np.ndarray, seed: np.ndarray, iterations: int = 300
@@ -301,6 +309,20 @@ class Simulator:
             return self.hold.copy(), np.zeros(3)
         return self.reference.point()
 
+    def reference_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The TCP reference now: position (3,) m, velocity (3,) m/s, orientation (3, 3)
+        (axes as columns), angular velocity (3,) rad/s (new arrays)."""
+        if self.reference is None:
+            return self.hold.copy(), np.zeros(3), self.hold_R.copy(), np.zeros(3)
+        return self.reference.pose()
+
+    def tcp_quaternion(self) -> np.ndarray:
+        """The TCP's orientation now, a unit quaternion scalar last (x, y, z, w) (new
+        array; :meth:`state_snapshot` writes MuJoCo's (w, x, y, z))."""
+        wxyz = np.empty(4)
+        mujoco.mju_mat2Quat(wxyz, self.controller.tcp.xmat)
+        return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]])
+
     # ---------------------------------------------------------- commands
 
     def set_mode(self, mode: Mode) -> Mode:
@@ -329,8 +351,8 @@ class Simulator:
             # start the joint targets where the arm is, and hold there when idle:
             # no pull back to where the arm was before it was pushed
             ctl.start_position()
-            if self.reference is None:
-                self.hold = self._kinematics(ctl.q_cmd)[0]
+            if self.reference is None:  # hold the pose the arm is in (turned or not)
+                self.hold, self.hold_R, _ = self._kinematics(ctl.q_cmd)
         elif mode == Mode.IMPEDANCE:
             ctl.start_impedance()
         else:
@@ -338,9 +360,21 @@ class Simulator:
         ctl.switch(mode)
 
     def execute(
-        self, t: np.ndarray, y: np.ndarray, execution_id: str, speed_scale: float = 1.0
+        self,
+        t: np.ndarray,
+        y: np.ndarray,
+        execution_id: str,
+        speed_scale: float = 1.0,
+        *,
+        orientation: np.ndarray | None = None,
+        clock_scale: float = 1.0,
     ) -> Reference:
         """Start following the TCP path ``y`` (n, 3) at times ``t`` (n,) / ``speed_scale``.
+
+        ``orientation`` (n, 4): the tool's orientation per sample (unit quaternions, scalar
+        last: x, y, z, w); None: the tool pointing down. ``clock_scale``: ``t`` already runs
+        this much faster than the trajectory's own clock (a caller that checked it with
+        its speed scale): the executed samples' ``ref_t`` are on that clock.
 
         The path is checked (:meth:`check_trajectory`) unless ``t, y`` are what it just
         returned (e.g. in a request handler's thread: the IK along the path takes up to
@@ -356,22 +390,32 @@ class Simulator:
         the problem; nothing changes then.
         """
         checked = self._checked
-        if not (checked is not None and checked[0] is t and checked[1] is y and speed_scale == 1):
-            t, y = self.check_trajectory(t, y, speed_scale)
+        if not (
+            checked is not None
+            and checked[0] is t
+            and checked[1] is y
+            and checked[2] is orientation
+            and speed_scale == 1
+        ):
+            t, y = self.check_trajectory(t, y, speed_scale, orientation=orientation)
         self._settle()
         running = self.reference
         if running is None:
-            here = self.tcp_position()
+            here, here_q = self.tcp_position(), self.tcp_quaternion()
         else:
             # where the stop will bring the reference, plus where the arm is off it now
             # (in impedance mode a hand may hold it centimetres away): the arm's rest point
-            rest = running.position_at(running.rest_s(self.dt, self.control.stop_time_s))
+            rest_s = running.rest_s(self.dt, self.control.stop_time_s)
+            rest = running.position_at(rest_s)
             here = rest + (self.tcp_position() - self.reference_point()[0])
-        check_approach(here, y[0], self.spec.pen.holder_length_m)  # microseconds
-        ta, ya, approach = plan_approach(here, t, y)
+            here_q = running.orientation_at(rest_s)
+        self._check_approach(here, y[0], orientation)  # microseconds
+        ta, ya, approach, quat = plan_pose_approach(here, here_q, t, y, orientation)
         # the speed is in t already (check_trajectory divided by it): the rate is 1
-        ref = Reference(ta, ya, execution_id, 1.0, approach)
+        ref = Reference(ta, ya, execution_id, 1.0, approach, orientation=quat,
+                        clock_scale=speed_scale * clock_scale)  # fmt: skip
         ref.path = (t, y)
+        ref.path_orientation = orientation
         ref.rate = self._target_rate(ref)
         self._pending_mode = None  # the latest command wins over a pending free-drive
         self._freedrive_stop = None
@@ -385,6 +429,14 @@ class Simulator:
             running.message = f"pre-empted by {execution_id}"
         self._pending = ref
         return ref
+
+    def _check_approach(
+        self, here: np.ndarray, first: np.ndarray, orientation: np.ndarray | None
+    ) -> None:
+        """:func:`check_approach` from the tool (its axis now) to a path's first pose."""
+        first_axis = None if orientation is None else quat_to_matrix(orientation[0])[:, 2]
+        check_approach(here, first, self.spec.pen.holder_length_m,
+                       self.controller.tcp.z_axis.copy(), first_axis)  # fmt: skip
 
     def start_recording(self) -> None:
         """Record the TCP (at 1 kHz / ``record_every``) until :meth:`stop_recording`, at
@@ -436,7 +488,7 @@ class Simulator:
         ctl.steps += 1
         ref = self.reference
         if ref is None:
-            x_ref, v_ref = self.hold, self._zero3
+            x_ref, v_ref, R_ref, w_ref = self.hold, self._zero3, self.hold_R, self._zero3
         else:
             c = ctl.control
             if ref.stopping:
@@ -446,9 +498,9 @@ class Simulator:
                 if ctl.mode == Mode.IMPEDANCE:
                     target *= c.impedance_speed
             ref.advance(self.dt, target, c.stop_time_s, c.rate_time_constant_s)
-            x_ref, v_ref = self._x_ref, self._v_ref
-            ref.point_into(x_ref, v_ref)
-        ctl.torque(x_ref, v_ref)  # into d.ctrl
+            x_ref, v_ref, R_ref, w_ref = self._x_ref, self._v_ref, self._R_ref, self._w_ref
+            ref.pose_into(x_ref, v_ref, R_ref, w_ref)
+        ctl.torque(x_ref, v_ref, R_ref, w_ref)  # into d.ctrl
         if self.wrench_sources:
             self._apply_wrench()
         elif self._applied:
@@ -490,12 +542,20 @@ class Simulator:
         if _any(self._fatal):
             self._raise_physics_error()
         ref = self.reference
-        self.recorder.sample(
-            float(self.data.time),
-            self._tcp_x,
-            self.controller.mode == Mode.IMPEDANCE,
-            ref is not None and ref.s >= ref.approach_s,
-        )
+        executing = ref is not None and ref.s >= ref.approach_s
+        rec = self.recorder
+        if executing or rec.recording:
+            quat = self._quat  # (w, x, y, z) -> (x, y, z, w)
+            mujoco.mju_mat2Quat(quat, self.controller.tcp.xmat)
+            w, qx, qy, qz = quat.tolist()
+            rec.sample(
+                float(self.data.time),
+                self._tcp_x,
+                [qx, qy, qz, w],
+                self.controller.mode == Mode.IMPEDANCE,
+                executing,
+                ref.ref_t if executing and ref is not None else -1.0,
+            )
         if ref is not None and (ref.s >= ref.duration_s or (ref.stopping and ref.rate <= 0.0)):
             self._settle()
 
@@ -528,6 +588,7 @@ class Simulator:
                 )
             self._end(ref, "stopped", message, self.recorder.take_executed())
         self.hold = ref.position_at(ref.s)
+        self.hold_R = quat_to_matrix(ref.orientation_at(ref.s))
         self.reference = None
         if ref is self._freedrive_stop:
             self._freedrive_stop = None
@@ -540,12 +601,14 @@ class Simulator:
         here = self.tcp_position()
         t, y = nxt.path
         try:
-            check_approach(here, y[0], self.spec.pen.holder_length_m)
+            self._check_approach(here, y[0], nxt.path_orientation)
         except TrajectoryRejected as exc:
             self._end(nxt, "failed", f"cannot start from where the arm came to rest: {exc}")
             return
-        ta, ya, approach = plan_approach(here, t, y)
-        nxt.replan(ta, ya, approach)
+        ta, ya, approach, quat = plan_pose_approach(
+            here, self.tcp_quaternion(), t, y, nxt.path_orientation
+        )
+        nxt.replan(ta, ya, approach, quat)
         nxt.rate = self._target_rate(nxt)
         self.reference = nxt
 
@@ -558,7 +621,8 @@ class Simulator:
         self, ref: Reference, status: str, message: str, executed: Recording | None = None
     ) -> None:
         if executed is None:
-            executed = Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool))
+            executed = Recording(np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=bool),
+                                 np.zeros((0, 4)), np.zeros(0))  # fmt: skip
         self.finished.append(Finished(ref.execution_id, status, executed, message))
 
     def check_trajectory(
@@ -569,8 +633,13 @@ class Simulator:
         q_start: np.ndarray | None = None,
         *,
         approach: bool = True,
+        orientation: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Validate a TCP path; returns (t from 0, y). Raises :class:`TrajectoryRejected`.
+
+        ``orientation`` (n, 4): a full-pose path's orientations (unit quaternions, scalar
+        last: x, y, z, w), checked with it (workspace, IK, joint ranges and speeds); None:
+        the tool pointing down.
 
         The robot layer's :func:`lap_common.robot.checks.check_path` with this robot's
         tool, posture and velocity margin: the workspace, the duration (at most
@@ -590,6 +659,7 @@ class Simulator:
             holder_length_m=self.spec.pen.holder_length_m,
             posture=self.posture,
             velocity_margin=self.control.velocity_margin,
+            orientation=orientation,
         )
-        self._checked = (checked.t, checked.y)
+        self._checked = (checked.t, checked.y, orientation)
         return checked.t, checked.y

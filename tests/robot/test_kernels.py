@@ -56,11 +56,11 @@ def _coefficients(dt: float = 1e-3) -> np.ndarray:
     return C
 
 
-def _ik_numpy(J, x_cmd, R_cmd, x_ref, v_ref, S, C, gain, limit, joint_range, damping):  # type: ignore[no-untyped-def]
+def _ik_numpy(J, x_cmd, R_cmd, x_ref, v_ref, S, C, gain, limit, joint_range, damping, R_ref, w_ref):  # type: ignore[no-untyped-def]
     """The differential IK step as the formulas read (numpy, allocating)."""
     S = S.copy()
-    e = orientation_error(R_cmd[None], TOOL_DOWN)[0]
-    v = np.concatenate([v_ref + gain * (x_ref - x_cmd), gain * e])
+    e = orientation_error(R_cmd[None], R_ref)[0]
+    v = np.concatenate([v_ref + gain * (x_ref - x_cmd), w_ref + gain * e])
     n = C[k.C_NULL] @ S
     y = np.linalg.solve(J @ J.T + damping * np.eye(6), v - J @ n)
     dq = J.T @ y + n
@@ -89,10 +89,13 @@ def test_the_ik_step_is_the_damped_least_squares_formula(case: str) -> None:
         S[k.Q, 3] = joint_range[3]  # moving on would cross the margin
         v_ref = J[:3, 3] * 50.0 * np.sign(joint_range[3])
     C = _coefficients()
-    want = _ik_numpy(J, x_cmd, R_cmd, x_ref, v_ref, S, C, gain, limit, joint_range, 1e-4)
+    # a full-pose reference: tilted from the tool down, turning
+    R_ref, w_ref = _rot(rng.normal(size=3), 0.3) @ TOOL_DOWN, rng.normal(size=3) * 0.2
+    want = _ik_numpy(J, x_cmd, R_cmd, x_ref, v_ref, S, C, gain, limit, joint_range, 1e-4,
+                     R_ref, w_ref)  # fmt: skip
     got = S.copy()
-    k.ik_step(np.hstack([J, np.zeros((6, 1))]), x_cmd, R_cmd.ravel(), TOOL_DOWN, x_ref, v_ref,
-              got, C, gain, 1.0 / limit, joint_range, 1e-4)  # fmt: skip
+    k.ik_step(np.hstack([J, np.zeros((6, 1))]), x_cmd, R_cmd.ravel(), R_ref, x_ref, v_ref,
+              w_ref, got, C, gain, 1.0 / limit, joint_range, 1e-4)  # fmt: skip
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     assert (np.abs(got[k.DQ]) <= limit * (1 + 1e-12)).all()
     assert (np.abs(got[k.Q]) <= joint_range).all()
@@ -131,3 +134,18 @@ def test_without_a_writable_cache_the_kernels_are_still_compiled(
     with pytest.raises(RuntimeError, match="no locator"):
         numba.njit(cache=True)(twice)  # what the fallback is for
     assert k.compiled(twice)(2.5) == 5.0
+
+
+def test_slerp_into_is_the_quaternion_exponential_and_product() -> None:
+    from lap_common.core.rotation import quat_exp, quat_multiply, quat_to_matrix
+
+    rng = np.random.default_rng(7)
+    q0 = rng.normal(size=4)
+    q0 /= np.linalg.norm(q0)
+    omega = rng.normal(size=3)
+    R, w = np.empty((3, 3)), np.empty(3)
+    for tau in (0.0, 1e-10, 0.01, 0.7):
+        k.slerp_into(q0, omega, tau, 0.5, R, w)
+        want = quat_to_matrix(quat_multiply(quat_exp(omega * tau), q0))
+        np.testing.assert_allclose(R, want, atol=1e-12)
+        np.testing.assert_allclose(w, 0.5 * omega, atol=0)
