@@ -505,7 +505,9 @@ class OperatorScript(Message):
     ``teach``: pull the tool along ``path`` starting ``start_in_s`` from now (robot
     time), e.g. in free-drive while a demonstration is recorded. ``correct``: while
     the robot is in impedance mode, push toward ``path`` at the executing
-    trajectory's progress (``path`` on that trajectory's clock). ``place``: put the tool
+    trajectory's progress (``path`` on that trajectory's clock). A ``path`` with
+    orientation is a full pose: the hand also turns the tool toward it (twisting
+    with at most ``max_torque_nm``); without, it keeps the pen upright. ``place``: put the tool
     at ``path``'s first point (robot-sim moves there in position mode, as a hand guiding
     the arm would; the result is published as an execution ``script_id``). ``cancel``:
     let go.
@@ -517,6 +519,9 @@ class OperatorScript(Message):
     start_in_s: float = Field(default=1.5, ge=0.0, le=60.0, description="teach: lead time, s")
     seed: int = Field(default=0, ge=0, description="the tremor's seed")
     max_force_n: float = Field(default=40.0, gt=0.0, le=200.0)
+    max_torque_nm: float = Field(
+        default=8.0, gt=0.0, le=20.0, description="the most the hand twists the tool with, N·m"
+    )
     delay_s: float = Field(default=0.15, ge=0.0, le=1.0, description="reaction time, s")
 
     @model_validator(mode="after")

@@ -15,7 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
+from services.robot_sim.operator import (
+    OperatorConfig,
+    SimulatedOperator,
+    orientation_target,
+    path_target,
+)
 from services.robot_sim.sim import Mode, Recording, Simulator
 
 #: A correcting hand remembers at least this many of the progress samples it saw.
@@ -25,13 +30,23 @@ PRE_ROLL_S = 1.5
 
 
 def teach(
-    sim: Simulator, t: np.ndarray, y: np.ndarray, operator: OperatorConfig | None = None
+    sim: Simulator,
+    t: np.ndarray,
+    y: np.ndarray,
+    operator: OperatorConfig | None = None,
+    orientation: np.ndarray | None = None,
 ) -> Recording:
-    """Free-drive demonstration of the path ``y`` (n, 3) m at times ``t`` (n,) s."""
+    """Free-drive demonstration of the path ``y`` (n, 3) m at times ``t`` (n,) s; with
+    ``orientation`` (n, 4) (x, y, z, w) the hand also turns the tool along it."""
     sim.set_mode(Mode.FREEDRIVE)
     t0 = sim.time + PRE_ROLL_S
     hand = SimulatedOperator(
-        path_target(t, y, t0), sim.time, t0 + float(t[-1]) + 0.5, operator or OperatorConfig()
+        path_target(t, y, t0),
+        sim.time,
+        t0 + float(t[-1]) + 0.5,
+        operator or OperatorConfig(),
+        None if orientation is None else orientation_target(t, orientation, t0),
+        sim.controller.tcp.R,
     )
     sim.wrench_sources.append(hand.wrench)
     try:
@@ -49,8 +64,9 @@ def teach(
 class CorrectingHand:
     """A person who corrects an execution: pushes while the robot is in impedance mode.
 
-    ``wanted`` maps the executing trajectory's progress (path time, s) to the
-    point the person wants the pen at; what they see and act on is delayed
+    ``wanted`` maps the executing trajectory's progress (the time on its own clock,
+    s: ``ref_t``) to the point the person wants the pen at (and ``wanted_R`` to the
+    orientation (3, 3), if they turn it too); what they see and act on is delayed
     by the reaction time. They engage when the robot enters impedance mode
     and let go (smoothly) when it leaves it. Use as a wrench source.
     """
@@ -60,9 +76,11 @@ class CorrectingHand:
         sim: Simulator,
         wanted: Callable[[float], np.ndarray],
         operator: OperatorConfig | None = None,
+        wanted_R: Callable[[float], np.ndarray | None] | None = None,
     ) -> None:
         self.sim = sim
         self.wanted = wanted
+        self.wanted_R = wanted_R
         self.config = operator or OperatorConfig()
         self.hand: SimulatedOperator | None = None
         self.reach: list[float] = []
@@ -70,12 +88,21 @@ class CorrectingHand:
         self._seen_s: list[float] = []
 
     def progress(self) -> float | None:
+        """The executing trajectory's time on its own clock, s (None when idle)."""
         ref = self.sim.reference
-        return None if ref is None else ref.s - ref.approach_s
+        return None if ref is None else ref.ref_t
 
     def _intention(self, at: float) -> np.ndarray:
         """What the person wants at robot time ``at``: the progress they saw then
         (interpolated; O(log n) per step, a control-rate callback must stay cheap)."""
+        return self.wanted(self._seen(at))
+
+    def _intended_turn(self, at: float) -> np.ndarray | None:
+        """The orientation the person wants at robot time ``at`` (as :meth:`_intention`)."""
+        return None if self.wanted_R is None else self.wanted_R(self._seen(at))
+
+    def _seen(self, at: float) -> float:
+        """The progress the person saw at robot time ``at``."""
         ts, ss = self._seen_t, self._seen_s
         i = bisect.bisect_right(ts, at)
         if i == 0:
@@ -84,7 +111,7 @@ class CorrectingHand:
             s = ss[i - 1]
         else:
             s = ss[i - 1] + (ss[i] - ss[i - 1]) * (at - ts[i - 1]) / (ts[i] - ts[i - 1])
-        return self.wanted(s)
+        return s
 
     def _saw(self, t: float, s: float) -> None:
         """Remember the progress seen at ``t``; only the last seconds (the reaction time is
@@ -102,7 +129,14 @@ class CorrectingHand:
             self._saw(t, s)
         impedance = self.sim.mode == Mode.IMPEDANCE and s is not None
         if impedance and (self.hand is None or self.hand.t_end < t):
-            self.hand = SimulatedOperator(self._intention, t, np.inf, self.config)
+            self.hand = SimulatedOperator(
+                self._intention,
+                t,
+                np.inf,
+                self.config,
+                None if self.wanted_R is None else self._intended_turn,
+                self.sim.controller.tcp.R,
+            )
         elif not impedance and self.hand is not None and self.hand.t_end == np.inf:
             self.hand.t_end = t + self.config.onset_s  # let go smoothly
         if self.hand is None or not self._seen_t:
@@ -133,15 +167,18 @@ def correct(
     segment: tuple[float, float],
     operator: OperatorConfig | None = None,
     execution_id: str = "correction",
+    orientation: np.ndarray | None = None,
+    wanted_R: Callable[[float], np.ndarray | None] | None = None,
 ) -> CorrectionRun:
     """Execute ``y`` at ``t``; correct it over ``segment`` (path time, s) toward ``wanted(s)``.
 
     ``wanted`` maps the path time of the robot's reference to the point the
-    operator wants the pen at; the operator pushes between the two mode
-    switches (with its own reaction time and onset).
+    operator wants the pen at (``wanted_R`` to the orientation, (3, 3), if they turn
+    the tool too); the operator pushes between the two mode switches (with its own
+    reaction time and onset). ``orientation`` (n, 4): the path's (x, y, z, w).
     """
-    ref = sim.execute(t, y, execution_id)
-    hand = CorrectingHand(sim, wanted, operator)
+    ref = sim.execute(t, y, execution_id, orientation=orientation)
+    hand = CorrectingHand(sim, wanted, operator, wanted_R)
     sim.wrench_sources.append(hand)
     try:
         while not sim.finished:

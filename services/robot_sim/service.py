@@ -66,7 +66,12 @@ from lap_common.bus.runtime import RequestError, Service
 from lap_common.core.trajectory import Trajectory
 from lap_common.robot.checks import TrajectoryRejected
 from lap_common.robot.iiwa14 import MAX_EXECUTION_S
-from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
+from services.robot_sim.operator import (
+    OperatorConfig,
+    SimulatedOperator,
+    orientation_target,
+    path_target,
+)
 from services.robot_sim.scenarios import CorrectingHand
 from services.robot_sim.sim import Mode, Recording, Simulator, WrenchSource
 
@@ -614,7 +619,8 @@ class RobotSim:
         is refused while any motion is accepted. ``correct`` pushes only while the robot
         is in impedance mode, which the motion's owner chooses; ``cancel`` (let go) is
         always allowed."""
-        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed,
+                                max_torque_nm=req.max_torque_nm)  # fmt: skip
         if req.kind == "cancel" or req.path is None:
 
             def let_go() -> OperatorScriptReply:
@@ -633,7 +639,8 @@ class RobotSim:
 
         def check() -> Start:  # checker thread: the hand takes the arm along it
             try:
-                self.sim.check_trajectory(path.t, path.y, q_start=self._q_now, approach=False)
+                self.sim.check_trajectory(path.t, path.y, q_start=self._q_now, approach=False,
+                                          orientation=path.orientation)  # fmt: skip
             except TrajectoryRejected as exc:
                 raise RequestError(f"path rejected: {exc}", field="path") from None
             return install
@@ -650,16 +657,19 @@ class RobotSim:
                     return None
             self._release_hand()
             now = self.sim.time
+            quat, frame = path.orientation, self.sim.controller.tcp.R
             if req.kind == "teach":
                 t0 = now + req.start_in_s
                 end = t0 + path.duration_s
+                turn = None if quat is None else orientation_target(path.t, quat, t0)
                 hand: WrenchSource = SimulatedOperator(
-                    path_target(path.t, path.y, t0), now, end + config.onset_s, config
+                    path_target(path.t, path.y, t0), now, end + config.onset_s, config, turn, frame
                 ).wrench
                 out = OperatorScriptReply(script_id=req.script_id, starts_at_s=t0, ends_at_s=end)
             else:
                 target = path_target(path.t, path.y)
-                hand = CorrectingHand(self.sim, lambda s: target(s), config)  # type: ignore[arg-type, return-value]
+                turn = None if quat is None else orientation_target(path.t, quat)
+                hand = CorrectingHand(self.sim, lambda s: target(s), config, turn)  # type: ignore[arg-type, return-value]
                 out = OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
             self._script = hand
             self.sim.wrench_sources.append(hand)
@@ -675,16 +685,20 @@ class RobotSim:
         ``script_id`` of owner :data:`OPERATOR_OWNER`."""
         hold_t = np.linspace(0.0, 0.5, 26)
         hold_y = np.repeat(path.y[:1], hold_t.size, axis=0)
+        quat = path.orientation
+        hold_q = None if quat is None else np.repeat(quat[:1], hold_t.size, axis=0)
 
         def check() -> Start:  # checker thread
             try:
-                t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=self._q_now)
+                t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=self._q_now,
+                                                 orientation=hold_q)  # fmt: skip
             except TrajectoryRejected as exc:
                 raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
 
             def start() -> OperatorScriptReply | None:  # stepping thread
                 now = self.sim.time
-                duration = self._start_motion(job, t, y, Mode.POSITION, hand_off=True)
+                duration = self._start_motion(job, t, y, Mode.POSITION, hand_off=True,
+                                              orientation=hold_q)  # fmt: skip
                 if duration is None:
                     return None
                 return OperatorScriptReply(script_id=script_id, starts_at_s=now,
