@@ -101,8 +101,12 @@ class Reference:
         rel *= np.where(rel[:, 3:4] < 0.0, -1.0, 1.0)  # the short way round
         self._omega = np.ascontiguousarray(quat_log(rel) / dt[:, None])  # (n - 1, 3)
         #: the tool turns somewhere on the path (else its orientation is the first's)
-        self.turns = bool(np.any(self._omega))
-        self._R0 = quat_to_matrix(quat[0])
+        turning = np.flatnonzero(np.any(self._omega != 0.0, axis=1))
+        self.turns = bool(turning.size)
+        # from this segment on the tool turns no more (a position path after its approach)
+        self._still_from = int(turning[-1]) + 1 if turning.size else 0
+        self._R_still = quat_to_matrix(quat[self._still_from])
+        self._w_still = np.zeros(3)
 
     def replan(
         self,
@@ -180,8 +184,8 @@ class Reference:
         """Reference position (3,) m, velocity (3,) m/s, orientation (3, 3) (axes as
         columns) and angular velocity (3,) rad/s now (new arrays)."""
         pos, vel, R, w = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3)
-        self.pose_into(pos, vel, R, w)
-        return pos, vel, R, w
+        R_now, w_now = self.pose_into(pos, vel, R, w)
+        return pos, vel, R_now.copy(), w_now.copy()
 
     def point_into(self, pos: np.ndarray, vel: np.ndarray) -> None:
         """:meth:`point` into the buffers ``pos``, ``vel`` (3,): the 1 kHz path."""
@@ -195,18 +199,21 @@ class Reference:
         else:
             np.multiply(slope, self.rate, out=vel)
 
-    def pose_into(self, pos: np.ndarray, vel: np.ndarray, R: np.ndarray, w: np.ndarray) -> None:
-        """:meth:`pose` into buffers: the 1 kHz path (a path whose tool never turns costs
-        one copy more than :meth:`point_into`)."""
+    def pose_into(
+        self, pos: np.ndarray, vel: np.ndarray, R: np.ndarray, w: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pose` into buffers: the 1 kHz path. Returns the orientation (3, 3) and
+        angular velocity (3,) to use: ``R`` and ``w`` filled, or (where the tool turns no
+        more, e.g. a position path after its approach) constant arrays of the reference,
+        not to be written to: such a step costs nothing over :meth:`point_into`."""
         self.point_into(pos, vel)  # (leaves the cursor on the segment of s)
-        if not self.turns:
-            R[:] = self._R0
-            w[:] = 0.0
-            return
-        s = self.s if self.s < self._duration else self._duration
         i = self._i
+        if i >= self._still_from:
+            return self._R_still, self._w_still
+        s = self.s if self.s < self._duration else self._duration
         rate = 0.0 if s >= self._duration else self.rate
         kernels.slerp_into(self._quat[i], self._omega[i], s - self._tl[i], rate, R, w)
+        return R, w
 
     def advance(self, dt: float, target_rate: float, stop_time_s: float, lag_s: float) -> None:
         """One step of ``dt`` s: the rate toward ``target_rate`` with the time constant

@@ -224,8 +224,7 @@ def orientation_target(t: np.ndarray, orientation: np.ndarray, t0: float = 0.0) 
 
     def target(time: float) -> np.ndarray | None:
         ref.s = min(max(time - t0, 0.0), ref.duration_s)
-        R = np.empty((3, 3))
-        ref.pose_into(pos, vel, R, w)
-        return R
+        R, _ = ref.pose_into(pos, vel, np.empty((3, 3)), w)
+        return R.copy()
 
     return target

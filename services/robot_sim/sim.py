@@ -498,8 +498,8 @@ class Simulator:
                 if ctl.mode == Mode.IMPEDANCE:
                     target *= c.impedance_speed
             ref.advance(self.dt, target, c.stop_time_s, c.rate_time_constant_s)
-            x_ref, v_ref, R_ref, w_ref = self._x_ref, self._v_ref, self._R_ref, self._w_ref
-            ref.pose_into(x_ref, v_ref, R_ref, w_ref)
+            x_ref, v_ref = self._x_ref, self._v_ref
+            R_ref, w_ref = ref.pose_into(x_ref, v_ref, self._R_ref, self._w_ref)
         ctl.torque(x_ref, v_ref, R_ref, w_ref)  # into d.ctrl
         if self.wrench_sources:
             self._apply_wrench()

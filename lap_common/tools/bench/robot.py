@@ -9,6 +9,15 @@ tracking_rms_mm
     TCP against the reference on the paper's eight (20 s) in position mode.
 pen_contact_fraction
     samples of that run with the marker drawing on the plate.
+orientation_rms_deg
+    the tool's orientation against the reference's on the full-pose eight (20 s, the pen
+    tilted 20° on the lower loop and yawed ±15°: ``eight_demo(tilt=TiltSpec())``) in
+    position mode, degrees (``orientation_max_deg`` its largest; ``pose_tracking_rms_mm``
+    the position on the same run).
+rotational_reach_deg
+    how far a torque of :data:`REACH_TORQUE_NM` turns the tool in impedance mode at the
+    default rotational stiffness (a hold in the air, after 1.5 s), degrees;
+    ``rotational_reach_expected_deg`` is torque / stiffness.
 operator_reach_fraction
     median fraction of the way from the reference to its target that the
     simulated operator (at most 40 N) gets the TCP in impedance mode, over a
@@ -37,7 +46,14 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import request
 from lap_common.bus.zenoh_config import client_config
-from lap_common.core.examples import CorrectionSpec, EightSpec, eight_correction, eight_demo
+from lap_common.core.examples import (
+    CorrectionSpec,
+    EightSpec,
+    TiltSpec,
+    eight_correction,
+    eight_demo,
+)
+from lap_common.core.rotation import geodesic_deg, matrix_to_quat
 from lap_common.robot.checks import check_path
 from lap_common.robot.iiwa14 import HOME_POSTURE
 from lap_common.robot.kinematics import inverse_kinematics
@@ -46,6 +62,8 @@ from services.robot_sim.scenarios import correct
 from services.robot_sim.sim import Mode, Simulator
 
 EIGHT = EightSpec(duration_s=20.0)
+#: rotational_reach_deg: the torque the hand twists the tool with, N·m (about x)
+REACH_TORQUE_NM = 2.0
 
 
 def tracking_and_contact() -> dict[str, float]:
@@ -62,6 +80,44 @@ def tracking_and_contact() -> dict[str, float]:
         "tracking_rms_mm": float(np.sqrt(np.mean(np.square(err)))) * 1000.0,
         "tracking_max_mm": float(np.max(err)) * 1000.0,
         "pen_contact_fraction": float(np.mean(drawing)),
+    }
+
+
+def pose_tracking() -> dict[str, float]:
+    """Position mode on the full-pose eight: orientation (degrees) and position errors."""
+    sim = Simulator()
+    demo = eight_demo(EIGHT, tilt=TiltSpec())
+    ref = sim.execute(demo.t, demo.y, "bench-pose", orientation=demo.orientation)
+    rot, pos = [], []
+    while not sim.finished:
+        sim.step(2)
+        if ref.s > ref.approach_s:
+            x, _, R, _ = sim.reference_pose()
+            q = sim.tcp_quaternion()[None]
+            rot.append(float(geodesic_deg(q, matrix_to_quat(R)[None])[0]))
+            pos.append(float(np.linalg.norm(sim.tcp_position() - x)))
+    return {
+        "orientation_rms_deg": float(np.sqrt(np.mean(np.square(rot)))),
+        "orientation_max_deg": float(np.max(rot)),
+        "pose_tracking_rms_mm": float(np.sqrt(np.mean(np.square(pos)))) * 1000.0,
+    }
+
+
+def rotational_reach() -> dict[str, float]:
+    """How far :data:`REACH_TORQUE_NM` about x turns the tool in impedance mode, degrees."""
+    sim = Simulator(start_tcp=np.array([0.55, 0.0, 0.16]))
+    sim.set_mode(Mode.IMPEDANCE)
+    sim.step(300)
+    q0 = sim.tcp_quaternion()[None]
+    torque = np.array([REACH_TORQUE_NM, 0.0, 0.0])
+    sim.wrench_sources.append(lambda *_: (np.zeros(3), torque))
+    sim.step(1500)
+    turned = float(geodesic_deg(sim.tcp_quaternion()[None], q0)[0])
+    return {
+        "rotational_reach_deg": turned,
+        "rotational_reach_expected_deg": float(
+            np.degrees(REACH_TORQUE_NM / sim.control.rot_stiffness_nm_rad)
+        ),
     }
 
 
@@ -170,13 +226,17 @@ def run(quick: bool = False) -> dict[str, Any]:
     out["rtf_unpaced_runs"] = rates
     out["states_received"] = float(np.median([r["states_received"] for r in runs]))
     out.update(tracking_and_contact())
+    out.update(pose_tracking())
     out["operator_reach_fraction"] = operator_reach()
+    out.update(rotational_reach())
     out["mode_switch_jump_mm"] = switch_jump()
     out["check_ms_20s"] = check_ms_20s()
     out["goals"] = {
         "rtf_unpaced": ">= 20",
         "tracking_rms_mm": "<= 0.5",
         "pen_contact_fraction": ">= 0.99",
+        "orientation_rms_deg": "<= 0.1",
+        "rotational_reach_deg": "τ/K ± 10%",
         "operator_reach_fraction": ">= 0.9",
         "mode_switch_jump_mm": "<= 1",
         "check_ms_20s": "<= 100",
@@ -196,6 +256,18 @@ def format_table(result: dict[str, Any]) -> str:
         ),
         ("tracking_rms_mm", f"{r['tracking_rms_mm']:.3f}", f"max {r['tracking_max_mm']:.3f} mm"),
         ("pen_contact_fraction", f"{r['pen_contact_fraction']:.4f}", "marker drawing on the plate"),
+        (
+            "orientation_rms_deg",
+            f"{r['orientation_rms_deg']:.4f}",
+            f"tilted eight 20 s; max {r['orientation_max_deg']:.3f}°, position "
+            f"{r['pose_tracking_rms_mm']:.3f} mm RMS",
+        ),
+        (
+            "rotational_reach_deg",
+            f"{r['rotational_reach_deg']:.2f}",
+            f"impedance, {REACH_TORQUE_NM:g} N·m; torque / stiffness "
+            f"{r['rotational_reach_expected_deg']:.2f}°",
+        ),
         (
             "operator_reach_fraction",
             f"{r['operator_reach_fraction']:.3f}",
