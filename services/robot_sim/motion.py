@@ -172,7 +172,8 @@ class Reference:
         i = self._segment(s)
         turn = quat_exp(self._omega[i] * (s - self._tl[i]))
         out: np.ndarray = quat_multiply(turn, self._quat[i])
-        return out / np.linalg.norm(out)
+        out /= float(np.linalg.norm(out))
+        return out
 
     def point(self) -> tuple[np.ndarray, np.ndarray]:
         """Reference position (3,) m and velocity (3,) m/s now (new arrays)."""
