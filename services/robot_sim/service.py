@@ -66,7 +66,12 @@ from lap_common.bus.runtime import RequestError, Service
 from lap_common.core.trajectory import Trajectory
 from lap_common.robot.checks import TrajectoryRejected
 from lap_common.robot.iiwa14 import MAX_EXECUTION_S
-from services.robot_sim.operator import OperatorConfig, SimulatedOperator, path_target
+from services.robot_sim.operator import (
+    OperatorConfig,
+    SimulatedOperator,
+    orientation_target,
+    path_target,
+)
 from services.robot_sim.scenarios import CorrectingHand
 from services.robot_sim.sim import Mode, Recording, Simulator, WrenchSource
 
@@ -174,8 +179,12 @@ def state_fields(sim: Simulator, seq: int, stamp_s: float) -> dict[str, object]:
 
 
 def to_msg(rec: Recording | Trajectory) -> TrajectoryMsg:
+    """A recording as a message: positions, impedance flags, orientations (x, y, z, w) and,
+    for an execution's samples, ``ref_t``."""
     if isinstance(rec, Recording):
-        rec = Trajectory.from_arrays(rec.t, rec.y, rec.impedance)
+        rec = Trajectory.from_arrays(
+            rec.t, rec.y, rec.impedance, orientation=rec.orientation, ref_t=rec.ref_t
+        )
     return TrajectoryMsg.from_trajectory(rec)
 
 
@@ -486,17 +495,19 @@ class RobotSim:
         bound_duration(traj, req.speed_scale, "trajectory")
         mode = MODES[req.mode]
         eid = req.execution_id
+        quat = traj.orientation  # None: the tool pointing down
 
         def check() -> Start:  # checker thread
             try:
                 t, y = self.sim.check_trajectory(
-                    traj.t, traj.y, req.speed_scale, q_start=self._q_now
+                    traj.t, traj.y, req.speed_scale, q_start=self._q_now, orientation=quat
                 )
             except TrajectoryRejected as exc:
                 raise RequestError(f"trajectory rejected: {exc}", field="trajectory") from None
 
             def start() -> ExecuteReply | None:  # stepping thread
-                duration = self._start_motion(job, t, y, mode)
+                duration = self._start_motion(job, t, y, mode, orientation=quat,
+                                              clock_scale=req.speed_scale)  # fmt: skip
                 if duration is None:
                     return None
                 return ExecuteReply(execution_id=eid, result_key=keys.robot_execution(eid),
@@ -508,11 +519,21 @@ class RobotSim:
         return self._admit(job, req.preempt)
 
     def _start_motion(
-        self, job: Job, t: np.ndarray, y: np.ndarray, mode: Mode, hand_off: bool = False
+        self,
+        job: Job,
+        t: np.ndarray,
+        y: np.ndarray,
+        mode: Mode,
+        hand_off: bool = False,
+        *,
+        orientation: np.ndarray | None = None,
+        clock_scale: float = 1.0,
     ) -> float | None:
         """Start a checked motion (stepping thread): its duration, s, or None if it was
         cancelled meanwhile. The owner's token is checked again here: nothing starts that
-        its owner no longer wants. ``hand_off``: the simulated operator lets go first."""
+        its owner no longer wants. ``hand_off``: the simulated operator lets go first.
+        ``orientation``: the path's (as checked); ``clock_scale``: its speed scale (``t``
+        is divided by it already), for the executed samples' ``ref_t``."""
         assert job.motion_id is not None and job.owner is not None
         previous: Running | None = None
         lost: str | None = None
@@ -533,7 +554,8 @@ class RobotSim:
         if before != mode:
             self.sim.set_mode(mode)
         try:
-            ref = self.sim.execute(t, y, job.motion_id)
+            ref = self.sim.execute(t, y, job.motion_id, orientation=orientation,
+                                   clock_scale=clock_scale)  # fmt: skip
         except TrajectoryRejected as exc:  # planned from where the arm is now, and refused
             if before != mode:
                 self.sim.set_mode(before)
@@ -597,7 +619,8 @@ class RobotSim:
         is refused while any motion is accepted. ``correct`` pushes only while the robot
         is in impedance mode, which the motion's owner chooses; ``cancel`` (let go) is
         always allowed."""
-        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed)
+        config = OperatorConfig(max_force_n=req.max_force_n, delay_s=req.delay_s, seed=req.seed,
+                                max_torque_nm=req.max_torque_nm)  # fmt: skip
         if req.kind == "cancel" or req.path is None:
 
             def let_go() -> OperatorScriptReply:
@@ -616,7 +639,8 @@ class RobotSim:
 
         def check() -> Start:  # checker thread: the hand takes the arm along it
             try:
-                self.sim.check_trajectory(path.t, path.y, q_start=self._q_now, approach=False)
+                self.sim.check_trajectory(path.t, path.y, q_start=self._q_now, approach=False,
+                                          orientation=path.orientation)  # fmt: skip
             except TrajectoryRejected as exc:
                 raise RequestError(f"path rejected: {exc}", field="path") from None
             return install
@@ -633,16 +657,19 @@ class RobotSim:
                     return None
             self._release_hand()
             now = self.sim.time
+            quat, frame = path.orientation, self.sim.controller.tcp.R
             if req.kind == "teach":
                 t0 = now + req.start_in_s
                 end = t0 + path.duration_s
+                turn = None if quat is None else orientation_target(path.t, quat, t0)
                 hand: WrenchSource = SimulatedOperator(
-                    path_target(path.t, path.y, t0), now, end + config.onset_s, config
+                    path_target(path.t, path.y, t0), now, end + config.onset_s, config, turn, frame
                 ).wrench
                 out = OperatorScriptReply(script_id=req.script_id, starts_at_s=t0, ends_at_s=end)
             else:
                 target = path_target(path.t, path.y)
-                hand = CorrectingHand(self.sim, lambda s: target(s), config)  # type: ignore[arg-type, return-value]
+                turn = None if quat is None else orientation_target(path.t, quat)
+                hand = CorrectingHand(self.sim, lambda s: target(s), config, turn)  # type: ignore[arg-type, return-value]
                 out = OperatorScriptReply(script_id=req.script_id, starts_at_s=now)
             self._script = hand
             self.sim.wrench_sources.append(hand)
@@ -658,16 +685,20 @@ class RobotSim:
         ``script_id`` of owner :data:`OPERATOR_OWNER`."""
         hold_t = np.linspace(0.0, 0.5, 26)
         hold_y = np.repeat(path.y[:1], hold_t.size, axis=0)
+        quat = path.orientation
+        hold_q = None if quat is None else np.repeat(quat[:1], hold_t.size, axis=0)
 
         def check() -> Start:  # checker thread
             try:
-                t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=self._q_now)
+                t, y = self.sim.check_trajectory(hold_t, hold_y, q_start=self._q_now,
+                                                 orientation=hold_q)  # fmt: skip
             except TrajectoryRejected as exc:
                 raise RequestError(f"cannot place the tool there: {exc}", field="path") from None
 
             def start() -> OperatorScriptReply | None:  # stepping thread
                 now = self.sim.time
-                duration = self._start_motion(job, t, y, Mode.POSITION, hand_off=True)
+                duration = self._start_motion(job, t, y, Mode.POSITION, hand_off=True,
+                                              orientation=hold_q)  # fmt: skip
                 if duration is None:
                     return None
                 return OperatorScriptReply(script_id=script_id, starts_at_s=now,
