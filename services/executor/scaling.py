@@ -84,6 +84,7 @@ def joint_path(
     seed: FloatArray,
     ik: Callable[[FloatArray, FloatArray, int], FloatArray] | None = None,
     iterations: int = 20,
+    orientation: FloatArray | None = None,
 ) -> FloatArray:
     """Joint angles (n, 7) rad along the Cartesian path ``y`` (n, 3) m from ``seed`` (7,).
 
@@ -92,9 +93,13 @@ def joint_path(
     home posture at every sample, the same joint path the robot's check finds). A robot
     with an IK of its own passes it as ``ik(target, seed, iterations)``: the first point
     is solved fully, the others one after the other, warm-started with ``iterations``.
+    ``orientation`` (n, 4) unit quaternions (x, y, z, w): a full-pose path (the robot
+    layer's IK only; default the tool pointing down).
     """
     if ik is None:
-        return kinematics.joint_path(y, seed)
+        return kinematics.joint_path(y, seed, orientation=orientation)
+    if orientation is not None:
+        raise ValueError("a full-pose path needs the robot layer's IK (ik=None)")
     q = np.empty((y.shape[0], seed.shape[0]))
     prev = ik(y[0], np.asarray(seed, dtype=float), 300)
     q[0] = prev

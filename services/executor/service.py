@@ -34,6 +34,7 @@ import numpy as np
 from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Service
+from lap_common.core.rotation import geodesic_deg, nlerp_resample
 from lap_common.core.trajectory import Trajectory
 from lap_common.robot.iiwa14 import JOINT_SPEED, VELOCITY_MARGIN, implausible_state
 from services.executor import scaling
@@ -79,7 +80,8 @@ def plan(
     speed: float | None = None,
     robot_speed: float = ROBOT_SPEED_FRACTION,
 ) -> Plan:
-    """Plan T for ``path`` (pure but for the IK callable).
+    """Plan T for ``path`` (pure but for the IK callable; a full-pose path uses the robot
+    layer's IK).
 
     ``speed`` (the speed-up over the path's own timing) with ``method`` as in
     :func:`scaling.time_scale`: reached exactly, or :class:`scaling.SpeedOutOfReachError`.
@@ -90,15 +92,34 @@ def plan(
     stay below ``robot_speed`` of the datasheet's whatever ``margin`` asks (the robot
     refuses faster trajectories).
     """
+    A full-pose skill (``path.orientation``) is planned and executed with its orientation:
+    the joint path holds the tool in it, and T carries it.
+    """
     n = max(20, int(np.ceil(path.duration_s * PLAN_RATE_HZ)) + 1)
     s = np.linspace(0.0, path.duration_s, n)
     y = np.column_stack([np.interp(s, path.t, path.y[:, j]) for j in range(path.dims)])
-    q = scaling.joint_path(y, seed, ik)
+    quat = None if path.orientation is None else nlerp_resample(s, path.t, path.orientation)
+    q = scaling.joint_path(y, seed, None if quat is not None else ik, orientation=quat)
     vmax = JOINT_SPEED * min(1.0, 0.98 * robot_speed / margin)
     sc = scaling.time_scale(s, q, margin=margin, method=method, speed=speed, vmax=vmax)
     yt = sc.resample(y, s, EXEC_RATE_HZ)
     t = np.linspace(0.0, sc.duration_s, yt.shape[0])
-    return Plan(skill, version, path, sc, Trajectory(t, yt))
+    qt = None
+    if quat is not None:  # the same time map on the (sign-continuous) quaternions: nlerp
+        qt = sc.resample(quat, s, EXEC_RATE_HZ)
+        qt /= np.linalg.norm(qt, axis=1, keepdims=True)
+    return Plan(skill, version, path, sc, Trajectory.from_arrays(t, yt, orientation=qt))
+
+
+def tracking_error_deg(executed: Trajectory, target: Trajectory) -> tuple[float, float] | None:
+    """RMS and max orientation error (geodesic) of the executed run from T, degrees, at
+    the same times; None when T has no orientation (or the run recorded none)."""
+    if target.orientation is None or executed.orientation is None:
+        return None
+    inside = executed.t <= target.t[-1]
+    ref = nlerp_resample(executed.t[inside], target.t, target.orientation)
+    err = geodesic_deg(executed.orientation[inside], ref)
+    return float(np.sqrt(np.mean(err**2))), float(err.max())
 
 
 def tracking_error_mm(executed: Trajectory, target: Trajectory) -> tuple[float, float]:
@@ -463,8 +484,11 @@ class Executor:
         if res.status == "completed":
             with self._lock:
                 run.cycles_done += 1
-        log.info("run %s cycle %d/%d %s: tracking RMS %s mm", run.run_id, c, run.cmd.cycles,
-                 res.status, rms)  # fmt: skip
+        deg = None
+        if res.executed is not None and res.executed.trajectory.n >= 2:
+            deg = tracking_error_deg(res.executed.trajectory, p.trajectory)
+        log.info("run %s cycle %d/%d %s: tracking RMS %s mm, orientation RMS/max %s deg",
+                 run.run_id, c, run.cmd.cycles, res.status, rms, deg)  # fmt: skip
         return self._cycle_event(run, c, execution_id, res.status, res.message, None, rms, mx)
 
     def _cycle_event(

@@ -372,3 +372,30 @@ def test_the_robot_going_away_or_no_result_fails_the_cycle(cell: Cell) -> None:
     assert rep.run_id is not None
     done = cell.events.finished(rep.run_id)
     assert done.state == "failed" and "no execution result" in done.message
+
+
+def test_a_full_pose_skill_is_planned_with_its_orientation() -> None:
+    from lap_common.core.examples import TiltSpec
+    from lap_common.core.rotation import geodesic_deg, matrix_to_quat, nlerp_resample
+    from lap_common.robot.iiwa14 import HOME_POSTURE
+    from lap_common.robot.kinematics import forward_kinematics
+    from services.executor.service import plan
+
+    path = eight_demo(EightSpec(duration_s=8.0, rate_hz=250.0), TiltSpec())
+    p = plan("pen", 1, path, None, HOME_POSTURE)
+    t = p.trajectory
+    assert t.orientation is not None and path.orientation is not None
+    assert np.abs(np.linalg.norm(t.orientation, axis=1) - 1.0).max() < 1e-12
+    assert p.scaling.speedup > 1.0 and p.scaling.within_limits
+    # T's orientation is the skill's along the path (the same time map as the positions)
+    s = np.interp(np.arange(t.n), np.arange(t.n), t.t)  # noqa: F841 (T's own clock)
+    near = np.argmin(np.abs(path.y[:, None, :2] - t.y[None, ::50, :2]).sum(axis=2), axis=0)
+    assert geodesic_deg(t.orientation[::50], path.orientation[near]).max() < 1.5
+    # and the joint path holds the tool in it: FK of the planned joints
+    from services.executor import scaling
+
+    q = scaling.joint_path(path.y[::10], HOME_POSTURE, orientation=path.orientation[::10])
+    x, R = forward_kinematics(q)
+    assert np.linalg.norm(x - path.y[::10], axis=1).max() < 2e-3
+    assert geodesic_deg(matrix_to_quat(R), path.orientation[::10]).max() < 0.5
+    assert nlerp_resample is not None
