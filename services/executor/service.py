@@ -91,7 +91,7 @@ def plan(
     between them (a wiggle the samples miss) runs faster than planned. The joint speeds
     stay below ``robot_speed`` of the datasheet's whatever ``margin`` asks (the robot
     refuses faster trajectories).
-    """
+
     A full-pose skill (``path.orientation``) is planned and executed with its orientation:
     the joint path holds the tool in it, and T carries it.
     """

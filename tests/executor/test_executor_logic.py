@@ -376,7 +376,7 @@ def test_the_robot_going_away_or_no_result_fails_the_cycle(cell: Cell) -> None:
 
 def test_a_full_pose_skill_is_planned_with_its_orientation() -> None:
     from lap_common.core.examples import TiltSpec
-    from lap_common.core.rotation import geodesic_deg, matrix_to_quat, nlerp_resample
+    from lap_common.core.rotation import geodesic_deg, matrix_to_quat
     from lap_common.robot.iiwa14 import HOME_POSTURE
     from lap_common.robot.kinematics import forward_kinematics
     from services.executor.service import plan
@@ -388,7 +388,6 @@ def test_a_full_pose_skill_is_planned_with_its_orientation() -> None:
     assert np.abs(np.linalg.norm(t.orientation, axis=1) - 1.0).max() < 1e-12
     assert p.scaling.speedup > 1.0 and p.scaling.within_limits
     # T's orientation is the skill's along the path (the same time map as the positions)
-    s = np.interp(np.arange(t.n), np.arange(t.n), t.t)  # noqa: F841 (T's own clock)
     near = np.argmin(np.abs(path.y[:, None, :2] - t.y[None, ::50, :2]).sum(axis=2), axis=0)
     assert geodesic_deg(t.orientation[::50], path.orientation[near]).max() < 1.5
     # and the joint path holds the tool in it: FK of the planned joints
@@ -398,4 +397,3 @@ def test_a_full_pose_skill_is_planned_with_its_orientation() -> None:
     x, R = forward_kinematics(q)
     assert np.linalg.norm(x - path.y[::10], axis=1).max() < 2e-3
     assert geodesic_deg(matrix_to_quat(R), path.orientation[::10]).max() < 0.5
-    assert nlerp_resample is not None

@@ -435,6 +435,8 @@ def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) ->
     from lap_common.core.adaptation import adapt
 
     model = dmp.learn(l1)
+    if l1.orientation is None and d2.orientation is not None:
+        d2 = d2.replace(orientation=None)  # a position-only skill: the robot records it all
     out: dict[str, Any] = {}
     for splice in splices:
         r = adapt(model, d2, splice=splice)  # type: ignore[arg-type]
@@ -444,6 +446,8 @@ def offline_splices(l1: Trajectory, d2: Trajectory, splices: tuple[str, ...]) ->
             "outside_rms_mm": mt.outside_rms_mm,
             "segment_s": [r.segment.t_start, r.segment.t_end],
         }
+        if mt.orientation is not None:
+            out[splice]["orientation_deg"] = mt.orientation.as_dict()
     return out
 
 
