@@ -27,9 +27,10 @@ def register(sub: SubParsers) -> None:
     p.add_argument("--splice", choices=("smooth", "hard", "both"), default="both")
     p.add_argument(
         "--task",
-        choices=("eight", "pick-place"),
+        choices=("eight", "pick-place", "tilt"),
         default="eight",
-        help="the eight (default) or the paper's pick-and-place, where the height varies",
+        help="the eight (default), the paper's pick-and-place, where the height varies, or "
+        "tilt: the eight as a full pose, the pen also held 20 degrees tilted on the lower loop",
     )
     p.add_argument("--out", default="out/demo", metavar="DIR", help="default out/demo")
     p.add_argument("--realtime", action="store_true", help="run the robot 1:1 with the clock")
@@ -113,6 +114,7 @@ def _report(
                     "splice": splice,
                     "mse_mm2": a["mse_mm2"],
                     "outside_rms_mm": a["outside_rms_mm"],
+                    **({"orientation_deg": a["orientation_deg"]} if "orientation_deg" in a else {}),
                     "commands": tr.commands,
                     "production": tr.production,
                     "live": tr.live,
@@ -155,12 +157,28 @@ def format_report(r: dict[str, Any]) -> str:
                         continue
                     v = row["mse_mm2"][which][part]
                     lines.append(
-                        f"{label:10}{splice:8}{row['seed']:>6}" + "".join(f"{x:10.3f}" for x in v)
+                        f"{label:10}{splice:8}{row['seed']:>6}" + "".join(f" {x:9.3f}" for x in v)
                     )
                 v = mean["mse_mm2"][which][part]
-                lines.append(f"{label:10}{splice:8}{'mean':>6}" + "".join(f"{x:10.3f}" for x in v))
+                lines.append(f"{label:10}{splice:8}{'mean':>6}" + "".join(f" {x:9.3f}" for x in v))
             p = r["paper"][which][part]
-            lines.append(f"{label:10}{'paper':8}{'mean':>6}" + "".join(f"{x:10.1f}" for x in p))
+            lines.append(f"{label:10}{'paper':8}{'mean':>6}" + "".join(f" {x:9.1f}" for x in p))
+    oriented = [row for row in r["trials"] if "orientation_deg" in row]
+    if oriented:
+        lines += [
+            "",
+            "Table 3. Orientation error, geodesic angle RMS (degrees)",
+            f"{'':10}{'splice':8}{'trial':>6}{'whole':>10}{'segment':>10}{'drift out':>10}",
+        ]
+        for which, label in (("L1_vs_D2", "L1 vs D2"), ("L2_vs_D2", "L2 vs D2")):
+            for row in oriented:
+                o = row["orientation_deg"]
+                drift = o["drift_outside"]["rms"] if which == "L2_vs_D2" else 0.0
+                lines.append(
+                    f"{label:10}{row['splice']:8}{row['seed']:>6}"
+                    f" {o[which + '_full']['rms']:9.3f} {o[which + '_segment']['rms']:9.3f}"
+                    f" {drift:9.3g}"
+                )
     lines.append("")
     for splice, mean in r["mean"].items():
         lines.append(

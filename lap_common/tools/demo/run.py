@@ -38,6 +38,7 @@ from lap_common.core.examples import (
     CorrectionSpec,
     EightSpec,
     PickPlaceSpec,
+    TiltSpec,
     eight_correction,
     eight_demo,
     pick_place_paths,
@@ -92,11 +93,16 @@ def clock_offset(l1: Trajectory, path: Trajectory, max_s: float = 5.0) -> float:
 
 def shifted(path: Trajectory, shift: float, t: np.ndarray) -> Trajectory:
     """``path`` on another clock: sampled at ``t``, ``shift`` s later (held at the ends)."""
+    from lap_common.core.rotation import nlerp_resample
+
     y = np.column_stack([np.interp(t - shift, path.t, path.y[:, j]) for j in range(3)])
-    return Trajectory(t - t[0], y)
+    quat = None
+    if path.orientation is not None:
+        quat = nlerp_resample(np.clip(t - shift, 0.0, path.t[-1]), path.t, path.orientation)
+    return Trajectory.from_arrays(t - t[0], y, orientation=quat)
 
 
-TASKS = ("eight", "pick-place")
+TASKS = ("eight", "pick-place", "tilt")
 
 
 def task_paths(task: str, seed: int) -> tuple[Trajectory, Trajectory, tuple[float, float]]:
@@ -104,7 +110,14 @@ def task_paths(task: str, seed: int) -> tuple[Trajectory, Trajectory, tuple[floa
 
     ``eight``: the lower half 1.5x too big, corrected in the middle of the lower loop.
     ``pick-place``: the part put down 4 cm too high, corrected on the way down and up.
+    ``tilt``: the eight as a full pose, the pen also held 20° tilted on the lower loop;
+    the operator corrects the size and the tilt.
     """
+    if task == "tilt":
+        spec = EightSpec(duration_s=EIGHT_S, rate_hz=500.0)
+        corr = CorrectionSpec(seed=seed)
+        _, intended = eight_correction(spec, corr, TiltSpec())
+        return eight_demo(spec, TiltSpec()), intended, segment_times(spec, corr)
     if task == "eight":
         spec = EightSpec(duration_s=EIGHT_S, rate_hz=500.0)
         corr = CorrectionSpec(seed=seed)
