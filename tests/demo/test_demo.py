@@ -88,3 +88,25 @@ def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> Non
             [rerun, "rrd", "verify", *map(str, rrds)], capture_output=True, text=True, check=False
         )
         assert verify.returncode == 0, verify.stderr
+
+
+def test_the_tilt_task_learns_corrects_and_produces_full_poses(
+    tmp_path: Path,
+) -> None:
+    """``lap demo --task tilt``: the pen held 20° tilted on the lower loop is taught by hand,
+    corrected by hand in size and tilt, and produced (one trial, the smooth splice)."""
+    env = {
+        k: v for k, v in __import__("os").environ.items() if not k.startswith(("LAP_", "ZENOH_"))
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "lap_common.tools.cli", "demo", "--task", "tilt",
+         "--trials", "1", "--splice", "smooth", "--out", str(tmp_path), "--json"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads(proc.stdout)["trials"][0]
+    o = row["orientation_deg"]
+    assert o["L1_vs_D2_segment"]["rms"] > 4.0  # the wrong tilt, as the robot recorded it
+    assert o["L2_vs_D2_segment"]["rms"] < 0.25 * o["L1_vs_D2_segment"]["rms"]
+    assert o["drift_outside"]["max"] < 1e-6  # the smooth splice: L1's orientation outside
+    assert row["production"]["speedup"] > 1.0

@@ -20,13 +20,27 @@ from lap_common.bus.runtime import request
 from lap_common.bus.zenoh_config import client_config
 from lap_common.core.examples import EightSpec, TiltSpec, eight_demo
 from lap_common.core.rotation import geodesic_deg, nlerp_resample
-from lap_common.tools.supervisor import Router, spawn, stop, wait_for_token
+from lap_common.tools.supervisor import (
+    Router,
+    clean_env,
+    router_process,
+    spawn,
+    stop,
+    wait_for_token,
+)
 
 OWNER = "test-pose-client"
 
 
 @pytest.fixture(scope="module")
-def robot(router: Router, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+def robot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """robot-sim on a router of its own: the suite's shared router may have another
+    robot-sim on it (its answer would be about another arm's pose)."""
+    with router_process(env=clean_env()) as router:
+        yield from _robot(router, tmp_path_factory)
+
+
+def _robot(router: Router, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     tmp = tmp_path_factory.mktemp("pose")
     env = {
         "LAP_ZENOH_CONNECT": router.endpoint,

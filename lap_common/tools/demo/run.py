@@ -57,6 +57,8 @@ PAPER = {
 }
 #: The demo's eight: drawn in this long, s (the paper's took about 24 s).
 EIGHT_S = 12.0
+#: The tilt task's eight, s.
+TILT_S = 16.0
 #: Voice clips are streamed this many times faster than they were spoken.
 SPEECH_SPEEDUP = 4.0
 #: The mode switches are aimed this long (robot time, s) before the correction begins
@@ -114,7 +116,10 @@ def task_paths(task: str, seed: int) -> tuple[Trajectory, Trajectory, tuple[floa
     the operator corrects the size and the tilt.
     """
     if task == "tilt":
-        spec = EightSpec(duration_s=EIGHT_S, rate_hz=500.0)
+        # a third slower: taught by a hand, the arm's null space ends wherever the hand
+        # left it, and the tilted pen at the eight's speed asked A4 for 68°/s (91 % of its
+        # limit) in one such posture
+        spec = EightSpec(duration_s=TILT_S, rate_hz=500.0)
         corr = CorrectionSpec(seed=seed)
         _, intended = eight_correction(spec, corr, TiltSpec())
         return eight_demo(spec, TiltSpec()), intended, segment_times(spec, corr)
