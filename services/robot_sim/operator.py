@@ -57,9 +57,11 @@ class OperatorConfig:
     onset_s: float = 0.3
     tremor_n: float = 0.3
     seed: int = 0
-    rot_stiffness_nm_rad: float = 20.0
-    rot_damping_nms_rad: float = 1.0
-    rot_integral_nm_rad_s: float = 40.0
+    # 40 / 4 / 20: on the tilted eight taught by hand the tilt's plateau wobbled by 3.0° RMS
+    # (±5°: under-damped) at 20 / 1 / 40, and holds within 0.9° RMS at these
+    rot_stiffness_nm_rad: float = 40.0
+    rot_damping_nms_rad: float = 4.0
+    rot_integral_nm_rad_s: float = 20.0
     max_torque_nm: float = 8.0
 
     def __post_init__(self) -> None:

@@ -305,14 +305,9 @@ def test_teach_adapt_accept_produce_by_voice(
     assert adapted.version is not None and adapted.version.parent == v1.version
     mt = adapted.version.metrics
     after, before = mt.mse_after_segment_mm2[1], mt.mse_before_segment_mm2[1]
-    if not after < 0.8 * before:
-        # A known, open defect (not of the voice loop this test is about): in about one run
-        # of three, over the whole stack, L2 ends no closer to D2 inside the segment than
-        # L1 was (seen: 606 vs 131, 141 vs 174 mm², also on the code before robot-sim's
-        # speed-up). Reported as an expected failure with its figures until it is found.
-        pytest.xfail(f"L2 vs D2 inside the segment {after:.0f} mm², L1 vs D2 {before:.0f} "
-                     f"mm²: the re-learned segment did not follow the correction "
-                     f"({adapted.message})")  # fmt: skip
+    # (once an intermittent failure, ~1 run in 3: D2 was aligned by DTW, which slid along
+    # the path right after the impedance segment; D2 now carries the robot's clock, ref_t)
+    assert after < 0.8 * before, (after, before, adapted.message)
     st.say(V.ACCEPT)  # while the robot finishes the run
     accepted = events.wait(lambda e: e.kind == "accepted", start=n)
     assert accepted.version is not None and accepted.version.accepted
