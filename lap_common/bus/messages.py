@@ -575,6 +575,7 @@ class VoiceCommand(enum.StrEnum):
     POSITION = "position"  # stop correcting: back to position mode
     RECORD = "record"  # start teaching a demonstration
     STOP_RECORD = "stop-record"  # end the demonstration
+    RUN = "run"  # start an adaptation run of the current version
     ACCEPT = "accept"  # keep the adaptation
     UNDO = "undo"  # drop the adaptation
     PRODUCE = "produce"  # run the skill in production

@@ -72,6 +72,8 @@ class Learning:
                 self.halt("voice command halt")
             elif v == m.VoiceCommand.RECORD:
                 self.dispatch(m.RecordCommand())
+            elif v == m.VoiceCommand.RUN:
+                self.dispatch(m.RunRequest())
             else:
                 self.dispatch(m.ActionRequest(command=v.value))
         except (DomainError, logic.LearningError) as exc:

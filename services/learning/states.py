@@ -36,7 +36,7 @@ TABLE: tuple[Row, ...] = (
     Row("stop-record", "query, voice", ("recording",),
         "recording = D1 → L1 learned, stored, published (`learned`)", "idle"),
     Row("learn", "query (D1 in it)", ("idle",), "D1 → L1 without the robot"),
-    Row("run", "query", ("idle",),
+    Row("run", "query, voice", ("idle",),
         "executes the current version in position mode (owner `learning`)", "running"),
     Row("impedance", "query, voice", ("running",),
         "impedance mode at `correction_speed`; the run goes on", "correcting"),

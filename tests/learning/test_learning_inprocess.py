@@ -223,7 +223,14 @@ def test_voice_commands_follow_the_same_table(rig: Rig) -> None:
     rig.say(V.POSITION)
     ev = rig.events[-1]
     assert ev.kind == "rejected" and ev.message.startswith("position: not possible while idle")
-    rig.ask(m.RunRequest())
+    rig.say(V.RUN)  # the adaptation run by voice: the active skill's current version
+    assert rig.learning.state == "running"
+    ex = rig.robot.commands(keys.ROBOT_EXECUTE)[-1]
+    assert isinstance(ex, m.ExecuteRequest) and ex.owner == "learning"
+    assert ex.execution_id.startswith("adapt-eight-v1-")
+    rig.say(V.RUN)  # a second run while one runs: refused, and said why
+    assert rig.events[-1].kind == "rejected"
+    assert rig.events[-1].message.startswith("run: not possible while running")
     rig.say(V.PRODUCE)  # production while an adaptation runs: refused by the table
     assert rig.events[-1].message.startswith("produce: not possible while running")
     rig.say(V.IMPEDANCE)

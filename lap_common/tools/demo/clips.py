@@ -17,7 +17,7 @@ from services.speech.audio import Audio, read_wav, write_wav
 
 CLIP_DIR = Path(__file__).resolve().parent / "clips"
 #: The commands the demo speaks.
-COMMANDS = ("record", "stop-record", "impedance", "position", "accept", "produce")
+COMMANDS = ("record", "stop-record", "run", "impedance", "position", "accept", "produce")
 
 
 def clip_path(command: str, lang: str = "ko") -> Path:

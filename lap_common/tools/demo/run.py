@@ -277,7 +277,11 @@ class Demo:
             f"(streamed {end - start:.2f} s of audio)"
         )
 
-    def wait_event(self, kind: str, timeout: float = 60.0) -> m.LearningEvent:
+    def wait_event(
+        self, kind: str, timeout: float = 60.0, command: str | None = None
+    ) -> m.LearningEvent:
+        """The next learning event of ``kind`` (and of ``command``, if given); a refusal
+        of a command is an error naming it."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -286,9 +290,10 @@ class Demo:
                 continue
             if ev.kind == "rejected":
                 raise DemoError(f"the learning service refused {ev.command}: {ev.message}")
-            if ev.kind == kind:
+            if ev.kind == kind and (command is None or ev.command == command):
                 return ev
-        raise DemoError(f"no {kind!r} event from the learning service within {timeout} s")
+        what = kind if command is None else f"{kind} ({command})"
+        raise DemoError(f"no {what!r} event from the learning service within {timeout} s")
 
     def wait_robot_time(self, t: float, timeout: float = 120.0) -> None:
         deadline = time.monotonic() + timeout
@@ -344,7 +349,8 @@ class Demo:
                 seed=seed,
             )
         )
-        self.learning(m.RunRequest(skill=skill))
+        self.say("run", trial)  # the adaptation run of the skill just taught (the active one)
+        self.wait_event("state", command="run")
         execution = self._running(f"adapt-{skill}-")
         # A person says "impedance" before they start to push and "position" after they
         # have let go: early and late are harmless (D2 is L1 there), a switch inside the
