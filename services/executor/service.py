@@ -541,7 +541,8 @@ class Executor:
             return
         from lap_common.bus import recording as r
 
-        r.log_trajectory(rec, f"{p.skill} T", p.trajectory)
+        # one entity per production run (runs at other speeds do not overlay on one)
+        r.log_trajectory(rec, f"{p.skill} L{p.version} T {ev.run_id}", p.trajectory)
         text = (
             f"executor: {ev.execution_id} {ev.status}, {ev.cycle_time_s:.2f} s, "
             f"{ev.speedup:.2f}x ({ev.binding}), tracking RMS {ev.tracking_rms_mm} mm"

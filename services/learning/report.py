@@ -88,8 +88,9 @@ class Reporter:
         r.log_forcing_term(rec, f"{name} L{n}", np.exp(-adapted.dmp.params.alpha_x * u),
                            adapted.dmp.forcing_term(u))  # fmt: skip
         if info.segment is not None and info.window is not None:
-            r.log_segment(rec, adapted.trajectory, info.segment, f"{name} segment")
-            r.log_segment(rec, adapted.trajectory, info.window, f"{name} window")
+            # one entity per adaptation: the markers of L2's and L3's segments are apart
+            r.log_segment(rec, adapted.trajectory, info.segment, f"{name} L{n} segment")
+            r.log_segment(rec, adapted.trajectory, info.window, f"{name} L{n} window")
         mt = info.metrics
         for label, values in (
             # one series per comparison over the iterations n (not one entity per version:

@@ -251,7 +251,7 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     # every file of the session: a service restarted earlier (kill -9) wrote learning.N.rrd
     rrd = read_rrd(sorted((st.tmp / "recordings" / "test-learning").glob("learning*.rrd")))
     for parts in (("displacement", "x", "offline L2"), ("path3d", "offline D2"),
-                  ("forcing", "y", "offline L2"), ("displacement", "y", "offline segment"),
+                  ("forcing", "y", "offline L2"), ("displacement", "y", "offline L2 segment"),
                   ("mse", "offline L(n) vs D(n)", "y")):  # fmt: skip
         assert entity(*parts) in rrd.entities, parts
     st.start("learning", "services.learning")
