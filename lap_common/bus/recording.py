@@ -153,33 +153,28 @@ def close_recording(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
     rec.disconnect()
 
 
+def blueprint_with(tabs: Sequence[rrb.Container]) -> rrb.Blueprint:
+    """The default views with ``tabs`` (e.g. one per skill version) first."""
+    return rrb.Blueprint(rrb.Tabs(*tabs, *static_tabs()), collapse_panels=True)
+
+
+def static_tabs() -> list[rrb.Container]:
+    """The views every recording has: the robot and the service logs."""
+    return [
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/", name="3-D"),
+            rrb.TextLogView(origin=f"/{COMMANDS}", name="commands"),
+            name="robot and log",
+        )
+    ]
+
+
 def default_blueprint() -> rrb.Blueprint:
-    """The paper's views: Fig. 5 (displacement and forcing term per axis), Fig. 6, MSE, log."""
-    disp = [
-        rrb.TimeSeriesView(origin=f"/displacement/{a}", name=f"displacement {a} (m)") for a in AXES
-    ]
-    forcing = [rrb.TimeSeriesView(origin=f"/forcing/{a}", name=f"forcing term {a}") for a in AXES]
-    rot = [
-        rrb.TimeSeriesView(origin=f"/displacement/{a}", name=f"orientation {a} (°)")
-        for a in ROTATION_AXES
-    ]
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Tabs(
-                rrb.Horizontal(*disp, name="Fig. 5 top: displacement per axis"),
-                rrb.Horizontal(*rot, name="orientation per axis (full-pose skills)"),
-            ),
-            rrb.Horizontal(*forcing, name="Fig. 5 bottom: forcing term over phase"),
-            rrb.Horizontal(
-                rrb.Spatial2DView(origin="/shape2d", name="drawn shape (x, y)"),
-                rrb.Spatial3DView(origin="/path3d", name="path 3-D"),
-                rrb.TimeSeriesView(origin="/mse", name="MSE per axis (m²)"),
-                rrb.TextLogView(origin=f"/{COMMANDS}", name="commands"),
-            ),
-            row_shares=[2, 2, 2],
-        ),
-        collapse_panels=True,
-    )
+    """The views a recording opens with before the learning service has sent its own (a tab
+    per skill version, :mod:`lap_common.bus.figures`): every version's tables, the robot and
+    the logs."""
+    tables = rrb.TextDocumentView(origin="/skills", contents="/skills/**", name="tables")
+    return blueprint_with([rrb.Horizontal(tables, name="skills")])
 
 
 # ------------------------------------------------------------------ logging helpers

@@ -391,7 +391,11 @@ class Service:
 
         with self._lock:
             if self._recording is None:
-                self._recording = recording.open_recording(self.name)
+                # one owner of the views: the learning service sends the blueprint (a tab
+                # per skill version); the others' files would race it when opened together
+                self._recording = recording.open_recording(
+                    self.name, blueprint=self.name == "learning"
+                )
             return self._recording
 
     # ---------------------------------------------------------- status

@@ -54,6 +54,8 @@ FETCH_TIMEOUT_S = 4.0
 EXECUTE_TIMEOUT_S = 30.0
 #: The robot driver whose liveliness the executor watches.
 ROBOT = "robot-sim"
+#: Lines of a skill version's production log in the recording (the latest).
+MAX_PRODUCTION_LINES = 50
 #: The robot refuses a trajectory whose joints would move faster than this fraction of
 #: the datasheet speeds; plans stay 2 % below it.
 ROBOT_SPEED_FRACTION = VELOCITY_MARGIN
@@ -182,6 +184,8 @@ class Executor:
         self._run: _Run | None = None
         self._runs = 0
         self._events: deque[m.ProductionEvent] = deque(maxlen=100)
+        #: the production log of each skill version in the recording (its last lines)
+        self._production_lines: dict[tuple[str, int], list[str]] = {}
         self._q_now: np.ndarray | None = None
         #: execution id -> the queue of the cycle waiting for its result
         self._waiting: dict[str, queue.SimpleQueue[m.ExecutionResult]] = {}
@@ -388,6 +392,7 @@ class Executor:
         log.info("production %s: %.2f s per cycle, %.2fx (fastest %.2fx), binding %s, %d "
                  "cycle(s)", run.run_id, sc.duration_s, sc.speedup, sc.max_speedup, sc.binding,
                  cmd.cycles)  # fmt: skip
+        self._rerun_plan(run, p)  # before the robot moves: rerun's first use costs a second
         self._publish(run, "planned")
 
     def _fetch(self, skill: str, version: int | None) -> tuple[int, Trajectory]:
@@ -533,6 +538,32 @@ class Executor:
         self._pub.put(ev)
         return ev
 
+    def _rerun_plan(self, run: _Run, p: Plan) -> None:
+        """T in the version's Fig. 6 beside D2 and L(n), one entity per production run
+        (runs at other speeds do not overlay on one), and the plan's figures."""
+        try:
+            rec = self.svc.recording
+        except OSError as exc:
+            log.warning("no Rerun recording: %s", exc)
+            return
+        from lap_common.bus import figures as fg
+        from lap_common.bus import recording as r
+
+        t, sc = p.trajectory, p.scaling
+        fg.log_fig6(rec, p.skill, p.version, [fg.Curve(f"T {run.run_id}", "production", t.t, t.y)])
+        self._production_line(rec, p, f"{run.run_id} planned: {sc.speedup:.2f}x the "
+                              f"demonstration, cycle {sc.duration_s:.2f} s, binding "
+                              f"{sc.binding}, {run.cmd.cycles} cycle(s)")  # fmt: skip
+        r.flush(rec)
+
+    def _production_line(self, rec: Any, p: Plan, line: str) -> None:
+        from lap_common.bus import figures as fg
+
+        lines = self._production_lines.setdefault((p.skill, p.version), [])
+        lines.append(line)
+        del lines[:-MAX_PRODUCTION_LINES]
+        fg.log_production(rec, p.skill, p.version, lines)
+
     def _rerun(self, p: Plan, ev: m.ProductionEvent) -> None:
         try:
             rec = self.svc.recording
@@ -541,12 +572,11 @@ class Executor:
             return
         from lap_common.bus import recording as r
 
-        # one entity per production run (runs at other speeds do not overlay on one)
-        r.log_trajectory(rec, f"{p.skill} L{p.version} T {ev.run_id}", p.trajectory)
         text = (
             f"executor: {ev.execution_id} {ev.status}, {ev.cycle_time_s:.2f} s, "
             f"{ev.speedup:.2f}x ({ev.binding}), tracking RMS {ev.tracking_rms_mm} mm"
         )
+        self._production_line(rec, p, text)
         r.log_command(rec, text)
         r.flush(rec)
 

@@ -1,5 +1,7 @@
 """What the learning service tells the world: events on ``lap/learning/event`` and the
-Rerun recording (trajectories, forcing terms, segments, MSE per iteration)."""
+Rerun recording: per skill version the paper's Fig. 5 (displacement and forcing term per
+axis over one time axis, the region's boundaries), Fig. 6 and the tables
+(:mod:`lap_common.bus.figures`), each version a tab of the blueprint."""
 
 from __future__ import annotations
 
@@ -17,6 +19,10 @@ from lap_common.core.trajectory import Trajectory
 from services.learning import logic
 
 log = logging.getLogger("lap.learning")
+#: Versions with a tab of their own in the recording's blueprint (the latest ones).
+MAX_TABS = 16
+#: Samples of the logged forcing terms (over u in [0, 1]).
+FORCING_SAMPLES = 2001
 
 
 class EventSink(Protocol):
@@ -30,6 +36,9 @@ class Reporter:
     def __init__(self, events: EventSink, recording: Callable[[], Any] | None) -> None:
         self._events = events
         self._recording = recording
+        #: each skill's last demonstration learned in this process (D1 of its figures)
+        self._demos: dict[str, Any] = {}
+        self._tabs: list[tuple[str, int, bool, float]] = []
 
     def event(
         self,
@@ -60,17 +69,26 @@ class Reporter:
             self._recording = None
             return None
 
-    def learned(self, name: str, demo: Trajectory, dmp: DMP, traj: Trajectory, n: int) -> None:
+    def learned(self, name: str, demo: Trajectory, dmp: DMP, traj: Trajectory, n: int,
+                metrics: m.VersionMetrics | None = None) -> None:  # fmt: skip
         rec = self._rec()
         if rec is None:
             return
+        from lap_common.bus import figures as fg
         from lap_common.bus import recording as r
 
-        r.log_trajectory(rec, f"{name} D1", demo)
-        r.log_trajectory(rec, f"{name} L{n}", traj)
-        u = np.linspace(0.0, 1.0, 501)
-        r.log_forcing_term(rec, f"{name} L{n}", np.exp(-dmp.params.alpha_x * u),
-                           dmp.forcing_term(u))  # fmt: skip
+        d1 = fg.Curve("D1", "demonstration", demo.t, demo.y, demo.orientation)
+        self._demos[name] = d1
+        l1 = fg.Curve(f"L{n}", "after", traj.t, traj.y, traj.orientation)
+        fg.log_fig5(rec, name, n, [d1, l1])
+        u = np.linspace(0.0, 1.0, FORCING_SAMPLES)
+        fg.log_forcing(rec, name, n, f"L{n}", "after", dmp.duration_s, u, dmp.forcing_term(u))
+        fg.log_fig6(rec, name, n, [d1, l1])
+        fit = f"L{n} vs D1: {_fmt(None if metrics is None else metrics.fit_rmse_mm)} mm RMS"
+        if metrics is not None and metrics.fit_rmse_deg is not None:
+            fit += f", {metrics.fit_rmse_deg:.3g}° RMS"
+        fg.log_numbers(rec, name, n, f"### {name} L{n}: learned from D1\n\n{fit}")
+        self._tab(rec, name, n, traj.orientation is not None, dmp.duration_s)
         r.log_command(rec, f"learning: {name} L{n} learned")
         r.flush(rec)  # keeps the service's memory flat over many versions
 
@@ -79,27 +97,61 @@ class Reporter:
         rec = self._rec()
         if rec is None:
             return
+        from lap_common.bus import figures as fg
         from lap_common.bus import recording as r
+        from lap_common.core.rotation import from_chart
 
-        n = info.version
-        r.log_trajectory(rec, f"{name} D{n}", d2)
-        r.log_trajectory(rec, f"{name} L{n}", adapted.trajectory)
-        u = np.linspace(0.0, 1.0, 501)
-        r.log_forcing_term(rec, f"{name} L{n}", np.exp(-adapted.dmp.params.alpha_x * u),
-                           adapted.dmp.forcing_term(u))  # fmt: skip
-        if info.segment is not None and info.window is not None:
-            # one entity per adaptation: the markers of L2's and L3's segments are apart
-            r.log_segment(rec, adapted.trajectory, info.segment, f"{name} L{n} segment")
-            r.log_segment(rec, adapted.trajectory, info.window, f"{name} L{n} window")
+        n, res = info.version, adapted.result
+        before, after = res.before_rollout, res.after_rollout
+        aligned = res.alignment.aligned
+        q_goal = res.before.orientation_goal
+        d2_q = None if q_goal is None else from_chart(aligned[:, -3:], q_goal)
+        parent = info.parent if info.parent is not None else n - 1
+        curves = [
+            fg.Curve(f"L{parent}", "before", before.t, before.position, before.orientation),
+            fg.Curve(f"D{n} (aligned)", "correction", before.t, aligned[:, :3], d2_q),
+            fg.Curve(f"L{n}", "after", after.t, after.position, after.orientation),
+        ]
+        d1 = self._demos.get(name)
+        fg.log_fig5(rec, name, n, ([d1] if d1 is not None else []) + curves,
+                    segment_s=info.segment, window_s=info.window)  # fmt: skip
+        u = np.linspace(0.0, 1.0, FORCING_SAMPLES)
+        for label, role, dmp in ((f"L{parent}", "before", res.before),
+                                 (f"L{n}", "after", adapted.dmp)):  # fmt: skip
+            fg.log_forcing(rec, name, n, label, role, dmp.duration_s, u, dmp.forcing_term(u))
+        fg.log_fig6(rec, name, n, [
+            fg.Curve(f"D{n}", "correction", d2.t, d2.y), curves[0], curves[2]])  # fmt: skip
         mt = info.metrics
-        for label, values in (
-            # one series per comparison over the iterations n (not one entity per version:
-            # rerun keeps a few kB per entity for good, which grew the service's memory)
-            (f"{name} L(n-1) vs D(n)", mt.mse_before_full_mm2),
-            (f"{name} L(n) vs D(n)", mt.mse_after_full_mm2),
-            (f"{name} L(n-1) vs D(n) segment", mt.mse_before_segment_mm2),
-            (f"{name} L(n) vs D(n) segment", mt.mse_after_segment_mm2),
-        ):
-            r.log_mse(rec, label, [v * 1e-6 for v in values], iteration=n)
+        seg = info.segment or (0.0, 0.0)
+        extra = [
+            f"L{n} outside the segment: {_fmt(mt.outside_rms_mm)} mm RMS, "
+            f"{_fmt(mt.outside_max_mm)} mm max from L{parent}",
+            f"splice {info.splice}; segment {seg[0]:.3f} s to {seg[1]:.3f} s; "
+            f"adapted in {_fmt(mt.compute_ms)} ms",
+        ]
+        fg.log_numbers(rec, name, n, fg.mse_markdown(
+            f"{name} L{n}: L{parent} + D{n}",
+            [(f"L{parent} vs D{n}", mt.mse_before_full_mm2, mt.mse_before_segment_mm2),
+             (f"L{n} vs D{n}", mt.mse_after_full_mm2, mt.mse_after_segment_mm2)],
+            orientation=mt.orientation_deg, extra=extra))  # fmt: skip
+        self._tab(rec, name, n, after.orientation is not None, adapted.dmp.duration_s)
         r.log_command(rec, f"learning: {name} L{n} adapted ({info.splice})")
         r.flush(rec)  # keeps the service's memory flat over many versions
+
+    def _tab(self, rec: Any, name: str, n: int, pose: bool, duration_s: float) -> None:
+        """Make version ``n``'s view set the recording's first tab (at most
+        :data:`MAX_TABS` versions have one; the oldest go first)."""
+        import rerun as rr
+
+        from lap_common.bus import figures as fg
+        from lap_common.bus import recording as r
+
+        self._tabs = [t for t in self._tabs if t[:2] != (name, n)][-(MAX_TABS - 1) :]
+        self._tabs.append((name, n, pose, duration_s))
+        tabs = [fg.version_tab(*t) for t in reversed(self._tabs)]
+        rr.send_blueprint(r.blueprint_with(tabs), make_active=True, make_default=True,
+                          recording=rec)  # fmt: skip
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"

@@ -176,7 +176,8 @@ class Workflow:
         self.active = name
         version = skill.version()
         self.event("learned", skill=name, version=version, message=f"L{version.version}")
-        self.report.learned(name, demo, learned.dmp, learned.trajectory, version.version)
+        self.report.learned(name, demo, learned.dmp, learned.trajectory, version.version,
+                            version.metrics)  # fmt: skip
         return self.reply([skill.info()],
                           trajectory=m.TrajectoryMsg.from_trajectory(learned.trajectory),
                           message=f"L{version.version} from {version.demonstration}")  # fmt: skip

@@ -300,7 +300,8 @@ class RobotSim:
     def start(self) -> None:
         if self._record_rerun:
             try:
-                self._rec = recording.open_recording("robot-sim")
+                # the learning service's blueprint shows robot-sim's views too
+                self._rec = recording.open_recording("robot-sim", blueprint=False)
             except OSError as exc:
                 log.warning("no Rerun recording: %s", exc)
         self._checker.start()

@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         engine.info.origin,
         engine.grammar,
     )
-    rec = None if args.no_recording else recording.open_recording(NAME)
+    rec = None if args.no_recording else recording.open_recording(NAME, blueprint=False)
     try:
         with Service(NAME, announce=False) as svc:  # announced by run(), once ready
             pub: TypedPublisher[SpeechCommand] = svc.publisher(keys.SPEECH_COMMAND, SpeechCommand)

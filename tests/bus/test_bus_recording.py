@@ -153,3 +153,53 @@ def test_a_restarted_service_does_not_overwrite_its_recording(clean_env: Path) -
     assert [f.name for f in files] == ["gamma.1.rrd", "gamma.rrd"]
     data = recording.read_rrd(files)
     assert data.texts() == ["gamma started", "gamma started"]  # both runs are there
+
+
+def test_each_version_gets_the_papers_figures_on_one_time_axis(tmp_path: Path) -> None:
+    """The learning service's report: Fig. 5 (displacement and forcing per axis over the
+    trajectory's own time, the region's boundaries), Fig. 6 and the tables, per version."""
+    from lap_common.bus import figures as fg
+    from lap_common.bus.messages import Splice
+    from lap_common.core.examples import (
+        CorrectionSpec,
+        EightSpec,
+        TiltSpec,
+        eight_correction,
+        eight_demo,
+    )
+    from services.learning import logic
+    from services.learning.report import Reporter
+
+    spec = EightSpec(duration_s=4.0, rate_hz=250.0)
+    d1 = eight_demo(spec, TiltSpec())
+    d2, _ = eight_correction(spec, CorrectionSpec(rate_hz=250.0), TiltSpec(), ref_t=True)
+    rec = recording.open_recording("learning", session="fig-1", root=tmp_path)
+    report = Reporter(events=type("Sink", (), {"put": lambda self, ev: None})(),
+                      recording=lambda: rec)  # fmt: skip
+    l1 = logic.learn_version(d1, "d0001")
+    report.learned("pen", d1, l1.dmp, l1.trajectory, 1, l1.info.metrics)
+    l2 = logic.adapt_version(l1.dmp, 1, d2, "d0002", Splice.SMOOTH)
+    report.adapted("pen", l2, l2.info, d2)
+    recording.close_recording(rec)
+    data = recording.read_rrd([tmp_path / "fig-1" / "learning.rrd"])
+
+    def series(*parts: str) -> recording.Series:
+        return data.scalars(fg.path("pen", 2, *parts))
+
+    x = {label: series("fig5", "x", label) for label in ("D1", "L1", "D2 (aligned)", "L2")}
+    tau = l1.dmp.duration_s
+    for s in x.values():
+        assert s.index[0] == 0.0 and abs(s.index[-1] - tau) < 0.05  # one time axis: L1's
+    f = series("forcing", "y", "L2")
+    assert abs(f.index[-1] - tau) < 1e-9  # the forcing term over time, not phase
+    seg = l2.info.segment
+    assert seg is not None
+    start = series("fig5", "y", "segment start")
+    assert np.allclose(start.index, [seg[0], seg[0] + 1e-6])
+    assert start.values[0, 0] < start.values[1, 0]  # bottom to top of the axis
+    rx = series("fig5", "rx", "L1")  # a full pose: the orientation's rows
+    assert rx.values.max() > 15.0  # the 20° tilt, degrees
+    assert fg.path("pen", 2, "fig6", "D2") in data.entities
+    doc = data.texts(fg.path("pen", 2, "numbers"))[0]
+    assert "| L1 vs D2 |" in doc and "| L2 vs D2 |" in doc and "drift outside" in doc
+    assert fg.path("pen", 1, "numbers") in data.entities

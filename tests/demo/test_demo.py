@@ -81,7 +81,11 @@ def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> Non
     assert {p.stem for p in rrds} >= {"robot-sim", "speech", "learning"}
     data = read_rrd(rrds)  # one recording id across the files
     assert data.scalars("/robot/ee/x").values.size > 100
-    assert any(e.startswith("/displacement/") for e in data.entities)
+    assert any(e.startswith("/skills/") and "/fig5/" in e for e in data.entities)
+    # the tables and the production figures: documents that show when the file opens
+    docs = [e for e in data.entities if e.endswith(("/numbers", "/production"))]
+    assert any(e.endswith("/production") for e in docs), docs
+    assert any("| L1 vs D2 |" in t for e in docs for t in data.texts(e)), docs
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun is not None:
         verify = subprocess.run(

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap_common.bus import keys
+from lap_common.bus import figures, keys
 from lap_common.bus import messages as m
-from lap_common.bus.recording import entity, read_rrd
+from lap_common.bus.recording import read_rrd
 from lap_common.bus.runtime import RemoteError
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
 from lap_common.core.trajectory import Trajectory
@@ -250,10 +250,9 @@ def test_settings_export_import_delete_and_lap_skills(st: Stack, tmp_path: Path)
     st.kill("learning", signal.SIGINT)
     # every file of the session: a service restarted earlier (kill -9) wrote learning.N.rrd
     rrd = read_rrd(sorted((st.tmp / "recordings" / "test-learning").glob("learning*.rrd")))
-    for parts in (("displacement", "x", "offline L2"), ("path3d", "offline D2"),
-                  ("forcing", "y", "offline L2"), ("displacement", "y", "offline L2 segment"),
-                  ("mse", "offline L(n) vs D(n)", "y")):  # fmt: skip
-        assert entity(*parts) in rrd.entities, parts
+    for parts in (("fig5", "x", "L2"), ("fig6", "D2"), ("forcing", "y", "L2"),
+                  ("fig5", "y", "segment start"), ("numbers",)):  # fmt: skip
+        assert figures.path("offline", 2, *parts) in rrd.entities, parts
     st.start("learning", "services.learning")
     names = [s.skill for s in st.learning(m.ListSkillsRequest()).skills]
     assert names == ["e2", "eight", "offline"]
