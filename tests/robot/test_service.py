@@ -53,7 +53,10 @@ def robot(
         "LAP_RECORDINGS_DIR": str(tmp / "recordings"),
         "LAP_DATA_DIR": str(tmp / "data"),
     }
-    proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast"], env)
+    # at most 4x the clock: the operator test switches modes at 30 % and 60 % of a run, and
+    # unpaced (20x) a loaded machine's client saw 60 % before its impedance switch took
+    # (CI: 0.02 % of the run flagged, between switches 52 ms apart)
+    proc = spawn([sys.executable, "-m", "services.robot_sim", "--fast", "--max-rate", "4"], env)
     proc.recordings = tmp / "recordings" / "test-robot"  # type: ignore[attr-defined]
     try:
         wait_for_token(router.endpoint, keys.alive("robot-sim"), timeout=60.0, proc=proc)
