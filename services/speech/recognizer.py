@@ -74,6 +74,18 @@ class Settings:
     endpoint_silence_s: float = 0.2
     #: Audio is fed to Vosk in steps of this length, s.
     step_s: float = 0.05
+    #: Longest audio fed to one Vosk decoder, s: then LAP calls ``FinalResult()``, the only
+    #: Vosk 0.3.45 call that frees the decoder and the feature pipeline. Vosk keeps every
+    #: feature frame since the last ``FinalResult()`` (its own endpoint, ``Result()``, keeps
+    #: them, for up to 10 min), measured +67 KB per second of audio per stream: 40 MB per
+    #: stream after 10 min of silence or noise. The cut waits for a pause (no utterance in
+    #: progress) ...
+    max_segment_s: float = 10.0
+    #: ... unless the utterance itself has lasted this long, s: no command takes that long
+    #: (a phrase is 2-9 syllables of at most ``max_s_per_syllable``, ended by
+    #: ``endpoint_silence_s`` of silence), so cutting it loses no command, and it bounds the
+    #: decoder's lattice of speech that never pauses.
+    max_utterance_s: float = 10.0
     #: Energy VAD: a frame is speech when this many dB above the noise floor ...
     vad_margin_db: float = 9.0
     #: ... and above this absolute level, dBFS.
@@ -125,7 +137,7 @@ class Engine:
     ):
         self.pack = pack
         self.info = info if info is not None else resolve_model(pack)
-        self.model = model if model is not None else load_model(self.info)
+        self.model = model if model is not None else load_model(self.info, pack.words)
         check_vocabulary(self.model, pack, self.info)
         self.settings = settings or Settings()
         self.unknown = unknown_word(self.model)
@@ -247,6 +259,9 @@ class CommandStream:
         self._step = max(1, round(s.step_s * sample_rate_hz))
         self._endpoint = round(s.endpoint_silence_s * sample_rate_hz)
         self._pending = np.zeros(0, np.int16)
+        self._max_segment = round(s.max_segment_s * sample_rate_hz)
+        self._max_utterance = round(s.max_utterance_s * sample_rate_hz)
+        self._segment_start = 0  # the sample the decoder started at (its last FinalResult)
         self.samples = 0  # fed to Vosk so far
         self._speech = 0  # voiced samples in the current utterance
         self._speech_start = 0
@@ -282,7 +297,7 @@ class CommandStream:
         if len(self._pending):
             out += self._piece(self._pending)
             self._pending = np.zeros(0, np.int16)
-        out += self._final(self.rec.FinalResult())
+        out += self._final_result()
         return out
 
     def idle_flush(self) -> list[Detection]:
@@ -310,8 +325,17 @@ class CommandStream:
             out += self._check_partial()
         min_speech = int(0.1 * self.rate)
         if self._speech >= min_speech and self.samples - self._last_voiced >= self._endpoint:
-            out += self._final(self.rec.FinalResult())
+            out += self._final_result()
+        elif self.samples - self._segment_start >= self._max_segment and (
+            not self._speech or self.samples - self._speech_start >= self._max_utterance
+        ):
+            out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
+
+    def _final_result(self) -> list[Detection]:
+        """``FinalResult()``: ends the utterance and frees Vosk's decoder and features."""
+        self._segment_start = self.samples
+        return self._final(self.rec.FinalResult())
 
     def _check_partial(self) -> list[Detection]:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
