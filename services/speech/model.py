@@ -22,6 +22,7 @@ import struct
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,7 +113,7 @@ def resolve_model(pack: LanguagePack, env: dict[str, str] | None = None) -> Mode
 # ------------------------------------------------------------------ grammar-only view
 
 _FST_MAGIC = 2125659606
-_VIEW_VERSION = 1
+_VIEW_VERSION = 2
 
 
 def _read_osyms(gr_fst: Path) -> list[tuple[bytes, int]] | None:
@@ -164,7 +165,7 @@ def _cache_root() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "lap" / "vosk"
 
 
-def grammar_view(info: ModelInfo) -> Path:
+def grammar_view(info: ModelInfo, vocabulary: Iterable[str] | None = None) -> Path:
     """A copy of the model without its big n-gram language model (graph/Gr.fst).
 
     A grammar recogniser never uses Gr.fst (Vosk builds a small G from the grammar), yet
@@ -173,20 +174,32 @@ def grammar_view(info: ModelInfo) -> Path:
     to graph/words.txt (same ids). Built once into ``LAP_VOSK_CACHE`` (default
     ``~/.cache/lap/vosk``); any problem → the model itself is used. ``LAP_VOSK_VIEW=0``
     turns it off. Such a view recognises grammars only, which is all LAP asks of it.
+
+    ``vocabulary``: the words the grammars will use (a pack's words); the view's word
+    list keeps only those, the out-of-vocabulary words and ``<eps>``, with their ids.
+    Vosk holds the word list as an OpenFst symbol table, 71 MB for the Korean model's
+    503,352 words, and a grammar recogniser only looks up its grammar's words in it (the
+    decoder outputs nothing else), so a word list of the pack suffices. Without it, the
+    whole word list is kept.
     """
     src = info.path.resolve()
     gr = src / "graph" / "Gr.fst"
     if os.environ.get("LAP_VOSK_VIEW", "1") == "0" or (src / "graph" / "words.txt").exists():
         return src
+    keep = None if vocabulary is None else sorted({*vocabulary, *UNKNOWN_WORDS, "<eps>"})
     try:
         st = gr.stat()
-        tag = hashlib.sha256(f"{_VIEW_VERSION}:{src}:{st.st_size}:{st.st_mtime_ns}".encode())
+        what = f"{_VIEW_VERSION}:{src}:{st.st_size}:{st.st_mtime_ns}:{keep}"
+        tag = hashlib.sha256(what.encode())
         view = _cache_root() / f"{src.name}-{tag.hexdigest()[:16]}"
         if (view / "graph" / "words.txt").is_file():
             return view
         words = _read_osyms(gr)
         if not words:
             return src
+        if keep is not None:
+            wanted = {w.encode() for w in keep}
+            words = [(w, i) for w, i in words if w in wanted]
         tmp = Path(tempfile.mkdtemp(prefix=".view-", dir=_mkdirs(_cache_root())))
         for entry in src.iterdir():
             if entry.name != "graph":
@@ -215,25 +228,29 @@ def _mkdirs(p: Path) -> Path:
 
 
 _lock = threading.Lock()
-_models: dict[Path, Any] = {}
+_models: dict[tuple[Path, frozenset[str] | None], Any] = {}
 
 
-def load_model(info: ModelInfo) -> Any:
-    """The ``vosk.Model`` at ``info.path``, loaded once per process (thread-safe)."""
+def load_model(info: ModelInfo, vocabulary: Iterable[str] | None = None) -> Any:
+    """The ``vosk.Model`` at ``info.path``, loaded once per process (thread-safe).
+
+    ``vocabulary``: the only words its grammars will use (see :func:`grammar_view`).
+    """
     import vosk
 
+    key = (info.path, None if vocabulary is None else frozenset(vocabulary))
     with _lock:
-        model = _models.get(info.path)
+        model = _models.get(key)
         if model is None:
             vosk.SetLogLevel(-1)
             t0 = time.monotonic()
-            path = grammar_view(info)
+            path = grammar_view(info, key[1])
             try:
                 model = vosk.Model(str(path))
             except Exception as exc:  # noqa: BLE001  (vosk raises a bare Exception on failure)
                 raise ModelError(f"{info.origin}: Vosk could not load {info.path}: {exc}") from None
             log.info("loaded Vosk model %s in %.1f s", path, time.monotonic() - t0)
-            _models[info.path] = model
+            _models[key] = model
         return model
 
 
