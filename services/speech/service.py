@@ -36,9 +36,16 @@ from services.speech.recognizer import CommandStream, Detection, Engine, engine_
 log = logging.getLogger("speech")
 
 NAME = "speech"
+#: A source silent this long (s) mid-utterance has its utterance finished.
 IDLE_FLUSH_S = 0.4
+#: A source silent this long (s) is forgotten (its recogniser freed).
 FORGET_S = 60.0
-MAX_SOURCES = 32
+#: Recognisers at once (sources); a new source beyond them replaces the least recently
+#: heard one. Each live one holds ~2.6 MB (Vosk's decoder, at most
+#: ``Settings.max_segment_s`` of features, a resampler table for its rate): 8 keep the
+#: service under its 600 MB goal in a flood (docs/speech.md); a cell has one or two
+#: microphones. It was 32.
+MAX_SOURCES = 8
 
 
 @dataclass
