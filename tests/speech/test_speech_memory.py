@@ -7,7 +7,8 @@ rates that need resampling (coprime ones need the largest filter tables), holdin
 noise, full-scale noise, silence and a tone that never pauses. Its resident memory is
 sampled all along and must stay below the goal; afterwards it still answers its status
 and recognises a command. Before the decoder bound (``Settings.max_segment_s``) and the
-pack-only word list (``grammar_view``) it reached 744 MB on this flood.
+pack-only word list (``grammar_view``) it reached 665 MB in these 30 s (744 MB after
+4.5 min of such chunks).
 """
 
 from __future__ import annotations
