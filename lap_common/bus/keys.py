@@ -43,6 +43,9 @@ OPERATOR_SCRIPT = "lap/operator/script"
 AUDIO_ALL = "lap/audio/*"
 #: Recognised voice commands.
 SPEECH_COMMAND = "lap/speech/command"
+#: What the operator hears back: a tone for each command taken or refused (not under
+#: lap/audio/*, which the recogniser listens to).
+SPEECH_FEEDBACK = "lap/speech/feedback"
 # -------------------------------------------------------------- learning / production
 #: Learning (phases 1-2): learn, adapt, get, list.
 LEARNING_COMMAND = "lap/learning/command"
@@ -178,6 +181,8 @@ KEYS: tuple[KeySpec, ...] = (
             "speech", AUDIO, "PCM audio, int16"),
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
             "learning, executor", CONTROL, "a recognised voice command"),
+    KeySpec(SPEECH_FEEDBACK, "pubsub", "Feedback", None, "speech",
+            "lap speaker, Rerun", RESULT, "a tone: a command taken or refused"),
     KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply", "clients, executor",
             "learning", BULK_COMMAND, "teach / run / correct / accept / undo / get / list skills"),
     KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",

@@ -607,6 +607,20 @@ class SpeechCommand(Message):
 # ============================================================== learning
 
 
+class Feedback(Message):
+    """What the operator hears back about a command: a tone, ready to play (the speech
+    service makes it: services/speech/feedback.py)."""
+
+    kind: Literal["taken", "refused", "halt"] = Field(
+        description="the command was taken, refused, or a halt was taken"
+    )
+    command: str = Field(max_length=64, description="the command it answers")
+    text: str = Field(max_length=4096, description="what happened, in words (the event's)")
+    stamp_s: Stamp = Field(description="UNIX time of the event, s")
+    sample_rate_hz: int = Field(gt=0, le=192_000)
+    pcm: Int16Array = Field(description="the tone, mono int16")
+
+
 class Splice(enum.StrEnum):
     SMOOTH = "smooth"
     HARD = "hard"
@@ -1056,6 +1070,7 @@ MODELS: tuple[type[BaseModel], ...] = (
     OperatorWrench,
     AudioChunk,
     SpeechCommand,
+    Feedback,
     LearnRequest,
     AdaptRequest,
     GetSkillRequest,

@@ -104,9 +104,10 @@ GRANTS: tuple[Grant, ...] = (
     Grant(keys.OPERATOR_SCRIPT, (OPERATOR,), ("robot-sim",)),
     Grant("lap/audio/<source>", (OPERATOR,), ("speech",)),
     Grant(keys.SPEECH_COMMAND, ("speech",), ("learning", "executor", "robot-sim", OPERATOR)),
+    Grant(keys.SPEECH_FEEDBACK, ("speech",), (OPERATOR,)),
     # the executor asks learning for the version it produces
     Grant(keys.LEARNING_COMMAND, (OPERATOR, "executor"), ("learning",)),
-    Grant(keys.LEARNING_EVENT, ("learning",), ("executor", OPERATOR)),
+    Grant(keys.LEARNING_EVENT, ("learning",), ("executor", "speech", OPERATOR)),
     # learning forwards the voice command "produce" to the executor
     Grant(keys.PRODUCTION_COMMAND, (OPERATOR, "learning"), ("executor",)),
     Grant(keys.PRODUCTION_EVENT, ("executor",), (OPERATOR,)),

@@ -167,7 +167,12 @@ class Workflow:
         return self._learn(name, demo, n_kernels, splice)
 
     def _learn(
-        self, name: str, demo: Trajectory, n_kernels: int | None, splice: m.Splice | None = None
+        self,
+        name: str,
+        demo: Trajectory,
+        n_kernels: int | None,
+        splice: m.Splice | None = None,
+        command: str = "learn",
     ) -> m.LearningReply:
         self._not_running(name)
         learned = logic.learn_version(demo, "pending", n_kernels)
@@ -175,7 +180,8 @@ class Workflow:
                                   demo=demo, splice=splice, n_kernels=n_kernels)  # fmt: skip
         self.active = name
         version = skill.version()
-        self.event("learned", skill=name, version=version, message=f"L{version.version}")
+        self.event("learned", skill=name, version=version, message=f"L{version.version}",
+                   command=command)  # fmt: skip
         self.report.learned(name, demo, learned.dmp, learned.trajectory, version.version,
                             version.metrics)  # fmt: skip
         return self.reply([skill.info()],
@@ -207,7 +213,8 @@ class Workflow:
         if rec.recording is None:
             raise logic.LearningError("the robot returned no recording")
         traj = rec.recording.trajectory
-        return self._learn(name, traj.replace(t=traj.t - traj.t[0]), n_kernels)
+        return self._learn(name, traj.replace(t=traj.t - traj.t[0]), n_kernels,
+                           command="stop-record")  # fmt: skip
 
     # ================================================================ phase 2
 
@@ -228,6 +235,7 @@ class Workflow:
         splice: m.Splice,
         region: tuple[float, float] | None,
         t_command: float,
+        command: str = "adapt",
     ) -> m.LearningReply:
         t_start = time.monotonic()
         ln = self.store.get(name, version)
@@ -243,7 +251,7 @@ class Workflow:
             f"{latency:.1f} ms (before: {(t_start - t_command) * 1000:.1f}, adapt: "
             f"{(t_adapted - t_start) * 1000:.1f}, store: {(t_stored - t_adapted) * 1000:.1f})"
         )
-        self.event("adapted", skill=name, version=info, message=msg)
+        self.event("adapted", skill=name, version=info, message=msg, command=command)
         log.info("%s: %s", name, msg)
         self.report.adapted(name, adapted, info, d2)
         axes = ("x", "y", "z")[: d2.dims]
@@ -306,7 +314,8 @@ class Workflow:
             samples = r.copy()
         d2 = logic.assemble_d2(samples, run.reference)
         skill = self.store.skill(run.skill)
-        return self._adapt(run.skill, run.version, d2, skill.splice, None, t_command)
+        return self._adapt(run.skill, run.version, d2, skill.splice, None, t_command,
+                           command="position")  # fmt: skip
 
     def _settle(self, run: Run) -> None:
         """Let the recording cover a little of the run after the switch (the window)."""

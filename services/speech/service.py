@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 
 from lap_common.bus import keys, recording
-from lap_common.bus.messages import AudioChunk, SpeechCommand
+from lap_common.bus.messages import (
+    AudioChunk,
+    Feedback,
+    Int16Array,
+    LearningEvent,
+    SpeechCommand,
+)
 from lap_common.bus.runtime import Service, TypedPublisher, configure_logging
 from services.speech.audio import AudioError, Pcm, check_channels, check_rate, read_wav
 from services.speech.packs import chosen_language
@@ -186,6 +192,39 @@ class SpeechEngine:
             self._rec.log(recording.entity("speech", source), rr.Scalars([det.confidence]))
 
 
+# ------------------------------------------------------------------ feedback
+
+
+class FeedbackTones:
+    """Answers every learning event that names a command with a tone on
+    ``lap/speech/feedback`` (:mod:`services.speech.feedback`), and logs it."""
+
+    def __init__(self, put: Any, rec: Any = None) -> None:
+        from services.speech import feedback
+
+        self._put = put
+        self._rec = rec
+        self._tones = {k: Int16Array.encode(feedback.tone(k)) for k in feedback.TONES}
+        self._rate = feedback.TONE_RATE_HZ
+
+    def on_event(self, ev: LearningEvent, _key: str) -> None:
+        from services.speech import feedback
+
+        kind = feedback.kind_of(ev.kind, ev.command)
+        if kind is None or ev.command is None:
+            return
+        text = f"{ev.command}: {ev.message}" if ev.message else ev.command
+        msg = Feedback(kind=kind, command=ev.command, text=text[:4096], stamp_s=time.time(),
+                       sample_rate_hz=self._rate, pcm=self._tones[kind])  # fmt: skip
+        self._put(msg)
+        log.info("feedback %s: %s", kind, text)
+        if self._rec is not None:
+            self._rec.set_time("wall_time", timestamp=msg.stamp_s)
+            recording.log_command(
+                self._rec, f"feedback ({kind}): {text}", "WARN" if kind == "refused" else "INFO"
+            )
+
+
 # ------------------------------------------------------------------ local sources
 
 
@@ -252,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
             pub: TypedPublisher[SpeechCommand] = svc.publisher(keys.SPEECH_COMMAND, SpeechCommand)
             speech = SpeechEngine(engine, pub.put, rec=rec, counters=svc.counters)
             svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)
+            fb: TypedPublisher[Feedback] = svc.publisher(keys.SPEECH_FEEDBACK, Feedback)
+            tones = FeedbackTones(fb.put, rec)
+            svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event)
             stop = threading.Event()
             threads = [threading.Thread(target=_ticker, args=(svc, speech), daemon=True)]
             if args.wav is not None:

@@ -86,6 +86,11 @@ def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> Non
     docs = [e for e in data.entities if e.endswith(("/numbers", "/production"))]
     assert any(e.endswith("/production") for e in docs), docs
     assert any("| L1 vs D2 |" in t for e in docs for t in data.texts(e)), docs
+    # what the operator heard back: a tone for each command taken, logged by the speech
+    # service
+    said = data.texts()
+    for command in ("stop-record", "run", "impedance", "position", "accept", "produce"):
+        assert any(t.startswith(f"feedback (taken): {command}") for t in said), command
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun is not None:
         verify = subprocess.run(

@@ -28,7 +28,8 @@ def test_every_key_a_service_serves_or_consumes_has_a_target() -> None:
     assert status == [keys.status(s) for s in fuzz.SERVICE_NAMES]
     consumed = {t.name: t.consumers for t in TARGETS if t.kind == "pubsub"}
     assert consumed[keys.ROBOT_STATE] == ("learning", "executor")  # a forged state: both
-    assert consumed[keys.LEARNING_EVENT] == ()  # only clients and Rerun subscribe
+    assert consumed[keys.LEARNING_EVENT] == ("speech",)  # the tones; clients and Rerun too
+    assert consumed[keys.SPEECH_FEEDBACK] == ()  # lap speaker only
     assert consumed[keys.PRODUCTION_EVENT] == ()
 
 
@@ -36,7 +37,7 @@ def test_targets_follow_the_services_asked_for() -> None:
     only = fuzz.targets(["learning"])
     assert {t.key for t in only} == {keys.LEARNING_COMMAND, keys.status("learning"),
                                      keys.ROBOT_STATE, keys.SPEECH_COMMAND,
-                                     keys.robot_execution("fuzz"), keys.LEARNING_EVENT,
+                                     keys.robot_execution("fuzz"), keys.SPEECH_FEEDBACK,
                                      keys.PRODUCTION_EVENT}  # fmt: skip
     assert all(t.consumers in ((), ("learning",)) for t in only)
 

@@ -237,3 +237,71 @@ def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  
         time.sleep(0.5)
     assert any(t.startswith("voice: halt ('멈춰 멈춰'") for t in texts), texts
     assert sys.executable
+
+
+def test_every_command_taken_or_refused_is_answered_with_a_tone(  # type: ignore[no-untyped-def]
+    speech_service, tmp_path
+) -> None:
+    """The learning service's events → a tone on lap/speech/feedback → ``lap speaker``
+    writes it (headless): taken, refused, halt; events that answer no command are silent."""
+    from services.speech import feedback
+
+    out = tmp_path / "heard"
+    env = {"LAP_ZENOH_CONNECT": speech_service.router.endpoint}
+    speaker = subprocess.Popen(
+        [*lap_command(), "speaker", "--wav", str(out), "--count", "3", "--seconds", "60",
+         "--json"], env={**__import__("os").environ, **env}, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        session = zenoh.open(client_config([speech_service.router.endpoint], env={}))
+        try:
+            assert speaker.stderr is not None
+            assert "listening on" in speaker.stderr.readline()  # its subscriber is declared
+            events = [
+                ("state", "run", "running L1 of eight"),
+                ("state", None, "run completed"),  # no command: no tone
+                ("rejected", "position", "position: not possible while idle"),
+                ("state", "halt", "halted (voice command halt) while running"),
+            ]
+            for kind, command, text in events:
+                ev = m.LearningEvent(kind=kind, state="idle", message=text, command=command,  # type: ignore[arg-type]
+                                     stamp_s=time.time())  # fmt: skip
+                session.put(keys.LEARNING_EVENT, ev.model_dump_json())
+        finally:
+            session.close()
+        stdout, _ = speaker.communicate(timeout=90)
+    finally:
+        if speaker.poll() is None:
+            speaker.kill()
+    assert speaker.returncode == 0
+    heard = json.loads(stdout)["feedback"]
+    assert [(h["kind"], h["command"]) for h in heard] == [
+        ("taken", "run"), ("refused", "position"), ("halt", "halt")]  # fmt: skip
+    assert "not possible while idle" in heard[1]["text"]
+    files = sorted(p.name for p in out.glob("*.wav"))
+    assert files == ["0001-taken-run.wav", "0002-refused-position.wav", "0003-halt-halt.wav"]
+    from services.speech.audio import read_wav
+
+    tone = read_wav(out / files[1])
+    assert np.array_equal(tone.pcm, feedback.tone("refused"))
+
+
+def test_the_tones_are_short_distinct_and_click_free() -> None:
+    from services.speech import feedback
+
+    taken, refused = feedback.tone("taken"), feedback.tone("refused")
+    for pcm in (taken, refused, feedback.tone("halt")):
+        assert len(pcm) / feedback.TONE_RATE_HZ < 0.4  # short: hands on the arm
+        assert abs(int(pcm[0])) < 50 and abs(int(pcm[-1])) < 50  # ramps: no click
+        assert np.abs(pcm).max() <= 0.31 * 32767
+    spec = np.abs(np.fft.rfft(taken.astype(float)))
+    freqs = np.fft.rfftfreq(taken.size, 1 / feedback.TONE_RATE_HZ)
+    assert 600 < freqs[np.argmax(spec)] < 900  # rising 660 → 880 Hz
+    spec_r = np.abs(np.fft.rfft(refused.astype(float)))
+    assert 300 < np.fft.rfftfreq(refused.size, 1 / feedback.TONE_RATE_HZ)[np.argmax(spec_r)] < 460
+    assert feedback.kind_of("learned", "stop-record") == "taken"
+    assert feedback.kind_of("rejected", "run") == "refused"
+    assert feedback.kind_of("state", None) is None
+    with pytest.raises(ValueError, match="unknown feedback kind"):
+        feedback.tone("maybe")

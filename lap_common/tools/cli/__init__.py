@@ -24,6 +24,7 @@ COMMANDS = (
     "schemas",
     "secure",
     "skills",
+    "speaker",
     "status",
     "transcribe",
     "up",

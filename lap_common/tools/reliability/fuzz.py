@@ -192,10 +192,13 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
                ("learning", "executor"), keys.SPEECH_COMMAND),
         Target(_spec("lap/robot/execution/<id>"), keys.robot_execution(tag), m.ExecutionResult,
                ("learning",), keys.ROBOT_EXECUTION_ALL),
-        # no service subscribes to learning events (clients and Rerun do): the cases are
-        # published and only the services' liveness is checked
-        Target(_spec(keys.LEARNING_EVENT), keys.LEARNING_EVENT, m.LearningEvent, (),
+        # the speech service answers learning events with a tone (clients and Rerun take
+        # them too)
+        Target(_spec(keys.LEARNING_EVENT), keys.LEARNING_EVENT, m.LearningEvent, ("speech",),
                keys.LEARNING_EVENT),
+        # no service subscribes to the tones (lap speaker does): published, liveness checked
+        Target(_spec(keys.SPEECH_FEEDBACK), keys.SPEECH_FEEDBACK, m.Feedback, (),
+               keys.SPEECH_FEEDBACK),
         # likewise production events (the demo, clients and Rerun take them)
         Target(_spec(keys.PRODUCTION_EVENT), keys.PRODUCTION_EVENT, m.ProductionEvent, (),
                keys.PRODUCTION_EVENT),
@@ -337,6 +340,10 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
                                   executed=tm)]  # fmt: skip
     if n == keys.LEARNING_EVENT:
         return [m.LearningEvent(kind="state", message=f"{tag}", stamp_s=1.7e9)]
+    if n == keys.SPEECH_FEEDBACK:
+        pcm = m.Int16Array.encode(np.zeros(160, dtype=np.int16))
+        return [m.Feedback(kind="taken", command="run", text=tag, stamp_s=1.7e9,
+                           sample_rate_hz=16000, pcm=pcm)]  # fmt: skip
     if n == keys.PRODUCTION_EVENT:
         return [m.ProductionEvent(run_id=f"{tag}-run", kind="finished", state="completed",
                                   skill="eight", version=1, cycles=1, cycles_done=1)]  # fmt: skip
