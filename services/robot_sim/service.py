@@ -73,6 +73,7 @@ from services.robot_sim.operator import (
     path_target,
 )
 from services.robot_sim.scenarios import CorrectingHand
+from services.robot_sim.scene import RobotLog
 from services.robot_sim.sim import Mode, Recording, Simulator, WrenchSource
 
 log = logging.getLogger("lap.robot_sim")
@@ -266,7 +267,8 @@ class RobotSim:
         self._seq = 0
         self._state = svc.publisher(keys.ROBOT_STATE, RobotState)
         self._rec: rr.RecordingStream | None = None
-        self._rerun_buf: list[tuple[float, np.ndarray, np.ndarray, float, bool]] = []
+        #: the robot's samples for the Rerun recording (the 3-D scene and the plots)
+        self._robot_log = RobotLog(sim)
         self._rerun_flushed = time.monotonic()
         self._script: WrenchSource | None = None
         #: the arm's joints, copied by the stepping thread every few steps (seeds the checks)
@@ -301,6 +303,7 @@ class RobotSim:
         if self._record_rerun:
             try:
                 self._rec = recording.open_recording("robot-sim")
+                self._robot_log.log_static(self._rec)
             except OSError as exc:
                 log.warning("no Rerun recording: %s", exc)
         self._checker.start()
@@ -889,55 +892,22 @@ class RobotSim:
             recording.log_command(self._rec, f"robot-sim: {text}", level)
 
     def _buffer_rerun(self) -> None:
-        sim = self.sim
-        self._rerun_buf.append(
-            (
-                sim.time,
-                sim.tcp_position(),
-                sim.data.qpos[:7].copy(),
-                sim.pen_force(),
-                sim.pen_drawing(),
-            )
-        )
+        n = self._robot_log.sample()
         # a second of robot time at least, half a second of wall time at least (unpaced,
         # the loop runs many times faster: each flush costs about a millisecond)
-        n = len(self._rerun_buf)
         if n >= 50 and (n >= RERUN_BATCH_MAX or time.monotonic() - self._rerun_flushed >= 0.5):
             self._flush_rerun()
 
     def _flush_rerun(self) -> None:
-        buf, self._rerun_buf = self._rerun_buf, []
         self._rerun_flushed = time.monotonic()
-        if not buf or self._rec is None:
+        if self._rec is None:
             return
-        import rerun as rr
-
-        t = np.array([b[0] for b in buf])
-        ee = np.array([b[1] for b in buf])
-        q = np.array([b[2] for b in buf])
-        force = np.array([b[3] for b in buf])
-        drawing = np.array([b[4] for b in buf])
-        times = [rr.TimeColumn(recording.TIME, duration=t)]
-        for j, axis in enumerate("xyz"):
-            self._rec.send_columns(
-                recording.entity("robot", "ee", axis),
-                indexes=times,
-                columns=rr.Scalars.columns(scalars=ee[:, j]),
-            )
-        for j in range(7):
-            self._rec.send_columns(
-                recording.entity("robot", "joints", f"a{j + 1}"),
-                indexes=times,
-                columns=rr.Scalars.columns(scalars=q[:, j]),
-            )
-        self._rec.send_columns(
-            recording.entity("robot", "pen_force"),
-            indexes=times,
-            columns=rr.Scalars.columns(scalars=force),
-        )
-        if drawing.any():
-            self._rec.set_time(recording.TIME, duration=float(t[-1]))
+        log = self._robot_log
+        drawn = [(t, x) for t, x, drawing in log.pending_tcp() if drawing]
+        log.flush(self._rec)
+        if drawn:
+            self._rec.set_time(recording.TIME, duration=drawn[-1][0])
             self._rec.log(
                 recording.entity("path3d", "pen trace"),
-                rr.Points3D(ee[drawing], radii=0.0005),
+                rr.Points3D([x for _, x in drawn], radii=0.0005),
             )
