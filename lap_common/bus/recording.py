@@ -409,3 +409,43 @@ def read_rrd(paths: Iterable[str | Path], recording_id: str | None = None) -> Re
             for name, column in comps:
                 ent.setdefault(name, []).append((index, column.to_pylist()))
     return data
+
+
+# ------------------------------------------------------------------ the robot's views
+
+
+def robot_views() -> list[rrb.View]:
+    """robot-sim's views (its entities: ``services/robot_sim/scene.py``): the arm in 3-D
+    with the plate, the pen's ink trace (accumulated up to the time cursor), the tool path
+    coloured by mode (the last 30 s) and the operator's force arrow; the mode; joint angles;
+    pen and operator force. For :func:`default_blueprint` to add (e.g. as a tab)."""
+    up_to_cursor = rrb.VisibleTimeRanges(
+        timeline=TIME,
+        start=rrb.TimeRangeBoundary.infinite(),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+    trail = rrb.VisibleTimeRanges(
+        timeline=TIME,
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-30.0),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+    return [
+        rrb.Spatial3DView(
+            origin="/robot3d",
+            name="robot 3-D (path: blue position, magenta impedance, green free-drive)",
+            overrides={"/robot3d/pen_trace": up_to_cursor, "/robot3d/tool_path": trail},
+            eye_controls=rrb.EyeControls3D(
+                position=(1.55, -1.35, 1.05), look_target=(0.35, 0.0, 0.35), eye_up=(0, 0, 1)
+            ),
+        ),
+        rrb.TextDocumentView(origin="/robot/mode_text", name="robot mode"),
+        rrb.TimeSeriesView(origin="/robot/joints", name="joint angles (rad)"),
+        rrb.TimeSeriesView(
+            origin="/robot",
+            contents=["/robot/pen_force", "/robot/operator_force"],
+            name="pen force, operator force (N)",
+        ),
+        rrb.TimeSeriesView(
+            origin="/robot/mode", name="mode (0 position, 1 impedance, 2 free-drive)"
+        ),
+    ]
