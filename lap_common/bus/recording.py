@@ -435,7 +435,7 @@ def robot_views() -> list[rrb.View]:
             name="robot 3-D (path: blue position, magenta impedance, green free-drive)",
             overrides={"/robot3d/pen_trace": up_to_cursor, "/robot3d/tool_path": trail},
             eye_controls=rrb.EyeControls3D(
-                position=(1.55, -1.35, 1.05), look_target=(0.35, 0.0, 0.35), eye_up=(0, 0, 1)
+                position=(1.25, -1.0, 0.8), look_target=(0.4, 0.0, 0.3), eye_up=(0, 0, 1)
             ),
         ),
         rrb.TextDocumentView(origin="/robot/mode_text", name="robot mode"),

@@ -13,11 +13,17 @@ shows them):
 ``robot3d/<body>/<geom>``        that body's geometry, static, in its frame: every geom of
                                  the MjModel welded to it (capsules, cylinders, boxes,
                                  spheres, ellipsoids, meshes, as the model defines them)
-``robot3d/tool_path``            the TCP's path, one strip per mode run coloured by mode
-                                 (:data:`MODE_COLORS`), in pieces of :data:`PIECE_SAMPLES`
-``robot3d/pen_trace``            where the pen drew (pen contact on): ink strips, in pieces
-``robot3d/operator_force``       the hand's force at the TCP (an arrow, :data:`FORCE_M_PER_N`
-                                 m per N) while nonzero; cleared when it stops
+``robot3d/tool_path``            the tool's path: its end, the marker's tip, one strip per
+                                 mode run coloured by mode (:data:`MODE_COLORS`), in pieces
+                                 of :data:`PIECE_SAMPLES`; drawn :data:`PATH_LIFT_M` above the
+                                 tip, over the ink (the TCP, the nominal tip the trajectories
+                                 are written for, is pressed some mm into the plate: a path
+                                 there is hidden under the plate; ``robot/ee`` has it)
+``robot3d/pen_trace``            where the pen drew: ink strips of the marker's tip while pen
+                                 contact is on, in pieces
+``robot3d/operator_force``       the hand's force on the TCP (an arrow ending there,
+                                 :data:`FORCE_M_PER_N` m per N) while nonzero; cleared when
+                                 it stops
 ``robot/ee/<axis>``              TCP position, m; ``robot/joints/a<i>`` joint angles, rad;
 ``robot/pen_force``              the pen's contact force, N; ``robot/operator_force`` the
                                  hand's force magnitude, N; ``robot/mode`` the mode as a
@@ -48,8 +54,12 @@ ROOT = "robot3d"
 #: A plane (infinite in MuJoCo when its size is 0) is drawn at most this wide each way, m:
 #: a 4 m floor would make the viewer frame the floor, not the arm.
 PLANE_HALF_M = 0.8
-#: The operator's force arrow: metres per newton (40 N: 0.2 m).
-FORCE_M_PER_N = 0.005
+#: The operator's force arrow: metres per newton (20 N: 0.2 m), drawn ending at the TCP
+#: (the hand pushes toward the tool; an arrow starting there would point into the arm or
+#: the plate, hidden, for a push along the tool or down).
+FORCE_M_PER_N = 0.01
+FORCE_COLOR = (250, 210, 40)
+FORCE_RADIUS_M = 0.003
 #: A force below this is no force, N.
 FORCE_MIN_N = 1e-6
 #: The bodies' poses are stored every this many samples (2: 25 Hz at the service's 50 Hz).
@@ -65,7 +75,8 @@ MODE_COLORS = {
 }
 MODE_LABELS = {Mode.POSITION: "position", Mode.IMPEDANCE: "impedance", Mode.FREEDRIVE: "free-drive"}
 INK_COLOR = (20, 20, 30)
-PATH_RADIUS_M = 0.0012
+PATH_RADIUS_M = 0.002
+PATH_LIFT_M = 0.001
 INK_RADIUS_M = 0.0015
 
 
@@ -221,10 +232,11 @@ class RobotLog:
         }
         self._buf: list[tuple[float, np.ndarray, np.ndarray,
                               tuple[np.ndarray, np.ndarray] | None, float, bool, Mode,
-                              np.ndarray]] = []  # fmt: skip
+                              np.ndarray, np.ndarray]] = []  # fmt: skip
         self._n = 0  # samples taken
         d = sim.data
         self._xpos, self._xquat, self._qpos = d.xpos, d.xquat, d.qpos[:7]  # live views
+        self._pen_tip = d.site_xpos[sim.pen_site]
         #: the last sample sent: the next pieces start there
         self._last: tuple[np.ndarray, Mode, bool] | None = None
         self._force_on = False
@@ -270,6 +282,7 @@ class RobotLog:
                 force > 0.0 or sim.pen_gap() <= DRAWING_GAP_M,  # sim.pen_drawing()
                 sim.mode,
                 np.array(sim.last_wrench[0], dtype=float),
+                self._pen_tip.copy(),
             )
         )
         return len(self._buf)
@@ -286,6 +299,7 @@ class RobotLog:
         drawing = [b[5] for b in buf]
         modes = [b[6] for b in buf]
         force = np.array([b[7] for b in buf])
+        tip = np.array([b[8] for b in buf])
         times = [rr.TimeColumn(recording.TIME, duration=t)]
         ent = recording.entity
 
@@ -316,7 +330,7 @@ class RobotLog:
         scalars(ent("robot", "mode"), np.array([MODE_CODES[m] for m in modes]))
         self._log_mode_text(rec, t, modes)
         self._log_force(rec, t, ee, force, magnitude)
-        self._log_paths(rec, t, ee, modes, drawing)
+        self._log_paths(rec, t, tip, modes, drawing)
 
     def _log_mode_text(self, rec: rr.RecordingStream, t: np.ndarray, modes: list[Mode]) -> None:
         """The mode as text, where it changes."""
@@ -342,11 +356,16 @@ class RobotLog:
         if not rows.any():
             return
         lengths = on[rows].astype(int)
+        vectors = force[on] * FORCE_M_PER_N
+        n = len(vectors)
         rec.send_columns(
             recording.entity(ROOT, "operator_force"),
             indexes=[rr.TimeColumn(recording.TIME, duration=t[rows])],
             columns=rr.Arrows3D.columns(
-                origins=ee[on], vectors=force[on] * FORCE_M_PER_N
+                origins=ee[on] - vectors,
+                vectors=vectors,
+                colors=[FORCE_COLOR] * n,
+                radii=[FORCE_RADIUS_M] * n,
             ).partition(lengths),
         )
 
@@ -354,34 +373,34 @@ class RobotLog:
         self,
         rec: rr.RecordingStream,
         t: np.ndarray,
-        ee: np.ndarray,
+        tip: np.ndarray,
         modes: list[Mode],
         drawing: list[bool],
     ) -> None:
-        """Tool path by mode and ink, in pieces of :data:`PIECE_SAMPLES` samples, each
-        starting at the previous piece's last sample."""
+        """Tool path by mode and ink (both the marker's tip), in pieces of
+        :data:`PIECE_SAMPLES` samples, each starting at the previous piece's last sample."""
         if self._last is not None:
-            p0, m0, d0 = self._last
-            ee = np.vstack([p0, ee])
+            tip0, m0, d0 = self._last
+            tip = np.vstack([tip0, tip])
             modes = [m0, *modes]
             drawing = [d0, *drawing]
             t = np.concatenate([[t[0]], t])
             first = 1
         else:
             first = 0
-        self._last = (ee[-1].copy(), modes[-1], drawing[-1])
+        self._last = (tip[-1].copy(), modes[-1], drawing[-1])
+        lifted = tip + np.array([0.0, 0.0, PATH_LIFT_M])
         path_rows: list[tuple[float, list[np.ndarray], list[tuple[int, int, int]]]] = []
         ink_rows: list[tuple[float, list[np.ndarray]]] = []
         for start in range(first, len(t), PIECE_SAMPLES):
             lo = max(start - 1, 0)  # from the previous piece's last sample
             hi = min(start + PIECE_SAMPLES, len(t))
             stamp = float(t[hi - 1])
-            pieces = _strips(ee[lo:hi], modes[lo:hi])
+            pieces = _strips(lifted[lo:hi], modes[lo:hi])
             if pieces:
-                path_rows.append(
-                    (stamp, [p for _, p in pieces], [MODE_COLORS[m] for m, _ in pieces])  # type: ignore[index]
-                )
-            ink = _strips(ee[lo:hi], [0] * (hi - lo), drawing[lo:hi])
+                colors = [MODE_COLORS[Mode(str(m))] for m, _ in pieces]
+                path_rows.append((stamp, [p for _, p in pieces], colors))
+            ink = _strips(tip[lo:hi], [0] * (hi - lo), drawing[lo:hi])
             if ink:
                 ink_rows.append((stamp, [p for _, p in ink]))
         if path_rows:

@@ -107,13 +107,18 @@ def test_the_recording_holds_the_robot_in_3d(tmp_path: Path) -> None:
     # the ink: the pen pressed on the plate, near its surface
     _, ink = _values(data, f"/{ROOT}/pen_trace", "LineStrips3D:strips")
     pts = np.array([p for row in ink for s in row for p in s])
-    assert pts.shape[0] > 20 and np.all(np.abs(pts[:, 2] - 0.102) < 0.01)
+    assert pts.shape[0] > 20 and np.all(np.abs(pts[:, 2] - 0.102) < 0.002)  # on the plate
 
     # the operator's force: an arrow at the TCP while the hand pushes, then cleared
     t_f, vec = _values(data, f"/{ROOT}/operator_force", "Arrows3D:vectors")
     on = [np.asarray(r).reshape(-1, 3) for r in vec]
     assert 0.28 < t_f[0] < 0.34 and 0.78 < t_f[-1] < 0.84
-    np.testing.assert_allclose(on[0][0], PUSH_N * 0.005, atol=1e-9)
+    np.testing.assert_allclose(on[0][0], PUSH_N * 0.01, atol=1e-9)
+    _, origins = _values(data, f"/{ROOT}/operator_force", "Arrows3D:origins")
+    end = np.asarray(origins[0]).reshape(-1, 3)[0] + on[0][0]  # the arrow ends at the TCP
+    for j, axis in enumerate("xyz"):
+        tcp = data.scalars(f"/robot/ee/{axis}")
+        assert abs(end[j] - np.interp(t_f[0], tcp.index, tcp.values.ravel())) < 1e-9
     assert on[-1].size == 0  # the row where the push stopped: no arrow
     force = data.scalars("/robot/operator_force")
     assert abs(force.values.max() - 12.0) < 1e-9 and force.values[-1] == 0.0
