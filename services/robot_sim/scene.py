@@ -26,9 +26,9 @@ shows them):
                                  it stops
 ``robot/ee/<axis>``              TCP position, m; ``robot/joints/a<i>`` joint angles, rad;
 ``robot/pen_force``              the pen's contact force, N; ``robot/operator_force`` the
-                                 hand's force magnitude, N; ``robot/mode`` the mode as a
-                                 number (:data:`MODE_CODES`); ``robot/mode_text`` the mode as
-                                 text, logged when it changes
+                                 hand's force magnitude, N, and ``robot/mode`` the mode as a
+                                 number (:data:`MODE_CODES`), both at the pose rate;
+                                 ``robot/mode_text`` the mode as text, logged when it changes
 
 The pieces of the two paths each carry the time of their last sample, so the viewer shows
 the path growing as the ``time`` cursor plays when the view accumulates them (the
@@ -303,8 +303,8 @@ class RobotLog:
         times = [rr.TimeColumn(recording.TIME, duration=t)]
         ent = recording.entity
 
-        def scalars(path: str, values: np.ndarray) -> None:
-            rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        def scalars(path: str, values: np.ndarray, at: list[rr.TimeColumn] = times) -> None:
+            rec.send_columns(path, indexes=at, columns=rr.Scalars.columns(scalars=values))
 
         for j, axis in enumerate("xyz"):
             scalars(ent("robot", "ee", axis), ee[:, j])
@@ -325,9 +325,12 @@ class RobotLog:
                     ),
                 )
         magnitude = np.linalg.norm(force, axis=1)
-        # dense, like the other plots (the viewer drew sparse rows of these wrongly)
-        scalars(ent("robot", "operator_force"), magnitude)
-        scalars(ent("robot", "mode"), np.array([MODE_CODES[m] for m in modes]))
+        if with_pose:
+            # at the pose rate: every row costs some 36 bytes (row id, time, value), and
+            # regular rows (the viewer drew rows logged only at changes wrongly)
+            scalars(ent("robot", "operator_force"), magnitude[with_pose], pose_times)
+            mode_codes = np.array([MODE_CODES[modes[i]] for i in with_pose])
+            scalars(ent("robot", "mode"), mode_codes, pose_times)
         self._log_mode_text(rec, t, modes)
         self._log_force(rec, t, ee, force, magnitude)
         self._log_paths(rec, t, tip, modes, drawing)
