@@ -1028,6 +1028,11 @@ class StatusInfo(Message):
     started_s: float = Field(description="UNIX time the service started")
     uptime_s: float = Field(ge=0.0)
     session: str | None = Field(default=None, description="LAP_SESSION")
+    recordings: str | None = Field(
+        default=None,
+        max_length=4096,
+        description="the directory this service writes its .rrd files into (<root>/<session>)",
+    )
     counters: dict[str, int] = Field(
         description="received, rejected, handled, errors, dropped, per key as <key>:<counter>"
     )

@@ -40,6 +40,7 @@ from lap_common import __version__
 from lap_common.bus import keys
 from lap_common.bus import messages as msgs
 from lap_common.bus.messages import ErrorCode, ErrorReply, StatusInfo, StatusRequest
+from lap_common.bus.session import recordings_dir, session_id
 from lap_common.bus.zenoh_config import client_config
 
 if TYPE_CHECKING:
@@ -397,6 +398,7 @@ class Service:
     # ---------------------------------------------------------- status
 
     def status(self) -> StatusInfo:
+        session = session_id()
         return StatusInfo(
             name=self.name,
             version=self.version,
@@ -404,7 +406,8 @@ class Service:
             host=socket.gethostname(),
             started_s=self._status.started_s,
             uptime_s=time.monotonic() - self._status.started_mono,
-            session=os.environ.get("LAP_SESSION"),
+            session=session,
+            recordings=str(recordings_dir(session)),
             counters=self.counters.snapshot(),
             rss_bytes=rss_bytes(),
             peak_rss_bytes=peak_rss_bytes(),
