@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import logging
 import os
-import secrets
-import time
+import socket
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 import rerun as rr
@@ -40,7 +40,11 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 from rerun.chunk import RrdReader
 
-from lap_common.bus.messages import is_name
+# the session id functions live in a light module; re-exported here (the set-up's API)
+from lap_common.bus.session import check_session_id as check_session_id
+from lap_common.bus.session import new_session_id as new_session_id
+from lap_common.bus.session import recordings_root as recordings_root
+from lap_common.bus.session import session_id as session_id
 from lap_common.core.rotation import quat_to_matrix, to_chart
 from lap_common.core.trajectory import AXES, Trajectory
 
@@ -65,32 +69,35 @@ FloatArray = NDArray[np.float64]
 # ------------------------------------------------------------------ set-up
 
 
-def new_session_id() -> str:
-    """``20261213T011500Z-3fa2c1``: sortable, unique enough, a valid file and key name."""
-    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(3)
-
-
-def check_session_id(session: str) -> str:
-    if not is_name(session):
-        raise ValueError(
-            f"session id {session!r}: use letters, digits, _ . - (at most 64 characters)"
-        )
-    return session
-
-
-def session_id() -> str:
-    """``LAP_SESSION``, or a new id (then exported, so child processes share it)."""
-    sid = os.environ.get("LAP_SESSION") or new_session_id()
-    os.environ["LAP_SESSION"] = check_session_id(sid)
-    return sid
-
-
-def recordings_root() -> Path:
-    return Path(os.environ.get("LAP_RECORDINGS_DIR") or "recordings")
-
-
 def recording_path(service: str, session: str | None = None, root: Path | None = None) -> Path:
     return (root or recordings_root()) / (session or session_id()) / f"{service}.rrd"
+
+
+#: The live viewer's URL (``rerun+http://127.0.0.1:9876/proxy``), set by ``lap up
+#: --rerun-connect`` / ``--rerun-viewer`` for every service; compose passes it through.
+CONNECT_VAR = "LAP_RERUN_CONNECT"
+
+
+def viewer_address(url: str) -> tuple[str, int]:
+    """``(host, port)`` of a ``rerun+http(s)://HOST:PORT/proxy`` URL (ValueError if not one)."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname:
+        raise ValueError(f"{url!r}: expected rerun+http://HOST:PORT/proxy")
+    try:
+        port = parts.port
+    except ValueError:
+        raise ValueError(f"{url!r}: bad port") from None
+    return parts.hostname, port or (443 if parts.scheme == "rerun+https" else 9876)
+
+
+def viewer_listening(url: str, timeout_s: float = 1.0) -> bool:
+    """Whether something accepts TCP connections at the viewer URL's host and port."""
+    try:
+        host, port = viewer_address(url)
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def _unused(path: Path) -> Path:
@@ -123,9 +130,14 @@ def open_recording(
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session, send_properties=False)
     sinks: list[Any] = [rr.FileSink(str(path))]
-    url = connect or os.environ.get("LAP_RERUN_CONNECT")
+    url = connect or os.environ.get(CONNECT_VAR)
     if url:
-        sinks.append(rr.GrpcSink(url))
+        if viewer_listening(url):
+            sinks.append(rr.GrpcSink(url))
+        else:
+            # rerun 0.41 would keep retrying: set_sinks stalls ~5 s, close_recording ~6 s
+            # (measured), longer than lap up waits for a stopping service (5 s)
+            log.warning("no Rerun viewer listens at %s: recording to %s only", url, path)
     rec.set_sinks(*sinks, default_blueprint=default_blueprint() if blueprint else None)
     rec.log(
         entity("services", service), rr.TextDocument(f"{service} pid {os.getpid()}"), static=True
