@@ -28,6 +28,9 @@ services:
       - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/zenohd.json5:/run/lap-secrets/zenohd.json5:ro
       - ${LAP_SECRETS_DIR:?}/users.txt:/run/lap-secrets/users.txt:ro
 
+  session:  # writes the session id only: no Zenoh, no secret
+    user: *lap-user
+
   robot-sim:
     user: *lap-user
     environment:

@@ -4,6 +4,13 @@
 #   docker compose run --rm demo              # the eight-figure experiment (profile "demo")
 #   docker compose logs -f robot-sim
 #
+# One recording per run of the stack: the one-shot `session` service writes a fresh
+# session id to /recordings/SESSION at every `docker compose up`, before any service
+# starts; each service reads it (LAP_SESSION_FILE) and records to
+# /recordings/<session>/<service>.rrd. LAP_SESSION=ID docker compose up -d picks the id.
+# Live: LAP_RERUN_CONNECT=rerun+http://127.0.0.1:9876/proxy docker compose up -d streams
+# every service to the Rerun viewer on the host (start it first: `rerun --bind 127.0.0.1`).
+#
 # Host networking: every container talks to zenohd on tcp/127.0.0.1:7447 and nothing
 # listens beyond loopback (the router's configuration binds 127.0.0.1 only, and
 # multicast scouting is off). It is also the only networking available where the
@@ -19,14 +26,19 @@ x-lap: &lap
   network_mode: host
   environment:
     LAP_ZENOH_CONNECT: tcp/127.0.0.1:7447
-    LAP_SESSION: ${LAP_SESSION:-compose}
+    LAP_SESSION: ${LAP_SESSION:-}
+    LAP_SESSION_FILE: /recordings/SESSION
+    LAP_RERUN_CONNECT: ${LAP_RERUN_CONNECT:-}
     LAP_DATA_DIR: /data
     LAP_RECORDINGS_DIR: /recordings
   volumes:
     - data:/data
     - recordings:/recordings
-  depends_on:
-    - zenohd
+  depends_on: &after-session
+    zenohd:
+      condition: service_started
+    session:
+      condition: service_completed_successfully
   restart: unless-stopped
 
 services:
@@ -37,6 +49,13 @@ services:
     volumes:
       - ./config/zenoh-router.json5:/etc/lap/zenoh-router.json5:ro
     restart: unless-stopped
+
+  # a fresh session id for this run of the stack (LAP_SESSION if given), then it exits
+  session:
+    <<: *lap
+    depends_on: []
+    restart: "no"
+    command: ["lap", "session", "--write", "/recordings/SESSION"]
 
   robot-sim:
     <<: *lap
@@ -62,10 +81,15 @@ services:
     profiles: ["demo"]
     restart: "no"
     depends_on:
-      - robot-sim
-      - speech
-      - learning
-      - executor
+      <<: *after-session
+      robot-sim:
+        condition: service_started
+      speech:
+        condition: service_started
+      learning:
+        condition: service_started
+      executor:
+        condition: service_started
     command: ["lap", "demo", "--out", "/recordings/demo"]
 
 volumes:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,48 @@ def test_host_networking_and_loopback_router(compose: dict) -> None:  # type: ig
     assert '"127.0.0.1:8000"' in conf
 
 
+def test_every_stack_start_gets_a_fresh_session_and_can_stream_live(
+    compose: dict,  # type: ignore[type-arg]
+    tmp_path: Path,
+) -> None:
+    """Issue 14 (6): no fixed session id; the one-shot `session` service writes a new id
+    before any service starts, and the services read it; LAP_RERUN_CONNECT passes through."""
+    import os
+
+    from lap_common.bus import session as sessions
+
+    session = compose["services"]["session"]
+    assert session["restart"] == "no" and not session.get("depends_on")
+    cmd = session["command"]
+    assert cmd[:3] == ["lap", "session", "--write"]
+    for name, svc in compose["services"].items():
+        if name in ("zenohd", "session"):
+            continue
+        env = svc["environment"]
+        assert env["LAP_SESSION"] == "${LAP_SESSION:-}", name  # no fixed default
+        assert env["LAP_SESSION_FILE"] == cmd[3], name
+        assert env["LAP_RERUN_CONNECT"] == "${LAP_RERUN_CONNECT:-}", name
+        assert svc["depends_on"]["session"] == {"condition": "service_completed_successfully"}
+    # two starts of the stack: `lap session --write` as compose runs it, twice; the file
+    # (a volume) gives each service the id of the current start
+    file = tmp_path / "SESSION"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LAP_")}
+    ids = []
+    for _ in range(2):
+        out = subprocess.run(
+            [sys.executable, "-m", "lap_common.tools.cli", "session", "--write", str(file)],
+            env=env, capture_output=True, text=True, check=True, cwd=REPO,
+        )  # fmt: skip
+        ids.append(out.stdout.strip())
+        assert sessions.read_session_file(file) == ids[-1]
+    assert ids[0] != ids[1]
+    given = subprocess.run(
+        [sys.executable, "-m", "lap_common.tools.cli", "session", "--write", str(file)],
+        env={**env, "LAP_SESSION": "trial-3"}, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert given.stdout.strip() == "trial-3" == sessions.read_session_file(file)
+
+
 def test_dockerfile_has_a_base_image_argument() -> None:
     text = (REPO / "Dockerfile").read_text()
     assert "ARG BASE_IMAGE=" in text
@@ -118,6 +161,9 @@ def test_secure_override_gives_every_service_its_own_user(
         if name == "zenohd":
             continue
         svc = secure["services"][name]
+        if name == "session":  # no Zenoh: a non-root user, no secret
+            assert set(svc) == {"user"}
+            continue
         role = name if name in ROLES else OPERATOR
         pw = f"{CONTAINER_SECRETS_DIR}/{role}.password"
         assert svc["environment"] == {"LAP_ZENOH_USER": role, "LAP_ZENOH_PASSWORD_FILE": pw}

@@ -23,6 +23,7 @@ COMMANDS = (
     "router",
     "schemas",
     "secure",
+    "session",
     "skills",
     "status",
     "transcribe",
