@@ -49,7 +49,23 @@ def register(sub: SubParsers) -> None:
         "--no-router", action="store_true", help="use a router that already runs (e.g. zenohd)"
     )
     p.add_argument("--session", help="session id (default: LAP_SESSION or a new one)")
-    p.add_argument("--rerun-connect", metavar="URL", help="also stream recordings to a viewer")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument(
+        "--rerun-connect",
+        metavar="URL",
+        help="also stream every service's recording live to the Rerun viewer (or `rerun "
+        "--serve-grpc` server) at URL, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    live.add_argument(
+        "--rerun-viewer",
+        action="store_true",
+        help="also stream every service live to ONE Rerun viewer: the one on "
+        "127.0.0.1:--rerun-port, started (bound to 127.0.0.1) if none runs; it stays open "
+        "after Ctrl-C",
+    )
+    p.add_argument(
+        "--rerun-port", type=int, default=9876, metavar="P", help="--rerun-viewer's port (9876)"
+    )
     p.add_argument(
         "--only", action="append", metavar="NAME", help="start only these services (repeatable)"
     )
@@ -130,6 +146,39 @@ def _secure(
                 child.env["HOME"] = str((homes / role).resolve())
 
 
+def _live_url(args: argparse.Namespace, data_dir: Path) -> str | None:
+    """Where every service streams live (``--rerun-connect``, ``--rerun-viewer``), if anywhere."""
+    from lap_common.bus import recording
+
+    if args.rerun_connect:
+        try:
+            recording.viewer_address(args.rerun_connect)
+        except ValueError as exc:
+            raise CommandError(f"--rerun-connect: {exc}") from None
+        if not recording.viewer_listening(args.rerun_connect):
+            log.warning(
+                "--rerun-connect %s: nothing listens there now; start the viewer first "
+                "(services that find none record to their files only)",
+                args.rerun_connect,
+            )
+        return str(args.rerun_connect)
+    if getattr(args, "rerun_viewer", False):
+        from lap_common.tools.viewer import ViewerError, ensure_viewer
+
+        if not 0 < args.rerun_port < 65536:
+            raise CommandError(f"--rerun-port {args.rerun_port}: not a TCP port")
+        try:
+            url, pid = ensure_viewer(args.rerun_port, log_file=data_dir / "rerun-viewer.log")
+        except ViewerError as exc:
+            raise CommandError(f"--rerun-viewer: {exc}") from None
+        if pid is None:
+            print(f"rerun viewer: using the one on 127.0.0.1:{args.rerun_port}", flush=True)
+        else:
+            print(f"rerun viewer: started (pid {pid}; stays open after Ctrl-C)", flush=True)
+        return url
+    return os.environ.get(recording.CONNECT_VAR) or None
+
+
 def run(args: argparse.Namespace) -> int:
     from lap_common.bus import recording  # rerun is a heavy import: only for this command
 
@@ -155,8 +204,6 @@ def run(args: argparse.Namespace) -> int:
         "LAP_RECORDINGS_DIR": str(rec_root.resolve()),
         "LAP_DATA_DIR": str(data_dir.resolve()),
     }
-    if args.rerun_connect:
-        env["LAP_RERUN_CONNECT"] = args.rerun_connect
     if args.secrets and not args.secure:
         raise CommandError("--secrets needs --secure")
     if args.same_user and not args.secure:
@@ -208,9 +255,15 @@ def run(args: argparse.Namespace) -> int:
         if secrets is not None:
             argv += ["--secure", "--dictionary", str(secrets.dictionary.resolve())]
         router = Child("router", argv, env)
+    live_url = _live_url(args, data_dir)
+    if live_url:  # every service streams to the same viewer
+        for child in children:
+            child.env[recording.CONNECT_VAR] = live_url
     print(f"session {session}", flush=True)
     print(f"recordings {rec_root / session}", flush=True)
     print(f"zenoh {endpoint(args.port)}", flush=True)
+    if live_url:
+        print(f"live {live_url}", flush=True)
     if secrets is not None:
         where = secrets.directory.resolve()
         print(f"secure: user/password + access control; credentials in {where}", flush=True)
