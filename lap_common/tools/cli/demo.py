@@ -34,7 +34,20 @@ def register(sub: SubParsers) -> None:
     )
     p.add_argument("--out", default="out/demo", metavar="DIR", help="default out/demo")
     p.add_argument("--realtime", action="store_true", help="run the robot 1:1 with the clock")
-    p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer")
+    p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (robot-sim)")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument(
+        "--rerun-viewer",
+        action="store_true",
+        help="stream every started service live to one Rerun viewer (on 127.0.0.1:"
+        "--rerun-port, started if none runs), in addition to the .rrd files",
+    )
+    live.add_argument(
+        "--rerun-connect", metavar="URL", help="stream every started service live to URL"
+    )
+    p.add_argument(
+        "--rerun-port", type=int, default=9876, metavar="P", help="--rerun-viewer's port (9876)"
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=run)
 
@@ -55,10 +68,14 @@ def run(args: argparse.Namespace) -> int:
         print(text, file=sys.stderr, flush=True)
 
     say(f"lap demo: {args.task}, {args.trials} trials, splice {args.splice}, output {out}")
+    live = _live_url(args, out)
     trials = []
     try:
-        with services(out, realtime=args.realtime, viewer=args.viewer) as stack:
+        with services(out, realtime=args.realtime, viewer=args.viewer, live=live) as stack:
             say(f"services up on {stack.endpoint} ({', '.join(stack.started) or 'running'})")
+            say(f"session {stack.session or '?'}, recordings {stack.recordings}")
+            if live and not stack.started:
+                say(f"note: running services stream live where they were told to, not to {live}")
             demo = Demo(stack.endpoint, say, out)
             try:
                 for seed in range(1, args.trials + 1):
@@ -68,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
             recordings = stack.recordings
     except (DemoError, RemoteError, TimeoutError) as exc:
         raise CommandError(str(exc)) from None
-    copied = _collect_recordings(recordings, out)
+    copied = _collect_recordings(recordings, out) if stack.started else []
     report = _report(trials, splices, PAPER, time.monotonic() - t_start)
     (out / "report.json").write_text(_dumps(report))
     if args.json:
@@ -78,11 +95,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nreport: {out / 'report.json'}")
         if copied:
             print(f"recordings: rerun {out}/*.rrd")
+        else:  # the running services' files: they are finalised when those services stop
+            print(f"recordings: rerun {recordings}/*.rrd (session {stack.session or '?'})")
     return 0
 
 
+def _live_url(args: argparse.Namespace, out: Path) -> str | None:
+    if args.rerun_connect:
+        return str(args.rerun_connect)
+    if not args.rerun_viewer:
+        return None
+    from lap_common.tools.viewer import ViewerError, ensure_viewer
+
+    try:
+        url, _pid = ensure_viewer(args.rerun_port, log_file=out / "rerun-viewer.log")
+    except ViewerError as exc:
+        raise CommandError(f"--rerun-viewer: {exc}") from None
+    return url
+
+
 def _collect_recordings(src: Path, dst: Path) -> list[Path]:
-    """Copy the session's .rrd files next to the report (one recording: same id)."""
+    """Copy the session's .rrd files next to the report (one recording: same id), in place
+    of the copies an earlier demo left there (``rerun DIR/*.rrd`` must open this run only)."""
+    for old in dst.glob("*.rrd"):
+        if old.is_file() and old.resolve().parent != src.resolve():
+            old.unlink()
     out = []
     for rrd in sorted(src.glob("*.rrd")) if src.is_dir() else []:
         target = dst / rrd.name

@@ -6,7 +6,6 @@ import contextlib
 import logging
 import os
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus.registry import SERVICES
+from lap_common.bus.session import new_session_id
 from lap_common.bus.zenoh_config import client_config, credentials_env
 from lap_common.tools.supervisor import (
     clean_env,
@@ -48,23 +48,49 @@ def _alive(endpoint: str, name: str) -> bool:
         return any(r.ok is not None for r in s.liveliness().get(keys.alive(name), timeout=1.0))
 
 
+def _running_session(endpoint: str) -> tuple[str, Path]:
+    """The session and recordings directory robot-sim reports (every service of a stack
+    shares them), else ``("", Path("?"))``."""
+    from lap_common.bus import messages as m
+    from lap_common.bus.runtime import RemoteError, request
+
+    with zenoh.open(client_config([endpoint], env=credentials_env())) as s:
+        try:
+            info = request(
+                s, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo, timeout=3.0
+            )
+        except (RemoteError, TimeoutError) as exc:
+            log.warning("robot-sim did not say its session: %s", exc)
+            return "", Path("?")
+    return info.session or "", Path(info.recordings or "?")
+
+
 @contextlib.contextmanager
 def services(
-    out: Path, *, realtime: bool, viewer: bool, session: str | None = None
+    out: Path,
+    *,
+    realtime: bool,
+    viewer: bool,
+    session: str | None = None,
+    live: str | None = None,
 ) -> Iterator[Stack]:
     """Use the services on ``LAP_ZENOH_CONNECT`` if they are all up, else start them.
 
-    Started services write their recordings into ``out`` and their data into
-    ``out/data``, and are stopped at the end, whatever happens.
+    Started services get a fresh session id (``demo-<time>-<hex>``, unless ``session``),
+    write their recordings into ``out/recordings/<session>`` (and live to ``live``, a
+    Rerun viewer URL) and their data into ``out/data``, and are stopped at the end,
+    whatever happens. Running services are asked for their session and recordings
+    directory (``lap/status/<name>``).
     """
     connect = os.environ.get("LAP_ZENOH_CONNECT")
     if connect:
         endpoint = connect.split(",")[0]
         if all(_alive(endpoint, entry.name) for entry in SERVICES):
             log.info("using the running services on %s", endpoint)
-            yield Stack(endpoint, os.environ.get("LAP_SESSION", ""), out)
+            sid, where = _running_session(endpoint)
+            yield Stack(endpoint, sid, where)
             return
-    session = session or time.strftime("demo-%Y%m%dT%H%M%S")
+    session = session or new_session_id("demo-")
     env_base = clean_env()
     with router_process(free_port(), env=env_base) as router:
         env = {
@@ -73,6 +99,8 @@ def services(
             "LAP_RECORDINGS_DIR": str(out / "recordings"),
             "LAP_DATA_DIR": str(out / "data"),
         }
+        if live:
+            env["LAP_RERUN_CONNECT"] = live
         procs = []
         stack = Stack(router.endpoint, session, out / "recordings" / session)
         try:
