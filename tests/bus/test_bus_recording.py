@@ -109,6 +109,28 @@ def test_session_ids() -> None:
         recording.check_session_id("../etc")
 
 
+def test_session_comes_from_lap_session_then_the_file_then_a_new_id(
+    clean_env: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lap_common.bus import session as sessions
+
+    file = clean_env / "SESSION"
+    monkeypatch.setenv("LAP_SESSION_FILE", str(file))
+    first = sessions.session_id()  # no file yet: a new id, exported
+    assert os.environ["LAP_SESSION"] == first
+    monkeypatch.delenv("LAP_SESSION")
+    sessions.write_session_file(file, "stack-2")
+    assert sessions.session_id() == "stack-2"  # the file (compose's session service)
+    monkeypatch.setenv("LAP_SESSION", "given")
+    assert sessions.session_id() == "given"  # an explicit id wins
+    assert sessions.recordings_dir() == (clean_env / "recordings" / "given").resolve()
+    file.write_text("../etc\n")
+    monkeypatch.delenv("LAP_SESSION")
+    with pytest.raises(ValueError, match="SESSION: session id"):
+        sessions.session_id()
+    assert sessions.new_session_id("demo-").startswith("demo-")
+
+
 def test_live_streaming_to_a_viewer(tmp_path: Path) -> None:
     """``--rerun-connect``: the same data goes to the file and to a (headless) viewer."""
     from lap_common.tools.supervisor import free_port, spawn, stop, wait_for_port
