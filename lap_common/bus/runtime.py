@@ -40,7 +40,7 @@ from lap_common import __version__
 from lap_common.bus import keys
 from lap_common.bus import messages as msgs
 from lap_common.bus.messages import ErrorCode, ErrorReply, StatusInfo, StatusRequest
-from lap_common.bus.session import recordings_dir, session_id
+from lap_common.bus.session import current_session, recordings_dir
 from lap_common.bus.zenoh_config import client_config
 
 if TYPE_CHECKING:
@@ -398,7 +398,7 @@ class Service:
     # ---------------------------------------------------------- status
 
     def status(self) -> StatusInfo:
-        session = session_id()
+        session = current_session()  # not session_id(): a status must not pick one
         return StatusInfo(
             name=self.name,
             version=self.version,
@@ -407,7 +407,7 @@ class Service:
             started_s=self._status.started_s,
             uptime_s=time.monotonic() - self._status.started_mono,
             session=session,
-            recordings=str(recordings_dir(session)),
+            recordings=None if session is None else str(recordings_dir(session)),
             counters=self.counters.snapshot(),
             rss_bytes=rss_bytes(),
             peak_rss_bytes=peak_rss_bytes(),

@@ -62,6 +62,17 @@ def write_session_file(path: Path, session: str) -> None:
     os.replace(tmp, path)
 
 
+def current_session() -> str | None:
+    """The session this process belongs to, if it has one yet (no side effect)."""
+    sid = os.environ.get(SESSION_VAR)
+    if not sid and os.environ.get(SESSION_FILE_VAR):
+        try:
+            sid = read_session_file(Path(os.environ[SESSION_FILE_VAR]))
+        except (OSError, ValueError):
+            return None
+    return sid or None
+
+
 def session_id() -> str:
     """This process's session (see the module docstring), exported as ``LAP_SESSION``."""
     sid = os.environ.get(SESSION_VAR)

@@ -116,6 +116,7 @@ def test_session_comes_from_lap_session_then_the_file_then_a_new_id(
 
     file = clean_env / "SESSION"
     monkeypatch.setenv("LAP_SESSION_FILE", str(file))
+    assert sessions.current_session() is None
     first = sessions.session_id()  # no file yet: a new id, exported
     assert os.environ["LAP_SESSION"] == first
     monkeypatch.delenv("LAP_SESSION")

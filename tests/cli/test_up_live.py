@@ -34,7 +34,8 @@ pytestmark = pytest.mark.skipif(not RERUN.exists(), reason="no rerun CLI beside 
 
 
 def _env() -> dict[str, str]:
-    return {**clean_env(), "PYTHONPATH": str(REPO)}
+    # spawn() adds this process's environment: blank what an in-process test may have set
+    return {**clean_env(), "PYTHONPATH": str(REPO), "LAP_SESSION": "", "LAP_RERUN_CONNECT": ""}
 
 
 def _verify(*paths: Path, footers: bool = True) -> subprocess.CompletedProcess[str]:
