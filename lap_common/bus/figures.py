@@ -239,7 +239,12 @@ def version_tab(skill: str, version: int, pose: bool, duration_s: float) -> rrb.
     rows.append(row("forcing", AXES, ""))
     rows.append(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin=f"{base}/fig6", name="Fig. 6: drawn shape (x, y)"),
+            rrb.Spatial2DView(
+                origin=f"{base}/fig6",
+                # with the pen's actual trace on the plate (robot-sim's ink, up to the cursor)
+                contents=[f"{base}/fig6/**", "/robot3d/pen_trace_2d"],
+                name="Fig. 6: drawn shape (x, y) and the pen's trace",
+            ),
             rrb.TextDocumentView(origin=f"{base}/numbers", name="tables"),
             rrb.TextDocumentView(origin=f"{base}/production", name="production"),
         )

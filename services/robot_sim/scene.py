@@ -19,6 +19,7 @@ shows them):
                                  tip, over the ink (the TCP, the nominal tip the trajectories
                                  are written for, is pressed some mm into the plate: a path
                                  there is hidden under the plate; ``robot/ee`` has it)
+``robot3d/pen_trace_2d``         the same, (x, y) only: the pen's trace in each Fig. 6
 ``robot3d/pen_trace``            where the pen drew: ink strips of the marker's tip while pen
                                  contact is on, in pieces
 ``robot3d/operator_force``       the hand's force on the TCP (an arrow ending there,
@@ -75,6 +76,8 @@ MODE_COLORS = {
 }
 MODE_LABELS = {Mode.POSITION: "position", Mode.IMPEDANCE: "impedance", Mode.FREEDRIVE: "free-drive"}
 INK_COLOR = (20, 20, 30)
+#: The ink in the 2-D view (Fig. 6), where it sits under the learned shapes: light grey.
+INK_2D_COLOR = (210, 210, 210)
 PATH_RADIUS_M = 0.002
 PATH_LIFT_M = 0.001
 INK_RADIUS_M = 0.0015
@@ -424,5 +427,14 @@ class RobotLog:
                     strips=[s for r in ink_rows for s in r[1]],
                     colors=[INK_COLOR] * sum(len(r[1]) for r in ink_rows),
                     radii=[INK_RADIUS_M] * sum(len(r[1]) for r in ink_rows),
+                ).partition([len(r[1]) for r in ink_rows]),
+            )
+            # the same ink seen from above (x, y): the pen's actual trace in Fig. 6
+            rec.send_columns(
+                recording.entity(ROOT, "pen_trace_2d"),
+                indexes=[rr.TimeColumn(recording.TIME, duration=[r[0] for r in ink_rows])],
+                columns=rr.LineStrips2D.columns(
+                    strips=[s[:, :2] for r in ink_rows for s in r[1]],
+                    colors=[INK_2D_COLOR] * sum(len(r[1]) for r in ink_rows),
                 ).partition([len(r[1]) for r in ink_rows]),
             )

@@ -108,6 +108,9 @@ def test_the_recording_holds_the_robot_in_3d(tmp_path: Path) -> None:
     _, ink = _values(data, f"/{ROOT}/pen_trace", "LineStrips3D:strips")
     pts = np.array([p for row in ink for s in row for p in s])
     assert pts.shape[0] > 20 and np.all(np.abs(pts[:, 2] - 0.102) < 0.002)  # on the plate
+    _, ink2 = _values(data, f"/{ROOT}/pen_trace_2d", "LineStrips2D:strips")
+    pts2 = np.array([p for row in ink2 for s in row for p in s])
+    np.testing.assert_allclose(pts2, pts[:, :2])  # the same trace seen from above (Fig. 6)
 
     # the operator's force: an arrow at the TCP while the hand pushes, then cleared
     t_f, vec = _values(data, f"/{ROOT}/operator_force", "Arrows3D:vectors")
