@@ -48,9 +48,11 @@ def test_round_trip_through_the_router(session: zenoh.Session, router: object) -
     try:
         time.sleep(0.2)
         for model, msg in exs.items():
+            # reliable (the default drops under congestion: a loaded machine lost some)
             other.put(f"lap/test/roundtrip/{model.__name__}", m.encode(msg),
-                      encoding=m.encoding_of(model))  # fmt: skip
-        assert done.wait(5.0), f"missing {set(c.__name__ for c in exs) - set(got)}"
+                      encoding=m.encoding_of(model),
+                      congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        assert done.wait(30.0), f"missing {set(c.__name__ for c in exs) - set(got)}"
     finally:
         sub.undeclare()
         other.close()

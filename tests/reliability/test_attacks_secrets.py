@@ -217,6 +217,9 @@ def test_compose_runs_every_lap_container_as_a_non_root_user_with_only_its_secre
         svc = secure[name]
         # the owner of the secrets files (mode 0600), never root, required
         assert svc["user"].startswith("${LAP_UID:?") and ":${LAP_GID:?" in svc["user"], name
+        mounted = [v.removesuffix(":ro").rsplit(":", 1)[1] for v in svc.get("volumes", [])]
+        if name == "session":  # writes the session id only: no Zenoh, so no secret at all
+            assert mounted == [] and "environment" not in svc, name
+            continue
         role = name if name in security.ROLES else security.OPERATOR
-        mounted = [v.removesuffix(":ro").rsplit(":", 1)[1] for v in svc["volumes"]]
         assert mounted == [f"{security.CONTAINER_SECRETS_DIR}/{role}.password"], name
