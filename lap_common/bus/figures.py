@@ -1,22 +1,25 @@
-"""The paper's figures and tables in a Rerun recording, one view set per skill version.
+"""The paper's figures and tables in a Rerun recording, one view set per skill.
 
-Entity layout (``<v>`` is the version, ``L<v>``):
+Entity layout (``<v>`` is the version, ``L<v>``, the adaptation that made it):
 
-``skills/<skill>/L<v>/fig5/<axis>/<series>``      displacement per axis over ``time``: the
+``skills/<skill>/fig5/<axis>/L<v>/<series>``      displacement per axis over ``time``: the
     trajectory's own time (L(n)'s clock), s; axes x, y, z (m) and, for a full pose,
     rx, ry, rz (the rotation vector from the tool pointing down, degrees)
-``skills/<skill>/L<v>/fig5/<axis>/segment start`` ... ``window end``  the adaptation
+``skills/<skill>/fig5/<axis>/L<v>/segment start`` ... ``window end``  the adaptation
     region and window as (near-)vertical lines across the axis's range
-``skills/<skill>/L<v>/forcing/<axis>/<series>``   the forcing term per axis over the same
+``skills/<skill>/forcing/<axis>/L<v>/<series>``   the forcing term per axis over the same
     ``time`` (u = t / tau), so that it lines up with the displacement as in Fig. 5
-``skills/<skill>/L<v>/fig6/<series>``             the drawn shape (x, y), m
-``skills/<skill>/L<v>/numbers``                   the tables (markdown): MSE per axis, whole
-    and segment, the orientation errors, the drift outside the segment
-``skills/<skill>/L<v>/production``                the production runs (executor), a line each
+``skills/<skill>/fig6/L<v>/<series>``             the drawn shape (x, y), m
+``skills/<skill>/numbers``                        the tables of its versions, the latest
+    first (markdown): MSE per axis, whole and segment, the orientation errors, the drift
+``skills/<skill>/production``                     its production runs (executor), a line each
 
 Series have fixed colours that mean the same in every view (:data:`COLOURS`): D1 grey,
 L(n) blue, D2 orange (aligned onto L(n)'s clock), L(n+1) green, T purple, the segment red,
-the window yellow. :func:`version_tab` is the view set of one version.
+the window yellow; their names say which version's figure they belong to (``L2: D2``).
+:func:`skill_tab` is the view set of one skill: a tab per skill, not per version, because
+every blueprint sent costs the SDK memory for good (rerun 0.41: ~2-6 MB each, measured), so
+the learning service sends one only when a skill appears.
 """
 
 from __future__ import annotations
@@ -64,11 +67,16 @@ class Curve:
     orientation: FloatArray | None = None
 
 
-def path(skill: str, version: int, *parts: str) -> str:
-    """The entity path of a part of version ``version``'s figures."""
-    return "/" + "/".join(
-        rr.escape_entity_path_part(p) for p in ("skills", skill, f"L{version}", *parts)
-    )
+def path(skill: str, version: int, kind: str, *parts: str) -> str:
+    """The entity path of a part of version ``version``'s figures: ``kind`` fig5 and
+    forcing take (axis, series), fig6 (series,); numbers and production are the skill's."""
+    if kind in ("numbers", "production"):
+        ps: tuple[str, ...] = ("skills", skill, kind)
+    elif kind in ("fig5", "forcing"):
+        ps = ("skills", skill, kind, parts[0], f"L{version}", *parts[1:])
+    else:
+        ps = ("skills", skill, kind, f"L{version}", *parts)
+    return "/" + "/".join(rr.escape_entity_path_part(p) for p in ps)
 
 
 def _decimate(n: int) -> slice:
@@ -113,7 +121,7 @@ def log_fig5(
         k = _decimate(c.t.size)
         for axis, v in _components(c):
             entity = path(skill, version, "fig5", axis, c.label)
-            _style(rec, entity, c.label, c.role)
+            _style(rec, entity, f"L{version}: {c.label}", c.role)
             _series(rec, entity, c.t[k], v[k])
             lo, hi = ranges.setdefault(axis, [np.inf, -np.inf])
             ranges[axis] = [min(lo, float(v.min())), max(hi, float(v.max()))]
@@ -123,7 +131,8 @@ def log_fig5(
         for edge, t_b in zip(("start", "end"), bounds, strict=True):
             for axis, (lo, hi) in ranges.items():
                 entity = path(skill, version, "fig5", axis, f"{name} {edge}")
-                _style(rec, entity, f"{name} {edge}", name, width=3.0 if name == "segment" else 1.5)
+                _style(rec, entity, f"L{version}: {name} {edge}", name,
+                       width=3.0 if name == "segment" else 1.5)  # fmt: skip
                 # a vertical line: two samples a microsecond apart, bottom to top
                 _series(rec, entity, np.array([t_b, t_b + 1e-6]), np.array([lo, hi]))
 
@@ -144,7 +153,7 @@ def log_forcing(
     k = _decimate(u.size)
     for j in range(min(f.shape[1], len(names))):
         entity = path(skill, version, "forcing", names[j], label)
-        _style(rec, entity, label, role)
+        _style(rec, entity, f"L{version}: {label}", role)
         _series(rec, entity, u[k] * duration_s, f[k, j])
 
 
@@ -154,26 +163,29 @@ def log_fig6(rec: rr.RecordingStream, skill: str, version: int, curves: Sequence
         k = _decimate(c.t.size)
         rec.log(
             path(skill, version, "fig6", c.label),
-            rr.LineStrips2D([c.y[k, :2]], colors=[COLOURS[c.role]], labels=[c.label]),
+            rr.LineStrips2D(
+                [c.y[k, :2]], colors=[COLOURS[c.role]], labels=[f"L{version}: {c.label}"]
+            ),
             static=True,
         )
 
 
-def log_numbers(rec: rr.RecordingStream, skill: str, version: int, markdown: str) -> None:
-    """The tables of one version, as a markdown document shown when the recording opens."""
+def log_numbers(rec: rr.RecordingStream, skill: str, tables: Sequence[str]) -> None:
+    """The tables of a skill's versions (markdown each, the latest first), as one document
+    shown when the recording opens."""
     rec.log(
-        path(skill, version, "numbers"),
-        rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN),
+        path(skill, 0, "numbers"),
+        rr.TextDocument("\n\n".join(tables), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
 
 
-def log_production(rec: rr.RecordingStream, skill: str, version: int, lines: Sequence[str]) -> None:
-    """The production runs of a version so far, one line each (a markdown list; static,
-    so it shows whatever the time cursor)."""
-    doc = f"### {skill} L{version}: production\n\n" + "\n".join(f"- {line}" for line in lines)
+def log_production(rec: rr.RecordingStream, skill: str, lines: Sequence[str]) -> None:
+    """The production runs of a skill so far, one line each (a markdown list; static, so
+    it shows whatever the time cursor)."""
+    doc = f"### {skill}: production\n\n" + "\n".join(f"- {line}" for line in lines)
     rec.log(
-        path(skill, version, "production"),
+        path(skill, 0, "production"),
         rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
@@ -212,11 +224,11 @@ def mse_markdown(
     return "\n".join(lines)
 
 
-def version_tab(skill: str, version: int, pose: bool, duration_s: float) -> rrb.Container:
-    """The view set of one version: Fig. 5 (displacement and forcing per axis, one time
-    axis: 0 to the version's ``duration_s``), the orientation per axis for a full pose,
-    Fig. 6 and the numbers."""
-    base = path(skill, version)
+def skill_tab(skill: str, pose: bool, duration_s: float) -> rrb.Container:
+    """The view set of one skill, all its versions: Fig. 5 (displacement and forcing per
+    axis, one time axis: 0 to ``duration_s``), the orientation per axis for a full pose,
+    Fig. 6 with the pen's trace, the tables and the production runs."""
+    base = "/" + "/".join(rr.escape_entity_path_part(p) for p in ("skills", skill))
     shown = rrb.VisibleTimeRange(
         TIME,
         start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
@@ -249,4 +261,4 @@ def version_tab(skill: str, version: int, pose: bool, duration_s: float) -> rrb.
             rrb.TextDocumentView(origin=f"{base}/production", name="production"),
         )
     )
-    return rrb.Vertical(*rows, name=f"{skill} L{version}")
+    return rrb.Vertical(*rows, name=skill)

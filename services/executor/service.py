@@ -54,7 +54,7 @@ FETCH_TIMEOUT_S = 4.0
 EXECUTE_TIMEOUT_S = 30.0
 #: The robot driver whose liveliness the executor watches.
 ROBOT = "robot-sim"
-#: Lines of a skill version's production log in the recording (the latest).
+#: Lines of a skill's production log in the recording (the latest).
 MAX_PRODUCTION_LINES = 50
 #: The robot refuses a trajectory whose joints would move faster than this fraction of
 #: the datasheet speeds; plans stay 2 % below it.
@@ -185,7 +185,7 @@ class Executor:
         self._runs = 0
         self._events: deque[m.ProductionEvent] = deque(maxlen=100)
         #: the production log of each skill version in the recording (its last lines)
-        self._production_lines: dict[tuple[str, int], list[str]] = {}
+        self._production_lines: dict[str, list[str]] = {}
         self._q_now: np.ndarray | None = None
         #: execution id -> the queue of the cycle waiting for its result
         self._waiting: dict[str, queue.SimpleQueue[m.ExecutionResult]] = {}
@@ -559,10 +559,10 @@ class Executor:
     def _production_line(self, rec: Any, p: Plan, line: str) -> None:
         from lap_common.bus import figures as fg
 
-        lines = self._production_lines.setdefault((p.skill, p.version), [])
-        lines.append(line)
+        lines = self._production_lines.setdefault(p.skill, [])
+        lines.append(f"L{p.version}: {line}")
         del lines[:-MAX_PRODUCTION_LINES]
-        fg.log_production(rec, p.skill, p.version, lines)
+        fg.log_production(rec, p.skill, lines)
 
     def _rerun(self, p: Plan, ev: m.ProductionEvent) -> None:
         try:

@@ -19,8 +19,10 @@ from lap_common.core.trajectory import Trajectory
 from services.learning import logic
 
 log = logging.getLogger("lap.learning")
-#: Versions with a tab of their own in the recording's blueprint (the latest ones).
-MAX_TABS = 16
+#: Skills with a tab of their own in the recording's blueprint (the latest ones).
+MAX_TABS = 8
+#: Versions of a skill whose tables its document shows (the latest ones).
+MAX_TABLES = 8
 #: Samples of the logged forcing terms (over u in [0, 1]).
 FORCING_SAMPLES = 2001
 
@@ -38,7 +40,9 @@ class Reporter:
         self._recording = recording
         #: each skill's last demonstration learned in this process (D1 of its figures)
         self._demos: dict[str, Any] = {}
-        self._tabs: list[tuple[str, int, bool, float]] = []
+        self._tabs: list[tuple[str, bool, float]] = []
+        #: each skill's version tables (version, markdown), the latest first
+        self._tables: dict[str, list[tuple[int, str]]] = {}
 
     def event(
         self,
@@ -87,8 +91,8 @@ class Reporter:
         fit = f"L{n} vs D1: {_fmt(None if metrics is None else metrics.fit_rmse_mm)} mm RMS"
         if metrics is not None and metrics.fit_rmse_deg is not None:
             fit += f", {metrics.fit_rmse_deg:.3g}° RMS"
-        fg.log_numbers(rec, name, n, f"### {name} L{n}: learned from D1\n\n{fit}")
-        self._tab(rec, name, n, traj.orientation is not None, dmp.duration_s)
+        self._numbers(rec, name, n, f"### {name} L{n}: learned from D1\n\n{fit}")
+        self._tab(rec, name, traj.orientation is not None, dmp.duration_s)
         r.log_command(rec, f"learning: {name} L{n} learned")
         r.flush(rec)  # keeps the service's memory flat over many versions
 
@@ -129,26 +133,41 @@ class Reporter:
             f"splice {info.splice}; segment {seg[0]:.3f} s to {seg[1]:.3f} s; "
             f"adapted in {_fmt(mt.compute_ms)} ms",
         ]
-        fg.log_numbers(rec, name, n, fg.mse_markdown(
+        self._numbers(rec, name, n, fg.mse_markdown(
             f"{name} L{n}: L{parent} + D{n}",
             [(f"L{parent} vs D{n}", mt.mse_before_full_mm2, mt.mse_before_segment_mm2),
              (f"L{n} vs D{n}", mt.mse_after_full_mm2, mt.mse_after_segment_mm2)],
             orientation=mt.orientation_deg, extra=extra))  # fmt: skip
-        self._tab(rec, name, n, after.orientation is not None, adapted.dmp.duration_s)
+        self._tab(rec, name, after.orientation is not None, adapted.dmp.duration_s)
         r.log_command(rec, f"learning: {name} L{n} adapted ({info.splice})")
         r.flush(rec)  # keeps the service's memory flat over many versions
 
-    def _tab(self, rec: Any, name: str, n: int, pose: bool, duration_s: float) -> None:
-        """Make version ``n``'s view set the recording's first tab (at most
-        :data:`MAX_TABS` versions have one; the oldest go first)."""
+    def _numbers(self, rec: Any, name: str, n: int, markdown: str) -> None:
+        """The skill's tables document: version ``n``'s first, then the earlier ones (at
+        most :data:`MAX_TABLES`)."""
+        from lap_common.bus import figures as fg
+
+        tables = [t for t in self._tables.get(name, []) if t[0] != n]
+        tables = [(n, markdown), *tables][:MAX_TABLES]
+        self._tables[name] = tables
+        fg.log_numbers(rec, name, [t for _, t in tables])
+
+    def _tab(self, rec: Any, name: str, pose: bool, duration_s: float) -> None:
+        """A tab for the skill ``name`` in the recording's blueprint, sent only when the
+        skill is new here (or turns full-pose): every blueprint sent costs the SDK a few MB
+        for good (rerun 0.41), so not one per version. The latest skill comes first; at
+        most :data:`MAX_TABS` skills have one."""
         import rerun as rr
 
         from lap_common.bus import figures as fg
         from lap_common.bus import recording as r
 
-        self._tabs = [t for t in self._tabs if t[:2] != (name, n)][-(MAX_TABS - 1) :]
-        self._tabs.append((name, n, pose, duration_s))
-        tabs = [fg.version_tab(*t) for t in reversed(self._tabs)]
+        known = {t[0]: t for t in self._tabs}
+        if name in known and known[name][1] == pose:
+            return
+        self._tabs = [t for t in self._tabs if t[0] != name][-(MAX_TABS - 1) :]
+        self._tabs.append((name, pose, duration_s))
+        tabs = [fg.skill_tab(*t) for t in reversed(self._tabs)]
         rr.send_blueprint(r.blueprint_with(tabs), make_active=True, make_default=True,
                           recording=rec)  # fmt: skip
 

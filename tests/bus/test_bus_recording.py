@@ -223,6 +223,6 @@ def test_each_version_gets_the_papers_figures_on_one_time_axis(tmp_path: Path) -
     rx = series("fig5", "rx", "L1")  # a full pose: the orientation's rows
     assert rx.values.max() > 15.0  # the 20° tilt, degrees
     assert fg.path("pen", 2, "fig6", "D2") in data.entities
-    doc = data.texts(fg.path("pen", 2, "numbers"))[0]
+    doc = data.texts(fg.path("pen", 2, "numbers"))[-1]  # the skill's tables, latest first
     assert "| L1 vs D2 |" in doc and "| L2 vs D2 |" in doc and "drift outside" in doc
-    assert fg.path("pen", 1, "numbers") in data.entities
+    assert doc.index("pen L2") < doc.index("pen L1: learned from D1")

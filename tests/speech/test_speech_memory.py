@@ -132,8 +132,12 @@ def test_rss_stays_below_the_goal_under_a_flood_of_bad_audio(speech_service) -> 
         pcm = base64.b64encode(a.pcm.astype("<i2").tobytes()).decode()
         sent = time.monotonic()
         session.put(keys.audio("after"), _chunk("after", 0, a.sample_rate_hz, pcm, len(a.pcm)))
+        # (the flood's own streams may still end an utterance: their commands are not the
+        # one asked for here; false commands from noise are issue 15's item 3)
         cmd = got.get(timeout=10.0)
-        assert (cmd.command, cmd.source) == (m.VoiceCommand.HALT, "after")
+        while cmd.source != "after":
+            cmd = got.get(timeout=max(0.1, sent + 10.0 - time.monotonic()))
+        assert cmd.command == m.VoiceCommand.HALT
         assert time.monotonic() - sent < 5.0
     finally:
         done.set()
