@@ -137,10 +137,11 @@ BULK_COMMAND = QoS(
 STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10, 1 << 14)
 #: Telemetry: may drop under congestion, so a slow subscriber never stalls the producer.
 TELEMETRY = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW, True, 64 << 10)
-#: Audio: may drop, bulk priority; at most 16 MiB queued (over 8 minutes of 16 kHz audio,
-#: four chunks of the largest size): a flood of big chunks is dropped, counted, not held
-#: (the speech service's memory goal, docs/speech.md).
-AUDIO = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA, False, 4 << 20, 1024, 16 << 20)
+#: Audio: may drop, bulk priority; a chunk at most 1 MiB (about 24 s of 16 kHz mono as
+#: base64 JSON; a microphone sends 50 ms), at most 16 MiB queued (over 8 minutes of 16 kHz
+#: audio): a flood of big chunks is dropped, counted, not held (the speech service's memory
+#: goal, docs/speech.md: 4 MiB chunks decoded at once peaked the service above 600 MB).
+AUDIO = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA, False, 1 << 20, 1024, 16 << 20)
 #: Results and events: reliable, not urgent.
 RESULT = QoS(
     zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 64 << 20, 1 << 14, 512 << 20

@@ -1,7 +1,7 @@
 """The speech service's memory under a flood of bad audio (issue 15: RSS <= 600 MB).
 
 The real service process over real Zenoh (``speech_service``: a router on 127.0.0.1,
-multicast scouting off) gets chunks at the largest size the bus accepts (4 MiB of JSON,
+multicast scouting off) gets chunks at the largest size the bus accepts (1 MiB of JSON,
 ~98 s of audio at 16 kHz) from more sources than ``MAX_SOURCES`` (churning), at sample
 rates that need resampling (coprime ones need the largest filter tables), holding white
 noise, full-scale noise, silence and a tone that never pauses. Its resident memory is
