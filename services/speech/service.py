@@ -293,7 +293,11 @@ def main(argv: list[str] | None = None) -> int:
             svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)
             fb: TypedPublisher[Feedback] = svc.publisher(keys.SPEECH_FEEDBACK, Feedback)
             tones = FeedbackTones(fb.put, rec)
-            svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event)
+            # the tones need a command's event, not a big skill listing: at most 1 MiB each
+            # and 16 waiting (a flood of huge events is rejected unparsed, counted: the
+            # key's own limits, 64 MiB each, would let it hold hundreds of MB)
+            svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event,
+                          max_bytes=1 << 20, queue_size=16)  # fmt: skip
             stop = threading.Event()
             threads = [threading.Thread(target=_ticker, args=(svc, speech), daemon=True)]
             if args.wav is not None:
