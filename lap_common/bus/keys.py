@@ -146,6 +146,11 @@ AUDIO = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA, False, 1 << 20, 1
 RESULT = QoS(
     zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 64 << 20, 1 << 14, 512 << 20
 )
+#: Learning events: as results, at most 16 MiB each. An event carries its skill's
+#: version history, ~1.3 KB per version (16 MiB: some 12,000 versions); the bound keeps a
+#: consumer that only wants the command it names (the speech service's tones) from
+#: taking 64 MiB messages.
+EVENT = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 16 << 20, 1 << 14, 256 << 20)
 
 
 @dataclass(frozen=True)
@@ -186,10 +191,12 @@ KEYS: tuple[KeySpec, ...] = (
             "learning, executor", CONTROL, "a recognised voice command"),
     KeySpec(SPEECH_FEEDBACK, "pubsub", "Feedback", None, "speech",
             "lap speaker, Rerun", RESULT, "a tone: a command taken or refused"),
-    KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply", "clients, executor",
-            "learning", BULK_COMMAND, "teach / run / correct / accept / undo / get / list skills"),
+    KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply",
+            "clients, lap CLI, executor", "learning", BULK_COMMAND,
+            "teach / run / correct / accept / undo / get / list skills"),
     KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",
-            "executor, clients, Rerun", RESULT, "a version was created / state changed / rejected"),
+            "speech (tones), lap demo, clients, Rerun", EVENT,
+            "a version was created / state changed / rejected"),
     KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",
             "clients, lap CLI, learning", "executor", BULK_COMMAND,
             "run a skill in production (answered at once), halt, status"),
@@ -214,3 +221,23 @@ def spec_for(key: str) -> KeySpec | None:
 def qos_for(key: str, default: QoS = CONTROL) -> QoS:
     spec = spec_for(key)
     return spec.qos if spec is not None else default
+
+
+def qos_text(q: QoS) -> str:
+    """The QoS as the key table writes it, e.g. ``block, data, ≤ 16384 KiB``."""
+    parts = [str(v).rsplit(".", 1)[-1].lower() for v in (q.congestion, q.priority)]
+    if q.express:
+        parts.append("express")
+    return ", ".join([*parts, f"≤ {q.max_bytes >> 10} KiB"])
+
+
+def markdown_table(qos: bool = True) -> str:
+    """:data:`KEYS` as the Markdown table of docs/backbone.md (with ``qos``) and of the
+    README (without); a test checks both agree with this."""
+    head = "| key | kind | message (→ reply) | producer | consumers |"
+    rows = [head + (" QoS |" if qos else ""), "|---" * (6 if qos else 5) + "|"]
+    for s in KEYS:
+        msg = f"{s.message} → {s.reply}" if s.reply else s.message
+        row = f"| `{s.key}` | {s.kind} | {msg} | {s.producer} | {s.consumers} |"
+        rows.append(row + (f" {qos_text(s.qos)} |" if qos else ""))
+    return "\n".join(rows)

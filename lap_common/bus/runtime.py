@@ -520,10 +520,19 @@ class Service:
         """
         qos = keys.qos_for(key)
         limit = max_bytes if max_bytes is not None else qos.max_bytes
-        q = _BoundedQueue(queue_size or self._queue_size or qos.queue, qos.queue_bytes)
+        items = queue_size or self._queue_size or qos.queue
+        # never more bytes waiting than ``items`` samples at the limit could take
+        q = _BoundedQueue(items, min(qos.queue_bytes, items * limit))
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: never block, never raise
-            if not q.offer(sample, len(sample.payload)):
+            size = len(sample.payload)
+            if size > limit:  # refused here, so Zenoh's buffer is freed at once, not queued
+                self.counters.inc(key, "received")
+                self.counters.inc(key, "rejected")
+                self._warn(key, "%s: dropped %d-byte sample on %s (limit %d)", self.name,
+                           size, str(sample.key_expr), limit)  # fmt: skip
+                return
+            if not q.offer(sample, size):
                 self.counters.inc(key, "dropped")
 
         worker = threading.Thread(
@@ -665,13 +674,7 @@ class Service:
         for sample in _items(q):
             sample_key = str(sample.key_expr)
             self.counters.inc(key, "received")
-            size = len(sample.payload)
-            if size > limit:  # refused before copying it out of Zenoh's buffer
-                self.counters.inc(key, "rejected")
-                self._warn(key, "%s: dropped %d-byte sample on %s (limit %d)", self.name,
-                           size, sample_key, limit)  # fmt: skip
-                continue
-            data = sample.payload.to_bytes()
+            data = sample.payload.to_bytes()  # within the limit: on_sample refused the rest
             try:
                 msg = message.model_validate_json(data)
             except ValidationError as exc:

@@ -293,11 +293,9 @@ def main(argv: list[str] | None = None) -> int:
             svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)
             fb: TypedPublisher[Feedback] = svc.publisher(keys.SPEECH_FEEDBACK, Feedback)
             tones = FeedbackTones(fb.put, rec)
-            # the tones need a command's event, not a big skill listing: at most 1 MiB each
-            # and 16 waiting (a flood of huge events is rejected unparsed, counted: the
-            # key's own limits, 64 MiB each, would let it hold hundreds of MB)
-            svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event,
-                          max_bytes=1 << 20, queue_size=16)  # fmt: skip
+            # a tone per command: 4 events waiting at most (at the key's 16 MiB each; its
+            # own queue bound, 256 MiB, is for consumers that want every event)
+            svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event, queue_size=4)
             stop = threading.Event()
             threads = [threading.Thread(target=_ticker, args=(svc, speech), daemon=True)]
             if args.wav is not None:

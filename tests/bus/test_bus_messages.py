@@ -196,6 +196,22 @@ def test_docs_list_every_key(doc: str) -> None:
     from pathlib import Path
 
     text = (Path(__file__).resolve().parents[2] / doc).read_text()
-    for spec in keys.KEYS:
-        row = f"| `{spec.key}` | {spec.kind} |"
-        assert row in text, f"{doc} does not list {spec.key} as {spec.kind}"
+    # the whole table, row by row as keys.KEYS gives it (QoS in the backbone's)
+    for row in keys.markdown_table(qos=doc != "README.md").split("\n"):
+        assert row in text, f"{doc}: not as keys.KEYS has it: {row}"
+
+
+def test_a_payload_with_100000_problems_is_named_by_its_first() -> None:
+    """A megabyte of unknown fields is 100,000 problems: the first is named, and the
+    count, the same as for a few (read from pydantic's JSON rendering past 64)."""
+    state = json.loads(m.encode(examples()[m.LearningEvent]))
+    few = dict(state, **{f"x{i}": 0 for i in range(3)})
+    many = dict(state, **{f"x{i}": 0 for i in range(100_000)})
+    assert _err(m.LearningEvent, json.dumps(few)) == ("x0: Extra inputs are not permitted "
+                                                       "(and 2 more)", "x0")  # fmt: skip
+    assert _err(m.LearningEvent, json.dumps(many)) == ("x0: Extra inputs are not permitted "
+                                                        "(and 99999 more)", "x0")  # fmt: skip
+    # a wrong literal past the threshold is still named, without its value
+    bad = dict(many, kind="flying")
+    text, field = _err(m.LearningEvent, json.dumps(bad))
+    assert field == "kind" and "(and 100000 more)" in text
