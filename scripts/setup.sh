@@ -5,13 +5,17 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 python="${PYTHON:-python3}"
-# Debian packages: espeak-ng and sox (speech test audio), libportaudio2 (the microphone).
+# Debian packages: espeak-ng and sox (speech test audio), libportaudio2 (the microphone),
+# mesa-vulkan-drivers (below).
 # Installed only when missing; that needs root (CI runs this as root on a fresh machine).
 need=()
 command -v espeak-ng > /dev/null 2>&1 || need+=(espeak-ng)
 command -v sox > /dev/null 2>&1 || need+=(sox)
 compgen -G "/usr/lib/*/libportaudio.so.2*" > /dev/null \
     || compgen -G "/usr/lib/libportaudio.so.2*" > /dev/null || need+=(libportaudio2)
+# mesa-vulkan-drivers: Mesa's lavapipe, a Vulkan driver on the CPU, for `lap look` (a
+# headless Rerun viewer: screenshots of the recordings, checked for blank views)
+compgen -G "/usr/share/vulkan/icd.d/lvp_icd*.json" > /dev/null || need+=(mesa-vulkan-drivers)
 if [ "${#need[@]}" -gt 0 ]; then
     if [ "$(id -u)" -ne 0 ] || ! command -v apt-get > /dev/null 2>&1; then
         echo "setup: missing Debian packages: ${need[*]}; install them as root:" \

@@ -41,6 +41,8 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 from rerun.chunk import RrdReader
 
+from lap_common.bus.session import VIEWS_FILE
+
 # the session id functions live in a light module; re-exported here (the set-up's API)
 from lap_common.bus.session import check_session_id as check_session_id
 from lap_common.bus.session import new_session_id as new_session_id
@@ -72,6 +74,26 @@ FloatArray = NDArray[np.float64]
 
 def recording_path(service: str, session: str | None = None, root: Path | None = None) -> Path:
     return (root or recordings_root()) / (session or session_id()) / f"{service}.rrd"
+
+
+def save_views(bp: rrb.Blueprint, session: str | None = None,
+               root: Path | None = None) -> Path:  # fmt: skip
+    """Save ``bp`` as the session's blueprint file (:data:`VIEWS_FILE`, replaced whole).
+
+    Open it first: ``rerun DIR/lap.rbl DIR/*.rrd``. rerun 0.41 loads the files at once and
+    keeps the last *default* blueprint that arrives, but lays out views of its own, for
+    good, when data arrive before any blueprint. The learning service's file carries the
+    same blueprints as this file, the latest last; the other services' files carry none.
+    So the views file keeps the viewer's own layout out, and whatever the order in which
+    the files arrive, the last default is the learning service's latest (measured: a
+    services' default in every file made the outcome depend on the order of arrival).
+    """
+    path = recording_path("lap", session, root).with_name(VIEWS_FILE)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{VIEWS_FILE}.{os.getpid()}.tmp")
+    bp.save(APPLICATION_ID, str(tmp))
+    os.replace(tmp, path)
+    return path
 
 
 #: The live viewer's URL (``rerun+http://127.0.0.1:9876/proxy``), set by ``lap up
@@ -450,6 +472,8 @@ def robot_views() -> list[rrb.View]:
     return [
         rrb.Spatial3DView(
             origin="/robot3d",
+            # not the pen's trace in 2-D (Fig. 6 shows it): a 3-D view cannot draw it
+            contents=["+ /robot3d/**", "- /robot3d/pen_trace_2d/**"],
             name="robot 3-D (path: blue position, magenta impedance, green free-drive)",
             overrides={"/robot3d/pen_trace": up_to_cursor, "/robot3d/tool_path": trail},
             eye_controls=rrb.EyeControls3D(

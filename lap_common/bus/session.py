@@ -24,6 +24,9 @@ from lap_common.bus.messages import is_name
 
 SESSION_VAR = "LAP_SESSION"
 SESSION_FILE_VAR = "LAP_SESSION_FILE"
+#: A session's views (the learning service's blueprint), beside its ``.rrd`` files: open
+#: them with ``rerun DIR/lap.rbl DIR/*.rrd`` (:func:`lap_common.bus.recording.save_views`).
+VIEWS_FILE = "lap.rbl"
 
 
 def new_session_id(prefix: str = "") -> str:

@@ -43,6 +43,19 @@ class Reporter:
         self._tabs: list[tuple[str, bool, float]] = []
         #: each skill's version tables (version, markdown), the latest first
         self._tables: dict[str, list[tuple[int, str]]] = {}
+        if recording is not None:  # the session's views file exists from the start
+            from lap_common.bus import recording as r
+
+            self._save_views(r.default_blueprint())
+
+    @staticmethod
+    def _save_views(bp: Any) -> None:
+        from lap_common.bus import recording as r
+
+        try:
+            r.save_views(bp)
+        except OSError as exc:
+            log.warning("could not save the views file: %s", exc)
 
     def event(
         self,
@@ -168,8 +181,9 @@ class Reporter:
         self._tabs = [t for t in self._tabs if t[0] != name][-(MAX_TABS - 1) :]
         self._tabs.append((name, pose, duration_s))
         tabs = [fg.skill_tab(*t) for t in reversed(self._tabs)]
-        rr.send_blueprint(r.blueprint_with(tabs), make_active=True, make_default=True,
-                          recording=rec)  # fmt: skip
+        bp = r.blueprint_with(tabs)
+        rr.send_blueprint(bp, make_active=True, make_default=True, recording=rec)
+        self._save_views(bp)  # the same as the session's views file: opened first, see there
 
 
 def _fmt(v: float | None) -> str:

@@ -119,3 +119,25 @@ def test_the_tilt_task_learns_corrects_and_produces_full_poses(
     assert o["L2_vs_D2_segment"]["rms"] < 0.25 * o["L1_vs_D2_segment"]["rms"]
     assert o["drift_outside"]["max"] < 1e-6  # the smooth splice: L1's orientation outside
     assert row["production"]["speedup"] > 1.0
+
+
+def test_the_recordings_open_with_every_view_drawn(
+    report: tuple[dict, Path],  # type: ignore[type-arg]
+    tmp_path: Path,
+) -> None:
+    """What a person sees with ``rerun DIR/lap.rbl DIR/*.rrd``: a headless viewer (Mesa's
+    lavapipe, installed by scripts/setup.sh) shows the skill's tab (Fig. 5 with the forcing
+    terms, Fig. 6, the tables, production) and the robot's, and no view is blank."""
+    from lap_common.tools.look import look, vulkan_available
+
+    if not vulkan_available():
+        pytest.skip("no Vulkan driver (scripts/setup.sh installs mesa-vulkan-drivers)")
+    _, out = report
+    files = [out / "lap.rbl", *sorted(out.glob("*.rrd"))]
+    seen = look(files, tmp_path)
+    assert seen.problems == [], seen.problems
+    names = {v.name for v in seen.views}
+    assert {"fig5 x (m)", "forcing x", "tables", "production"} <= names, names
+    assert any(n.startswith("Fig. 6") for n in names), names
+    assert any(n.startswith("robot 3-D") for n in names), names
+    assert len(seen.screenshots) == 2  # the skill's tab and the robot's

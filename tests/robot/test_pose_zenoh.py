@@ -91,6 +91,14 @@ def test_a_full_pose_execution_returns_orientation_and_ref_t(robot: str) -> None
             deadline = time.monotonic() + 60
             while not results and time.monotonic() < deadline:
                 time.sleep(0.02)
+            # the state stream may lag the result (a loaded machine: 95 % seen when the
+            # result came): let it catch up before its subscriber goes
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                with lock:
+                    if progress and progress[-1][1] > 0.99:
+                        break
+                time.sleep(0.02)
         finally:
             res.undeclare()  # type: ignore[no-untyped-call]
             sub.undeclare()  # type: ignore[no-untyped-call]

@@ -258,6 +258,15 @@ def test_every_command_taken_or_refused_is_answered_with_a_tone(  # type: ignore
         try:
             assert speaker.stderr is not None
             assert "listening on" in speaker.stderr.readline()  # its subscriber is declared
+            # ... and known to the router (declarations travel apart from data: on a loaded
+            # machine the first tone went out before it was, and was lost): a publisher of
+            # ours on the key matches only the speaker's subscriber
+            probe = session.declare_publisher(keys.SPEECH_FEEDBACK)
+            deadline = time.monotonic() + 30
+            while not probe.matching_status.matching:
+                assert time.monotonic() < deadline, "lap speaker's subscriber never matched"
+                time.sleep(0.02)
+            probe.undeclare()  # type: ignore[no-untyped-call]
             events = [
                 ("state", "run", "running L1 of eight"),
                 ("state", None, "run completed"),  # no command: no tone

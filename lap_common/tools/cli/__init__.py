@@ -19,6 +19,7 @@ COMMANDS = (
     "commands",
     "demo",
     "example",
+    "look",
     "mic",
     "router",
     "schemas",

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from lap_common.bus.session import VIEWS_FILE
 from lap_common.tools.cli.common import CommandError, SubParsers, print_json
 
 
@@ -94,9 +95,10 @@ def run(args: argparse.Namespace) -> int:
         print(format_report(report))
         print(f"\nreport: {out / 'report.json'}")
         if copied:
-            print(f"recordings: rerun {out}/*.rrd")
+            print(f"recordings: rerun {out}/{VIEWS_FILE} {out}/*.rrd")
         else:  # the running services' files: they are finalised when those services stop
-            print(f"recordings: rerun {recordings}/*.rrd (session {stack.session or '?'})")
+            print(f"recordings: rerun {recordings}/{VIEWS_FILE} {recordings}/*.rrd "
+                  f"(session {stack.session or '?'})")  # fmt: skip
     return 0
 
 
@@ -115,13 +117,15 @@ def _live_url(args: argparse.Namespace, out: Path) -> str | None:
 
 
 def _collect_recordings(src: Path, dst: Path) -> list[Path]:
-    """Copy the session's .rrd files next to the report (one recording: same id), in place
-    of the copies an earlier demo left there (``rerun DIR/*.rrd`` must open this run only)."""
-    for old in dst.glob("*.rrd"):
+    """Copy the session's .rrd files and its views file next to the report (one recording:
+    same id), in place of the copies an earlier demo left there (``rerun DIR/lap.rbl
+    DIR/*.rrd`` must open this run only)."""
+    for old in [*dst.glob("*.rrd"), dst / VIEWS_FILE]:
         if old.is_file() and old.resolve().parent != src.resolve():
             old.unlink()
     out = []
-    for rrd in sorted(src.glob("*.rrd")) if src.is_dir() else []:
+    files = [*sorted(src.glob("*.rrd")), *sorted(src.glob(VIEWS_FILE))] if src.is_dir() else []
+    for rrd in files:
         target = dst / rrd.name
         if rrd.resolve() != target.resolve():
             shutil.copy2(rrd, target)
