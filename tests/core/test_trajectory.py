@@ -83,3 +83,41 @@ def test_the_numerical_core_imports_no_middleware() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == ""
+
+
+def test_the_rest_before_and_after_a_hand_guided_motion_is_cut() -> None:
+    """A demonstration at rest 3 s, moving 4 s (with a 1 s pause kept), at rest 20 s (the
+    operator took that long to say stop-record): the motion and the margins are left, the
+    ends within a millimetre of the demonstration's, and the samples untouched."""
+    from lap_common.core.trajectory import REST_MARGIN_S, trim_rest
+
+    dt = 0.002
+    t = np.arange(0.0, 27.0, dt)
+    s = np.clip((t - 3.0) / 4.0, 0.0, 1.0)
+    x = 0.1 * (s - np.sin(2 * np.pi * s) / (2 * np.pi))  # eased: starts and ends at rest
+    x = np.where((t > 4.5) & (t < 5.5), np.interp(4.5, t, x), x)  # a pause: kept
+    y = np.column_stack([0.5 + x, np.zeros_like(t), np.full_like(t, 0.1)])
+    demo = Trajectory.from_arrays(t, y)
+    out = trim_rest(demo)
+    assert out.t[0] == 0.0
+    # 4 s of motion, less its eased ends slower than the rest speed (0.4 s each here)
+    assert 3.0 < out.duration_s - 2 * REST_MARGIN_S <= 4.0
+    assert np.linalg.norm(out.y[0] - demo.y[0]) < 1e-3
+    assert np.linalg.norm(out.y[-1] - demo.y[-1]) < 1e-3
+    i = int(np.flatnonzero(np.isclose(t, 3.0 + 0.5))[0])  # mid-motion: the same samples
+    j = int(np.flatnonzero(np.all(out.y == demo.y[i], axis=1))[0])
+    np.testing.assert_array_equal(out.y[j : j + 500], demo.y[i : i + 500])
+
+
+def test_turning_in_place_is_motion_and_a_still_recording_is_left_as_it_is() -> None:
+    from lap_common.core.rotation import quat_exp
+    from lap_common.core.trajectory import trim_rest
+
+    t = np.arange(0.0, 10.0, 0.01)
+    y = np.tile([0.5, 0.0, 0.1], (t.size, 1))
+    still = Trajectory.from_arrays(t, y)
+    assert trim_rest(still) is still
+    angle = np.radians(30.0) * np.clip((t - 4.0) / 2.0, 0.0, 1.0)  # turns 4 s .. 6 s only
+    q = quat_exp(np.column_stack([angle, np.zeros_like(t), np.zeros_like(t)]))
+    turned = trim_rest(Trajectory.from_arrays(t, y, orientation=q))
+    assert 2.0 <= turned.duration_s <= 2.0 + 2 * (0.25 + 0.05) + 0.01  # margins + windows
