@@ -42,6 +42,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -410,31 +411,39 @@ class RobotLog:
             if ink:
                 ink_rows.append((stamp, [p for _, p in ink]))
         if path_rows:
-            rec.send_columns(
-                recording.entity(ROOT, "tool_path"),
-                indexes=[rr.TimeColumn(recording.TIME, duration=[r[0] for r in path_rows])],
-                columns=rr.LineStrips3D.columns(
-                    strips=[s for r in path_rows for s in r[1]],
-                    colors=[c for r in path_rows for c in r[2]],
-                    radii=[PATH_RADIUS_M] * sum(len(r[1]) for r in path_rows),
-                ).partition([len(r[1]) for r in path_rows]),
-            )
+            colors = [c for r in path_rows for c in r[2]]
+            _send_strips(rec, "tool_path", rr.LineStrips3D,
+                         [(st, strips) for st, strips, _ in path_rows], colors=colors,
+                         radius=PATH_RADIUS_M)  # fmt: skip
         if ink_rows:
-            rec.send_columns(
-                recording.entity(ROOT, "pen_trace"),
-                indexes=[rr.TimeColumn(recording.TIME, duration=[r[0] for r in ink_rows])],
-                columns=rr.LineStrips3D.columns(
-                    strips=[s for r in ink_rows for s in r[1]],
-                    colors=[INK_COLOR] * sum(len(r[1]) for r in ink_rows),
-                    radii=[INK_RADIUS_M] * sum(len(r[1]) for r in ink_rows),
-                ).partition([len(r[1]) for r in ink_rows]),
-            )
+            _send_strips(rec, "pen_trace", rr.LineStrips3D, ink_rows, colors=INK_COLOR,
+                         radius=INK_RADIUS_M)  # fmt: skip
             # the same ink seen from above (x, y): the pen's actual trace in Fig. 6
-            rec.send_columns(
-                recording.entity(ROOT, "pen_trace_2d"),
-                indexes=[rr.TimeColumn(recording.TIME, duration=[r[0] for r in ink_rows])],
-                columns=rr.LineStrips2D.columns(
-                    strips=[s[:, :2] for r in ink_rows for s in r[1]],
-                    colors=[INK_2D_COLOR] * sum(len(r[1]) for r in ink_rows),
-                ).partition([len(r[1]) for r in ink_rows]),
-            )
+            _send_strips(rec, "pen_trace_2d", rr.LineStrips2D,
+                         [(st, [p[:, :2] for p in strips]) for st, strips in ink_rows],
+                         colors=INK_2D_COLOR)  # fmt: skip
+
+
+def _send_strips(
+    rec: rr.RecordingStream,
+    name: str,
+    archetype: Any,
+    rows: list[tuple[float, list[np.ndarray]]],
+    *,
+    colors: Any,
+    radius: float | None = None,
+) -> None:
+    """Line strips on ``ROOT/name`` as columns: one row per (time s, strips); ``colors``
+    one per strip, or one for all; ``radius`` (m) for every strip (3-D)."""
+    n = sum(len(strips) for _, strips in rows)
+    fields: dict[str, Any] = {
+        "strips": [p for _, strips in rows for p in strips],
+        "colors": colors if isinstance(colors, list) else [colors] * n,
+    }
+    if radius is not None:
+        fields["radii"] = [radius] * n
+    rec.send_columns(
+        recording.entity(ROOT, name),
+        indexes=[rr.TimeColumn(recording.TIME, duration=[t for t, _ in rows])],
+        columns=archetype.columns(**fields).partition([len(strips) for _, strips in rows]),
+    )
