@@ -149,7 +149,9 @@ def test_the_same_owner_may_pre_empt_its_own_motion(
     driver.execute("first", eight(20.0), OWNER_A)
     driver.running("first", 0.2)
     sent = len(driver.states)
-    reply = driver.execute("second", eight(10.0), OWNER_A, preempt=True)
+    # 40 s (5 s of wall time at the suite's rate): still running when the stop below lands
+    # on a loaded machine (a 10 s one had completed, 1.25 s of wall time, at a load of 18)
+    reply = driver.execute("second", eight(40.0), OWNER_A, preempt=True)
     assert reply.execution_id == "second"
     old = driver.results.wait("first")
     assert old.status == "stopped"
