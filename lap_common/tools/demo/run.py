@@ -237,8 +237,11 @@ class Demo:
         )
         return reply
 
-    def say(self, command: str, trial: Trial, timeout: float = 10.0) -> float:
-        """Speak ``command`` (its clip, on lap/audio/demo); returns the recognition latency, s."""
+    def say(self, command: str, trial: Trial, timeout: float = 30.0) -> float:
+        """Speak ``command`` (its clip, on lap/audio/demo); returns the recognition latency, s.
+
+        ``timeout``: how long after the clip to wait for the command (on two cores at a
+        load of 15 the recogniser fell 6-10 s behind; idle, it answers in 0.3 s)."""
         with self._lock:
             before = len(self.heard)
         clip = load_clip(command)
