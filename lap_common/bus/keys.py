@@ -4,6 +4,15 @@ The table :data:`KEYS` is the single source of truth: the runtime takes the
 quality of service of a stream from it, ``docs/backbone.md`` lists it, and a
 test checks that every message type it names exists in :mod:`lap_common.bus.messages`.
 
+Cells (issue 16): every key lives under its cell, ``lap/<cell>/...`` (``lap/default/...``
+when none is given). The constants here are the part after ``lap/<cell>/``
+(``robot/state``): every LAP session is opened with Zenoh's ``namespace`` set to
+``lap/<cell>`` (:func:`namespace`, applied by :mod:`lap_common.bus.zenoh_config`), so
+Zenoh itself puts the prefix on everything the session sends (puts, queries, replies,
+declarations, liveliness) and strips it from what it receives. A process of one cell
+cannot even name another cell's keys; the router, its access control and cross-cell
+tools (``lap status``) see the whole keys, :func:`in_cell`.
+
 Kinds: ``pubsub`` (a stream: put / subscribe), ``query`` (a command: a
 queryable that always replies, with a result or an error), ``liveliness``
 (a token held while a service runs).
@@ -11,7 +20,9 @@ queryable that always replies, with a result or an error), ``liveliness``
 
 from __future__ import annotations
 
+import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -20,48 +31,54 @@ import zenoh
 from lap_common.bus.messages import is_name
 
 ROOT = "lap"
+#: The environment variable that names a process's cell (``lap up --cell`` sets it).
+CELL_VAR = "LAP_CELL"
+#: The cell of a process that names none.
+DEFAULT_CELL = "default"
+#: How the key table writes the cell part of every key.
+CELL_PREFIX = f"{ROOT}/<cell>"
 
 # -------------------------------------------------------------- robot
 #: Robot state stream, 250 Hz of robot time by default, up to 1 kHz (joints, tool pose, mode).
-ROBOT_STATE = "lap/robot/state"
+ROBOT_STATE = "robot/state"
 #: Switch control mode (position / impedance / free-drive).
-ROBOT_MODE = "lap/robot/mode"
+ROBOT_MODE = "robot/mode"
 #: Start executing a trajectory; the reply says where the result will be published.
-ROBOT_EXECUTE = "lap/robot/execute"
+ROBOT_EXECUTE = "robot/execute"
 #: Stop the current motion now.
-ROBOT_STOP = "lap/robot/stop"
+ROBOT_STOP = "robot/stop"
 #: Start / stop recording the end effector (teaching a demonstration in free-drive).
-ROBOT_RECORD = "lap/robot/record"
+ROBOT_RECORD = "robot/record"
 #: All execution results (subscribe to this to see every one).
-ROBOT_EXECUTION_ALL = "lap/robot/execution/*"
+ROBOT_EXECUTION_ALL = "robot/execution/*"
 #: The operator's wrench on the end effector (simulated hand, or a force sensor).
-OPERATOR_WRENCH = "lap/operator/wrench"
+OPERATOR_WRENCH = "operator/wrench"
 #: Give the simulated operator in robot-sim a path to teach or to correct toward.
-OPERATOR_SCRIPT = "lap/operator/script"
+OPERATOR_SCRIPT = "operator/script"
 # -------------------------------------------------------------- speech
 #: All audio sources.
-AUDIO_ALL = "lap/audio/*"
+AUDIO_ALL = "audio/*"
 #: Recognised voice commands.
-SPEECH_COMMAND = "lap/speech/command"
+SPEECH_COMMAND = "speech/command"
 #: What the operator hears back: a tone for each command taken or refused (not under
 #: lap/audio/*, which the recogniser listens to).
-SPEECH_FEEDBACK = "lap/speech/feedback"
+SPEECH_FEEDBACK = "speech/feedback"
 # -------------------------------------------------------------- learning / production
 #: Learning (phases 1-2): learn, adapt, get, list.
-LEARNING_COMMAND = "lap/learning/command"
+LEARNING_COMMAND = "learning/command"
 #: Learning events (a new skill version exists).
-LEARNING_EVENT = "lap/learning/event"
+LEARNING_EVENT = "learning/event"
 #: Production (phase 3): run a skill feed-forward, halt, status (answered at once).
-PRODUCTION_COMMAND = "lap/production/command"
+PRODUCTION_COMMAND = "production/command"
 #: Production progress and results: a run's plan, each cycle, its end (ProductionEvent).
-PRODUCTION_EVENT = "lap/production/event"
+PRODUCTION_EVENT = "production/event"
 # -------------------------------------------------------------- services
 #: Liveliness tokens of all services.
-ALIVE_ALL = "lap/alive/*"
+ALIVE_ALL = "alive/*"
 #: Status queryables of all services.
-STATUS_ALL = "lap/status/*"
+STATUS_ALL = "status/*"
 # -------------------------------------------------------------- benchmarks
-BENCH_ROOT = "lap/bench"
+BENCH_ROOT = "bench"
 
 
 def _chunk(kind: str, value: str) -> str:
@@ -76,22 +93,74 @@ def _chunk(kind: str, value: str) -> str:
 
 def robot_execution(execution_id: str) -> str:
     """Where the result of execution ``execution_id`` is published."""
-    return f"lap/robot/execution/{_chunk('execution id', execution_id)}"
+    return f"robot/execution/{_chunk('execution id', execution_id)}"
 
 
 def audio(source: str) -> str:
     """The audio stream of one source (a microphone, a WAV file player, …)."""
-    return f"lap/audio/{_chunk('audio source', source)}"
+    return f"audio/{_chunk('audio source', source)}"
 
 
 def alive(service: str) -> str:
     """The liveliness token a running service holds."""
-    return f"lap/alive/{_chunk('service name', service)}"
+    return f"alive/{_chunk('service name', service)}"
 
 
 def status(service: str) -> str:
     """The queryable that answers with a service's :class:`~lap_common.bus.messages.StatusInfo`."""
-    return f"lap/status/{_chunk('service name', service)}"
+    return f"status/{_chunk('service name', service)}"
+
+
+class CellError(ValueError):
+    """A cell name that cannot be a key chunk."""
+
+
+def check_cell(cell: str) -> str:
+    """``cell`` if it is a valid cell name, else :class:`CellError` naming the problem.
+
+    A cell name becomes a key chunk (``lap/<cell>/...``): no ``/``, no wildcards ``*`` and
+    ``**``, no ``$``, ``?`` or ``#``, not empty; in short, a name: letters, digits, ``_``,
+    ``.``, ``-``, at most 64 characters, not starting with ``.`` or ``-``.
+    """
+    if not is_name(cell):
+        bad = [c for c in "/*$?#" if isinstance(cell, str) and c in cell]
+        why = (
+            "it is empty" if cell == "" else
+            f"it contains {' '.join(repr(c) for c in bad)}" if bad else
+            "it is not a name"
+        )  # fmt: skip
+        raise CellError(
+            f"cell {cell!r} is not a valid cell name ({why}): a cell is a key chunk "
+            "lap/<cell>/..., use letters, digits, _ . - (at most 64, not starting with . or -)"
+        )
+    return cell
+
+
+def current_cell(env: Mapping[str, str] | None = None) -> str:
+    """The cell of this process: ``LAP_CELL``, else :data:`DEFAULT_CELL` (validated)."""
+    env = os.environ if env is None else env
+    return check_cell(env.get(CELL_VAR) or DEFAULT_CELL)
+
+
+def namespace(cell: str) -> str:
+    """The Zenoh session namespace of ``cell``: ``lap/<cell>``."""
+    return f"{ROOT}/{check_cell(cell)}"
+
+
+def in_cell(key: str, cell: str) -> str:
+    """The whole key of cell-relative ``key`` (``robot/state``, ``a`` → ``lap/a/robot/state``).
+
+    ``cell`` may be ``*`` (every cell), for cross-cell observers such as ``lap status``.
+    """
+    return f"{ROOT}/{cell if cell == '*' else check_cell(cell)}/{key}"
+
+
+def split_cell(full_key: str) -> tuple[str, str] | None:
+    """``lap/a/status/x`` → ``("a", "status/x")``; a key outside any cell → None."""
+    parts = str(full_key).split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT or not is_name(parts[1]):
+        return None
+    return parts[1], parts[2]
 
 
 def bench(name: str) -> str:
@@ -99,7 +168,7 @@ def bench(name: str) -> str:
 
 
 def last_chunk(key: str) -> str:
-    """``lap/alive/robot-sim`` → ``robot-sim``."""
+    """``alive/robot-sim`` (or ``lap/a/alive/robot-sim``) → ``robot-sim``."""
     return str(key).rsplit("/", 1)[-1]
 
 
@@ -155,7 +224,11 @@ EVENT = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, 16 << 20,
 
 @dataclass(frozen=True)
 class KeySpec:
-    """One row of the key-expression table."""
+    """One row of the key-expression table.
+
+    ``key`` is relative to the cell (what the code uses in a session whose namespace is
+    ``lap/<cell>``); :attr:`full` is the key on the wire, as the tables write it.
+    """
 
     key: str
     kind: Kind
@@ -167,6 +240,11 @@ class KeySpec:
     qos: QoS
     doc: str
 
+    @property
+    def full(self) -> str:
+        """``lap/<cell>/robot/state``."""
+        return f"{CELL_PREFIX}/{self.key}"
+
 
 KEYS: tuple[KeySpec, ...] = (
     KeySpec(ROBOT_STATE, "pubsub", "RobotState", None, "robot-sim",
@@ -175,7 +253,7 @@ KEYS: tuple[KeySpec, ...] = (
             "robot-sim", CONTROL, "switch position / impedance / free-drive"),
     KeySpec(ROBOT_EXECUTE, "query", "ExecuteRequest", "ExecuteReply", "learning, executor",
             "robot-sim", BULK_COMMAND, "execute a trajectory; reply names the result key"),
-    KeySpec("lap/robot/execution/<id>", "pubsub", "ExecutionResult", None, "robot-sim",
+    KeySpec("robot/execution/<id>", "pubsub", "ExecutionResult", None, "robot-sim",
             "learning, executor", RESULT, "what was executed (with impedance flags)"),
     KeySpec(ROBOT_STOP, "query", "StopRequest", "StopReply", "executor, learning, clients",
             "robot-sim", STOP, "stop the current motion"),
@@ -185,7 +263,7 @@ KEYS: tuple[KeySpec, ...] = (
             "robot-sim", TELEMETRY, "force/torque the operator applies to the end effector"),
     KeySpec(OPERATOR_SCRIPT, "query", "OperatorScript", "OperatorScriptReply", "lap demo, clients",
             "robot-sim", BULK_COMMAND, "the simulated operator: teach or correct a path"),
-    KeySpec("lap/audio/<source>", "pubsub", "AudioChunk", None, "microphone / WAV player",
+    KeySpec("audio/<source>", "pubsub", "AudioChunk", None, "microphone / WAV player",
             "speech", AUDIO, "PCM audio, int16"),
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
             "learning, executor", CONTROL, "a recognised voice command"),
@@ -202,15 +280,21 @@ KEYS: tuple[KeySpec, ...] = (
             "run a skill in production (answered at once), halt, status"),
     KeySpec(PRODUCTION_EVENT, "pubsub", "ProductionEvent", None, "executor",
             "lap demo, clients, Rerun", RESULT, "a run's plan, each cycle, its end or failure"),
-    KeySpec("lap/alive/<service>", "liveliness", "-", None, "every service",
+    KeySpec("alive/<service>", "liveliness", "-", None, "every service",
             "lap status, lap up", CONTROL, "held while the service runs"),
-    KeySpec("lap/status/<service>", "query", "StatusRequest", "StatusInfo", "every service",
+    KeySpec("status/<service>", "query", "StatusRequest", "StatusInfo", "every service",
             "lap status", CONTROL, "name, version, pid, uptime, counters"),
 )  # fmt: skip
 
 
 def spec_for(key: str) -> KeySpec | None:
-    """The table row a concrete key belongs to (``lap/audio/mic`` → ``lap/audio/<source>``)."""
+    """The table row a concrete key belongs to (``audio/mic`` → ``audio/<source>``); a
+    whole key (``lap/a/audio/mic``) is read relative to its cell."""
+    whole = split_cell(key)
+    if whole is not None and not any(
+        re.fullmatch(re.sub(r"<[a-z]+>", "[^/]+", s.key), key) for s in KEYS
+    ):
+        key = whole[1]
     for spec in KEYS:
         pattern = re.sub(r"<[a-z]+>", "[^/]+", spec.key)
         if re.fullmatch(pattern, key):
@@ -238,6 +322,6 @@ def markdown_table(qos: bool = True) -> str:
     rows = [head + (" QoS |" if qos else ""), "|---" * (6 if qos else 5) + "|"]
     for s in KEYS:
         msg = f"{s.message} → {s.reply}" if s.reply else s.message
-        row = f"| `{s.key}` | {s.kind} | {msg} | {s.producer} | {s.consumers} |"
+        row = f"| `{s.full}` | {s.kind} | {msg} | {s.producer} | {s.consumers} |"
         rows.append(row + (f" {qos_text(s.qos)} |" if qos else ""))
     return "\n".join(rows)

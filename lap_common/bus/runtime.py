@@ -1,8 +1,9 @@
 """The shared service runtime: what every LAP service needs, written once.
 
-A :class:`Service` opens the Zenoh session (a context manager), holds the
-liveliness token ``lap/alive/<name>``, answers ``lap/status/<name>`` with its
-:class:`~lap_common.bus.messages.StatusInfo`, and declares typed queryables,
+A :class:`Service` opens the Zenoh session (a context manager; its namespace is its
+cell's, ``lap/<cell>``), holds the liveliness token ``alive/<name>``, answers
+``status/<name>`` with its :class:`~lap_common.bus.messages.StatusInfo`, and declares
+typed queryables,
 subscribers and publishers:
 
 - Zenoh callbacks only hand the query or sample to a bounded queue (never

@@ -18,6 +18,13 @@ The table
     The key, its kind and its wildcard form come from ``keys.KEYS``; a key added
     there without a grant here fails at import.
 
+Cells (issue 16)
+    The policy is per cell: a role of cell ``a`` is the Zenoh user ``<role>@a``
+    (:func:`user_name`; in the cell ``default`` plainly ``<role>``) and is granted its
+    flows on ``lap/a/...`` only, so the operator of cell ``a`` cannot command cell ``b``.
+    The router's ACL holds every cell whose users are in its dictionary
+    (:func:`dictionary_cells`); one secrets directory (one dictionary) serves every cell.
+
 Credentials
     :func:`init_secrets` writes a dictionary file and one password file per role
     (random, :mod:`secrets`) into a directory (default ``$LAP_DATA_DIR/secrets``),
@@ -46,6 +53,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from lap_common.bus import keys
+from lap_common.bus.messages import is_name
 
 OPERATOR = "operator"
 #: The Zenoh users: one per service, in ``registry.SERVICES`` order, then the operator.
@@ -53,7 +61,7 @@ SERVICE_ROLES: tuple[str, ...] = ("robot-sim", "speech", "learning", "executor")
 ROLES: tuple[str, ...] = (*SERVICE_ROLES, OPERATOR)
 #: Marker in :data:`GRANTS`: every role.
 EVERYONE = "*"
-#: Marker in :data:`GRANTS`: each role for the key with its own name (``lap/alive/<role>``).
+#: Marker in :data:`GRANTS`: each role for the key with its own name (``alive/<role>``).
 SELF = "<self>"
 
 
@@ -80,12 +88,12 @@ class Grant:
 
     @property
     def pattern(self) -> str:
-        """The key as a Zenoh key-expression: ``lap/audio/<source>`` → ``lap/audio/*``."""
+        """The key as a (cell-relative) key-expression: ``audio/<source>`` → ``audio/*``."""
         return key_pattern(self.key)
 
 
 def key_pattern(key: str) -> str:
-    """``lap/robot/execution/<id>`` → ``lap/robot/execution/*`` (placeholders are one chunk)."""
+    """``robot/execution/<id>`` → ``robot/execution/*`` (placeholders are one chunk)."""
     return re.sub(r"<[a-z_]+>", "*", key)
 
 
@@ -96,13 +104,13 @@ GRANTS: tuple[Grant, ...] = (
     Grant(keys.ROBOT_STATE, ("robot-sim",), ("learning", "executor", OPERATOR)),
     Grant(keys.ROBOT_MODE, _ROBOT_COMMANDERS, ("robot-sim",)),
     Grant(keys.ROBOT_EXECUTE, _ROBOT_COMMANDERS, ("robot-sim",)),
-    Grant("lap/robot/execution/<id>", ("robot-sim",), ("learning", "executor", OPERATOR)),
+    Grant("robot/execution/<id>", ("robot-sim",), ("learning", "executor", OPERATOR)),
     # safety: anyone authenticated may stop the robot
     Grant(keys.ROBOT_STOP, (EVERYONE,), ("robot-sim",)),
     Grant(keys.ROBOT_RECORD, _ROBOT_COMMANDERS, ("robot-sim",)),
     Grant(keys.OPERATOR_WRENCH, (OPERATOR,), ("robot-sim",)),
     Grant(keys.OPERATOR_SCRIPT, (OPERATOR,), ("robot-sim",)),
-    Grant("lap/audio/<source>", (OPERATOR,), ("speech",)),
+    Grant("audio/<source>", (OPERATOR,), ("speech",)),
     Grant(keys.SPEECH_COMMAND, ("speech",), ("learning", "executor", "robot-sim", OPERATOR)),
     Grant(keys.SPEECH_FEEDBACK, ("speech",), (OPERATOR,)),
     # the executor asks learning for the version it produces
@@ -113,14 +121,40 @@ GRANTS: tuple[Grant, ...] = (
     Grant(keys.PRODUCTION_EVENT, ("executor",), (OPERATOR,)),
     # presence is public to every authenticated role: robot-sim stops a motion whose
     # commander goes away, the executor watches robot-sim
-    Grant("lap/alive/<service>", (SELF,), (EVERYONE,)),
-    Grant("lap/status/<service>", (OPERATOR,), (SELF,)),
+    Grant("alive/<service>", (SELF,), (EVERYONE,)),
+    Grant("status/<service>", (OPERATOR,), (SELF,)),
 )
 
-#: Roles that may subscribe to everything under ``lap/**`` (monitoring, recording).
+#: Roles that may subscribe to everything of their cell, ``lap/<cell>/**`` (monitoring,
+#: recording).
 WATCHERS: tuple[str, ...] = (OPERATOR,)
-#: Every stream is under ``lap/``: what a watcher subscribes to.
-ALL_KEYS = f"{keys.ROOT}/**"
+#: Every stream of a cell is under ``lap/<cell>/``: what a watcher subscribes to.
+ALL_KEYS = "**"
+
+
+def user_name(role: str, cell: str = keys.DEFAULT_CELL) -> str:
+    """The Zenoh user of ``role`` in ``cell``: ``<role>@<cell>``, plainly ``<role>`` in the
+    cell ``default`` (the users of a router without cells stay valid)."""
+    keys.alive(role)  # a valid name
+    return role if keys.check_cell(cell) == keys.DEFAULT_CELL else f"{role}@{cell}"
+
+
+def parse_user(user: str) -> tuple[str, str] | None:
+    """``robot-sim@a`` → ``("robot-sim", "a")``, ``operator`` → ``("operator", "default")``;
+    a user that is no LAP role's → None."""
+    role, sep, cell = user.partition("@")
+    if role not in ROLES:
+        return None
+    if not sep:
+        return role, keys.DEFAULT_CELL
+    return (role, cell) if is_name(cell) else None
+
+
+def dictionary_cells(users: Iterable[str]) -> tuple[str, ...]:
+    """The cells that have users in a dictionary (``default`` first, always)."""
+    found = {p[1] for p in map(parse_user, users) if p is not None}
+    return (keys.DEFAULT_CELL, *sorted(found - {keys.DEFAULT_CELL}))
+
 
 _missing = {s.key for s in keys.KEYS} - {g.key for g in GRANTS}
 _extra = {g.key for g in GRANTS} - {s.key for s in keys.KEYS}
@@ -138,16 +172,17 @@ def _names(who: tuple[str, ...], role: str) -> bool:
     return role in who or EVERYONE in who or SELF in who
 
 
-def _concrete(grant: Grant, who: tuple[str, ...], role: str) -> str:
-    """The key-expression ``role`` uses for ``grant``: its own key for :data:`SELF`."""
+def _concrete(grant: Grant, who: tuple[str, ...], role: str, cell: str) -> str:
+    """The key-expression ``role`` of ``cell`` uses for ``grant``: its own key for
+    :data:`SELF`; always whole (``lap/<cell>/...``)."""
     if SELF in who and role not in who and EVERYONE not in who:
-        return grant.pattern.replace("*", role)
-    return grant.pattern
+        return keys.in_cell(grant.pattern.replace("*", role), cell)
+    return keys.in_cell(grant.pattern, cell)
 
 
 @dataclass(frozen=True)
 class Capabilities:
-    """What one role may do, as key-expressions (sorted, no duplicates)."""
+    """What one role of one cell may do, as whole key-expressions (sorted, no duplicates)."""
 
     role: str
     publish: tuple[str, ...]
@@ -159,10 +194,12 @@ class Capabilities:
     serve_patterns: tuple[str, ...]
     tokens: tuple[str, ...]
     observe: tuple[str, ...]
+    cell: str = keys.DEFAULT_CELL
 
 
-def capabilities(role: str) -> Capabilities:
-    """Read :data:`GRANTS` (and :data:`WATCHERS`) for one role."""
+def capabilities(role: str, cell: str = keys.DEFAULT_CELL) -> Capabilities:
+    """Read :data:`GRANTS` (and :data:`WATCHERS`) for one role of one cell."""
+    keys.check_cell(cell)
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r} (roles: {', '.join(ROLES)})")
     sets: dict[str, set[str]] = {
@@ -174,23 +211,23 @@ def capabilities(role: str) -> Capabilities:
         starts, takes = _names(g.starts, role), _names(g.takes, role)
         if kind == "pubsub":
             if starts:
-                sets["publish"].add(_concrete(g, g.starts, role))
+                sets["publish"].add(_concrete(g, g.starts, role, cell))
             if takes:
-                sets["subscribe"].add(_concrete(g, g.takes, role))
+                sets["subscribe"].add(_concrete(g, g.takes, role, cell))
         elif kind == "query":
             if starts:
-                sets["query"].add(_concrete(g, g.starts, role))
+                sets["query"].add(_concrete(g, g.starts, role, cell))
             if takes:
-                sets["serve"].add(_concrete(g, g.takes, role))
-                sets["serve_patterns"].add(g.pattern)
+                sets["serve"].add(_concrete(g, g.takes, role, cell))
+                sets["serve_patterns"].add(keys.in_cell(g.pattern, cell))
         else:  # liveliness
             if starts:
-                sets["tokens"].add(_concrete(g, g.starts, role))
+                sets["tokens"].add(_concrete(g, g.starts, role, cell))
             if takes:
-                sets["observe"].add(_concrete(g, g.takes, role))
+                sets["observe"].add(_concrete(g, g.takes, role, cell))
     if role in WATCHERS:
-        sets["subscribe"] = {ALL_KEYS}
-    return Capabilities(role, **{k: tuple(sorted(v)) for k, v in sets.items()})
+        sets["subscribe"] = {keys.in_cell(ALL_KEYS, cell)}
+    return Capabilities(role, **{k: tuple(sorted(v)) for k, v in sets.items()}, cell=cell)
 
 
 # ------------------------------------------------------------------ the ACL document
@@ -210,8 +247,8 @@ def _rule(
     }
 
 
-def role_rules(role: str) -> list[dict[str, Any]]:
-    """The ``access_control`` rules of one role (ids ``<role>/<what>``).
+def role_rules(role: str, cell: str = keys.DEFAULT_CELL) -> list[dict[str, Any]]:
+    """The ``access_control`` rules of one role of one cell (ids ``<user>/<what>``).
 
     Ingress is what the role's session sends the router, egress what the router sends
     it. A put crosses the publisher's ingress and the subscriber's egress; a query the
@@ -220,19 +257,20 @@ def role_rules(role: str) -> list[dict[str, Any]]:
 
     - a *declared publisher* sends nothing until the router tells it of a matching
       subscriber, so every role receives subscriber (and queryable) declarations on
-      ``lap/**``, egress; they reveal who listens, never data;
+      ``lap/<cell>/**``, egress; they reveal who listens in its cell, never data;
     - a rule matches when its key-expression *includes* the message's: a query on
-      ``lap/status/*`` reaches a service's queryable only if the service may receive
-      ``lap/status/*``, hence ``serve_patterns``.
+      ``lap/<cell>/status/*`` reaches a service's queryable only if the service may
+      receive ``lap/<cell>/status/*``, hence ``serve_patterns``.
     """
-    c = capabilities(role)
+    c = capabilities(role, cell)
+    user = user_name(role, cell)
     rules: list[dict[str, Any]] = []
 
     def add(
         what: str, flows: tuple[Flow, ...], messages: tuple[str, ...], exprs: tuple[str, ...]
     ) -> None:
         if exprs:
-            rules.append(_rule(f"{role}/{what}", flows, messages, exprs))
+            rules.append(_rule(f"{user}/{what}", flows, messages, exprs))
 
     add("publish", ("ingress",), ("put",), c.publish)
     add("subscribe", ("ingress",), ("declare_subscriber",), c.subscribe)
@@ -244,35 +282,39 @@ def role_rules(role: str) -> list[dict[str, Any]]:
     add("token", ("ingress",), ("liveliness_token",), c.tokens)
     add("observe", ("ingress",), ("liveliness_query", "declare_liveliness_subscriber"), c.observe)
     add("receive-tokens", ("egress",), ("liveliness_token",), c.observe)
-    add("declarations", ("egress",), ("declare_subscriber", "declare_queryable"), (ALL_KEYS,))
+    declarations = (keys.in_cell(ALL_KEYS, cell),)
+    add("declarations", ("egress",), ("declare_subscriber", "declare_queryable"), declarations)
     return rules
 
 
-def acl_config(roles: Iterable[str] = ROLES) -> dict[str, Any]:
-    """The router's ``access_control`` section: default deny, one subject per role.
+def acl_config(
+    roles: Iterable[str] = ROLES, cells: Iterable[str] = (keys.DEFAULT_CELL,)
+) -> dict[str, Any]:
+    """The router's ``access_control`` section: default deny, one subject per role and cell.
 
-    A session's subject is its authenticated user name (``usernames``), so a role is
-    exactly a Zenoh user. Anything not granted (another user, another key, ``delete``,
-    the admin space ``@/**``) is denied.
+    A session's subject is its authenticated user name (``usernames``), so a role of a
+    cell is exactly a Zenoh user (:func:`user_name`). Anything not granted (another
+    user, another cell, another key, ``delete``, the admin space ``@/**``) is denied.
     """
-    roles = tuple(roles)
+    users = [(role, cell, user_name(role, cell)) for cell in cells for role in roles]
     return {
         "enabled": True,
         "default_permission": "deny",
-        "rules": [r for role in roles for r in role_rules(role)],
-        "subjects": [{"id": role, "usernames": [role]} for role in roles],
+        "rules": [r for role, cell, _ in users for r in role_rules(role, cell)],
+        "subjects": [{"id": user, "usernames": [user]} for _, _, user in users],
         "policies": [
-            {"id": role, "rules": [r["id"] for r in role_rules(role)], "subjects": [role]}
-            for role in roles
+            {"id": user, "rules": [r["id"] for r in role_rules(role, cell)], "subjects": [user]}
+            for role, cell, user in users
         ],
     }
 
 
-def policy_table() -> list[dict[str, Any]]:
+def policy_table(cell: str = keys.DEFAULT_CELL) -> list[dict[str, Any]]:
     """The policy as rows (role, what it may do): for ``lap secure policy`` and the docs."""
     return [
         {
             "role": c.role,
+            "user": user_name(c.role, cell),
             "publish": list(c.publish),
             "subscribe": list(c.subscribe),
             "query": list(c.query),
@@ -280,7 +322,7 @@ def policy_table() -> list[dict[str, Any]]:
             "liveliness": list(c.tokens),
             "observe": list(c.observe),
         }
-        for c in map(capabilities, ROLES)
+        for c in (capabilities(role, cell) for role in ROLES)
     ]
 
 
@@ -300,10 +342,10 @@ class SecretsError(ValueError):
     """A credentials file or directory is missing, malformed or not private."""
 
 
-def password_file(directory: str | Path, role: str) -> Path:
-    """``<directory>/<role>.password``."""
-    keys.alive(role)  # a valid name: no "/" or ".." sneaks into the path
-    return Path(directory) / f"{role}.password"
+def password_file(directory: str | Path, role: str, cell: str = keys.DEFAULT_CELL) -> Path:
+    """``<directory>/<user>.password`` (``robot-sim.password``, ``robot-sim@a.password``)."""
+    # user_name validates role and cell: no "/" or ".." sneaks into the path
+    return Path(directory) / f"{user_name(role, cell)}.password"
 
 
 def default_secrets_dir(env: Mapping[str, str] | None = None) -> Path:
@@ -405,22 +447,27 @@ def make_private_dir(directory: Path) -> None:
 
 @dataclass(frozen=True)
 class Secrets:
-    """A secrets directory: the router's dictionary and one password file per role."""
+    """A secrets directory: the router's dictionary (every cell's users) and one password
+    file per role of ``cell``."""
 
     directory: Path
     roles: tuple[str, ...] = ROLES
+    cell: str = keys.DEFAULT_CELL
 
     @property
     def dictionary(self) -> Path:
         return self.directory / DICTIONARY_FILE
 
+    def user(self, role: str) -> str:
+        return user_name(role, self.cell)
+
     def password_file(self, role: str) -> Path:
-        return password_file(self.directory, role)
+        return password_file(self.directory, role, self.cell)
 
     def client_env(self, role: str) -> dict[str, str]:
         """The environment a process of ``role`` authenticates with."""
         return {
-            "LAP_ZENOH_USER": role,
+            "LAP_ZENOH_USER": self.user(role),
             "LAP_ZENOH_PASSWORD_FILE": str(self.password_file(role).resolve()),
         }
 
@@ -430,20 +477,25 @@ class Secrets:
         users = read_dictionary(self.dictionary)
         for role in self.roles:
             pw = read_secret(self.password_file(role))
-            if users.get(role) != pw:
+            if users.get(self.user(role)) != pw:
                 raise SecretsError(
-                    f"{self.password_file(role)} does not match {role} in {self.dictionary} "
-                    "(run `lap secure init --rotate`)"
+                    f"{self.password_file(role)} does not match {self.user(role)} in "
+                    f"{self.dictionary} (run `lap secure init --rotate`)"
                 )
 
 
 def init_secrets(
-    directory: str | Path, roles: Iterable[str] = ROLES, *, rotate: bool = False
+    directory: str | Path,
+    roles: Iterable[str] = ROLES,
+    *,
+    rotate: bool = False,
+    cell: str = keys.DEFAULT_CELL,
 ) -> Secrets:
-    """Make ``directory`` a complete secrets directory; keep what is already valid.
+    """Make ``directory`` a complete secrets directory for ``cell``; keep what is valid.
 
     A role whose password file is missing (or every role with ``rotate``) gets a new
-    random password; the dictionary is rewritten from the password files. Existing
+    random password; the dictionary's lines of this cell's users are rewritten from the
+    password files, other cells' lines are kept (one router serves every cell). Existing
     files must be private (0600, directory 0700) or :class:`SecretsError` is raised.
     """
     d = Path(directory)
@@ -451,20 +503,21 @@ def init_secrets(
     make_private_dir(d)
     passwords: dict[str, str] = {}
     for role in roles:
-        f = password_file(d, role)
+        f = password_file(d, role, cell)
         if f.exists() and not rotate:
-            passwords[role] = read_secret(f)
+            passwords[user_name(role, cell)] = read_secret(f)
         else:
-            passwords[role] = new_password()
-            write_private(f, passwords[role] + "\n")
+            passwords[user_name(role, cell)] = new_password()
+            write_private(f, passwords[user_name(role, cell)] + "\n")
     dictionary = d / DICTIONARY_FILE
-    text = "".join(f"{role}:{passwords[role]}\n" for role in roles)
     current = dictionary.read_text(encoding="utf-8") if dictionary.exists() else None
+    others: dict[str, str] = {}
     if current is not None:
-        check_private(dictionary)
+        others = {u: p for u, p in read_dictionary(dictionary).items() if u not in passwords}
+    text = "".join(f"{user}:{pw}\n" for user, pw in {**others, **passwords}.items())
     if current != text:
         write_private(dictionary, text)
-    s = Secrets(d, roles)
+    s = Secrets(d, roles, cell)
     s.check()
     return s
 

@@ -3,6 +3,10 @@
 - Client mode by default, connecting to explicit endpoints: ``tcp/127.0.0.1:7447``,
   or ``LAP_ZENOH_CONNECT`` (comma-separated endpoints), or everything from the file
   named by ``ZENOH_CONFIG``.
+- Every session is in a cell (issue 16): Zenoh's ``namespace`` is ``lap/<cell>``, the cell
+  from the ``cell`` argument, else ``LAP_CELL``, else ``default`` (a ``ZENOH_CONFIG`` file's
+  own ``namespace`` is replaced too); ``cell=ALL_CELLS`` opens one without namespace, for
+  the router and the tools that look at every cell (``lap status``).
 - Multicast scouting is always off (and gossip too: LAP has one router), whatever
   a configuration file says: traffic must not leave loopback unasked.
 - Optional user/password authentication: ``LAP_ZENOH_USER`` and
@@ -26,7 +30,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from lap_common.bus import security
+from lap_common.bus import keys, security
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -34,6 +38,8 @@ DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 ROUTER_CONFIG_FILE = Path(__file__).resolve().parents[2] / "config" / "zenoh-router.json5"
 
 Mode = Literal["client", "peer", "router"]
+#: ``client_config(cell=ALL_CELLS)``: no namespace, whole keys (``lap/<cell>/...``).
+ALL_CELLS = "*"
 
 
 class ConfigError(ValueError):
@@ -62,6 +68,18 @@ def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
         cfg.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
         raise ConfigError(f"zenoh config {key}={value!r}: {exc}") from None
+
+
+def _cell(cfg: zenoh.Config, cell: str | None, env: Mapping[str, str]) -> None:
+    """The session's namespace: ``lap/<cell>`` (:func:`lap_common.bus.keys.namespace`)."""
+    if cell == ALL_CELLS:
+        _insert(cfg, "namespace", None)
+        return
+    try:
+        ns = keys.namespace(cell if cell is not None else keys.current_cell(env))
+    except keys.CellError as exc:
+        raise ConfigError(str(exc) if cell is not None else f"{keys.CELL_VAR}: {exc}") from None
+    _insert(cfg, "namespace", ns)
 
 
 def _harden(cfg: zenoh.Config) -> None:
@@ -154,11 +172,13 @@ def client_config(
     *,
     mode: Mode = "client",
     env: Mapping[str, str] | None = None,
+    cell: str | None = None,
 ) -> zenoh.Config:
     """The configuration of a LAP process that talks to the router.
 
     ``connect`` overrides the endpoints; otherwise ``ZENOH_CONFIG`` (a file) or
-    ``LAP_ZENOH_CONNECT`` decides.
+    ``LAP_ZENOH_CONNECT`` decides. ``cell``: the session's cell (namespace ``lap/<cell>``;
+    default ``LAP_CELL``, else ``default``), or :data:`ALL_CELLS` for none.
     """
     env = os.environ if env is None else env
     file = env.get("ZENOH_CONFIG")
@@ -174,6 +194,7 @@ def client_config(
         _insert(cfg, "listen/endpoints", [])
         _tuning(cfg)
     _credentials(cfg, env)
+    _cell(cfg, cell, env)
     _harden(cfg)
     return cfg
 
@@ -185,13 +206,20 @@ def router_config(
     env: Mapping[str, str] | None = None,
     secure: bool = False,
     dictionary_file: str | Path | None = None,
+    cell: str | None = None,
 ) -> zenoh.Config:
     """The embedded router's configuration: the repository's file, listening on ``listen``.
+
+    The router routes every cell; ``cell`` (default ``LAP_CELL``, else ``default``) is only
+    the namespace of its own session, where it holds ``alive/router`` and answers
+    ``status/router`` (the namespace applies to the router's local session, not to what it
+    routes: measured, zenoh 1.10.2).
 
     ``secure``: sessions must authenticate with a user and password of the dictionary
     file (``dictionary_file``, else ``LAP_ZENOH_DICTIONARY_FILE``, else
     ``$LAP_DATA_DIR/secrets/users.txt``; it must be private, mode 0600) and the access
-    control of :func:`lap_common.bus.security.acl_config` applies (default deny).
+    control of :func:`lap_common.bus.security.acl_config` applies (default deny), for
+    every cell that has users in the dictionary (:func:`~lap_common.bus.security.dictionary_cells`).
     """
     env = os.environ if env is None else env
     cfg = _from_file(file or ROUTER_CONFIG_FILE)
@@ -201,6 +229,7 @@ def router_config(
     _insert(cfg, "connect/endpoints", [])
     if secure:
         _secure(cfg, dictionary_path(dictionary_file, env))
+    _cell(cfg, cell, env)
     _harden(cfg)
     return cfg
 
@@ -219,18 +248,26 @@ def dictionary_path(
     return security.default_secrets_dir(env) / security.DICTIONARY_FILE
 
 
-def _secure(cfg: zenoh.Config, dictionary: Path, *, check: bool = True) -> None:
-    """User/password authentication against ``dictionary`` and the LAP access control."""
+def _secure(
+    cfg: zenoh.Config,
+    dictionary: Path,
+    *,
+    check: bool = True,
+    cells: Sequence[str] = (keys.DEFAULT_CELL,),
+) -> None:
+    """User/password authentication against ``dictionary`` and the LAP access control (for
+    ``cells``; with ``check``: for the cells of the dictionary's users)."""
     if check:
         try:
-            security.read_dictionary(dictionary)
+            users = security.read_dictionary(dictionary)
         except security.SecretsError as exc:
             raise ConfigError(
                 f"secure router: {exc} (create the credentials with `lap secure init`)"
             ) from None
         dictionary = dictionary.resolve()
+        cells = security.dictionary_cells(users)
     _insert(cfg, "transport/auth/usrpwd/dictionary_file", str(dictionary))
-    _insert(cfg, "access_control", security.acl_config())
+    _insert(cfg, "access_control", security.acl_config(cells=cells))
 
 
 #: The sections of a router configuration that ``zenohd_config`` exports.
@@ -242,17 +279,19 @@ def zenohd_config(
     *,
     file: str | Path | None = None,
     env: Mapping[str, str] | None = None,
+    cells: Sequence[str] = (keys.DEFAULT_CELL,),
 ) -> dict[str, Any]:
     """The secure router configuration as a JSON document for zenohd (compose).
 
     The same settings as ``router_config(secure=True)`` (the repository's file, hardened,
     with authentication and access control), with the dictionary at ``dictionary_file``
-    as zenohd will see it (a path inside its container, not checked here). There is no
+    as zenohd will see it (a path inside its container, not checked here), granting
+    ``cells`` (the dictionary's: :func:`lap_common.bus.security.dictionary_cells`). No
     ``plugins`` section: the REST plugin runs inside the router, beyond the access
     control, so a secure zenohd must not load it.
     """
     cfg = router_config(file=file, env={} if env is None else env)
-    _secure(cfg, Path(dictionary_file), check=False)
+    _secure(cfg, Path(dictionary_file), check=False, cells=cells)
     return {section: _unset_dropped(get_json(cfg, section)) for section in ZENOHD_SECTIONS}
 
 

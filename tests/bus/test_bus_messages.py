@@ -30,7 +30,11 @@ def test_round_trip_in_memory(model: type[BaseModel]) -> None:
 
 
 def test_round_trip_through_the_router(session: zenoh.Session, router: object) -> None:
-    """Every message published through the router arrives intact, with its schema encoding."""
+    """Every message published through the router arrives intact, with its schema encoding.
+
+    The publisher is a plain Zenoh client (no namespace, as a client in another language
+    would be): it writes whole keys, ``lap/default/...``; LAP's session reads them relative
+    to its cell."""
     got: dict[str, tuple[bytes, str]] = {}
     done = threading.Event()
     exs = examples()
@@ -43,13 +47,13 @@ def test_round_trip_through_the_router(session: zenoh.Session, router: object) -
         if len(got) == len(exs):
             done.set()
 
-    sub = session.declare_subscriber("lap/test/roundtrip/*", on_sample)
+    sub = session.declare_subscriber("test/roundtrip/*", on_sample)
     other = zenoh.open(zenoh.Config.from_json5(session_cfg(router)))
     try:
         time.sleep(0.2)
         for model, msg in exs.items():
             # reliable (the default drops under congestion: a loaded machine lost some)
-            other.put(f"lap/test/roundtrip/{model.__name__}", m.encode(msg),
+            other.put(keys.in_cell(f"test/roundtrip/{model.__name__}", "default"), m.encode(msg),
                       encoding=m.encoding_of(model),
                       congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         assert done.wait(30.0), f"missing {set(c.__name__ for c in exs) - set(got)}"
@@ -183,12 +187,33 @@ def test_key_table_names_real_messages() -> None:
         for name in (spec.message, spec.reply):
             if name not in (None, "-"):
                 assert name in m.BY_NAME, f"{spec.key}: no message {name}"
-    assert keys.spec_for("lap/audio/mic") is not None
+    assert keys.spec_for("audio/mic") is keys.spec_for("lap/a/audio/mic") is not None
+    assert keys.spec_for("lap/a/audio/mic").key == "audio/<source>"  # type: ignore[union-attr]
     assert keys.qos_for(keys.ROBOT_STATE) is keys.TELEMETRY
     with pytest.raises(ValueError, match="not a valid name"):
         keys.robot_execution("a/b")
     with pytest.raises(ValueError, match="not a valid name"):
         keys.alive("*")
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "$x", "a?", "a#", "-a", "x" * 65])
+def test_cell_names_are_key_chunks(bad: str) -> None:
+    """A cell becomes the key chunk lap/<cell>/: anything else is refused, saying why."""
+    with pytest.raises(keys.CellError, match="not a valid cell name"):
+        keys.check_cell(bad)
+    with pytest.raises(keys.CellError):
+        keys.current_cell({"LAP_CELL": bad} if bad else {"LAP_CELL": "a b"})
+
+
+def test_cell_keys() -> None:
+    assert keys.current_cell({}) == keys.DEFAULT_CELL == "default"
+    assert keys.current_cell({"LAP_CELL": "cell-a"}) == "cell-a"
+    assert keys.namespace("a") == "lap/a"
+    assert keys.in_cell(keys.ROBOT_STATE, "a") == "lap/a/robot/state"
+    assert keys.in_cell(keys.STATUS_ALL, "*") == "lap/*/status/*"
+    assert keys.split_cell("lap/a/status/x") == ("a", "status/x")
+    assert keys.split_cell("robot/state") is None
+    assert all(s.full == f"lap/<cell>/{s.key}" for s in keys.KEYS)
 
 
 @pytest.mark.parametrize("doc", ["docs/backbone.md", "README.md"])

@@ -75,7 +75,7 @@ def test_valid_command_gets_a_reply(service: Service, session: zenoh.Session) ->
         execution_id="t-1", trajectory=m.TrajectoryMsg.from_trajectory(traj), owner="test"
     )
     rep = request(session, EXEC, req, m.ExecuteReply)
-    assert rep.result_key == "lap/robot/execution/t-1"
+    assert rep.result_key == "robot/execution/t-1"
     assert rep.expected_duration_s == pytest.approx(traj.duration_s)
 
 

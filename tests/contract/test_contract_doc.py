@@ -29,15 +29,15 @@ def _word(pairs: list[tuple[object, str]], value: object) -> str:
     return next(word for v, word in pairs if v == value)
 
 
-DRIVER_KEYS = [s for s in keys.KEYS if s.key.startswith("lap/robot/")] + [
+DRIVER_KEYS = [s for s in keys.KEYS if s.key.startswith("robot/")] + [
     s for s in keys.KEYS if s.key == keys.OPERATOR_WRENCH
 ]
 
 
 @pytest.mark.parametrize("spec", DRIVER_KEYS, ids=lambda s: s.key)
 def test_the_doc_lists_each_driver_key_with_its_message_and_qos(spec: keys.KeySpec) -> None:
-    row = next((ln for ln in DOC.splitlines() if ln.startswith(f"| `{spec.key}` |")), None)
-    assert row is not None, f"docs/robot-driver.md does not list {spec.key}"
+    row = next((ln for ln in DOC.splitlines() if ln.startswith(f"| `{spec.full}` |")), None)
+    assert row is not None, f"docs/robot-driver.md does not list {spec.full}"
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1] == KIND[spec.kind], row
     message = spec.message if spec.reply is None else f"{spec.message} → {spec.reply}"

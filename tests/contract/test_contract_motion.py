@@ -176,7 +176,7 @@ def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
     start = len(driver.states)
     err = driver.refused("orphan", eight(10.0), "contract-nobody")
     assert err.code == m.ErrorCode.INVALID_REQUEST, err
-    assert "lap/alive/contract-nobody" in err.message, err.message
+    assert "alive/contract-nobody" in err.message, err.message
     driver.states.wait_robot_time(0.2)
     assert all(s.execution_id != "orphan" for s in driver.states.since(start))
     assert driver.results.get("orphan") == []
@@ -230,7 +230,7 @@ def test_the_motion_of_an_owner_killed_with_sigkill_is_stopped(
     _assert_holds(driver)
     # and it may not start anything more
     err = driver.refused("doomed-again", eight(10.0), name)
-    assert f"lap/alive/{name}" in err.message
+    assert f"alive/{name}" in err.message
 
 
 def test_free_drive_during_an_execution_stops_it_first_and_then_holds_still(
@@ -301,7 +301,7 @@ def test_nothing_starts_whose_owner_was_killed_while_it_was_checked(
             assert result.status == "cancelled", result
             assert name in result.message and "went away" in result.message, result
         else:  # the owner was gone when it arrived
-            assert f"lap/alive/{name}" in reason, reason
+            assert f"alive/{name}" in reason, reason
             assert driver.results.get("orphaned") == []
         driver.states.wait_robot_time(0.5)
         assert all(s.execution_id != "orphaned" for s in driver.states.since(start))

@@ -395,21 +395,23 @@ def test_each_role_holds_only_its_own_token_and_everyone_sees_them(
 # ------------------------------------------------------------------ the policy itself
 
 
-def test_policy_is_the_issue_s() -> None:
-    """The issue's access-control rules, stated independently of GRANTS."""
-    caps = {role: security.capabilities(role) for role in ROLES}
+@pytest.mark.parametrize("cell", ["default", "cell-a"])
+def test_policy_is_the_issue_s(cell: str) -> None:
+    """The issue's access-control rules, stated independently of GRANTS; in every cell the
+    same, on that cell's keys only (issue 16)."""
+    caps = {role: _relative(security.capabilities(role, cell), cell) for role in ROLES}
     publishes = {
         k: {r for r, c in caps.items() if k in c.publish}
         for k in (
             keys.ROBOT_STATE,
-            "lap/robot/execution/*",
+            keys.ROBOT_EXECUTION_ALL,
             keys.SPEECH_COMMAND,
             keys.LEARNING_EVENT,
         )
     }
     assert publishes == {
         keys.ROBOT_STATE: {"robot-sim"},
-        "lap/robot/execution/*": {"robot-sim"},
+        keys.ROBOT_EXECUTION_ALL: {"robot-sim"},
         keys.SPEECH_COMMAND: {"speech"},
         keys.LEARNING_EVENT: {"learning"},
     }  # fmt: skip
@@ -432,11 +434,22 @@ def test_policy_is_the_issue_s() -> None:
         keys.OPERATOR_SCRIPT,
         keys.STATUS_ALL,
     }
-    assert op.subscribe == ("lap/**",)
+    assert op.subscribe == ("**",)
     assert set(op.publish) == {keys.AUDIO_ALL, keys.OPERATOR_WRENCH}
     for role, c in caps.items():
         assert keys.alive(role) in c.tokens and keys.status(role) in c.serve
         assert c.observe == (keys.ALIVE_ALL,)
+
+
+def _relative(c: security.Capabilities, cell: str) -> security.Capabilities:
+    """``c`` with its keys relative to ``cell``, asserting every one is in that cell."""
+    prefix = f"lap/{cell}/"
+    out = {}
+    for f in ("publish", "subscribe", "query", "serve", "serve_patterns", "tokens", "observe"):
+        exprs = getattr(c, f)
+        assert all(e.startswith(prefix) for e in exprs), (f, exprs)
+        out[f] = tuple(e.removeprefix(prefix) for e in exprs)
+    return security.Capabilities(c.role, **out, cell=cell)
 
 
 def test_the_acl_document_is_default_deny_and_accepted_by_zenoh(secrets: Secrets) -> None:

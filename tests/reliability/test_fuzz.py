@@ -40,8 +40,8 @@ RSS_COLD_LIMIT = 256 << 20
 #: Acceptances that are right by design (each documented in lap_common.tools.reliability.fuzz).
 JUSTIFIED = {
     ("lap/robot/stop", "empty"),
-    ("lap/status/<service>", "empty"),
-    ("lap/robot/execution/<id>", "forged"),
+    ("status/<service>", "empty"),
+    ("robot/execution/<id>", "forged"),
 }
 
 

@@ -24,7 +24,7 @@ def test_every_key_a_service_serves_or_consumes_has_a_target() -> None:
     assert fuzz.uncovered(TARGETS) == []
     served = {t.name for t in TARGETS if t.kind == "query"}
     assert served == {s.key for s in keys.KEYS if s.kind == "query"}
-    status = [t.key for t in TARGETS if t.name == "lap/status/<service>"]
+    status = [t.key for t in TARGETS if t.name == "status/<service>"]
     assert status == [keys.status(s) for s in fuzz.SERVICE_NAMES]
     consumed = {t.name: t.consumers for t in TARGETS if t.kind == "pubsub"}
     assert consumed[keys.ROBOT_STATE] == ("learning", "executor")  # a forged state: both

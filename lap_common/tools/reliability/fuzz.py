@@ -177,7 +177,7 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
                ("executor",), keys.PRODUCTION_COMMAND),
     ]  # fmt: skip
     rows += [
-        Target(_spec("lap/status/<service>"), keys.status(s), m.StatusRequest, (s,),
+        Target(_spec("status/<service>"), keys.status(s), m.StatusRequest, (s,),
                keys.status(s), allow_empty=True)
         for s in services
     ]  # fmt: skip
@@ -186,11 +186,11 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
                ("learning", "executor"), keys.ROBOT_STATE, noisy=True),
         Target(_spec(keys.OPERATOR_WRENCH), keys.OPERATOR_WRENCH, m.OperatorWrench,
                ("robot-sim",), keys.OPERATOR_WRENCH),
-        Target(_spec("lap/audio/<source>"), keys.audio(tag), m.AudioChunk, ("speech",),
+        Target(_spec("audio/<source>"), keys.audio(tag), m.AudioChunk, ("speech",),
                keys.AUDIO_ALL),
         Target(_spec(keys.SPEECH_COMMAND), keys.SPEECH_COMMAND, m.SpeechCommand,
                ("learning", "executor"), keys.SPEECH_COMMAND),
-        Target(_spec("lap/robot/execution/<id>"), keys.robot_execution(tag), m.ExecutionResult,
+        Target(_spec("robot/execution/<id>"), keys.robot_execution(tag), m.ExecutionResult,
                ("learning",), keys.ROBOT_EXECUTION_ALL),
         # the speech service answers learning events with a tone (clients and Rerun take
         # them too)
@@ -321,13 +321,13 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
         ]
     if n == keys.PRODUCTION_COMMAND:
         return [m.ProductionCommand(command="run", skill=f"{tag}-skill", cycles=1, speed=1.5)]
-    if n == "lap/status/<service>":
+    if n == "status/<service>":
         return [m.StatusRequest()]
     if n == keys.ROBOT_STATE:
         return [_state()]
     if n == keys.OPERATOR_WRENCH:
         return [m.OperatorWrench(seq=1, stamp_s=1.7e9, force=(0.0, 5.0, 0.0))]
-    if n == "lap/audio/<source>":
+    if n == "audio/<source>":
         pcm = m.Int16Array.encode(np.zeros(320, dtype=np.int16))
         return [m.AudioChunk(source=keys.last_chunk(target.key), seq=0, stamp_s=1.7e9,
                              sample_rate_hz=16000, pcm=pcm)]  # fmt: skip
@@ -335,7 +335,7 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
         return [m.SpeechCommand(command=m.VoiceCommand.ACCEPT, phrase="accept", confidence=0.9,
                                 language="en", t_start_s=1.0, t_end_s=1.5, source=tag,
                                 stamp_s=1.7e9)]  # fmt: skip
-    if n == "lap/robot/execution/<id>":
+    if n == "robot/execution/<id>":
         return [m.ExecutionResult(execution_id=keys.last_chunk(target.key), status="completed",
                                   executed=tm)]  # fmt: skip
     if n == keys.LEARNING_EVENT:
@@ -710,7 +710,7 @@ _TRAJECTORY_FIELDS: dict[str, tuple[str, bool]] = {
     keys.OPERATOR_SCRIPT: ("path", True),
     "learn": ("demonstration", False),
     "adapt": ("correction", False),
-    "lap/robot/execution/<id>": ("executed", False),
+    "robot/execution/<id>": ("executed", False),
 }
 
 
@@ -944,7 +944,7 @@ def _semantic_cases(target: Target, tag: str) -> list[FuzzCase]:
         add("a 1e300 N push", forged(w, force=[0.0, 1e300, 0.0]), family=f)
         add("a 1e300 N·m twist", forged(w, torque=[0.0, 0.0, 1e300]), family=f)
         add("a negative stamp", forged(w, stamp_s=-1.0), family=f)
-    elif n == "lap/audio/<source>":
+    elif n == "audio/<source>":
         f = "forged"
         src = keys.last_chunk(target.key)
         pcm = m.Int16Array.encode(np.zeros(320, dtype=np.int16))
@@ -960,7 +960,7 @@ def _semantic_cases(target: Target, tag: str) -> list[FuzzCase]:
         add("stereo audio",
             m.AudioChunk(source=src, seq=4, stamp_s=1.7e9, sample_rate_hz=16000, channels=2,
                          pcm=pcm), family=f)  # fmt: skip
-    elif n == "lap/robot/execution/<id>":
+    elif n == "robot/execution/<id>":
         add("the result of an execution nobody runs",
             m.ExecutionResult(execution_id=keys.last_chunk(target.key), status="stopped"),
             family="forged",
