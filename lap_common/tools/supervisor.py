@@ -176,9 +176,12 @@ class Up:
 
     port: int
     proc: subprocess.Popen[bytes]
+    #: The cell's own data and recordings folders (``data/cells/<cell>``,
+    #: ``recordings/<cell>``), where its services write.
     data_dir: Path
     recordings_dir: Path
     log_file: Path
+    cell: str = keys.DEFAULT_CELL
 
     @property
     def endpoint(self) -> str:
@@ -199,30 +202,40 @@ def lap_up_process(
     args: Sequence[str] = (),
     timeout: float = 120.0,
     client_env: Mapping[str, str] | None = None,
+    cell: str = keys.DEFAULT_CELL,
+    data_root: Path | None = None,
 ) -> Iterator[Up]:
-    """``lap up`` (router + services, supervised) on ``port`` for the duration of the block.
+    """``lap up --cell CELL`` (services, supervised, and the router unless one answers on
+    ``port``) for the duration of the block.
 
     Data, recordings and the log (``lap-up.log``) go under ``workdir``. ``services``
     names the tokens to wait for (default: every entry of ``lap_common.bus.registry.SERVICES``);
     ``args`` are extra ``lap up`` arguments (``--only NAME``, ``--secure``, ...);
     ``client_env`` the credentials to wait with (with ``--secure``: an operator's).
+    ``data_root``: the data directory (default ``workdir/data``; cells started side by side
+    share one for one secrets directory).
     """
     from lap_common.bus.registry import SERVICES  # the registry lap up itself starts
 
     port = port or free_port()
     workdir.mkdir(parents=True, exist_ok=True)
-    data, recs, log_file = workdir / "data", workdir / "recordings", workdir / "lap-up.log"
+    data, recs, log_file = (
+        data_root or workdir / "data",
+        workdir / "recordings",
+        workdir / "lap-up.log",
+    )
     full_env = dict(env or {})
     full_env.update(LAP_DATA_DIR=str(data), LAP_RECORDINGS_DIR=str(recs))
-    argv = lap_command("up", "--port", str(port), *args)
+    argv = lap_command("up", "--port", str(port), "--cell", cell, *args)
     proc = spawn(argv, full_env, log_file=log_file)
     try:
         wait_for_port(port, timeout=timeout, proc=proc)
         for name in services or [s.name for s in SERVICES]:
             wait_for_token(
-                endpoint(port), keys.alive(name), timeout=timeout, proc=proc, env=client_env
-            )
-        yield Up(port, proc, data, recs, log_file)
+                endpoint(port), keys.alive(name), timeout=timeout, proc=proc, env=client_env,
+                cell=cell,
+            )  # fmt: skip
+        yield Up(port, proc, data / "cells" / cell, recs / cell, log_file, cell)
     finally:
         stop(proc, timeout=UP_STOP_TIMEOUT_S)
 
@@ -234,12 +247,14 @@ def wait_for_token(
     proc: subprocess.Popen[bytes] | None = None,
     *,
     env: Mapping[str, str] | None = None,
+    cell: str | None = None,
 ) -> None:
     """Wait until the liveliness token ``token`` is visible through the router at ``ep``.
 
-    ``env``: the client's credentials, if the router wants them (``credentials_env``).
+    ``env``: the client's credentials, if the router wants them (``credentials_env``);
+    ``cell``: the cell ``token`` is in (default ``env``'s ``LAP_CELL``, else ``default``).
     """
-    session = zenoh.open(client_config([ep], env=dict(env or {})))
+    session = zenoh.open(client_config([ep], env=dict(env or {}), cell=cell))
     try:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

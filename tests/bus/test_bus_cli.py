@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -19,7 +20,7 @@ import zenoh
 from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import request
-from lap_common.bus.zenoh_config import client_config, endpoint
+from lap_common.bus.zenoh_config import ALL_CELLS, client_config, endpoint
 from lap_common.tools.cli import main
 from lap_common.tools.cli import schemas as schemas_cli
 from lap_common.tools.cli.status import collect
@@ -165,8 +166,9 @@ def test_lap_up_supervises_and_stops_cleanly(
         assert up.wait_line("recordings ").endswith(str(Path("test-up")))
         up.wait_line("up: router + echo")
         session = zenoh.open(client_config([ep], env={}))
+        watch = zenoh.open(client_config([ep], env={}, cell=ALL_CELLS))
         try:
-            rows = _wait_status(session, lambda r: "echo" in r and "router" in r)
+            rows = _wait_status(watch, lambda r: "echo" in r and "router" in r)
             by = {r["name"]: r for r in rows}
             router_pid, echo_pid = by["router"]["pid"], by["echo"]["pid"]
             started.extend([router_pid, echo_pid])
@@ -177,11 +179,13 @@ def test_lap_up_supervises_and_stops_cleanly(
             # a crash is restarted (with back-off), under a new pid
             os.kill(echo_pid, signal.SIGKILL)
             rows = _wait_status(
-                session, lambda r: "echo" in r and r["echo"]["pid"] not in (None, echo_pid)
+                watch, lambda r: "echo" in r and r["echo"]["pid"] not in (None, echo_pid)
             )
             new_pid = {r["name"]: r for r in rows}["echo"]["pid"]
             started.append(new_pid)
+            assert {r["cell"] for r in rows} == {"default"}
         finally:
+            watch.close()
             session.close()
         assert any("exited with -9" in line and "restarting" in line for line in up.lines), (
             "\n".join(up.lines)
@@ -192,16 +196,22 @@ def test_lap_up_supervises_and_stops_cleanly(
         for pid in (router_pid, new_pid):
             assert not _alive(pid), f"pid {pid} left running"
         assert not port_open(port)
-        assert (clean_env / "recordings" / "test-up" / "echo.rrd").is_file()
+        # each cell has its own recordings folder
+        assert (clean_env / "recordings" / "default" / "test-up" / "echo.rrd").is_file()
     finally:
         up.kill()
 
 
 def test_lap_up_refuses_a_busy_port(
-    router: Router, lap_env: dict[str, str], capsys: pytest.CaptureFixture[str]
+    lap_env: dict[str, str], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["up", "--port", str(router.port)]) == 1
-    assert "is in use" in capsys.readouterr().err
+    """A port held by something that is no Zenoh router: refused (a router there is
+    joined: tests/cli/test_cells.py)."""
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        assert main(["up", "--port", str(busy.getsockname()[1])]) == 1
+    assert "is in use but refused a Zenoh session" in capsys.readouterr().err
 
 
 def test_lap_up_rejects_unknown_services(
@@ -229,7 +239,7 @@ def test_children_die_with_a_killed_lap_up(lap_env: dict[str, str], started: lis
     )  # fmt: skip
     try:
         up.wait_line("up: router")
-        session = zenoh.open(client_config([endpoint(port)], env={}))
+        session = zenoh.open(client_config([endpoint(port)], env={}, cell=ALL_CELLS))
         try:
             rows = _wait_status(session, lambda r: "router" in r and r["router"]["pid"])
         finally:

@@ -23,7 +23,7 @@ import zenoh
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
-from lap_common.bus.zenoh_config import client_config
+from lap_common.bus.zenoh_config import ALL_CELLS, client_config
 from lap_common.tools.cli.status import collect
 from lap_common.tools.reliability import logins as lg
 from lap_common.tools.supervisor import clean_env, free_port, router_process
@@ -66,7 +66,9 @@ def test_a_service_s_status_naming_others_replaces_nobody_s_entry(
     router: lg.SecureRouter,
 ) -> None:
     def session(role: str) -> zenoh.Session:
-        return zenoh.open(client_config([router.endpoint], env=router.env(role)))
+        # the operator looks at whole keys, as `lap status` does (its cell only: the ACL)
+        cell = ALL_CELLS if role == "operator" else None
+        return zenoh.open(client_config([router.endpoint], env=router.env(role), cell=cell))
 
     with (
         session("robot-sim") as robot,
@@ -89,7 +91,7 @@ def test_a_service_s_status_naming_others_replaces_nobody_s_entry(
         ]
         try:
             time.sleep(SETTLE_S)
-            rows = _by_name(collect(op, 2.0))
+            rows = _by_name(collect(op, 2.0, "default"))
         finally:
             for q in qs:
                 q.undeclare()  # type: ignore[no-untyped-call]
@@ -109,11 +111,11 @@ def test_on_an_open_router_a_second_status_on_a_key_is_a_conflict(
         if name.startswith(("LAP_", "ZENOH_")):
             monkeypatch.delenv(name)
 
-    def session() -> zenoh.Session:
-        return zenoh.open(client_config([r.endpoint], env={}))
+    def session(cell: str | None = None) -> zenoh.Session:
+        return zenoh.open(client_config([r.endpoint], env={}, cell=cell))
 
     robot_key = keys.status("robot-sim")
-    with router_process() as r, session() as a, session() as b, session() as op:
+    with router_process() as r, session() as a, session() as b, session(ALL_CELLS) as op:
         qs = [
             _serve(a, robot_key, [(robot_key, _info("robot-sim", 1))]),
             _serve(
@@ -160,6 +162,9 @@ def test_a_wrong_password_is_named_not_an_unreachable_router(router: lg.SecureRo
         wrong, anonymous, nobody, right = (r.result() for r in runs)
     assert wrong.returncode != 0
     assert "wrong user or password" in wrong.stderr and "cannot reach" not in wrong.stderr
-    assert "may require credentials" in anonymous.stderr
+    assert "authentication refused" in wrong.stderr
+    assert (
+        "authentication refused" in anonymous.stderr and "without credentials" in anonymous.stderr
+    )
     assert "cannot reach the Zenoh router" in nobody.stderr
     assert right.returncode == 0, right.stderr

@@ -9,7 +9,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+from lap_common.tools.cli.common import (
+    CommandError,
+    SubParsers,
+    add_cell_argument,
+    print_json,
+    use_cell,
+)
 
 
 def register(sub: SubParsers) -> None:
@@ -18,9 +24,10 @@ def register(sub: SubParsers) -> None:
         help="the paper's eight-figure experiment through the live services",
         description=(
             "Starts the router and the services (or uses running ones, if LAP_ZENOH_CONNECT "
-            "names a router where they all are), then per trial: the simulated operator "
-            "teaches a wrong eight, corrects it by voice and hand, and production runs it. "
-            "Prints the paper's Tables 1-2 and writes DIR/report.json and the recordings."
+            "names a router where they all are; with --cell NAME, that cell's running "
+            "services, on LAP_ZENOH_CONNECT or 127.0.0.1:7447), then per trial: the simulated "
+            "operator teaches a wrong eight, corrects it by voice and hand, and production "
+            "runs it. Prints the paper's Tables 1-2 and writes DIR/report.json and the recordings."
         ),
     )
     p.add_argument("--trials", type=int, default=5, metavar="N", help="default 5")
@@ -49,16 +56,19 @@ def register(sub: SubParsers) -> None:
         "--rerun-port", type=int, default=9876, metavar="P", help="--rerun-viewer's port (9876)"
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_cell_argument(p, "use this cell's running services (lap up --cell NAME)")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from lap_common.bus.runtime import RemoteError
     from lap_common.tools.demo.run import PAPER, Demo, DemoError
-    from lap_common.tools.demo.stack import services
+    from lap_common.tools.demo.stack import DemoStackError, services
 
     if not 1 <= args.trials <= 50:
         raise CommandError(f"--trials {args.trials}: between 1 and 50")
+    cell_required = args.cell is not None
+    cell = use_cell(args)
     splices = ("smooth", "hard") if args.splice == "both" else (args.splice,)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -67,11 +77,16 @@ def run(args: argparse.Namespace) -> int:
     def say(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    say(f"lap demo: {args.task}, {args.trials} trials, splice {args.splice}, output {out}")
+    say(
+        f"lap demo: {args.task}, {args.trials} trials, splice {args.splice}, cell {cell}, "
+        f"output {out}"
+    )
     live = _live_url(args, out)
     trials = []
     try:
-        with services(out, realtime=args.realtime, viewer=args.viewer, live=live) as stack:
+        with services(
+            out, realtime=args.realtime, viewer=args.viewer, live=live, cell_required=cell_required
+        ) as stack:
             say(f"services up on {stack.endpoint} ({', '.join(stack.started) or 'running'})")
             say(f"session {stack.session or '?'}, recordings {stack.recordings}")
             if live and not stack.started:
@@ -83,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 demo.close()
             recordings = stack.recordings
-    except (DemoError, RemoteError, TimeoutError) as exc:
+    except (DemoError, DemoStackError, RemoteError, TimeoutError) as exc:
         raise CommandError(str(exc)) from None
     copied = _collect_recordings(recordings, out) if stack.started else []
     report = _report(trials, splices, PAPER, time.monotonic() - t_start)

@@ -10,7 +10,7 @@ import zenoh
 
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import DEFAULT_ENDPOINT, ConfigError, get_json, router_config
-from lap_common.tools.cli.common import CommandError, SubParsers
+from lap_common.tools.cli.common import CommandError, SubParsers, add_cell_argument, use_cell
 
 log = logging.getLogger(__name__)
 
@@ -21,10 +21,12 @@ def register(sub: SubParsers) -> None:
         help="run the Zenoh router (router mode) until Ctrl-C",
         description=(
             "An embedded Zenoh router using config/zenoh-router.json5 (the file zenohd uses "
-            "in compose). Multicast scouting is off. It holds the liveliness token "
-            "lap/alive/router and answers lap/status/router. --secure: sessions must "
+            "in compose). Multicast scouting is off. It routes every cell; its own session is "
+            "in --cell's: it holds the liveliness token lap/<cell>/alive/router and answers "
+            "lap/<cell>/status/router. --secure: sessions must "
             "authenticate with a user/password of the dictionary file and LAP's access "
-            "control applies (default deny; `lap secure policy`)."
+            "control applies (default deny; `lap secure policy`), for every cell with users in "
+            "the dictionary."
         ),
     )
     p.add_argument(
@@ -34,6 +36,7 @@ def register(sub: SubParsers) -> None:
         help=f"endpoint to listen on (repeatable; default from the config, {DEFAULT_ENDPOINT})",
     )
     p.add_argument("--config", metavar="FILE", help="router config file (json5)")
+    add_cell_argument(p, "the cell of the router's own token and status")
     p.add_argument(
         "--secure",
         action="store_true",
@@ -83,6 +86,7 @@ def raise_open_files(accept_pending: int) -> int:
 def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
+    use_cell(args)
     try:
         if args.dictionary and not args.secure:
             raise CommandError("--dictionary needs --secure")

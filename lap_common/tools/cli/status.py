@@ -1,56 +1,63 @@
-"""``lap status``: the live services, from their liveliness tokens and status queryables."""
+"""``lap status``: the live services of every cell, from their liveliness tokens and status
+queryables (``lap/<cell>/alive/*``, ``lap/<cell>/status/*``)."""
 
 from __future__ import annotations
 
 import argparse
 import os
-import socket
 import time
 from typing import Any
 
 import zenoh
 from pydantic import ValidationError
 
-from lap_common.bus import keys
+from lap_common.bus import keys, security
 from lap_common.bus.messages import StatusInfo, StatusRequest, encode, encoding_of
-from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
-from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+from lap_common.bus.zenoh_config import ALL_CELLS, ConfigError, client_config, connect_endpoints
+from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
 
 
 def register(sub: SubParsers) -> None:
     p = sub.add_parser(
         "status",
-        help="list the live services: name, version, pid, uptime, counters",
+        help="list the live services of every cell: cell, name, version, pid, uptime, counters",
         description=(
-            "Asks the router for the liveliness tokens lap/alive/* and each service's "
-            'lap/status/<name>. JSON: {"services": [{"name", "version", "pid", ...}]}.'
+            "Asks the router for the liveliness tokens lap/<cell>/alive/* and each service's "
+            "lap/<cell>/status/<name>, in every cell (or only --cell NAME; with credentials, "
+            "LAP_ZENOH_USER=<role>@<cell>, that user's cell: the access control grants no "
+            "other). JSON: "
+            '{"cells": [...], "services": [{"cell", "name", "version", "pid", ...}]}.'
         ),
     )
+    p.add_argument("--cell", metavar="NAME", help="only this cell (default: every cell)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--connect", metavar="ENDPOINT", help="router endpoint (default from env)")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="default: 2 s")
     p.set_defaults(handler=run)
 
 
-def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
-    """One entry per live service (liveliness), with its status if it answered.
+def collect(session: zenoh.Session, timeout: float, cell: str = "*") -> list[dict[str, Any]]:
+    """One entry per live service (liveliness) of ``cell`` (``*``: every cell), with its
+    status if it answered; each entry names its ``cell``.
 
-    An entry belongs to the key its reply came on: ``lap/status/<name>`` speaks for
-    ``<name>`` only (the access control lets each service serve only its own key). A
+    ``session`` has no namespace (``client_config(cell=ALL_CELLS)``): it sees whole keys.
+    An entry belongs to the key its reply came on: ``lap/<cell>/status/<name>`` speaks for
+    ``<name>`` of ``<cell>`` only (the access control lets each service serve only its own key). A
     reply whose ``name`` is not its key's is reported on that key's entry as
     ``"status": "bad reply"`` (with ``claimed`` naming what it said) and never replaces
     another service's entry; a key that answered with several different statuses is
     reported as ``"conflicting replies"`` (their ``pids``).
     """
     alive = sorted(
-        keys.last_chunk(str(r.ok.key_expr))
-        for r in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout)
-        if r.ok is not None
+        holder
+        for r in session.liveliness().get(keys.in_cell(keys.ALIVE_ALL, cell), timeout=timeout)
+        if r.ok is not None and (holder := _entry(str(r.ok.key_expr), keys.ALIVE_ALL)) is not None
     )
-    got: dict[str, list[StatusInfo]] = {}
-    bad: dict[str, dict[str, Any]] = {}
+    Entry = tuple[str, str]  # (cell, name)
+    got: dict[Entry, list[StatusInfo]] = {}
+    bad: dict[Entry, dict[str, Any]] = {}
     replies = session.get(
-        keys.STATUS_ALL,
+        keys.in_cell(keys.STATUS_ALL, cell),
         payload=encode(StatusRequest()),
         encoding=encoding_of(StatusRequest),
         timeout=timeout,
@@ -60,49 +67,56 @@ def collect(session: zenoh.Session, timeout: float) -> list[dict[str, Any]]:
     for r in replies:
         if r.ok is None:
             continue
-        name = _status_key_name(str(r.ok.key_expr))
-        if name is None:  # not a lap/status/<name> key: nobody's entry
+        entry = _entry(str(r.ok.key_expr), keys.STATUS_ALL)
+        if entry is None:  # not a lap/<cell>/status/<name> key: nobody's entry
             continue
         try:
             info = StatusInfo.model_validate_json(r.ok.payload.to_bytes())
         except ValidationError as exc:
-            bad.setdefault(name, {"problem": f"not a StatusInfo ({exc.error_count()} errors)"})
+            bad.setdefault(entry, {"problem": f"not a StatusInfo ({exc.error_count()} errors)"})
             continue
-        if info.name != name:
-            bad.setdefault(name, {"problem": "its name is not its key's", "claimed": []})
-            claimed = bad[name].setdefault("claimed", [])
+        if info.name != entry[1]:
+            bad.setdefault(entry, {"problem": "its name is not its key's", "claimed": []})
+            claimed = bad[entry].setdefault("claimed", [])
             if info.name not in claimed:
                 claimed.append(info.name)
             continue
-        got.setdefault(name, []).append(info)
+        got.setdefault(entry, []).append(info)
     # A service that answers its status is alive, even if the liveliness query missed its
     # token (zenoh 1.10.2 can miss a token declared a few milliseconds earlier).
     out = []
-    for name in sorted(set(alive) | set(got) | set(bad)):
-        infos = got.get(name, [])
+    for who in sorted(set(alive) | set(got) | set(bad)):
+        cell_name, name = who
+        infos = got.get(who, [])
         distinct = {(i.pid, i.host, i.started_s) for i in infos}
-        if name in bad:
-            row: dict[str, Any] = {"name": name, "version": None, "pid": None,
-                                   "status": "bad reply", **bad[name]}  # fmt: skip
+        head: dict[str, Any] = {"cell": cell_name, "name": name}
+        if who in bad:
+            row: dict[str, Any] = {**head, "version": None, "pid": None,
+                                   "status": "bad reply", **bad[who]}  # fmt: skip
         elif not infos:
-            row = {"name": name, "version": None, "pid": None, "status": "no reply"}
+            row = {**head, "version": None, "pid": None, "status": "no reply"}
         elif len(distinct) > 1:
-            row = {"name": name, "version": None, "pid": None, "status": "conflicting replies",
+            row = {**head, "version": None, "pid": None, "status": "conflicting replies",
                    "pids": sorted({i.pid for i in infos})}  # fmt: skip
         else:
-            row = {"status": "ok"}
+            row = {"cell": cell_name, "status": "ok"}
             row.update(infos[0].model_dump(mode="json", exclude={"schema_version"}))
         out.append(row)
     return out
 
 
-def _status_key_name(key: str) -> str | None:
-    """``lap/status/<name>`` → ``<name>``; anything else → None."""
-    prefix = keys.STATUS_ALL.removesuffix("*")
-    if not key.startswith(prefix):
+def _entry(key: str, pattern: str) -> tuple[str, str] | None:
+    """``lap/<cell>/status/<name>`` (for ``pattern`` ``status/*``) → ``(cell, name)``;
+    anything else → None."""
+    whole = keys.split_cell(key)
+    if whole is None:
         return None
-    name = key[len(prefix) :]
-    return name if name and "/" not in name else None
+    cell, rest = whole
+    prefix = pattern.removesuffix("*")
+    if not rest.startswith(prefix):
+        return None
+    name = rest[len(prefix) :]
+    return (cell, name) if name and "/" not in name else None
 
 
 def _uptime(s: float) -> str:
@@ -112,39 +126,6 @@ def _uptime(s: float) -> str:
         if s >= 3600
         else f"{s // 60}m{s % 60:02d}s"
     )
-
-
-def _open_failed(connect: list[str]) -> str:
-    """Why no session opened: nothing listens, or a router listens but refused us (issue
-    17, D4: a secure router refuses wrong credentials by closing the link)."""
-    where = ", ".join(connect)
-    listening = [
-        ep for ep in connect
-        if ep.startswith("tcp/") and _tcp_listens(ep.removeprefix("tcp/"))
-    ]  # fmt: skip
-    if not listening:
-        return f"cannot reach the Zenoh router at {where} (start it with `lap up` or `lap router`)"
-    user = os.environ.get("LAP_ZENOH_USER")
-    if user is None:
-        return (
-            f"the Zenoh router at {', '.join(listening)} listens but did not accept the "
-            "session: it may require credentials (set LAP_ZENOH_USER and "
-            "LAP_ZENOH_PASSWORD_FILE as `lap up --secure` prints them)"
-        )
-    return (
-        f"the Zenoh router at {', '.join(listening)} listens but did not accept the session "
-        f"as {user!r}: wrong user or password (LAP_ZENOH_USER, LAP_ZENOH_PASSWORD_FILE), "
-        "or the router is not LAP's secure router"
-    )
-
-
-def _tcp_listens(hostport: str) -> bool:
-    host, _, port = hostport.rpartition(":")
-    try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
-            return True
-    except (OSError, ValueError):
-        return False
 
 
 def _note(row: dict[str, Any]) -> str:
@@ -163,33 +144,50 @@ def _note(row: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        cell = "*" if args.cell is None else keys.check_cell(args.cell)
+    except keys.CellError as exc:
+        raise CommandError(f"--cell: {exc}") from None
+    user = os.environ.get("LAP_ZENOH_USER")
+    parsed = security.parse_user(user) if user else None
+    if cell == "*" and parsed is not None:
+        # a secure router's ACL grants a user its own cell only (a query on every cell's
+        # keys would be denied whole): list that cell
+        cell = parsed[1]
+    try:
         connect = [args.connect] if args.connect else connect_endpoints()
-        cfg = client_config(connect)
+        cfg = client_config(connect, cell=ALL_CELLS)  # whole keys: every cell
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError:
-        raise CommandError(_open_failed(connect)) from None
+        raise CommandError(open_failed(connect)) from None
     try:
         t0 = time.monotonic()
-        services = collect(session, args.timeout)
+        services = collect(session, args.timeout, cell)
         elapsed = time.monotonic() - t0
     finally:
         session.close()  # type: ignore[no-untyped-call]
+    cells = sorted({s["cell"] for s in services})
     if args.json:
-        print_json({"router": connect, "services": services, "query_s": round(elapsed, 4)})
+        print_json(
+            {"router": connect, "cells": cells, "services": services,
+             "query_s": round(elapsed, 4)}
+        )  # fmt: skip
         return 0
     if not services:
-        print(f"no live services (router {', '.join(connect)})")
+        where = "" if args.cell is None else f" in cell {args.cell}"
+        print(f"no live services{where} (router {', '.join(connect)})")
         return 0
-    print(f"{'NAME':<16} {'VERSION':<9} {'PID':>7} {'UPTIME':>10} {'RECEIVED':>9} "
+    print(f"cells: {', '.join(cells)}")
+    print(f"{'CELL':<12} {'NAME':<16} {'VERSION':<9} {'PID':>7} {'UPTIME':>10} {'RECEIVED':>9} "
           f"{'REJECTED':>9} {'ERRORS':>7}")  # fmt: skip
     for s in services:
         c = s.get("counters") or {}
         up = _uptime(s["uptime_s"]) if s.get("uptime_s") is not None else "-"
         print(
-            f"{s['name']:<16} {s['version'] or '-':<9} {s['pid'] or '-':>7} {up:>10} "
+            f"{s['cell']:<12} {s['name']:<16} {s['version'] or '-':<9} {s['pid'] or '-':>7} "
+            f"{up:>10} "
             f"{c.get('received', 0):>9} {c.get('rejected', 0):>9} {c.get('errors', 0):>7}"
             + _note(s)
         )

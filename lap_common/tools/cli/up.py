@@ -12,9 +12,23 @@ import time
 from pathlib import Path
 from types import FrameType
 
-from lap_common.bus import registry, security
-from lap_common.bus.zenoh_config import CREDENTIAL_VARS, DEFAULT_PORT, endpoint
-from lap_common.tools.cli.common import CommandError, SubParsers
+import zenoh
+
+from lap_common.bus import keys, registry, security
+from lap_common.bus.zenoh_config import (
+    CREDENTIAL_VARS,
+    DEFAULT_PORT,
+    ConfigError,
+    client_config,
+    connect_endpoints,
+    endpoint,
+)
+from lap_common.tools.cli.common import (
+    CommandError,
+    SubParsers,
+    add_cell_argument,
+    use_cell,
+)
 from lap_common.tools.supervisor import (
     Child,
     OsUser,
@@ -31,11 +45,14 @@ log = logging.getLogger(__name__)
 def register(sub: SubParsers) -> None:
     p = sub.add_parser(
         "up",
-        help="start the router and every service; restart crashes; Ctrl-C stops all",
+        help="start a cell's services (and the router, unless one answers); Ctrl-C stops all",
         description=(
-            "Starts `lap router` on 127.0.0.1:PORT, then every service in the registry, "
-            "each in its own process group with LAP_SESSION, LAP_ZENOH_CONNECT, LAP_DATA_DIR "
-            "and LAP_RECORDINGS_DIR set. A service that exits is restarted with exponential "
+            "Starts every service in the registry for one cell (--cell NAME, keys "
+            "lap/<cell>/...), each in its own process group with LAP_CELL, LAP_SESSION, "
+            "LAP_ZENOH_CONNECT, LAP_DATA_DIR (DATA/cells/<cell>) and LAP_RECORDINGS_DIR "
+            "(RECORDINGS/<cell>) set. The router: the one that answers at --port or "
+            "LAP_ZENOH_CONNECT is joined (several cells share one router), else `lap router` "
+            "is started listening there. A service that exits is restarted with exponential "
             "back-off (0.5 s doubling to 30 s). Ctrl-C (or SIGTERM) stops the services, then "
             "the router (SIGINT, SIGKILL after 5 s). --secure: the router requires a user and "
             "password and applies LAP's access control; each service authenticates as its own "
@@ -44,7 +61,12 @@ def register(sub: SubParsers) -> None:
             "service also runs as its own system user (lap-<name>, created on demand)."
         ),
     )
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"default: {DEFAULT_PORT}")
+    p.add_argument(
+        "--port",
+        type=int,
+        help=f"the router's port on 127.0.0.1 (default: LAP_ZENOH_CONNECT's, else {DEFAULT_PORT})",
+    )
+    add_cell_argument(p, "the robot cell these services form")
     p.add_argument(
         "--no-router", action="store_true", help="use a router that already runs (e.g. zenohd)"
     )
@@ -115,6 +137,12 @@ def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
     ]
 
 
+def _own_credentials() -> dict[str, str]:
+    """This shell's credential variables (a router that wants them: ``lap up`` joins it
+    as whoever runs it)."""
+    return {k: os.environ[k] for k in CREDENTIAL_VARS if k in os.environ}
+
+
 def _role(child: Child, secrets: security.Secrets) -> str:
     """A child's role: its name's (an unknown name, e.g. ``--extra``: the operator's)."""
     return child.name if child.name in secrets.roles else security.OPERATOR
@@ -138,7 +166,7 @@ def _secure(
         os.environ.pop(var, None)
     for child in children:
         role = _role(child, secrets)
-        child.env["LAP_ZENOH_USER"] = role
+        child.env["LAP_ZENOH_USER"] = secrets.user(role)
         child.secret_file = secrets.password_file(role)
         if users is not None:
             child.user = users[role]
@@ -179,28 +207,84 @@ def _live_url(args: argparse.Namespace, data_dir: Path) -> str | None:
     return os.environ.get(recording.CONNECT_VAR) or None
 
 
+def _port(args: argparse.Namespace) -> int:
+    """The router's port: ``--port``, else ``LAP_ZENOH_CONNECT``'s (one on this machine:
+    ``lap up`` starts a router there when none answers), else 7447."""
+    if args.port is not None:
+        port = int(args.port)
+    elif os.environ.get("LAP_ZENOH_CONNECT"):
+        try:
+            first = connect_endpoints()[0]
+        except ConfigError as exc:
+            raise CommandError(str(exc)) from None
+        proto, _, hostport = first.partition("/")
+        host, _, port_s = hostport.rpartition(":")
+        if proto != "tcp" or host not in ("127.0.0.1", "localhost") or not port_s.isdigit():
+            raise CommandError(
+                f"LAP_ZENOH_CONNECT={first}: lap up needs tcp/127.0.0.1:PORT (it starts the "
+                "router there when none answers); for another router use --no-router"
+            )
+        port = int(port_s)
+    else:
+        port = DEFAULT_PORT
+    if not 0 < port < 65536:
+        raise CommandError(f"--port {port}: not a TCP port")
+    return port
+
+
+def _router_answers(port: int, cell: str, client_env: dict[str, str]) -> bool:
+    """Whether a Zenoh router answers on 127.0.0.1:``port`` for ``cell`` (a session opens
+    with ``client_env``'s credentials): join it. False when nothing listens; a listener
+    that refuses the session is an error that says why (a refused login, or no router)."""
+    if not port_open(port):
+        return False
+    ep = endpoint(port)
+    try:
+        cfg = client_config([ep], env=client_env, cell=cell)
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        zenoh.open(cfg).close()  # type: ignore[no-untyped-call]
+    except zenoh.ZError:
+        # zenoh reports a refused login and a listener that speaks no Zenoh alike
+        who = client_env.get("LAP_ZENOH_USER")
+        as_who = f"as {who!r}" if who else "without credentials"
+        raise CommandError(
+            f"127.0.0.1:{port} is in use but refused a Zenoh session {as_who}: either a "
+            "secure router that refused the login (authentication refused: a router reads "
+            f"its users when it starts, so create cell {cell}'s credentials with `lap secure "
+            f"init --cell {cell}` in its secrets directory before starting it, or restart it; "
+            "without --secure, lap up joins as LAP_ZENOH_USER) or another program (use --port)"
+        ) from None
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     from lap_common.bus import recording  # rerun is a heavy import: only for this command
 
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
-    if not 0 < args.port < 65536:
-        raise CommandError(f"--port {args.port}: not a TCP port")
+    cell = use_cell(args)
+    port = _port(args)
     session = args.session or os.environ.get("LAP_SESSION") or recording.new_session_id()
     try:
         recording.check_session_id(session)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    rec_root = recording.recordings_root()
-    data_dir = Path(os.environ.get("LAP_DATA_DIR", "data"))
+    # Cells do not mix: each has its recordings and data (skills, homes) folder; the
+    # secrets directory (the router's, every cell's users) stays $LAP_DATA_DIR/secrets.
+    data_root = Path(os.environ.get("LAP_DATA_DIR", "data"))
+    rec_root = recording.recordings_root() / cell
+    data_dir = data_root / "cells" / cell
     try:
         (rec_root / session).mkdir(parents=True, exist_ok=True)
         data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CommandError(f"cannot create {exc.filename}: {exc.strerror}") from None
     env = {
+        keys.CELL_VAR: cell,
         "LAP_SESSION": session,
-        "LAP_ZENOH_CONNECT": endpoint(args.port),
+        "LAP_ZENOH_CONNECT": endpoint(port),
         "LAP_RECORDINGS_DIR": str(rec_root.resolve()),
         "LAP_DATA_DIR": str(data_dir.resolve()),
     }
@@ -214,10 +298,10 @@ def run(args: argparse.Namespace) -> int:
         secrets_dir = (
             Path(args.secrets)
             if args.secrets
-            else security.default_secrets_dir({**os.environ, "LAP_DATA_DIR": str(data_dir)})
+            else security.default_secrets_dir({**os.environ, "LAP_DATA_DIR": str(data_root)})
         )
         try:
-            secrets = security.init_secrets(secrets_dir)
+            secrets = security.init_secrets(secrets_dir, cell=cell)
         except security.SecretsError as exc:
             raise CommandError(f"credentials: {exc}") from None
         users: dict[str, OsUser] | None = None
@@ -246,22 +330,21 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, _on_signal)
 
     router: Child | None = None
-    if not args.no_router:
-        if port_open(args.port):
-            raise CommandError(
-                f"127.0.0.1:{args.port} is in use (another router?); use --port or --no-router"
-            )
-        argv = lap_command("router", "--listen", endpoint(args.port))
+    probe_env = secrets.client_env(security.OPERATOR) if secrets is not None else _own_credentials()
+    joined = not args.no_router and _router_answers(port, cell, probe_env)
+    if not args.no_router and not joined:
+        argv = lap_command("router", "--listen", endpoint(port))
         if secrets is not None:
             argv += ["--secure", "--dictionary", str(secrets.dictionary.resolve())]
         router = Child("router", argv, env)
-    live_url = _live_url(args, data_dir)
+    live_url = _live_url(args, data_root)
     if live_url:  # every service streams to the same viewer
         for child in children:
             child.env[recording.CONNECT_VAR] = live_url
+    print(f"cell {cell}", flush=True)
     print(f"session {session}", flush=True)
     print(f"recordings {rec_root / session}", flush=True)
-    print(f"zenoh {endpoint(args.port)}", flush=True)
+    print(f"zenoh {endpoint(port)}" + (" (joined the router there)" if joined else ""), flush=True)
     if live_url:
         print(f"live {live_url}", flush=True)
     if secrets is not None:
@@ -273,13 +356,14 @@ def run(args: argparse.Namespace) -> int:
         if router is not None:
             router.start()
             try:
-                wait_for_port(args.port, proc=router.proc)
+                wait_for_port(port, proc=router.proc)
             except (RuntimeError, TimeoutError) as exc:
                 raise CommandError(f"the router did not start: {exc}") from None
         for child in children:
             child.start()
         names = ", ".join(c.name for c in children) or "no services yet"
-        print(f"up: router + {names}; Ctrl-C stops everything", flush=True)
+        what = "router + " if router is not None else ""
+        print(f"up: {what}{names} in cell {cell}; Ctrl-C stops everything", flush=True)
         while not stop.wait(0.2):
             now = time.monotonic()
             if router is not None:

@@ -154,7 +154,9 @@ class Demo:
         #: wall time from speaking a command to hearing it on lap/speech/command, s
         self.voice_delay_s = 0.6
         # as the operator under `lap up --secure` (LAP_ZENOH_USER, ..._PASSWORD_FILE)
-        self.session = zenoh.open(client_config([endpoint], env=credentials_env()))
+        self.session = zenoh.open(
+            client_config([endpoint], env=credentials_env(), cell=keys.current_cell())
+        )
         self.audio = AudioPublisher(self.session, "demo")
         self.events: queue.Queue[m.LearningEvent] = queue.Queue()
         self.heard: list[m.SpeechCommand] = []

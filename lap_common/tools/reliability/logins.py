@@ -230,18 +230,23 @@ class SecureRouter:
     def endpoint(self) -> str:
         return endpoint(self.port)
 
-    def env(self, role: str = security.OPERATOR) -> dict[str, str]:
-        """The environment a client of ``role`` authenticates with."""
-        return self.secrets.client_env(role)
+    def env(self, role: str = security.OPERATOR, cell: str = keys.DEFAULT_CELL) -> dict[str, str]:
+        """The environment a client of ``role`` in ``cell`` authenticates with."""
+        return security.Secrets(self.secrets.directory, cell=cell).client_env(role)
 
 
 @contextlib.contextmanager
-def secure_router(directory: Path, *, config: Path | None = None) -> Iterator[SecureRouter]:
-    """``lap router --secure`` on a free 127.0.0.1 port, credentials under ``directory``.
+def secure_router(
+    directory: Path, *, config: Path | None = None, cells: tuple[str, ...] = ()
+) -> Iterator[SecureRouter]:
+    """``lap router --secure`` on a free 127.0.0.1 port, credentials under ``directory``
+    (the cell ``default``'s and those of ``cells``: the router grants each its own keys).
 
     The router's log goes to ``directory/router.log``; it is stopped at the end whatever
     happens. ``config``: another router configuration file (default the repository's).
     """
+    for cell in cells:
+        security.init_secrets(directory / "secrets", cell=cell)
     secrets = security.init_secrets(directory / "secrets")
     port = free_port()
     argv = lap_command(
