@@ -226,3 +226,30 @@ def test_the_access_control_is_per_cell(tmp_path: Path) -> None:
         assert out.returncode == 1 and "authentication refused" in out.stderr, out.stderr
         assert "cannot reach" not in out.stderr
     assert os.stat(tmp_path / "secrets" / "operator@b.password").st_mode & 0o077 == 0
+
+
+def test_one_secrets_directory_holds_every_cell_s_users(tmp_path: Path) -> None:
+    """A cell's credentials are added beside the others' (never replacing them), and the
+    router built from that dictionary grants each cell, and only its own keys."""
+    from lap_common.bus.zenoh_config import get_json, router_config
+
+    d = tmp_path / "secrets"
+    default = security.init_secrets(d)
+    before = security.read_dictionary(default.dictionary)
+    a = security.init_secrets(d, cell="a")
+    users = security.read_dictionary(a.dictionary)
+    assert {u: p for u, p in users.items() if u in before} == before  # kept
+    assert {"robot-sim@a", "operator@a"} <= set(users)
+    assert a.client_env("operator")["LAP_ZENOH_USER"] == "operator@a"
+    assert a.password_file("operator").name == "operator@a.password"
+    assert security.dictionary_cells(users) == ("default", "a")
+    assert security.parse_user("speech@a") == ("speech", "a")
+    assert security.parse_user("intruder@a") is None
+    acl = get_json(router_config(["tcp/127.0.0.1:1"], env={}, secure=True,
+                                 dictionary_file=a.dictionary), "access_control")  # fmt: skip
+    assert isinstance(acl, dict)
+    subjects = {s["id"] for s in acl["subjects"]}
+    assert {"operator", "operator@a", "robot-sim@a"} <= subjects
+    for rule in acl["rules"]:
+        cell = "a" if rule["id"].split("/")[0].endswith("@a") else "default"
+        assert all(k.startswith(f"lap/{cell}/") for k in rule["key_exprs"]), rule

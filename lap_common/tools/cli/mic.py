@@ -12,7 +12,7 @@ import queue
 import sys
 import time
 
-from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
 
 
 def register(sub: SubParsers) -> None:
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from lap_common.bus import keys
-    from lap_common.bus.zenoh_config import ConfigError, client_config
+    from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
     from services.speech.audio import AudioError, check_rate, read_wav
     from services.speech.mic import (
         AudioPublisher,
@@ -63,9 +63,14 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     try:
         cfg = client_config([args.connect] if args.connect else None)
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
+    try:
         session = zenoh.open(cfg)
-    except (ConfigError, zenoh.ZError) as exc:
-        raise CommandError(f"cannot reach the Zenoh router: {exc}") from None
+    except zenoh.ZError:
+        raise CommandError(
+            open_failed([args.connect] if args.connect else connect_endpoints())
+        ) from None
     sent = 0.0
     try:
         pub = AudioPublisher(session, args.name)

@@ -16,7 +16,7 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, RemoteError, request
 from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
-from lap_common.tools.cli.common import CommandError, SubParsers, print_json
+from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
 
 
 def register(sub: SubParsers) -> None:
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError:
-        raise CommandError(f"cannot reach the Zenoh router at {', '.join(connect)}") from None
+        raise CommandError(open_failed(connect)) from None
     try:
         if args.action == "list":
             reply = _ask(session, m.ListSkillsRequest(), args.timeout)
