@@ -52,7 +52,7 @@ def _settled(session: zenoh.Session, timeout: float = 60.0) -> dict[str, int]:
     key = keys.AUDIO_ALL
     while time.monotonic() < deadline:
         c = _counters(session)
-        audio = {k: v for k, v in c.items() if k.startswith("lap/audio/")}
+        audio = {k: v for k, v in c.items() if k.startswith("audio/")}  # relative to the cell
         done = sum(c.get(f"{key}:{w}", 0) for w in ("handled", "rejected", "errors", "dropped"))
         if done >= c.get(f"{key}:received", 0) and audio == last:
             return c
@@ -191,7 +191,7 @@ def test_lap_mic_publishes_a_wav_file(bus, speech_service, speech_dir) -> None: 
     )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
-    assert summary["key"] == "lap/audio/cli" and summary["chunks"] > 10
+    assert summary["key"] == "lap/default/audio/cli" and summary["chunks"] > 10
     cmds = _drain(got, 1)
     assert [(c.command, c.source) for c in cmds] == [(m.VoiceCommand.PRODUCE, "cli")]
 

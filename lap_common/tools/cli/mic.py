@@ -103,5 +103,6 @@ def run(args: argparse.Namespace) -> int:
     finally:
         session.close()  # type: ignore[no-untyped-call]
     if args.json:
-        print_json({"key": keys.audio(args.name), "chunks": pub.seq, "seconds": round(sent, 3)})
+        whole = keys.in_cell(keys.audio(args.name), keys.current_cell())  # the cell's key
+        print_json({"key": whole, "chunks": pub.seq, "seconds": round(sent, 3)})
     return 0
