@@ -253,3 +253,22 @@ def test_one_secrets_directory_holds_every_cell_s_users(tmp_path: Path) -> None:
     for rule in acl["rules"]:
         cell = "a" if rule["id"].split("/")[0].endswith("@a") else "default"
         assert all(k.startswith(f"lap/{cell}/") for k in rule["key_exprs"]), rule
+
+
+def test_lap_demo_cell_uses_that_cell_s_services_or_says_they_are_missing(
+    two_cells: tuple[Up, Up], tmp_path: Path
+) -> None:
+    """``lap demo --cell`` never starts a private stack: cell a's robot-sim runs but not its
+    other services, so the demo names them; a cell nobody runs is named likewise."""
+    a, _ = two_cells
+    for cell, missing in (("a", "speech, learning, executor"),
+                          ("nobody", "robot-sim, speech, learning, executor")):  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", "lap_common.tools.cli", "demo", "--cell", cell,
+             "--trials", "1", "--out", str(tmp_path)],
+            env={**_env(), "LAP_ZENOH_CONNECT": a.endpoint},
+            capture_output=True, text=True, timeout=120, check=False,
+        )  # fmt: skip
+        assert out.returncode == 1, out.stderr
+        assert f"cell {cell}: {missing} not running on {a.endpoint}" in out.stderr, out.stderr
+        assert f"lap up --cell {cell}" in out.stderr

@@ -265,7 +265,18 @@ def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
     cell = use_cell(args)
-    port = _port(args)
+    # --no-router with LAP_ZENOH_CONNECT (and no --port): the services use that router
+    # as given, wherever it is (zenohd in compose, another host)
+    given = os.environ.get("LAP_ZENOH_CONNECT") if args.no_router and args.port is None else None
+    if given:
+        try:
+            connect = ",".join(connect_endpoints())
+        except ConfigError as exc:
+            raise CommandError(str(exc)) from None
+        port = 0
+    else:
+        port = _port(args)
+        connect = endpoint(port)
     session = args.session or os.environ.get("LAP_SESSION") or recording.new_session_id()
     try:
         recording.check_session_id(session)
@@ -284,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
     env = {
         keys.CELL_VAR: cell,
         "LAP_SESSION": session,
-        "LAP_ZENOH_CONNECT": endpoint(port),
+        "LAP_ZENOH_CONNECT": connect,
         "LAP_RECORDINGS_DIR": str(rec_root.resolve()),
         "LAP_DATA_DIR": str(data_dir.resolve()),
     }
@@ -344,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"cell {cell}", flush=True)
     print(f"session {session}", flush=True)
     print(f"recordings {rec_root / session}", flush=True)
-    print(f"zenoh {endpoint(port)}" + (" (joined the router there)" if joined else ""), flush=True)
+    print(f"zenoh {connect}" + (" (joined the router there)" if joined else ""), flush=True)
     if live_url:
         print(f"live {live_url}", flush=True)
     if secrets is not None:

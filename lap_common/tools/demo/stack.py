@@ -101,7 +101,14 @@ def services(
         connect = DEFAULT_ENDPOINT
     if connect:
         endpoint = connect.split(",")[0]
-        missing = [e.name for e in SERVICES if not _alive(endpoint, e.name)]
+        try:
+            missing = [e.name for e in SERVICES if not _alive(endpoint, e.name)]
+        except zenoh.ZError:
+            raise DemoStackError(
+                f"cell {cell}: cannot open a session to the Zenoh router at {endpoint} (none "
+                f"runs there, or it refused the login: start the cell with `lap up --cell "
+                f"{cell}`, or check LAP_ZENOH_USER / LAP_ZENOH_PASSWORD_FILE)"
+            ) from None
         if not missing:
             log.info("using the running services of cell %s on %s", cell, endpoint)
             sid, where = _running_session(endpoint)
