@@ -292,6 +292,13 @@ def run(args: argparse.Namespace) -> int:
         data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CommandError(f"cannot create {exc.filename}: {exc.strerror}") from None
+    old_store = data_root / "skills"  # where lap up kept the skills before cells
+    if old_store.is_dir() and not (data_dir / "skills").exists():
+        log.warning(
+            "%s holds a skill store from before cells; cell %s's is %s: move it there "
+            "(mv %s %s) to keep using it",
+            old_store, cell, data_dir / "skills", old_store, data_dir / "skills",
+        )  # fmt: skip
     env = {
         keys.CELL_VAR: cell,
         "LAP_SESSION": session,
