@@ -292,8 +292,8 @@ def run(args: argparse.Namespace) -> int:
         data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CommandError(f"cannot create {exc.filename}: {exc.strerror}") from None
-    old_store = data_root / "skills"  # where lap up kept the skills before cells
-    if old_store.is_dir() and not (data_dir / "skills").exists():
+    old_store = data_root / "skills"  # where lap up kept the (default cell's) skills before
+    if cell == keys.DEFAULT_CELL and old_store.is_dir() and not (data_dir / "skills").exists():
         log.warning(
             "%s holds a skill store from before cells; cell %s's is %s: move it there "
             "(mv %s %s) to keep using it",
