@@ -39,7 +39,7 @@ RSS_WARM_LIMIT = 50 << 20
 RSS_COLD_LIMIT = 256 << 20
 #: Acceptances that are right by design (each documented in lap_common.tools.reliability.fuzz).
 JUSTIFIED = {
-    ("lap/robot/stop", "empty"),
+    ("robot/stop", "empty"),
     ("status/<service>", "empty"),
     ("robot/execution/<id>", "forged"),
 }

@@ -180,8 +180,8 @@ def test_the_report_is_json() -> None:
     ok = fuzz.CaseResult("empty", "empty payload", 0, "accepted", 1.0, justified="by design")
     bad = fuzz.CaseResult("forged", "q1 at 10 rad", 300, "accepted", 3000.0,
                           consumers={"learning": "accepted"})  # fmt: skip
-    k1 = fuzz.KeyReport("lap/robot/mode", "lap/robot/mode", "query", ("robot-sim",), [res, ok])
-    k2 = fuzz.KeyReport("lap/robot/state", "lap/robot/state", "pubsub", ("learning",), [bad])
+    k1 = fuzz.KeyReport("robot/mode", "robot/mode", "query", ("robot-sim",), [res, ok])
+    k2 = fuzz.KeyReport("robot/state", "robot/state", "pubsub", ("learning",), [bad])
     health = fuzz.ServiceHealth("learning", 10, 10, 100 << 20, 120 << 20, 110 << 20, 130 << 20)
     report = fuzz.FuzzReport(0, 20, [k1, k2], [health], 3.0)
     d = json.loads(json.dumps(report.as_dict(cases=True)))
