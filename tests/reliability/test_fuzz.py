@@ -39,9 +39,9 @@ RSS_WARM_LIMIT = 50 << 20
 RSS_COLD_LIMIT = 256 << 20
 #: Acceptances that are right by design (each documented in lap_common.tools.reliability.fuzz).
 JUSTIFIED = {
-    ("lap/robot/stop", "empty"),
-    ("lap/status/<service>", "empty"),
-    ("lap/robot/execution/<id>", "forged"),
+    ("robot/stop", "empty"),
+    ("status/<service>", "empty"),
+    ("robot/execution/<id>", "forged"),
 }
 
 

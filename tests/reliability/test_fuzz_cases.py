@@ -24,7 +24,7 @@ def test_every_key_a_service_serves_or_consumes_has_a_target() -> None:
     assert fuzz.uncovered(TARGETS) == []
     served = {t.name for t in TARGETS if t.kind == "query"}
     assert served == {s.key for s in keys.KEYS if s.kind == "query"}
-    status = [t.key for t in TARGETS if t.name == "lap/status/<service>"]
+    status = [t.key for t in TARGETS if t.name == "status/<service>"]
     assert status == [keys.status(s) for s in fuzz.SERVICE_NAMES]
     consumed = {t.name: t.consumers for t in TARGETS if t.kind == "pubsub"}
     assert consumed[keys.ROBOT_STATE] == ("learning", "executor")  # a forged state: both
@@ -180,8 +180,8 @@ def test_the_report_is_json() -> None:
     ok = fuzz.CaseResult("empty", "empty payload", 0, "accepted", 1.0, justified="by design")
     bad = fuzz.CaseResult("forged", "q1 at 10 rad", 300, "accepted", 3000.0,
                           consumers={"learning": "accepted"})  # fmt: skip
-    k1 = fuzz.KeyReport("lap/robot/mode", "lap/robot/mode", "query", ("robot-sim",), [res, ok])
-    k2 = fuzz.KeyReport("lap/robot/state", "lap/robot/state", "pubsub", ("learning",), [bad])
+    k1 = fuzz.KeyReport("robot/mode", "robot/mode", "query", ("robot-sim",), [res, ok])
+    k2 = fuzz.KeyReport("robot/state", "robot/state", "pubsub", ("learning",), [bad])
     health = fuzz.ServiceHealth("learning", 10, 10, 100 << 20, 120 << 20, 110 << 20, 130 << 20)
     report = fuzz.FuzzReport(0, 20, [k1, k2], [health], 3.0)
     d = json.loads(json.dumps(report.as_dict(cases=True)))
