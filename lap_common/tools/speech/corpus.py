@@ -7,6 +7,8 @@ might say next to the robot, several holding command words ("위치", "녹화", 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 NON_COMMANDS_KO: tuple[str, ...] = (
     "안녕하세요 오늘 날씨가 좋네요",
     "점심은 뭐 먹을까요",
@@ -56,3 +58,38 @@ NON_COMMANDS_EN: tuple[str, ...] = (
     "halfway there",
     "accept my apologies",
 )
+
+
+# ------------------------------------------------------------------ distractor sets (data files)
+
+DISTRACTOR_DIR = Path(__file__).with_name("distractors")
+
+#: The bench's distractor sets: name → (file, espeak-ng language).
+DISTRACTOR_SETS: dict[str, tuple[str, str]] = {
+    "ko-shared": ("ko_shared.txt", "ko"),
+    "ko-everyday": ("ko_everyday.txt", "ko"),
+    "en": ("en.txt", "en"),
+}
+
+
+def read_sentences(path: Path) -> tuple[str, ...]:
+    """One sentence a line; blank lines and ``#`` comments skipped; duplicates refused."""
+    out: list[str] = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        s = " ".join(line.split())
+        if not s or s.startswith("#"):
+            continue
+        if s in out:
+            raise ValueError(f"{path}:{n}: {s!r} is listed twice")
+        out.append(s)
+    if not out:
+        raise ValueError(f"{path}: no sentences")
+    return tuple(out)
+
+
+def distractors(name: str) -> tuple[str, tuple[str, ...]]:
+    """A distractor set by name → (espeak-ng language, sentences)."""
+    if name not in DISTRACTOR_SETS:
+        raise KeyError(f"no distractor set {name!r}; known: {', '.join(DISTRACTOR_SETS)}")
+    file, lang = DISTRACTOR_SETS[name]
+    return lang, read_sentences(DISTRACTOR_DIR / file)
