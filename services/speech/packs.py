@@ -55,6 +55,18 @@ class LanguagePack(BaseModel):
         max_length=200,
         description="in-vocabulary decoy words in the grammar: non-command speech lands on them",
     )
+    garbage: list[Phrase] = Field(
+        default_factory=list,
+        max_length=5000,
+        description=(
+            "the second opinion's garbage words (a syllable loop): a second grammar decoder "
+            "holds them beside the phrases, so other speech has somewhere else to go; a "
+            "non-halt command needs a word of its phrase in that decoder's transcript too"
+        ),
+    )
+    garbage_phrase_weight: int = Field(
+        default=20, ge=1, le=1000, description="each phrase's entries in the second grammar"
+    )
     min_confidence: float = Field(
         default=0.5, ge=0.0, le=1.0, description="lowest per-word confidence of a command"
     )
@@ -84,6 +96,14 @@ class LanguagePack(BaseModel):
                 raise ValueError(f"filler {filler!r} must be one normalised word")
             if filler in seen:
                 raise ValueError(f"filler {filler!r} is also a phrase of {seen[filler]}")
+        phrase_words = {w for p in seen for w in p.split()}
+        for g in self.garbage:
+            if g != normalise(g) or " " in g or re.search(r"[\[\]<>]", g):
+                raise ValueError(f"garbage word {g!r} must be one normalised word")
+            if g in phrase_words:
+                raise ValueError(f"garbage word {g!r} is a word of a command phrase")
+        if len(set(self.garbage)) != len(self.garbage):
+            raise ValueError("garbage words are listed more than once")
         return self
 
     @cached_property
@@ -92,11 +112,12 @@ class LanguagePack(BaseModel):
 
     @property
     def words(self) -> list[str]:
-        """Every distinct word of the phrases and fillers, in order of appearance."""
+        """Every distinct word of the phrases, fillers and garbage, in order of appearance."""
         out: dict[str, None] = {}
         for phrase in self.phrase_to_command:
             out.update(dict.fromkeys(phrase.split()))
         out.update(dict.fromkeys(self.fillers))
+        out.update(dict.fromkeys(self.garbage))
         return list(out)
 
     def as_json(self) -> dict[str, list[str]]:

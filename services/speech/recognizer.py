@@ -9,7 +9,14 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 2. **whole-utterance exact match**: an utterance is a command only if everything said is
    exactly one phrase of the pack (Vosk's grammar is a bigram model over the phrases,
    so word salad such as "위치 모드 수정 모드" decodes too, and is refused);
-3. every word of the phrase has a confidence of at least the pack's ``min_confidence``.
+3. every word of the phrase has a confidence of at least the pack's ``min_confidence``;
+4. a phrase word drawn out over more than ``max_s_per_syllable`` per syllable is refused;
+5. **second opinion** (:func:`second_opinion_agrees`): a second grammar decoder, fed the same
+   audio, holds the phrases and the pack's ``garbage`` words (one-syllable words: a syllable
+   loop that can spell any Korean speech); a command other than ``halt`` needs a word of its
+   phrase in that decoder's transcript of the same time. ``halt`` is the exception: a
+   safety stop is biased toward acting, so it fires on the first decoder alone and does not
+   wait for the second.
 
 Endpointing, tuned for short commands: an energy voice-activity detector with an adaptive
 noise floor ends an utterance after ``endpoint_silence_s`` of trailing silence (Vosk 0.3.45
@@ -65,6 +72,10 @@ class Settings:
     #: A phrase word drawn out over more than this per syllable was not said as that word
     #: (non-command speech forced onto a phrase stretches it); None: no check.
     max_s_per_syllable: float | None = 0.45
+    #: Check every non-halt command with the second opinion (the pack's ``garbage`` words).
+    second_opinion: bool = True
+    #: ... a phrase word heard by it must overlap the command's time within this, s.
+    second_opinion_slack_s: float = 0.3
     #: Fire halt from partial results.
     early_halt: bool = False
     early_steps: int = 2
@@ -153,6 +164,11 @@ class Engine:
             else self.settings.min_confidence
         )
         self.halt_phrases = frozenset(pack.commands[VoiceCommand.HALT])
+        #: The second opinion's grammar (None: off, or the pack has no garbage words).
+        self.check_grammar: str | None = None
+        if self.settings.second_opinion and pack.garbage:
+            check = list(pack.phrase_to_command) * pack.garbage_phrase_weight + pack.garbage
+            self.check_grammar = json.dumps(check, ensure_ascii=False)
 
     def with_settings(self, settings: Settings) -> Engine:
         """The same model and pack with other settings (the benchmark's defence study)."""
@@ -200,6 +216,24 @@ class Engine:
                     return None, f"{w!r} lasts {rate:.2f} s per syllable > {limit:.2f}"
         det = Detection(table[phrase], phrase, conf, chosen[0][2], chosen[-1][3])
         return det, "command"
+
+
+Word = tuple[str, float, float, float]  # word, confidence, start s, end s
+
+
+def second_opinion_agrees(det: Detection, heard: list[Word], slack_s: float = 0.3) -> bool:
+    """Does the second decoder's transcript ``heard`` back the command ``det``?
+
+    ``heard``: (word, confidence, start s, end s) in the stream's audio, the same time base as
+    ``det.t_start``/``det.t_end`` (s). True when some word of ``det.phrase`` is in ``heard``
+    and overlaps [t_start - slack_s, t_end + slack_s]. Non-command speech forced onto a
+    phrase by the command grammar comes out as other syllables when a syllable loop competes.
+    """
+    if slack_s < 0:
+        raise ValueError(f"slack_s must be >= 0 s, got {slack_s}")
+    words = set(det.phrase.split())
+    lo, hi = det.t_start - slack_s, det.t_end + slack_s
+    return any(w in words and t1 >= lo and t0 <= hi for w, _, t0, t1 in heard)
 
 
 def syllables(word: str) -> int:
@@ -254,6 +288,15 @@ class CommandStream:
         self.rate = sample_rate_hz
         self.rec = vosk.KaldiRecognizer(engine.model, float(sample_rate_hz), engine.grammar)
         self.rec.SetWords(True)
+        #: The second opinion's decoder, fed the same audio (None: off).
+        self.check: Any = None
+        if engine.check_grammar is not None:
+            self.check = vosk.KaldiRecognizer(
+                engine.model, float(sample_rate_hz), engine.check_grammar
+            )
+            self.check.SetWords(True)
+        self._heard: list[Word] = []  # the second decoder's words since its last final result
+        self._check_stale = False  # it still has to end the utterance the first one ended
         s = engine.settings
         self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
         self._step = max(1, round(s.step_s * sample_rate_hz))
@@ -298,6 +341,7 @@ class CommandStream:
             out += self._piece(self._pending)
             self._pending = np.zeros(0, np.int16)
         out += self._final_result()
+        self._sync_check()
         return out
 
     def idle_flush(self) -> list[Detection]:
@@ -310,7 +354,12 @@ class CommandStream:
         s = self.engine.settings
         voiced = self._vad.voiced(piece)
         start = self.samples
-        endpoint = bool(self.rec.AcceptWaveform(piece.tobytes()))
+        data = piece.tobytes()
+        if self.check is not None:
+            self._sync_check()
+            if self.check.AcceptWaveform(data):
+                self._heard += _words(self.check.Result())
+        endpoint = bool(self.rec.AcceptWaveform(data))
         self.samples += len(piece)
         if voiced.any():
             last = int(np.flatnonzero(voiced)[-1])
@@ -331,6 +380,21 @@ class CommandStream:
         ):
             out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
+
+    def _sync_check(self) -> None:
+        """End the second decoder's utterance where the first one ended it (same time base;
+        frees its decoder too). Deferred after a halt so that the halt does not wait."""
+        if self._check_stale and self.check is not None:
+            self.check.FinalResult()
+            self._heard = []
+        self._check_stale = False
+
+    def _second_opinion(self) -> list[Word]:
+        """The second decoder's words of the utterance the first one just ended."""
+        heard = self._heard + _words(self.check.FinalResult())
+        self._heard = []
+        self._check_stale = False
+        return heard
 
     def _final_result(self) -> list[Detection]:
         """``FinalResult()``: ends the utterance and frees Vosk's decoder and features."""
@@ -361,18 +425,21 @@ class CommandStream:
         return [det]
 
     def _final(self, raw: str) -> list[Detection]:
-        res = json.loads(raw)
-        words = [
-            (str(w["word"]), float(w["conf"]), float(w["start"]), float(w["end"]))
-            for w in res.get("result", ())
-        ]
+        words = _words(raw)
         early, self._early = self._early, None
         self._speech = 0
         self._stable = 0
+        self._check_stale = True
         if not words:
             return []
         det, reason = self.engine.decide(words)
         text = " ".join(w for w, *_ in words)
+        if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:
+            heard = self._second_opinion()
+            if not second_opinion_agrees(det, heard, self.engine.settings.second_opinion_slack_s):
+                said = " ".join(w for w, *_ in heard)
+                reason = f"second opinion heard {said!r}, not {det.phrase!r}"
+                det = None
         if early is not None:
             confirmed = det is not None and det.command is VoiceCommand.HALT
             reason = "early halt confirmed" if confirmed else f"after an early halt: {reason}"
@@ -386,6 +453,14 @@ class CommandStream:
         self.utterances.append(Utterance(text, tuple(words), None, reason))
         log.debug("not a command: %r (%s)", text, reason)
         return []
+
+
+def _words(raw: str) -> list[Word]:
+    """A Vosk result (JSON) → its words."""
+    return [
+        (str(w["word"]), float(w["conf"]), float(w["start"]), float(w["end"]))
+        for w in json.loads(raw).get("result", ())
+    ]
 
 
 def engine_for(language: str, settings: Settings | None = None) -> Engine:
@@ -402,4 +477,5 @@ __all__ = [
     "Settings",
     "Utterance",
     "engine_for",
+    "second_opinion_agrees",
 ]
