@@ -113,3 +113,42 @@ def add_noise(audio: Audio, snr_db: float, *, seed: int = 0, kind: str = "white"
 def speak(text: str, language: str = "ko", variant: Variant = VARIANTS[0]) -> Audio:
     """``text`` synthesised with 0.3 s of silence before and 0.6 s after."""
     return pad(synthesize(text, language, variant))
+
+
+def reverb(audio: Audio, rt60_s: float = 0.3, wet: float = 0.35, *, seed: int = 0) -> Audio:
+    """``audio`` in a small room: convolved with exponentially decaying noise.
+
+    ``rt60_s``: time for the tail to fall by 60 dB (s, > 0); ``wet``: share of the
+    reverberant part, 0..1. Same length and rate as the input; RMS kept.
+    """
+    if not rt60_s > 0 or not 0.0 <= wet <= 1.0:
+        raise ValueError(f"rt60_s must be > 0 and wet in 0..1, got {rt60_s}, {wet}")
+    r = audio.sample_rate_hz
+    n = max(1, round(rt60_s * r))
+    t = np.arange(n) / r
+    ir = np.random.default_rng(seed).standard_normal(n) * 10 ** (-3.0 * t / rt60_s)
+    ir /= np.sqrt(np.sum(ir * ir)) + 1e-12
+    x = audio.pcm.astype(np.float64)
+    tail = np.fft.irfft(np.fft.rfft(x, len(x) + n) * np.fft.rfft(ir, len(x) + n))[: len(x)]
+    y = (1.0 - wet) * x + wet * tail
+    y *= np.sqrt(np.mean(x * x) / (np.mean(y * y) + 1e-12))
+    return Audio(to_int16(y), r)
+
+
+def add_speaker(audio: Audio, other: Audio, snr_db: float = 15.0) -> Audio:
+    """``audio`` with a second speaker ``other`` (same rate) talking behind it at ``snr_db``
+    below the speech's RMS (voiced parts), looped or cut to ``audio``'s length."""
+    if other.sample_rate_hz != audio.sample_rate_hz:
+        raise ValueError(f"rates differ: {audio.sample_rate_hz} Hz and {other.sample_rate_hz} Hz")
+    if len(other.pcm) == 0:
+        raise ValueError("the background speaker has no samples")
+
+    def voiced_rms(x: np.ndarray) -> float:
+        v = x[np.abs(x) > 0.01 * 32768]
+        v = v if len(v) else x
+        return float(np.sqrt(np.mean(v * v))) + 1e-9
+
+    x = audio.pcm.astype(np.float64)
+    o = np.resize(other.pcm.astype(np.float64), len(x))
+    o *= voiced_rms(x) / voiced_rms(o) * 10 ** (-snr_db / 20)
+    return Audio(to_int16(x + o), audio.sample_rate_hz)
