@@ -221,6 +221,10 @@ class Engine:
 Word = tuple[str, float, float, float]  # word, confidence, start s, end s
 
 
+#: The second decoder starts hearing an utterance this long before its first voiced frame, s.
+CHECK_PREROLL_S = 0.3
+
+
 def second_opinion_agrees(det: Detection, heard: list[Word], slack_s: float = 0.3) -> bool:
     """Does the second decoder's transcript ``heard`` back the command ``det``?
 
@@ -297,6 +301,13 @@ class CommandStream:
             self.check.SetWords(True)
         self._heard: list[Word] = []  # the second decoder's words since its last final result
         self._check_stale = False  # it still has to end the utterance the first one ended
+        # The second decoder hears only utterances (from ``check_preroll_s`` before the VAD's
+        # first voiced frame): silence and steady noise cost it nothing.
+        self._check_active = False
+        self._check_fed = 0  # samples fed to it so far (its time base)
+        self._check_offset = 0  # stream sample - its sample, of the current utterance
+        self._preroll: deque[tuple[int, Pcm]] = deque()
+        self._preroll_n = round(CHECK_PREROLL_S * sample_rate_hz)
         s = engine.settings
         self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
         self._step = max(1, round(s.step_s * sample_rate_hz))
@@ -354,12 +365,7 @@ class CommandStream:
         s = self.engine.settings
         voiced = self._vad.voiced(piece)
         start = self.samples
-        data = piece.tobytes()
-        if self.check is not None:
-            self._sync_check()
-            if self.check.AcceptWaveform(data):
-                self._heard += _words(self.check.Result())
-        endpoint = bool(self.rec.AcceptWaveform(data))
+        endpoint = bool(self.rec.AcceptWaveform(piece.tobytes()))
         self.samples += len(piece)
         if voiced.any():
             last = int(np.flatnonzero(voiced)[-1])
@@ -367,6 +373,8 @@ class CommandStream:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
             self._speech += int(voiced.sum()) * self._vad.frame
             self._last_voiced = start + (last + 1) * self._vad.frame
+        if self.check is not None:
+            self._feed_check(piece, start)
         out: list[Detection] = []
         if endpoint:
             return self._final(self.rec.Result())
@@ -381,19 +389,50 @@ class CommandStream:
             out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
 
+    def _feed_check(self, piece: Pcm, start: int) -> None:
+        """The second decoder hears ``piece`` (stream samples ``start``...) if an utterance is
+        in progress, with the pre-roll before it; else the piece joins the pre-roll."""
+        self._sync_check()
+        if not self._speech and not self._check_active:
+            self._preroll.append((start, piece.copy()))
+            while sum(len(p) for _, p in self._preroll) - len(self._preroll[0][1]) >= max(
+                1, self._preroll_n
+            ):
+                self._preroll.popleft()
+            return
+        todo = [(start, piece)]
+        if not self._check_active:
+            todo = [*self._preroll, *todo]
+            self._preroll.clear()
+            self._check_offset = todo[0][0] - self._check_fed
+            self._check_active = True
+        for _, p in todo:
+            self._check_fed += len(p)
+            if self.check.AcceptWaveform(p.tobytes()):
+                self._heard += self._check_words(self.check.Result())
+
+    def _check_words(self, raw: str) -> list[Word]:
+        dt = self._check_offset / self.rate
+        return [(w, c, t0 + dt, t1 + dt) for w, c, t0, t1 in _words(raw)]
+
     def _sync_check(self) -> None:
-        """End the second decoder's utterance where the first one ended it (same time base;
-        frees its decoder too). Deferred after a halt so that the halt does not wait."""
+        """End the second decoder's utterance where the first one ended it (frees its
+        decoder too). Deferred after a halt so that the halt does not wait."""
         if self._check_stale and self.check is not None:
-            self.check.FinalResult()
+            if self._check_active:
+                self.check.FinalResult()
             self._heard = []
+            self._check_active = False
         self._check_stale = False
 
     def _second_opinion(self) -> list[Word]:
-        """The second decoder's words of the utterance the first one just ended."""
-        heard = self._heard + _words(self.check.FinalResult())
+        """The second decoder's words of the utterance the first one just ended (stream s)."""
+        heard = self._heard
+        if self._check_active:
+            heard = heard + self._check_words(self.check.FinalResult())
         self._heard = []
         self._check_stale = False
+        self._check_active = False
         return heard
 
     def _final_result(self) -> list[Detection]:

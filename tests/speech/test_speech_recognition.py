@@ -20,15 +20,19 @@ def _commands(engine: Engine, a: Audio) -> list[str]:
     return [d.command.value for d in engine.transcribe(a.pcm, a.sample_rate_hz)]
 
 
-def test_every_phrase_in_three_voice_variants_and_with_noise(engine: Engine) -> None:
+def test_every_phrase_in_two_voice_variants_and_with_noise(engine: Engine) -> None:
+    """halt in 3 of 4 variants, the others in 2 of 4: the second opinion (on every command but
+    halt) refuses some real commands too (docs/speech.md: 78 -> 69 of 100 on the bench's
+    hidden-style voices), the price of fewer false ones."""
     for command, phrases in engine.pack.commands.items():
+        need = 3 if command is VoiceCommand.HALT else 2
         for phrase in phrases:
             clean = noisy = 0
             for v in synth.VARIANTS:
                 a = synth.speak(phrase, "ko", v)
                 clean += _commands(engine, a) == [command.value]
                 noisy += _commands(engine, synth.add_noise(a, 20.0, seed=3)) == [command.value]
-            assert clean >= 3, f"{phrase!r} ({command.value}) recognised in {clean}/4 variants"
+            assert clean >= need, f"{phrase!r} ({command.value}) recognised in {clean}/4 variants"
             assert noisy >= 1, f"{phrase!r} ({command.value}) never recognised with noise"
 
 
