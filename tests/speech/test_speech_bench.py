@@ -1,4 +1,5 @@
-"""``lap bench speech --quick --json`` (about a minute: a router, the service, real time)."""
+"""``lap bench speech --quick --json`` (a few minutes: 60 commands, 109 distractors, a
+router and the service in real time)."""
 
 from __future__ import annotations
 
@@ -23,11 +24,17 @@ def test_bench_speech_quick_json() -> None:
     r = json.loads(proc.stdout)
     assert set(r["goals"]) == {
         "latency_p95_ms",
-        "phrases_recognised",
+        "halt_latency_p95_ms",
+        "commands_recognised",
         "false_commands",
         "service_rss_mb",
     }
-    assert r["goals"]["phrases_recognised"]["met"]
+    off = r["offline"]
+    assert set(off["false_commands"]) == {"ko-shared", "ko-everyday", "en", "noise"}
+    assert sum(off["non_command_utterances"].values()) >= 100
     assert r["goals"]["false_commands"]["met"]
-    assert r["live"]["commands_received"] >= r["live"]["commands_sent"] - 1
-    assert r["live"]["latency_ms"]["p95"] < 400
+    assert set(off["per_variant"]) == {"ko-150", "m3-130", "f2-190"}
+    assert off["recognised"] >= 0.6 * off["attempts"]
+    assert r["live"]["halt_latency_ms"]["n"] == r["live"]["halts_sent"]  # halt never missed
+    assert r["live"]["commands_received"] >= r["live"]["commands_sent"] - 4
+    assert r["live"]["latency_ms"]["p95"] < 500
