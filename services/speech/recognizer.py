@@ -21,8 +21,8 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 Endpointing, tuned for short commands: an energy voice-activity detector with an adaptive
 noise floor ends an utterance after ``endpoint_silence_s`` of trailing silence (Vosk 0.3.45
 has no API to shorten its own 0.5 s rule; its endpoint remains the fallback, e.g. in
-noise). ``halt`` fires early, from the partial result, as soon as the partial equals a
-halt phrase for ``early_steps`` consecutive steps (partials carry no confidence).
+noise). With ``Settings.early_halt`` (off: measured, docs/speech.md) ``halt`` fires from the
+partial result once it equals a halt phrase for ``early_steps`` consecutive steps.
 """
 
 from __future__ import annotations
