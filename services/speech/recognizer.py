@@ -9,13 +9,20 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 2. **whole-utterance exact match**: an utterance is a command only if everything said is
    exactly one phrase of the pack (Vosk's grammar is a bigram model over the phrases,
    so word salad such as "위치 모드 수정 모드" decodes too, and is refused);
-3. every word of the phrase has a confidence of at least the pack's ``min_confidence``.
+3. every word of the phrase has a confidence of at least the pack's ``min_confidence``;
+4. a phrase word drawn out over more than ``max_s_per_syllable`` per syllable is refused;
+5. **second opinion** (:func:`second_opinion_agrees`): a second grammar decoder, fed the same
+   audio, holds the phrases and the pack's ``garbage`` words (one-syllable words: a syllable
+   loop that can spell any Korean speech); a command other than ``halt`` needs a word of its
+   phrase in that decoder's transcript of the same time. ``halt`` is the exception: a
+   safety stop is biased toward acting, so it fires on the first decoder alone and does not
+   wait for the second.
 
 Endpointing, tuned for short commands: an energy voice-activity detector with an adaptive
 noise floor ends an utterance after ``endpoint_silence_s`` of trailing silence (Vosk 0.3.45
 has no API to shorten its own 0.5 s rule; its endpoint remains the fallback, e.g. in
-noise). ``halt`` fires early, from the partial result, as soon as the partial equals a
-halt phrase for ``early_steps`` consecutive steps (partials carry no confidence).
+noise). With ``Settings.early_halt`` (off: measured, docs/speech.md) ``halt`` fires from the
+partial result once it equals a halt phrase for ``early_steps`` consecutive steps.
 """
 
 from __future__ import annotations
@@ -65,6 +72,12 @@ class Settings:
     #: A phrase word drawn out over more than this per syllable was not said as that word
     #: (non-command speech forced onto a phrase stretches it); None: no check.
     max_s_per_syllable: float | None = 0.45
+    #: Check every non-halt command with the second opinion (the pack's ``garbage`` words).
+    #: Off by default: it refuses real commands too (the bench: 174 -> 152 of 250 heard;
+    #: two of the demo's seven clips), more than the false ones it saves (4 -> 1 of 323).
+    second_opinion: bool = False
+    #: ... a phrase word heard by it must overlap the command's time within this, s.
+    second_opinion_slack_s: float = 0.3
     #: Fire halt from partial results.
     early_halt: bool = False
     early_steps: int = 2
@@ -153,6 +166,11 @@ class Engine:
             else self.settings.min_confidence
         )
         self.halt_phrases = frozenset(pack.commands[VoiceCommand.HALT])
+        #: The second opinion's grammar (None: off, or the pack has no garbage words).
+        self.check_grammar: str | None = None
+        if self.settings.second_opinion and pack.garbage:
+            check = list(pack.phrase_to_command) * pack.garbage_phrase_weight + pack.garbage
+            self.check_grammar = json.dumps(check, ensure_ascii=False)
 
     def with_settings(self, settings: Settings) -> Engine:
         """The same model and pack with other settings (the benchmark's defence study)."""
@@ -200,6 +218,28 @@ class Engine:
                     return None, f"{w!r} lasts {rate:.2f} s per syllable > {limit:.2f}"
         det = Detection(table[phrase], phrase, conf, chosen[0][2], chosen[-1][3])
         return det, "command"
+
+
+Word = tuple[str, float, float, float]  # word, confidence, start s, end s
+
+
+#: The second decoder starts hearing an utterance this long before its first voiced frame, s.
+CHECK_PREROLL_S = 0.3
+
+
+def second_opinion_agrees(det: Detection, heard: list[Word], slack_s: float = 0.3) -> bool:
+    """Does the second decoder's transcript ``heard`` back the command ``det``?
+
+    ``heard``: (word, confidence, start s, end s) in the stream's audio, the same time base as
+    ``det.t_start``/``det.t_end`` (s). True when some word of ``det.phrase`` is in ``heard``
+    and overlaps [t_start - slack_s, t_end + slack_s]. Non-command speech forced onto a
+    phrase by the command grammar comes out as other syllables when a syllable loop competes.
+    """
+    if slack_s < 0:
+        raise ValueError(f"slack_s must be >= 0 s, got {slack_s}")
+    words = set(det.phrase.split())
+    lo, hi = det.t_start - slack_s, det.t_end + slack_s
+    return any(w in words and t1 >= lo and t0 <= hi for w, _, t0, t1 in heard)
 
 
 def syllables(word: str) -> int:
@@ -254,6 +294,22 @@ class CommandStream:
         self.rate = sample_rate_hz
         self.rec = vosk.KaldiRecognizer(engine.model, float(sample_rate_hz), engine.grammar)
         self.rec.SetWords(True)
+        #: The second opinion's decoder, fed the same audio (None: off).
+        self.check: Any = None
+        if engine.check_grammar is not None:
+            self.check = vosk.KaldiRecognizer(
+                engine.model, float(sample_rate_hz), engine.check_grammar
+            )
+            self.check.SetWords(True)
+        self._heard: list[Word] = []  # the second decoder's words since its last final result
+        self._check_stale = False  # it still has to end the utterance the first one ended
+        # The second decoder hears only utterances (from ``check_preroll_s`` before the VAD's
+        # first voiced frame): silence and steady noise cost it nothing.
+        self._check_active = False
+        self._check_fed = 0  # samples fed to it so far (its time base)
+        self._check_offset = 0  # stream sample - its sample, of the current utterance
+        self._preroll: deque[tuple[int, Pcm]] = deque()
+        self._preroll_n = round(CHECK_PREROLL_S * sample_rate_hz)
         s = engine.settings
         self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
         self._step = max(1, round(s.step_s * sample_rate_hz))
@@ -298,6 +354,7 @@ class CommandStream:
             out += self._piece(self._pending)
             self._pending = np.zeros(0, np.int16)
         out += self._final_result()
+        self._sync_check()
         return out
 
     def idle_flush(self) -> list[Detection]:
@@ -318,6 +375,8 @@ class CommandStream:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
             self._speech += int(voiced.sum()) * self._vad.frame
             self._last_voiced = start + (last + 1) * self._vad.frame
+        if self.check is not None:
+            self._feed_check(piece, start)
         out: list[Detection] = []
         if endpoint:
             return self._final(self.rec.Result())
@@ -331,6 +390,52 @@ class CommandStream:
         ):
             out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
+
+    def _feed_check(self, piece: Pcm, start: int) -> None:
+        """The second decoder hears ``piece`` (stream samples ``start``...) if an utterance is
+        in progress, with the pre-roll before it; else the piece joins the pre-roll."""
+        self._sync_check()
+        if not self._speech and not self._check_active:
+            self._preroll.append((start, piece.copy()))
+            while sum(len(p) for _, p in self._preroll) - len(self._preroll[0][1]) >= max(
+                1, self._preroll_n
+            ):
+                self._preroll.popleft()
+            return
+        todo = [(start, piece)]
+        if not self._check_active:
+            todo = [*self._preroll, *todo]
+            self._preroll.clear()
+            self._check_offset = todo[0][0] - self._check_fed
+            self._check_active = True
+        for _, p in todo:
+            self._check_fed += len(p)
+            if self.check.AcceptWaveform(p.tobytes()):
+                self._heard += self._check_words(self.check.Result())
+
+    def _check_words(self, raw: str) -> list[Word]:
+        dt = self._check_offset / self.rate
+        return [(w, c, t0 + dt, t1 + dt) for w, c, t0, t1 in _words(raw)]
+
+    def _sync_check(self) -> None:
+        """End the second decoder's utterance where the first one ended it (frees its
+        decoder too). Deferred after a halt so that the halt does not wait."""
+        if self._check_stale and self.check is not None:
+            if self._check_active:
+                self.check.FinalResult()
+            self._heard = []
+            self._check_active = False
+        self._check_stale = False
+
+    def _second_opinion(self) -> list[Word]:
+        """The second decoder's words of the utterance the first one just ended (stream s)."""
+        heard = self._heard
+        if self._check_active:
+            heard = heard + self._check_words(self.check.FinalResult())
+        self._heard = []
+        self._check_stale = False
+        self._check_active = False
+        return heard
 
     def _final_result(self) -> list[Detection]:
         """``FinalResult()``: ends the utterance and frees Vosk's decoder and features."""
@@ -361,18 +466,21 @@ class CommandStream:
         return [det]
 
     def _final(self, raw: str) -> list[Detection]:
-        res = json.loads(raw)
-        words = [
-            (str(w["word"]), float(w["conf"]), float(w["start"]), float(w["end"]))
-            for w in res.get("result", ())
-        ]
+        words = _words(raw)
         early, self._early = self._early, None
         self._speech = 0
         self._stable = 0
+        self._check_stale = True
         if not words:
             return []
         det, reason = self.engine.decide(words)
         text = " ".join(w for w, *_ in words)
+        if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:
+            heard = self._second_opinion()
+            if not second_opinion_agrees(det, heard, self.engine.settings.second_opinion_slack_s):
+                said = " ".join(w for w, *_ in heard)
+                reason = f"second opinion heard {said!r}, not {det.phrase!r}"
+                det = None
         if early is not None:
             confirmed = det is not None and det.command is VoiceCommand.HALT
             reason = "early halt confirmed" if confirmed else f"after an early halt: {reason}"
@@ -386,6 +494,14 @@ class CommandStream:
         self.utterances.append(Utterance(text, tuple(words), None, reason))
         log.debug("not a command: %r (%s)", text, reason)
         return []
+
+
+def _words(raw: str) -> list[Word]:
+    """A Vosk result (JSON) → its words."""
+    return [
+        (str(w["word"]), float(w["conf"]), float(w["start"]), float(w["end"]))
+        for w in json.loads(raw).get("result", ())
+    ]
 
 
 def engine_for(language: str, settings: Settings | None = None) -> Engine:
@@ -402,4 +518,5 @@ __all__ = [
     "Settings",
     "Utterance",
     "engine_for",
+    "second_opinion_agrees",
 ]
