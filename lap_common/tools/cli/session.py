@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from lap_common.bus import session as sessions
@@ -18,7 +19,9 @@ def register(sub: SubParsers) -> None:
             "Prints a new session id (20261213T011500Z-3fa2c1), or LAP_SESSION if it is set "
             "(an explicit id). --write FILE also writes it there atomically: compose's "
             "one-shot `session` service does that at every `docker compose up`, and the "
-            "services, started after it, read it from LAP_SESSION_FILE."
+            "services, started after it, read it from LAP_SESSION_FILE. While a process "
+            "that read FILE still runs (it holds FILE.lock), --write keeps FILE's id and "
+            "prints it: one session per lifetime of the stack."
         ),
     )
     p.add_argument("--write", metavar="FILE", help="also write the id to FILE")
@@ -26,7 +29,18 @@ def register(sub: SubParsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    sid = os.environ.get(sessions.SESSION_VAR) or sessions.new_session_id()
+    sid = os.environ.get(sessions.SESSION_VAR)
+    if not sid and args.write and sessions.session_in_use(Path(args.write)):
+        try:
+            running = sessions.read_session_file(Path(args.write))
+        except (OSError, ValueError):
+            running = None
+        if running:
+            print(f"lap session: {running} is still in use by running services: kept",
+                  file=sys.stderr)  # fmt: skip
+            print(running, flush=True)
+            return 0
+    sid = sid or sessions.new_session_id()
     try:
         sessions.check_session_id(sid)
         if args.write:
