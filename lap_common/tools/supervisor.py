@@ -26,6 +26,8 @@ from pathlib import Path
 import zenoh
 
 from lap_common.bus import keys, security
+from lap_common.bus import messages as m
+from lap_common.bus.runtime import RemoteError, request
 from lap_common.bus.zenoh_config import client_config, endpoint
 
 log = logging.getLogger(__name__)
@@ -51,6 +53,87 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.2)
         return s.connect_ex((host, port)) == 0
+
+
+def busy_endpoints(endpoints: Sequence[str]) -> list[str]:
+    """The ``tcp/HOST:PORT`` endpoints of ``endpoints`` where something already accepts
+    connections: a router told to listen there would fail to bind, or (with host
+    networking, where the services find "a router" on the port) be replaced by a stranger."""
+    busy = []
+    for ep in endpoints:
+        if not ep.startswith("tcp/"):
+            continue
+        host, _, port = ep.removeprefix("tcp/").rpartition(":")
+        try:
+            number = int(port.split("#", 1)[0])
+        except ValueError:
+            continue
+        if port_open(number, host.strip("[]") or "127.0.0.1"):
+            busy.append(ep)
+    return busy
+
+
+def listening_inodes(port: int, proc: Path = Path("/proc")) -> set[int]:
+    """Inodes of the TCP sockets listening on ``port`` in this network namespace (IPv4 and
+    IPv6, any address), from ``proc/net/tcp{,6}``."""
+    inodes: set[int] = set()
+    for table in ("tcp", "tcp6"):
+        try:
+            lines = (proc / "net" / table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            # local_address is HEXIP:HEXPORT; st 0A is LISTEN; inode is field 9
+            if len(f) > 9 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                inodes.add(int(f[9]))
+    return inodes
+
+
+def listener_pids(port: int, proc: Path = Path("/proc")) -> list[int]:
+    """The processes this process can see that hold a socket listening on ``port``.
+
+    Empty while nobody listens, and also when the listener is a process outside this PID
+    namespace or another user's: in a container with host networking, "the router on 7447
+    is a stranger" (another stack's router, started first)."""
+    inodes = listening_inodes(port, proc)
+    if not inodes:
+        return []
+    targets = {f"socket:[{i}]" for i in inodes}
+    pids = []
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fds = list((entry / "fd").iterdir())
+        except OSError:  # gone, or not ours to look at
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(fd) in targets:
+                    pids.append(int(entry.name))
+                    break
+            except OSError:
+                continue
+    return sorted(pids)
+
+
+def unanswered(session: zenoh.Session, names: list[str], timeout: float) -> dict[str, str]:
+    """``{name: why}`` for each service that did not answer its status query correctly."""
+    out = {}
+    deadline = time.monotonic() + timeout
+    for name in names:
+        left = max(deadline - time.monotonic(), 0.1)
+        try:
+            info = request(
+                session, keys.status(name), m.StatusRequest(), m.StatusInfo, timeout=left
+            )
+        except (RemoteError, TimeoutError, ValueError) as exc:
+            out[name] = str(exc)
+            continue
+        if info.name != name:
+            out[name] = f"the reply on {keys.status(name)} claims to be {info.name!r}"
+    return out
 
 
 def lap_command(*args: str) -> list[str]:

@@ -19,6 +19,7 @@ COMMANDS = (
     "commands",
     "demo",
     "example",
+    "health",
     "mic",
     "router",
     "schemas",

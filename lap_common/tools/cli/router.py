@@ -11,6 +11,7 @@ import zenoh
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import DEFAULT_ENDPOINT, ConfigError, get_json, router_config
 from lap_common.tools.cli.common import CommandError, SubParsers
+from lap_common.tools.supervisor import busy_endpoints
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +93,12 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     listen = get_json(cfg, "listen/endpoints")
+    busy = busy_endpoints([str(ep) for ep in listen] if isinstance(listen, list) else [])
+    if busy:
+        raise CommandError(
+            f"{', '.join(busy)} is already in use by another process (another router?): "
+            "stop it or listen elsewhere (--listen); this router does not start"
+        )
     pending = get_json(cfg, "transport/unicast/accept_pending")
     raise_open_files(int(pending) if isinstance(pending, int) else 0)
     service = Service("router", config=cfg)

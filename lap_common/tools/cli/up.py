@@ -283,6 +283,14 @@ def run(args: argparse.Namespace) -> int:
         while not stop.wait(0.2):
             now = time.monotonic()
             if router is not None:
+                if router.proc is None and port_open(args.port):
+                    # Our router is down and someone else took its port: restarting ours
+                    # would fail, and the services would reconnect to the stranger.
+                    raise CommandError(
+                        f"127.0.0.1:{args.port} was taken by another process while the "
+                        "router was down: stopping the stack (the services would attach to "
+                        "it)"
+                    )
                 router.check(now)
             for child in children:
                 child.check(now)
