@@ -17,10 +17,12 @@ def register(sub: SubParsers) -> None:
         "demo",
         help="the paper's eight-figure experiment through the live services",
         description=(
-            "Starts the router and the services (or uses running ones, if LAP_ZENOH_CONNECT "
-            "names a router where they all are), then per trial: the simulated operator "
+            "Starts the router and the services, or, if LAP_ZENOH_CONNECT names a router, "
+            "waits (--wait) for the services there and fails if they do not all answer; "
+            "then per trial: the simulated operator "
             "teaches a wrong eight, corrects it by voice and hand, and production runs it. "
-            "Prints the paper's Tables 1-2 and writes DIR/report.json and the recordings."
+            "Prints the paper's Tables 1-2 and writes DIR/report.json and the recordings; "
+            "exits 1 when a result cannot be right (report.json's problems)."
         ),
     )
     p.add_argument("--trials", type=int, default=5, metavar="N", help="default 5")
@@ -48,17 +50,27 @@ def register(sub: SubParsers) -> None:
     p.add_argument(
         "--rerun-port", type=int, default=9876, metavar="P", help="--rerun-viewer's port (9876)"
     )
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="with LAP_ZENOH_CONNECT: how long to wait for the services to answer (120 s)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from lap_common.bus.runtime import RemoteError
+    from lap_common.tools.demo.checks import implausible
     from lap_common.tools.demo.run import PAPER, Demo, DemoError
-    from lap_common.tools.demo.stack import services
+    from lap_common.tools.demo.stack import ServicesMissingError, services
 
     if not 1 <= args.trials <= 50:
         raise CommandError(f"--trials {args.trials}: between 1 and 50")
+    if not 0 < args.wait <= 3600:
+        raise CommandError(f"--wait {args.wait}: seconds, more than 0 and at most 3600")
     splices = ("smooth", "hard") if args.splice == "both" else (args.splice,)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -71,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
     live = _live_url(args, out)
     trials = []
     try:
-        with services(out, realtime=args.realtime, viewer=args.viewer, live=live) as stack:
+        with services(
+            out, realtime=args.realtime, viewer=args.viewer, live=live, wait_s=args.wait
+        ) as stack:
             say(f"services up on {stack.endpoint} ({', '.join(stack.started) or 'running'})")
             say(f"session {stack.session or '?'}, recordings {stack.recordings}")
             if live and not stack.started:
@@ -83,10 +97,12 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 demo.close()
             recordings = stack.recordings
-    except (DemoError, RemoteError, TimeoutError) as exc:
+    except (DemoError, RemoteError, TimeoutError, ServicesMissingError) as exc:
         raise CommandError(str(exc)) from None
     copied = _collect_recordings(recordings, out) if stack.started else []
     report = _report(trials, splices, PAPER, time.monotonic() - t_start)
+    problems = implausible(report)
+    report["problems"] = problems
     (out / "report.json").write_text(_dumps(report))
     if args.json:
         print_json(report)
@@ -95,8 +111,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nreport: {out / 'report.json'}")
         if copied:
             print(f"recordings: rerun {out}/*.rrd")
-        else:  # the running services' files: they are finalised when those services stop
+        elif recordings.is_dir():  # the running services' files: final when they stop
             print(f"recordings: rerun {recordings}/*.rrd (session {stack.session or '?'})")
+        else:
+            print(
+                f"recordings: {recordings} (session {stack.session or '?'}), on the services' "
+                "file system, not on this one"
+            )
+    if problems:
+        raise CommandError(
+            "results that cannot be right (report.json's problems):\n  " + "\n  ".join(problems)
+        )
     return 0
 
 
@@ -180,42 +205,58 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, indent=1)
 
 
+def table(header: list[str], rows: list[list[str]], left: int = 0) -> list[str]:
+    """Lines of a table whose columns never run together: each column as wide as its
+    widest cell, two spaces between; the first ``left`` columns left-aligned, the rest
+    right-aligned (numbers)."""
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        out = [c.ljust(w) if i < left else c.rjust(w) for i, (c, w) in
+               enumerate(zip(cells, widths, strict=True))]  # fmt: skip
+        return "  ".join(out).rstrip()
+
+    return [line(header), *(line(r) for r in rows)]
+
+
 def format_report(r: dict[str, Any]) -> str:
     lines = []
     for title, part in (
         ("Table 1. MSE, whole trajectory (mm²)", "full"),
         ("Table 2. MSE in the adapted segment (mm²)", "segment"),
     ):
-        lines += ["", title, f"{'':10}{'splice':8}{'trial':>6}{'X':>10}{'Y':>10}{'Z':>10}"]
+        rows: list[list[str]] = []
+        n_axes = 2
         for which, label in (("L1_vs_D2", "L1 vs D2"), ("L2_vs_D2", "L2 vs D2")):
             for splice, mean in r["mean"].items():
                 for row in r["trials"]:
                     if row["splice"] != splice:
                         continue
                     v = row["mse_mm2"][which][part]
-                    lines.append(
-                        f"{label:10}{splice:8}{row['seed']:>6}" + "".join(f" {x:9.3f}" for x in v)
-                    )
+                    n_axes = max(n_axes, len(v))
+                    rows.append([label, splice, str(row["seed"]), *(f"{x:.3f}" for x in v)])
                 v = mean["mse_mm2"][which][part]
-                lines.append(f"{label:10}{splice:8}{'mean':>6}" + "".join(f" {x:9.3f}" for x in v))
+                rows.append([label, splice, "mean", *(f"{x:.3f}" for x in v)])
             p = r["paper"][which][part]
-            lines.append(f"{label:10}{'paper':8}{'mean':>6}" + "".join(f" {x:9.1f}" for x in p))
+            rows.append([label, "paper", "mean", *(f"{x:.1f}" for x in p)])
+        header = ["", "splice", "trial", *"XYZ"[:n_axes]]
+        rows = [row + [""] * (len(header) - len(row)) for row in rows]
+        lines += ["", title, *table(header, rows, left=2)]
     oriented = [row for row in r["trials"] if "orientation_deg" in row]
     if oriented:
-        lines += [
-            "",
-            "Table 3. Orientation error, geodesic angle RMS (degrees)",
-            f"{'':10}{'splice':8}{'trial':>6}{'whole':>10}{'segment':>10}{'drift out':>10}",
-        ]
+        rows = []
         for which, label in (("L1_vs_D2", "L1 vs D2"), ("L2_vs_D2", "L2 vs D2")):
             for row in oriented:
                 o = row["orientation_deg"]
                 drift = o["drift_outside"]["rms"] if which == "L2_vs_D2" else 0.0
-                lines.append(
-                    f"{label:10}{row['splice']:8}{row['seed']:>6}"
-                    f" {o[which + '_full']['rms']:9.3f} {o[which + '_segment']['rms']:9.3f}"
-                    f" {drift:9.3g}"
-                )
+                rows.append([label, row["splice"], str(row["seed"]),
+                             f"{o[which + '_full']['rms']:.3f}",
+                             f"{o[which + '_segment']['rms']:.3f}", f"{drift:.3g}"])  # fmt: skip
+        lines += [
+            "",
+            "Table 3. Orientation error, geodesic angle RMS (degrees)",
+            *table(["", "splice", "trial", "whole", "segment", "drift out"], rows, left=2),
+        ]
     lines.append("")
     for splice, mean in r["mean"].items():
         lines.append(

@@ -6,7 +6,8 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from lap_common.tools.supervisor import (
     router_process,
     spawn,
     stop,
+    unanswered,
     wait_for_token,
 )
 
@@ -43,9 +45,50 @@ class Stack:
     started: list[str] = field(default_factory=list)
 
 
-def _alive(endpoint: str, name: str) -> bool:
-    with zenoh.open(client_config([endpoint], env=credentials_env())) as s:
-        return any(r.ok is not None for r in s.liveliness().get(keys.alive(name), timeout=1.0))
+class ServicesMissingError(RuntimeError):
+    """The services were said to run (``LAP_ZENOH_CONNECT``) but did not all answer."""
+
+
+def _missing(endpoint: str, names: list[str]) -> dict[str, str]:
+    """``{name: why}`` for each service that does not answer its status query now."""
+    try:
+        with zenoh.open(client_config([endpoint], env=credentials_env())) as s:
+            return unanswered(s, names, timeout=2.0)
+    except zenoh.ZError as exc:
+        return dict.fromkeys(names, f"no Zenoh session on {endpoint}: {exc}")
+
+
+def wait_for_services(
+    endpoint: str,
+    names: list[str],
+    deadline_s: float,
+    *,
+    probe: Callable[[str, list[str]], dict[str, str]] = _missing,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> None:
+    """Return once every service in ``names`` answers its status query on ``endpoint``;
+    raise :class:`ServicesMissingError` naming those that never did within ``deadline_s``.
+
+    ``probe(endpoint, names)`` returns the ones that did not answer and why (injectable
+    for tests, like ``sleep`` and ``clock``).
+    """
+    end = clock() + deadline_s
+    waiting = list(names)
+    while True:
+        bad = probe(endpoint, waiting)
+        if not bad:
+            return
+        waiting = [n for n in waiting if n in bad]
+        if clock() >= end:
+            detail = "; ".join(f"{n}: {why}" for n, why in bad.items())
+            raise ServicesMissingError(
+                f"the services on {endpoint} did not all answer within {deadline_s:g} s "
+                f"({detail}). Start them first (`docker compose up -d`, `lap up`), wait "
+                "longer (--wait), or unset LAP_ZENOH_CONNECT to let the demo start its own"
+            )
+        log.info("waiting for %s on %s", ", ".join(waiting), endpoint)
+        sleep(min(1.0, max(end - clock(), 0.0)))
 
 
 def _running_session(endpoint: str) -> tuple[str, Path]:
@@ -73,23 +116,29 @@ def services(
     viewer: bool,
     session: str | None = None,
     live: str | None = None,
+    wait_s: float = 120.0,
 ) -> Iterator[Stack]:
-    """Use the services on ``LAP_ZENOH_CONNECT`` if they are all up, else start them.
+    """Use the services on ``LAP_ZENOH_CONNECT`` if it is set, else start them.
 
-    Started services get a fresh session id (``demo-<time>-<hex>``, unless ``session``),
-    write their recordings into ``out/recordings/<session>`` (and live to ``live``, a
-    Rerun viewer URL) and their data into ``out/data``, and are stopped at the end,
-    whatever happens. Running services are asked for their session and recordings
-    directory (``lap/status/<name>``).
+    ``LAP_ZENOH_CONNECT`` says where the services are: the demo waits up to ``wait_s`` for
+    every one of them to answer its status query and raises :class:`ServicesMissingError` if
+    they do not; it never starts its own beside them (in a compose container that would
+    run a second stack inside the demo's, and measure that). Running services are asked
+    for their session and recordings directory (``lap/status/<name>``).
+
+    Without it, the demo starts the router and the services: they get a fresh session id
+    (``demo-<time>-<hex>``, unless ``session``), write their recordings into
+    ``out/recordings/<session>`` (and live to ``live``, a Rerun viewer URL) and their data
+    into ``out/data``, and are stopped at the end, whatever happens.
     """
     connect = os.environ.get("LAP_ZENOH_CONNECT")
     if connect:
         endpoint = connect.split(",")[0]
-        if all(_alive(endpoint, entry.name) for entry in SERVICES):
-            log.info("using the running services on %s", endpoint)
-            sid, where = _running_session(endpoint)
-            yield Stack(endpoint, sid, where)
-            return
+        wait_for_services(endpoint, [entry.name for entry in SERVICES], wait_s)
+        log.info("using the running services on %s", endpoint)
+        sid, where = _running_session(endpoint)
+        yield Stack(endpoint, sid, where)
+        return
     session = session or new_session_id("demo-")
     env_base = clean_env()
     with router_process(free_port(), env=env_base) as router:
