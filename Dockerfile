@@ -14,13 +14,14 @@ RUN apt-get update \
 
 WORKDIR /app
 # The pinned dependencies first, from pyproject.toml alone: a change to LAP's own code
-# rebuilds only the last layers (seconds), not the 400 MB of wheels.
-COPY pyproject.toml README.md ./
+# (or to the README) rebuilds only the last layers (seconds), not the 400 MB of wheels.
+COPY pyproject.toml ./
 RUN python3 -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
 print('\n'.join(d['build-system']['requires'] + d['project']['dependencies']))" \
         > /tmp/requirements.txt \
     && pip install --no-cache-dir -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
+COPY README.md ./
 COPY lap_common lap_common
 COPY services services
 COPY config config
