@@ -1,13 +1,25 @@
 # LAP on Docker: the Zenoh router (zenohd) and one container per service.
+# Needs Docker Compose v2 (`docker compose`, 2.20 or later): the top-level `name:` and the
+# healthcheck conditions below are v2's; Debian's docker-compose 1.29 refuses this file.
 #
-#   docker compose up -d                      # router + services
+#   docker compose up -d --wait               # router + services, returns once all are healthy
+#   LAP_BASE_IMAGE=IMAGE docker compose up -d --build   # build on another base image
 #   docker compose run --rm demo              # the eight-figure experiment (profile "demo")
 #   docker compose logs -f robot-sim
 #
-# One recording per run of the stack: the one-shot `session` service writes a fresh
-# session id to /recordings/SESSION at every `docker compose up`, before any service
-# starts; each service reads it (LAP_SESSION_FILE) and records to
-# /recordings/<session>/<service>.rrd. LAP_SESSION=ID docker compose up -d picks the id.
+# Healthy means answering: each service's healthcheck is `lap health <name>` (its status
+# query, lap/status/<name>, through the router), and the router's is that this container's
+# zenohd holds the listening socket on 7447 (with host networking, another stack's router
+# started first on 7447 would otherwise serve ours: zenohd then cannot bind, and the stack
+# stops at the router instead of attaching to the stranger). Every service waits for a
+# healthy router, the demo for healthy services.
+#
+# One recording per lifetime of the stack: the one-shot `session` service writes a fresh
+# session id to /recordings/SESSION when the stack starts, before any service starts; each
+# service reads it (LAP_SESSION_FILE), holds it while it runs, and records to
+# /recordings/<session>/<service>.rrd. A later `up`, a `run --rm demo` or a crashed
+# service's restart keeps the id while any service of the stack still runs; `down` then
+# `up` starts a new one. LAP_SESSION=ID docker compose up -d picks the id.
 # Live: LAP_RERUN_CONNECT=rerun+http://127.0.0.1:9876/proxy docker compose up -d streams
 # every service to the Rerun viewer on the host (start it first: `rerun --bind 127.0.0.1`).
 #
@@ -22,7 +34,7 @@ x-lap: &lap
   build:
     context: .
     args:
-      BASE_IMAGE: python:3.11-slim-bookworm
+      BASE_IMAGE: ${LAP_BASE_IMAGE:-python:3.11-slim-bookworm}
   network_mode: host
   environment:
     LAP_ZENOH_CONNECT: tcp/127.0.0.1:7447
@@ -31,15 +43,26 @@ x-lap: &lap
     LAP_RERUN_CONNECT: ${LAP_RERUN_CONNECT:-}
     LAP_DATA_DIR: /data
     LAP_RECORDINGS_DIR: /recordings
+    LAP_VOSK_CACHE: /cache/vosk  # speech's grammar-restricted model, built once per volume
   volumes:
     - data:/data
     - recordings:/recordings
+    - cache:/cache
   depends_on: &after-session
     zenohd:
-      condition: service_started
+      condition: service_healthy
     session:
       condition: service_completed_successfully
   restart: unless-stopped
+
+# A service is healthy when it answers its status query. The first check runs `interval`
+# after the start; failures in the first `start_period` (numba compiles, speech builds its
+# grammar on a first start) do not count.
+x-health: &health
+  interval: 10s
+  timeout: 20s
+  retries: 3
+  start_period: 240s
 
 services:
   zenohd:
@@ -48,6 +71,14 @@ services:
     command: ["-c", "/etc/lap/zenoh-router.json5"]
     volumes:
       - ./config/zenoh-router.json5:/etc/lap/zenoh-router.json5:ro
+    # healthy when this container's zenohd owns the listener on 7447 (busybox netstat -p
+    # names only the processes this container can see; a stranger's shows as "-")
+    healthcheck:
+      test: ["CMD-SHELL", "netstat -tlnp 2>/dev/null | grep -q ':7447 .*/zenohd'"]
+      interval: 2s
+      timeout: 5s
+      retries: 5
+      start_period: 10s
     restart: unless-stopped
 
   # a fresh session id for this run of the stack (LAP_SESSION if given), then it exits
@@ -60,18 +91,30 @@ services:
   robot-sim:
     <<: *lap
     command: ["python", "-m", "services.robot_sim"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "lap", "health", "robot-sim"]
 
   speech:
     <<: *lap
     command: ["python", "-m", "services.speech"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "lap", "health", "speech"]
 
   learning:
     <<: *lap
     command: ["python", "-m", "services.learning"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "lap", "health", "learning"]
 
   executor:
     <<: *lap
     command: ["python", "-m", "services.executor"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "lap", "health", "executor"]
 
   # `docker compose run --rm demo`: the experiment against the services above
   # (robot-sim then runs in real time: add LAP_SIM_FAST=1 and LAP_SIM_MAX_RATE=8 to
@@ -83,15 +126,18 @@ services:
     depends_on:
       <<: *after-session
       robot-sim:
-        condition: service_started
+        condition: service_healthy
       speech:
-        condition: service_started
+        condition: service_healthy
       learning:
-        condition: service_started
+        condition: service_healthy
       executor:
-        condition: service_started
+        condition: service_healthy
+    # LAP_ZENOH_CONNECT (set above) says where the services are: the demo waits for them
+    # (--wait) and fails with a message if they do not answer; it never starts its own.
     command: ["lap", "demo", "--out", "/recordings/demo"]
 
 volumes:
   data: {}
   recordings: {}
+  cache: {}

@@ -135,6 +135,10 @@ def test_compose_config_is_accepted_by_docker() -> None:
 # ------------------------------------------------------------------ compose.secure.yaml
 
 
+#: Every use of LAP_SECRETS_DIR carries the hint: compose reports whichever it meets first.
+SECRETS_HINT = "${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}"
+
+
 @pytest.fixture(scope="module")
 def secure() -> dict:  # type: ignore[type-arg]
     data = yaml.safe_load((REPO / "compose.secure.yaml").read_text())
@@ -168,7 +172,7 @@ def test_secure_override_gives_every_service_its_own_user(
         pw = f"{CONTAINER_SECRETS_DIR}/{role}.password"
         assert svc["environment"] == {"LAP_ZENOH_USER": role, "LAP_ZENOH_PASSWORD_FILE": pw}
         # only its own password file, read-only, from the host's secrets directory
-        assert _mounts(svc) == {pw: f"${{LAP_SECRETS_DIR:?}}/{role}.password:ro"}, name
+        assert _mounts(svc) == {pw: f"{SECRETS_HINT}/{role}.password:ro"}, name
     assert set(secure["services"]) <= set(compose["services"])
 
 
@@ -182,7 +186,7 @@ def test_secure_zenohd_reads_the_generated_config_without_rest(
     assert router["command"] == ["-c", conf, "--rest-http-port", "none"]
     mounts = _mounts(router)
     assert set(mounts) == {conf, f"{CONTAINER_SECRETS_DIR}/{DICTIONARY_FILE}"}  # no passwords
-    assert all(src.startswith("${LAP_SECRETS_DIR:?") and src.endswith(":ro")
+    assert all(src.startswith(SECRETS_HINT) and src.endswith(":ro")
                for src in mounts.values())  # fmt: skip
 
 
