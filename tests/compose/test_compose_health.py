@@ -236,7 +236,7 @@ def test_the_stack_is_healthy_and_the_demo_uses_it(down: None, tmp_path: Path) -
 @stack
 def test_the_demo_without_services_fails_clearly(down: None) -> None:
     out = _dc("run", "--rm", "--no-deps", "demo", "lap", "demo", "--trials", "1",
-              "--wait", "3", timeout=120)  # fmt: skip
+              "--wait", "3", "--out", "/recordings/demo", timeout=120)  # fmt: skip
     assert out.returncode == 1, out.stderr[-2000:]
     assert "did not all answer within 3 s" in out.stderr
     assert "started" not in out.stderr.split("did not all answer")[0].split("lap demo:")[-1]

@@ -80,6 +80,8 @@ def test_demo_told_where_the_services_are_never_starts_its_own(
     assert "robot-sim:" in err and "executor:" in err
     assert not (tmp_path / "o" / "recordings").exists()  # nothing started here
     assert main(["demo", "--wait", "0"]) == 1
+    assert main(["demo", "--out", "/proc/lap-demo"]) == 1  # not writable: said, no traceback
+    assert "--out /proc/lap-demo: cannot create it" in capsys.readouterr().err
 
 
 def _report(l1: float = 500.0, l2: float = 0.1, *, axes: int = 2) -> dict[str, Any]:

@@ -73,7 +73,10 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--wait {args.wait}: seconds, more than 0 and at most 3600")
     splices = ("smooth", "hard") if args.splice == "both" else (args.splice,)
     out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # e.g. the image's /app, not writable by its user: --out
+        raise CommandError(f"--out {out}: cannot create it: {exc.strerror}") from None
     t_start = time.monotonic()
 
     def say(text: str) -> None:
