@@ -114,7 +114,9 @@ GRANTS: tuple[Grant, ...] = (
     # presence is public to every authenticated role: robot-sim stops a motion whose
     # commander goes away, the executor watches robot-sim
     Grant("lap/alive/<service>", (SELF,), (EVERYONE,)),
-    Grant("lap/status/<service>", (OPERATOR,), (SELF,)),
+    # a service may also ask its own status: its container's healthcheck (`lap health
+    # <name>` in compose.yaml) runs with that service's credentials only
+    Grant("lap/status/<service>", (OPERATOR, SELF), (SELF,)),
 )
 
 #: Roles that may subscribe to everything under ``lap/**`` (monitoring, recording).

@@ -138,9 +138,10 @@ def _who(names: tuple[str, ...], key_owner: str | None = None) -> set[str]:
     """The roles a grant's ``starts``/``takes`` names, for a concrete key of ``key_owner``."""
     if security.EVERYONE in names:
         return set(ROLES)
-    if security.SELF in names:
-        return {key_owner} if key_owner is not None else set()
-    return set(names)
+    out = {n for n in names if n != security.SELF}
+    if security.SELF in names and key_owner is not None:
+        out.add(key_owner)
+    return out
 
 
 # ------------------------------------------------------------------ authentication
@@ -253,7 +254,7 @@ def _queries() -> list[tuple[str, set[str], set[str]]]:
     for g in _grants("query"):
         if security.SELF in g.takes:
             for owner in ROLES:
-                out.append((_concrete(g.pattern, owner), _who(g.starts), {owner}))
+                out.append((_concrete(g.pattern, owner), _who(g.starts, owner), {owner}))
         else:
             out.append((_concrete(g.pattern), _who(g.starts), _who(g.takes)))
     return out
