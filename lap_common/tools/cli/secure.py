@@ -95,9 +95,13 @@ def run_init(args: argparse.Namespace) -> int:
     op = secrets.client_env(security.OPERATOR)
     print("local:   lap up --secure" + (f" --secrets {directory}" if args.out else ""))
     print("         export " + " ".join(f"{k}={v}" for k, v in op.items()))
+    # the containers run as the files' owner (compose.secure.yaml): never root
+    owner = directory.stat()
+    uid, gid = (owner.st_uid, owner.st_gid) if owner.st_uid != 0 else (10001, 10001)
+    chown = f"chown -R {uid}:{gid} {directory.resolve()}; " if owner.st_uid == 0 else ""
     print(
-        f"compose: LAP_SECRETS_DIR={directory.resolve()} "
-        "docker compose -f compose.yaml -f compose.secure.yaml up -d"
+        f"compose: {chown}LAP_SECRETS_DIR={directory.resolve()} LAP_UID={uid} LAP_GID={gid} "
+        "docker compose -f compose.yaml -f compose.secure.yaml up -d --wait"
     )
     return 0
 
