@@ -68,8 +68,15 @@ def busy_endpoints(endpoints: Sequence[str]) -> list[str]:
             number = int(port.split("#", 1)[0])
         except ValueError:
             continue
-        if port_open(number, host.strip("[]") or "127.0.0.1"):
-            busy.append(ep)
+        host = host.strip("[]") or "127.0.0.1"
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.settimeout(0.2)
+            try:
+                if probe.connect_ex((host, number)) == 0:
+                    busy.append(ep)
+            except OSError:  # an address this machine cannot reach: nobody of ours there
+                continue
     return busy
 
 

@@ -44,6 +44,7 @@ def test_the_listener_of_a_port_is_found_in_proc(listening: socket.socket) -> No
     assert busy_endpoints([f"tcp/127.0.0.1:{port}", "udp/127.0.0.1:1"]) == [f"tcp/127.0.0.1:{port}"]
     free = free_port()
     assert listener_pids(free) == [] and busy_endpoints([f"tcp/127.0.0.1:{free}"]) == []
+    assert busy_endpoints([f"tcp/[::1]:{free}", "tcp/127.0.0.1:y"]) == []
 
 
 def test_a_listener_outside_this_pid_namespace_is_nobody_s(tmp_path: Path) -> None:

@@ -10,12 +10,13 @@ from typing import Any
 
 import pytest
 
+from lap_common.bus.registry import SERVICES
 from lap_common.tools.cli import main
 from lap_common.tools.cli.demo import format_report, table
 from lap_common.tools.demo.checks import MAX_MSE_MM2, implausible
 from lap_common.tools.demo.run import PAPER
 from lap_common.tools.demo.stack import ServicesMissingError, wait_for_services
-from lap_common.tools.supervisor import Router
+from lap_common.tools.supervisor import clean_env, router_process
 
 
 class FakeClock:
@@ -63,21 +64,20 @@ def test_wait_fails_at_its_deadline_naming_the_missing() -> None:
 
 
 def test_demo_told_where_the_services_are_never_starts_its_own(
-    router: Router,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A router with no services on LAP_ZENOH_CONNECT: the demo waits, then fails clearly
-    (the compose finding: it had started a second stack inside the demo's container)."""
+    (the compose finding: it had started a second stack inside the demo's container).
+    Its own router: the suite's shared one may carry other tests' services."""
     for var in ("LAP_SESSION", "LAP_ZENOH_USER", "LAP_ZENOH_PASSWORD_FILE"):
         monkeypatch.delenv(var, raising=False)
-    monkeypatch.setenv("LAP_ZENOH_CONNECT", router.endpoint)
-    code = main(["demo", "--trials", "1", "--wait", "1.5", "--out", str(tmp_path / "o")])
+    with router_process(env=clean_env()) as router:
+        monkeypatch.setenv("LAP_ZENOH_CONNECT", router.endpoint)
+        code = main(["demo", "--trials", "1", "--wait", "1.5", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 1
     assert f"the services on {router.endpoint} did not all answer within 1.5 s" in err
-    assert "robot-sim:" in err and "executor:" in err
+    assert all(f"{entry.name}: no reply" in err for entry in SERVICES), err
     assert not (tmp_path / "o" / "recordings").exists()  # nothing started here
     assert main(["demo", "--wait", "0"]) == 1
     assert main(["demo", "--out", "/proc/lap-demo"]) == 1  # not writable: said, no traceback
