@@ -265,10 +265,14 @@ def test_lap_demo_cell_uses_that_cell_s_services_or_says_they_are_missing(
                           ("nobody", "robot-sim, speech, learning, executor")):  # fmt: skip
         out = subprocess.run(
             [sys.executable, "-m", "lap_common.tools.cli", "demo", "--cell", cell,
-             "--trials", "1", "--out", str(tmp_path)],
+             "--trials", "1", "--out", str(tmp_path), "--wait", "2"],
             env={**_env(), "LAP_ZENOH_CONNECT": a.endpoint},
             capture_output=True, text=True, timeout=120, check=False,
         )  # fmt: skip
         assert out.returncode == 1, out.stderr
-        assert f"cell {cell}: {missing} not running on {a.endpoint}" in out.stderr, out.stderr
+        # it waited (--wait) for them, then named each that never answered
+        assert f"the services on {a.endpoint} did not all answer within 2 s" in out.stderr
+        for name in missing.split(", "):
+            assert f"{name}: " in out.stderr, (name, out.stderr)
+        assert "robot-sim: " not in out.stderr or cell == "nobody", out.stderr
         assert f"lap up --cell {cell}" in out.stderr

@@ -19,6 +19,7 @@ COMMANDS = (
     "commands",
     "demo",
     "example",
+    "health",
     "look",
     "mic",
     "router",

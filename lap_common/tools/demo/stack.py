@@ -6,7 +6,8 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from lap_common.tools.supervisor import (
     router_process,
     spawn,
     stop,
+    unanswered,
     wait_for_token,
 )
 
@@ -47,11 +49,58 @@ class Stack:
     started: list[str] = field(default_factory=list)
 
 
-def _alive(endpoint: str, name: str) -> bool:
-    with zenoh.open(
-        client_config([endpoint], env=credentials_env(), cell=keys.current_cell())
-    ) as s:
-        return any(r.ok is not None for r in s.liveliness().get(keys.alive(name), timeout=1.0))
+class ServicesMissingError(DemoStackError):
+    """The services were said to run (``LAP_ZENOH_CONNECT``, or ``--cell``) but did not
+    all answer."""
+
+
+def _missing(endpoint: str, names: list[str]) -> dict[str, str]:
+    """``{name: why}`` for each service that does not answer its status query now."""
+    try:
+        with zenoh.open(
+            client_config([endpoint], env=credentials_env(), cell=keys.current_cell())
+        ) as s:
+            return unanswered(s, names, timeout=2.0)
+    except zenoh.ZError as exc:
+        return dict.fromkeys(names, f"no Zenoh session on {endpoint}: {exc}")
+
+
+def wait_for_services(
+    endpoint: str,
+    names: list[str],
+    deadline_s: float,
+    *,
+    probe: Callable[[str, list[str]], dict[str, str]] = _missing,
+    hint: str | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> None:
+    """Return once every service in ``names`` answers its status query on ``endpoint``;
+    raise :class:`ServicesMissingError` naming those that never did within ``deadline_s``.
+
+    ``probe(endpoint, names)`` returns the ones that did not answer and why (injectable
+    for tests, like ``sleep`` and ``clock``); ``hint``: what to do, said in the error.
+    """
+    end = clock() + deadline_s
+    waiting = list(names)
+    while True:
+        bad = probe(endpoint, waiting)
+        if not bad:
+            return
+        waiting = [n for n in waiting if n in bad]
+        if clock() >= end:
+            detail = "; ".join(f"{n}: {why}" for n, why in bad.items())
+            raise ServicesMissingError(
+                f"the services on {endpoint} did not all answer within {deadline_s:g} s "
+                f"({detail}). "
+                + (
+                    hint
+                    or "Start them first (`docker compose up -d`, `lap up`), wait "
+                    "longer (--wait), or unset LAP_ZENOH_CONNECT to let the demo start its own"
+                )
+            )
+        log.info("waiting for %s on %s", ", ".join(waiting), endpoint)
+        sleep(min(1.0, max(end - clock(), 0.0)))
 
 
 def _running_session(endpoint: str) -> tuple[str, Path]:
@@ -82,18 +131,22 @@ def services(
     session: str | None = None,
     live: str | None = None,
     cell_required: bool = False,
+    wait_s: float = 120.0,
 ) -> Iterator[Stack]:
     """Use the services of this process's cell (``LAP_CELL``) on ``LAP_ZENOH_CONNECT`` if
-    they are all up, else start them (in that cell).
+    it is set, else start them (in that cell).
 
-    ``cell_required`` (``lap demo --cell``): the cell's services must be running there; a
-    missing one is a :class:`DemoStackError` naming it rather than a private stack.
+    ``LAP_ZENOH_CONNECT`` says where the services are: the demo waits up to ``wait_s`` for
+    every one of them to answer its status query and raises :class:`ServicesMissingError` if
+    they do not; it never starts its own beside them (in a compose container that would
+    run a second stack inside the demo's, and measure that). ``cell_required`` (``lap demo
+    --cell``): the same, on ``LAP_ZENOH_CONNECT`` or the default router. Running services
+    are asked for their session and recordings directory (``lap/<cell>/status/<name>``).
 
-    Started services get a fresh session id (``demo-<time>-<hex>``, unless ``session``),
-    write their recordings into ``out/recordings/<session>`` (and live to ``live``, a
-    Rerun viewer URL) and their data into ``out/data``, and are stopped at the end,
-    whatever happens. Running services are asked for their session and recordings
-    directory (``lap/<cell>/status/<name>``).
+    Without it, the demo starts the router and the services: they get a fresh session id
+    (``demo-<time>-<hex>``, unless ``session``), write their recordings into
+    ``out/recordings/<session>`` (and live to ``live``, a Rerun viewer URL) and their data
+    into ``out/data``, and are stopped at the end, whatever happens.
     """
     cell = keys.current_cell()
     connect = os.environ.get("LAP_ZENOH_CONNECT")
@@ -101,24 +154,13 @@ def services(
         connect = DEFAULT_ENDPOINT
     if connect:
         endpoint = connect.split(",")[0]
-        try:
-            missing = [e.name for e in SERVICES if not _alive(endpoint, e.name)]
-        except zenoh.ZError:
-            raise DemoStackError(
-                f"cell {cell}: cannot open a session to the Zenoh router at {endpoint} (none "
-                f"runs there, or it refused the login: start the cell with `lap up --cell "
-                f"{cell}`, or check LAP_ZENOH_USER / LAP_ZENOH_PASSWORD_FILE)"
-            ) from None
-        if not missing:
-            log.info("using the running services of cell %s on %s", cell, endpoint)
-            sid, where = _running_session(endpoint)
-            yield Stack(endpoint, sid, where)
-            return
-        if cell_required:
-            raise DemoStackError(
-                f"cell {cell}: {', '.join(missing)} not running on {endpoint} (start the "
-                f"cell with `lap up --cell {cell}`, or set LAP_ZENOH_CONNECT to its router)"
-            )
+        hint = (f"Start the cell with `lap up --cell {cell}`, or set LAP_ZENOH_CONNECT to "
+                "its router" if cell_required else None)  # fmt: skip
+        wait_for_services(endpoint, [entry.name for entry in SERVICES], wait_s, hint=hint)
+        log.info("using the running services of cell %s on %s", cell, endpoint)
+        sid, where = _running_session(endpoint)
+        yield Stack(endpoint, sid, where)
+        return
     session = session or new_session_id("demo-")
     env_base = {**clean_env(), keys.CELL_VAR: cell}
     with router_process(free_port(), env=env_base) as router:
