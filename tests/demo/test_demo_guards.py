@@ -99,6 +99,19 @@ def test_plausible_results_pass() -> None:
     assert implausible(_report(l1=4000.0, l2=60.0, axes=3)) == []
 
 
+def test_the_hard_splice_may_be_worse_than_l1_but_not_absurd() -> None:
+    """The baseline is shown because it can fail: worse than L1 in the segment is a result,
+    an MSE of 10^6 mm² is not."""
+    report = _report(500.0, 600.0)
+    for row in report["trials"]:
+        row["splice"] = "hard"
+    assert implausible(report) == []
+    report = _report(500.0, 1.0e6)
+    for row in report["trials"]:
+        row["splice"] = "hard"
+    assert any("MSE X = 1e+06" in p for p in implausible(report))
+
+
 @pytest.mark.parametrize(
     ("l1", "l2", "expect"),
     [

@@ -3,8 +3,9 @@
 A demo whose services were overloaded, or that measured something other than it meant to
 (a second stack, a stale recording), can still print tables. On the eight and the
 pick-and-place, D2 differs from L1 by a correction of a few centimetres: every MSE is at
-most a few thousand mm², and re-learning the corrected segment brings L2 closer to D2
-there than L1 was. A trial outside that is reported as a failure, naming the value.
+most a few thousand mm², and re-learning the corrected segment with the smooth splice
+brings L2 closer to D2 there than L1 was (the hard splice, the baseline, need not). A
+trial outside that is reported as a failure, naming the value.
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ def implausible(report: dict[str, Any], max_mse_mm2: float = MAX_MSE_MM2) -> lis
                         )
         before = sum(mse["L1_vs_D2"]["segment"])
         after = sum(mse["L2_vs_D2"]["segment"])
+        # the method (the smooth splice) must bring L2 closer; the hard splice is the
+        # paper's baseline, shown because it can fail (measured: 19 to 2544 mm² on the
+        # same machine, against L1's 825)
+        if row["splice"] == "hard":
+            continue
         if math.isfinite(before) and math.isfinite(after) and after >= before:
             problems.append(
                 f"{where}: L2 is no closer to D2 in the corrected segment than L1 "
