@@ -24,7 +24,6 @@ import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -457,65 +456,3 @@ def write_trajectory(path: str | Path, traj: Trajectory, *, precision: int = 9) 
             tmp, np.column_stack(cols), delimiter=",", header=",".join(header), comments="", fmt=fmt
         )
     tmp.replace(path)
-
-
-#: A hand-guided tool moving slower than this is at rest (m/s): a person's hand holding
-#: still drifts a few mm/s at most; the slowest taught motions are tens of mm/s.
-REST_SPEED_M_S = 0.005
-#: ... and turning slower than this (deg/s).
-REST_TURN_DEG_S = 2.0
-#: Rest kept before the first and after the last motion, s.
-REST_MARGIN_S = 0.25
-#: Speeds are taken over this long a window (s), so sample noise does not count as motion.
-REST_WINDOW_S = 0.05
-
-
-def trim_rest(
-    traj: Trajectory,
-    *,
-    speed_m_s: float = REST_SPEED_M_S,
-    turn_deg_s: float = REST_TURN_DEG_S,
-    margin_s: float = REST_MARGIN_S,
-    window_s: float = REST_WINDOW_S,
-) -> Trajectory:
-    """``traj`` without the rest before its first motion and after its last one, but for
-    ``margin_s`` at each end; pauses in between are kept. Times start at 0 again.
-
-    A hand-guided demonstration begins and ends at rest for as long as the operator takes
-    to start and to say "stop-record" (seconds, and more in simulated time when the robot
-    runs faster than the clock); learned as it is, every rest second is a second of every
-    production cycle. Moving: the tool's speed over ``window_s`` (positions, m/s) above
-    ``speed_m_s``, or its turn rate (orientation, deg/s) above ``turn_deg_s``. A
-    trajectory that never moves is returned as it is.
-    """
-    if traj.n < 3:
-        return traj
-    t = traj.t
-    dt = float(np.median(np.diff(t)))
-    lag = max(1, round(window_s / dt))
-    if lag >= traj.n:
-        return traj
-    span = t[lag:] - t[:-lag]  # (n - lag,) s
-    speed = np.linalg.norm(traj.y[lag:] - traj.y[:-lag], axis=1) / span
-    moving = speed > speed_m_s
-    if traj.orientation is not None:
-        q = traj.orientation
-        dots = np.clip(np.abs(np.sum(q[lag:] * q[:-lag], axis=1)), 0.0, 1.0)
-        turn = np.degrees(2.0 * np.arccos(dots)) / span
-        moving |= turn > turn_deg_s
-    idx = np.flatnonzero(moving)
-    if idx.size == 0:
-        return traj
-    first = float(t[idx[0]]) - margin_s  # the window starting there moves
-    last = float(t[idx[-1] + lag]) + margin_s  # ... and ending there
-    keep = (t >= first) & (t <= last)
-    if keep.all():
-        return traj
-    sel = np.flatnonzero(keep)
-    i, j = int(sel[0]), int(sel[-1]) + 1
-
-    def cut(a: NDArray[Any] | None) -> NDArray[Any] | None:
-        return None if a is None else a[i:j]
-
-    return Trajectory(t=t[i:j] - t[i], y=traj.y[i:j], impedance=cut(traj.impedance),
-                      orientation=cut(traj.orientation), ref_t=cut(traj.ref_t))  # fmt: skip

@@ -19,7 +19,7 @@ from typing import Any, Protocol
 from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import NoReplyError, RemoteError
-from lap_common.core.trajectory import Trajectory, trim_rest
+from lap_common.core.trajectory import Trajectory
 from services.learning import logic, states
 from services.learning.errors import NoSkillError, ProduceError, RobotError, SkillBusyError
 from services.learning.report import Reporter
@@ -213,14 +213,8 @@ class Workflow:
         if rec.recording is None:
             raise logic.LearningError("the robot returned no recording")
         traj = rec.recording.trajectory
-        # the rest before the operator moved and after they stopped is not the skill's
-        # (a production cycle would wait it out)
-        demo = trim_rest(traj.replace(t=traj.t - traj.t[0]))
-        rest = traj.duration_s - demo.duration_s
-        if rest > 0.0:
-            log.info("stop-record: %.2f s of rest cut from the ends of %.2f s recorded",
-                     rest, traj.duration_s)  # fmt: skip
-        return self._learn(name, demo, n_kernels, command="stop-record")
+        return self._learn(name, traj.replace(t=traj.t - traj.t[0]), n_kernels,
+                           command="stop-record")  # fmt: skip
 
     # ================================================================ phase 2
 
