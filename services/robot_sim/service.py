@@ -233,9 +233,8 @@ class Running:
 
 
 def owner_refusal(owner: str) -> RequestError:
-    return RequestError(
-        f"owner {owner!r} holds no liveliness token {keys.alive(owner)}", field="owner"
-    )
+    token = keys.in_cell(keys.alive(owner), keys.current_cell())  # the whole key, cell too
+    return RequestError(f"owner {owner!r} holds no liveliness token {token}", field="owner")
 
 
 def bound_duration(traj: Trajectory, speed_scale: float, field_name: str) -> None:

@@ -217,7 +217,7 @@ def _refused(rig: Rig, msg: BaseModel, key: str = keys.ROBOT_EXECUTE) -> m.Error
 def test_an_owner_without_a_liveliness_token_is_refused_naming_it(idle: Rig) -> None:
     err = _refused(idle, _execute(idle, "nobody-1", "nobody"))
     assert err.code == m.ErrorCode.INVALID_REQUEST
-    assert err.message == "owner 'nobody' holds no liveliness token lap/alive/nobody"
+    assert err.message == "owner 'nobody' holds no liveliness token lap/default/alive/nobody"
     assert err.field == "owner"
     assert not idle.watch.ran("nobody-1")
 
