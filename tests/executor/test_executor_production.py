@@ -113,9 +113,15 @@ def test_wrong_production_requests(st: Stack) -> None:
 def test_a_halt_right_after_run_cancels_it_before_the_robot_moves(
     st: Stack, events: Collector
 ) -> None:
+    # a long skill, so that planning it (fetching 150 s at 500 Hz, re-timing it, checking
+    # it with the robot) outlasts a halt's round trip: the 20 s eight planned before the
+    # halt landed on an idle machine
+    long = eight_demo(EightSpec(duration_s=150.0, rate_hz=500.0))
+    st.learning(m.LearnRequest(skill="long-eight",
+                               demonstration=m.TrajectoryMsg.from_trajectory(long)))  # fmt: skip
     states = Collector(st.session, keys.ROBOT_STATE, m.RobotState)
     try:
-        rep = st.production(skill="eight", cycles=3)
+        rep = st.production(skill="long-eight", cycles=3)
         halt = st.production(command="halt")
         print(f"halt right after run: {halt.state}, {halt.message!r}")
         assert halt.halted and halt.state == "cancelled"
