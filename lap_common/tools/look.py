@@ -16,7 +16,6 @@ from __future__ import annotations
 import io
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -171,13 +170,6 @@ def vulkan_available() -> bool:
     return any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in dirs)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 def _connect(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> Any:
     """A ViewerClient of the viewer ``proc`` started on ``port``, once it answers."""
     from rerun.experimental import ViewerClient
@@ -226,7 +218,9 @@ def look(
     if not vulkan_available():
         raise LookError("no Vulkan driver: install Mesa's (apt-get install mesa-vulkan-drivers)")
     t0 = time.monotonic()
-    port = _free_port()
+    from lap_common.tools.supervisor import free_port
+
+    port = free_port()
     # the viewer opens the files itself, as `rerun FILE...` does for a person (a client's
     # `open` takes a different path: a blueprint file opened so is not applied)
     try:

@@ -22,6 +22,8 @@ def print_json(obj: Any) -> None:
 
 
 if TYPE_CHECKING:
+    import zenoh
+
     SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
 else:
     SubParsers = argparse._SubParsersAction
@@ -73,6 +75,24 @@ def open_failed(connect: Sequence[str], env: Mapping[str, str] | None = None) ->
         f"{user!r}: wrong user or password (LAP_ZENOH_USER, LAP_ZENOH_PASSWORD_FILE), a "
         "user of a cell the router was started without, or not LAP's secure router"
     )
+
+
+def open_client(connect: str | None) -> zenoh.Session:
+    """A client session to ``connect`` (an endpoint), else to ``LAP_ZENOH_CONNECT``; a
+    bad configuration or a session that does not open is a :class:`CommandError` saying
+    why (:func:`open_failed`)."""
+    import zenoh
+
+    from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
+
+    try:
+        cfg = client_config([connect] if connect else None)
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError:
+        raise CommandError(open_failed([connect] if connect else connect_endpoints())) from None
 
 
 def tcp_listens(hostport: str) -> bool:

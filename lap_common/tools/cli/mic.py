@@ -12,7 +12,7 @@ import queue
 import sys
 import time
 
-from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
+from lap_common.tools.cli.common import CommandError, SubParsers, open_client, print_json
 
 
 def register(sub: SubParsers) -> None:
@@ -35,10 +35,8 @@ def register(sub: SubParsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
 
     from lap_common.bus import keys
-    from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
     from services.speech.audio import AudioError, check_rate, read_wav
     from services.speech.mic import (
         AudioPublisher,
@@ -61,16 +59,7 @@ def run(args: argparse.Namespace) -> int:
             check_rate(args.rate, "--rate")
     except (ValueError, AudioError) as exc:
         raise CommandError(str(exc)) from None
-    try:
-        cfg = client_config([args.connect] if args.connect else None)
-    except ConfigError as exc:
-        raise CommandError(str(exc)) from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(
-            open_failed([args.connect] if args.connect else connect_endpoints())
-        ) from None
+    session = open_client(args.connect)
     sent = 0.0
     try:
         pub = AudioPublisher(session, args.name)

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
+from lap_common.tools.cli.common import CommandError, SubParsers, open_client, print_json
 
 
 def register(sub: SubParsers) -> None:
@@ -56,7 +56,6 @@ def run(args: argparse.Namespace) -> int:
 
     from lap_common.bus import keys
     from lap_common.bus import messages as m
-    from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
 
     if args.count is not None and args.count < 1:
         raise CommandError(f"--count {args.count}: at least 1")
@@ -69,16 +68,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"{out}: cannot write ({exc.strerror})") from None
     play = None if out is not None else _player(args.device)
-    try:
-        cfg = client_config([args.connect] if args.connect else None)
-    except ConfigError as exc:
-        raise CommandError(str(exc)) from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(
-            open_failed([args.connect] if args.connect else connect_endpoints())
-        ) from None
+    session = open_client(args.connect)
     q: queue.SimpleQueue[m.Feedback] = queue.SimpleQueue()
     bad = 0
 
