@@ -38,7 +38,13 @@ from pydantic import BaseModel, ValidationError
 from lap_common.bus import keys
 from lap_common.bus import messages as msgs
 from lap_common.bus.messages import ErrorCode, ErrorReply, StatusInfo, StatusRequest
-from lap_common.bus.runtime import Counters, NoReplyError, RemoteError, RequestError
+from lap_common.bus.runtime import (
+    Counters,
+    NoReplyError,
+    RemoteError,
+    RequestError,
+    with_key_handler,
+)
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +64,7 @@ class _Queryable:
     key: str
     owner: FakeService
     request: type[BaseModel]
-    handler: Callable[[Any], Any]
+    handler: Callable[[Any, str], Any]
     limit: int
     allow_empty: bool
     inbox: queue.Queue[Any] = field(default_factory=queue.Queue)
@@ -231,7 +237,7 @@ class FakeBus:
             refuse(ErrorCode.INVALID_PAYLOAD, f"invalid {q.request.__name__}: {text}", path)
             return
         try:
-            reply = q.handler(req)
+            reply = q.handler(req, key)
         except Exception as exc:  # noqa: BLE001 - mapped like the runtime maps it
             fail(exc)
             return
@@ -348,14 +354,16 @@ class FakeService:
         self,
         key: str,
         request: type[Req],
-        handler: Callable[[Req], BaseModel | Future[Any]],
+        handler: Callable[..., BaseModel | Future[Any]],
         *,
         max_bytes: int | None = None,
         allow_empty: bool = False,
         queue_size: int | None = None,
+        with_key: bool = False,
     ) -> None:
         limit = max_bytes if max_bytes is not None else keys.qos_for(key).max_bytes
-        self.bus._declare(_Queryable(key, self, request, handler, limit, allow_empty))
+        call = with_key_handler(handler, with_key)
+        self.bus._declare(_Queryable(key, self, request, call, limit, allow_empty))
 
     def subscribe(
         self,

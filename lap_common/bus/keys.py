@@ -24,7 +24,7 @@ import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Final, Literal
 
 import zenoh
 
@@ -77,6 +77,18 @@ PRODUCTION_EVENT = "production/event"
 ALIVE_ALL = "alive/*"
 #: Status queryables of all services.
 STATUS_ALL = "status/*"
+# -------------------------------------------------------------- the skill library
+#: The skill library shared by every cell (issue 16 item 2) lives outside the cells, in the
+#: space ``lap/library`` (so ``library`` is no cell name). The library service, and the
+#: sessions that talk to it, are opened with the namespace ``lap/library``
+#: (:data:`LIBRARY_NAMESPACE`); the keys below are relative to it.
+LIBRARY: Final = "library"
+LIBRARY_NAMESPACE = f"{ROOT}/{LIBRARY}"
+#: Every release's provenance, without archives.
+LIBRARY_INDEX = "index"
+#: What the library serves: publishes of every cell, and every release.
+LIBRARY_PUBLISH_ALL = "publish/*/*"
+LIBRARY_SKILLS_ALL = "skills/*/*"
 # -------------------------------------------------------------- benchmarks
 BENCH_ROOT = "bench"
 
@@ -111,6 +123,17 @@ def status(service: str) -> str:
     return f"status/{_chunk('service name', service)}"
 
 
+def library_publish(cell: str, skill: str) -> str:
+    """Where cell ``cell`` publishes ``skill`` to the library (only that cell's learning
+    service may query it: the key's cell is the provenance's source, checked by the ACL)."""
+    return f"publish/{_chunk('cell', cell)}/{_chunk('skill name', skill)}"
+
+
+def library_skill(cell: str, skill: str) -> str:
+    """The releases of ``skill`` published by ``cell``, in the library."""
+    return f"skills/{_chunk('cell', cell)}/{_chunk('skill name', skill)}"
+
+
 class CellError(ValueError):
     """A cell name that cannot be a key chunk."""
 
@@ -132,6 +155,11 @@ def check_cell(cell: str) -> str:
         raise CellError(
             f"cell {cell!r} is not a valid cell name ({why}): a cell is a key chunk "
             "lap/<cell>/..., use letters, digits, _ . - (at most 64, not starting with . or -)"
+        )
+    if cell == LIBRARY:
+        raise CellError(
+            f"cell {cell!r} is not a valid cell name: {LIBRARY_NAMESPACE}/... is the skill "
+            "library shared by every cell; name the cell otherwise"
         )
     return cell
 
@@ -239,11 +267,14 @@ class KeySpec:
     consumers: str
     qos: QoS
     doc: str
+    #: ``cell``: under ``lap/<cell>/``; ``library``: under ``lap/library/``, outside the cells.
+    space: Literal["cell", "library"] = "cell"
 
     @property
     def full(self) -> str:
-        """``lap/<cell>/robot/state``."""
-        return f"{CELL_PREFIX}/{self.key}"
+        """``lap/<cell>/robot/state``, ``lap/library/index``."""
+        prefix = LIBRARY_NAMESPACE if self.space == LIBRARY else CELL_PREFIX
+        return f"{prefix}/{self.key}"
 
 
 KEYS: tuple[KeySpec, ...] = (
@@ -284,6 +315,16 @@ KEYS: tuple[KeySpec, ...] = (
             "lap status, lap up", CONTROL, "held while the service runs"),
     KeySpec("status/<service>", "query", "StatusRequest", "StatusInfo", "every service",
             "lap status", CONTROL, "name, version, pid, uptime, counters"),
+    # the skill library, outside the cells; <cell> is the querier's own cell
+    KeySpec("publish/<cell>/<skill>", "query", "LibraryPublishRequest", "LibraryReply",
+            "learning (of that cell only)", "library", BULK_COMMAND,
+            "publish an accepted skill with its provenance: a new release", LIBRARY),
+    KeySpec("skills/<source>/<skill>", "query", "LibraryFetchRequest", "LibraryReply",
+            "learning (any cell)", "library", BULK_COMMAND,
+            "one release of a skill with its archive", LIBRARY),
+    KeySpec(LIBRARY_INDEX, "query", "LibraryListRequest", "LibraryReply",
+            "learning, lap skills library", "library", CONTROL,
+            "every release's provenance (no archives)", LIBRARY),
 )  # fmt: skip
 
 

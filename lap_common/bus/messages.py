@@ -749,6 +749,34 @@ class ImportSkillRequest(Message):
         return self
 
 
+class PublishSkillRequest(Message):
+    """Publish an accepted version of a skill to the library shared by every cell
+    (``lap/library/publish/<cell>/<skill>``), with its provenance."""
+
+    command: Literal["publish"] = "publish"
+    skill: Name
+    version: int | None = Field(
+        default=None, ge=1, description="default: the current version (it must be accepted)"
+    )
+    demonstrations: bool = Field(
+        default=True, description="include the lineage's demonstrations (D1, the D2s)"
+    )
+
+
+class FetchSkillRequest(Message):
+    """Fetch a skill from the library into this cell's store (checked as an import is,
+    trajectories included)."""
+
+    command: Literal["fetch"] = "fetch"
+    skill: Name = Field(description="its name in the library")
+    source_cell: Name | None = Field(
+        default=None, description="the cell that published it (default: the only one that did)"
+    )
+    release: int | None = Field(default=None, ge=1, description="default: the latest")
+    name: Name | None = Field(default=None, description="store it under this name")
+    replace: bool = Field(default=False, description="overwrite a skill of that name")
+
+
 LearningRequest = Annotated[
     LearnRequest
     | AdaptRequest
@@ -760,7 +788,9 @@ LearningRequest = Annotated[
     | ConfigureRequest
     | DeleteSkillRequest
     | ExportSkillRequest
-    | ImportSkillRequest,
+    | ImportSkillRequest
+    | PublishSkillRequest
+    | FetchSkillRequest,
     Field(discriminator="command"),
 ]
 
@@ -825,6 +855,56 @@ class VersionInfo(BaseModel):
     duration_s: float = Field(ge=0.0)
     accepted: bool = False
     metrics: VersionMetrics = VersionMetrics()
+    # provenance (issue 16 item 2); None in versions made before it was recorded
+    accepted_s: float | None = Field(default=None, description="UNIX time it was accepted")
+    cell: Name | None = Field(default=None, description="the cell whose learning service made it")
+    session: str | None = Field(default=None, max_length=200, description="LAP_SESSION then")
+    software: str | None = Field(
+        default=None, max_length=64, description="the LAP version of the service that made it"
+    )
+
+
+#: The library's skill archives (the zip), bytes at most: the publish query and the fetch
+#: reply carry one as base64 (4/3 of it) within the 64 MiB limit of a bulk command.
+MAX_LIBRARY_ARCHIVE_BYTES = 32 << 20
+#: Versions in one lineage at most (L1 → the published one).
+MAX_LINEAGE = 10_000
+Sha256 = Annotated[str, Field(pattern="^[0-9a-f]{64}$", description="SHA-256, hex")]
+
+
+class SkillProvenance(BaseModel):
+    """Where a skill of the library comes from: the cell, session and LAP version that
+    published it, when it was taught, corrected and accepted, and its lineage (the versions
+    from L1 to the published one, each with its parent, splice, segment, metrics and the
+    cell, session and LAP version that made it). ``content_sha256`` is the SHA-256 of the
+    archive's bytes (deterministic: the same content gives the same archive)."""
+
+    model_config = _CONFIG
+    source_cell: Name = Field(description="the cell that published it (its key's cell)")
+    skill: Name = Field(description="its name there (its key's skill)")
+    version: int = Field(ge=1, description="the published version, accepted")
+    release: int | None = Field(
+        default=None, ge=1, description="the library's release number (set by the library)"
+    )
+    session: str | None = Field(default=None, max_length=200, description="LAP_SESSION")
+    host: str = Field(default="", max_length=255)
+    software: str = Field(max_length=64, description="the publishing service's LAP version")
+    taught_s: float = Field(description="UNIX time L1 of the lineage was learned")
+    corrected_s: tuple[float, ...] = Field(
+        default=(), description="UNIX times of the corrections in the lineage (L2, L3, ...)"
+    )
+    accepted_s: float | None = Field(default=None, description="UNIX time it was accepted")
+    published_s: Stamp = Field(description="UNIX time of the publish")
+    lineage: tuple[VersionInfo, ...] = Field(
+        min_length=1, max_length=MAX_LINEAGE, description="L1 → the published version"
+    )
+    splice: Splice = Splice.SMOOTH
+    demonstrations: int = Field(default=0, ge=0, description="demonstration files it holds")
+    archive_bytes: int = Field(ge=1, le=MAX_LIBRARY_ARCHIVE_BYTES)
+    content_sha256: Sha256
+    fetched_s: float | None = Field(
+        default=None, description="in a receiving cell: UNIX time it was fetched"
+    )
 
 
 class SkillInfo(BaseModel):
@@ -835,6 +915,9 @@ class SkillInfo(BaseModel):
     created_s: float = Field(description="UNIX time")
     splice: Splice = Splice.SMOOTH
     versions: tuple[VersionInfo, ...] = ()
+    provenance: SkillProvenance | None = Field(
+        default=None, description="fetched from the library: where it comes from"
+    )
 
 
 class MsePerAxis(BaseModel):
@@ -878,6 +961,8 @@ class LearningEvent(Message):
         "redone",
         "deleted",
         "imported",
+        "published",
+        "fetched",
         "state",
         "rejected",
     ]
@@ -1009,6 +1094,43 @@ class ProductionReply(Message):
     events: tuple[ProductionEvent, ...] = Field(default=(), description="status: latest events")
 
 
+# ============================================================== the skill library
+
+
+class LibraryPublishRequest(Message):
+    """On ``lap/library/publish/<cell>/<skill>`` (only that cell's learning service may
+    query it): store a release. The key's cell and skill must be the provenance's, the
+    archive's SHA-256 its ``content_sha256``, its index the skill and version it names."""
+
+    provenance: SkillProvenance
+    archive: str = Field(
+        max_length=(MAX_LIBRARY_ARCHIVE_BYTES + 2) // 3 * 4,
+        description="base64 of the skill archive (the lineage's versions and demonstrations)",
+    )
+
+
+class LibraryFetchRequest(Message):
+    """On ``lap/library/skills/<cell>/<skill>``: one release with its archive."""
+
+    release: int | None = Field(default=None, ge=1, description="default: the latest")
+
+
+class LibraryListRequest(Message):
+    """On ``lap/library/index``: every release's provenance (no archives)."""
+
+    source_cell: Name | None = Field(default=None, description="only this cell's")
+    skill: Name | None = Field(default=None, description="only this skill")
+
+
+class LibraryReply(Message):
+    """The releases concerned (publish: the one stored; fetch: the one sent; index: all,
+    oldest first) and, for fetch, its archive."""
+
+    releases: tuple[SkillProvenance, ...] = ()
+    archive: str | None = Field(default=None, description="fetch: base64 of the archive")
+    message: str = ""
+
+
 # ============================================================== replies / services
 
 
@@ -1088,12 +1210,18 @@ MODELS: tuple[type[BaseModel], ...] = (
     DeleteSkillRequest,
     ExportSkillRequest,
     ImportSkillRequest,
+    PublishSkillRequest,
+    FetchSkillRequest,
     LearningCommand,
     LearningReply,
     LearningEvent,
     ProductionCommand,
     ProductionReply,
     ProductionEvent,
+    LibraryPublishRequest,
+    LibraryFetchRequest,
+    LibraryListRequest,
+    LibraryReply,
     ErrorReply,
     StatusRequest,
     StatusInfo,
@@ -1161,7 +1289,8 @@ def _is_union_tag(part: object) -> bool:
 
 _TAGS = {
     "learn", "adapt", "get", "list", "record", "run", "stop-record", "impedance", "position",
-    "accept", "undo", "redo", "abort", "configure", "delete", "export", "import",
+    "accept", "undo", "redo", "abort", "configure", "delete", "export", "import", "publish",
+    "fetch",
 }  # fmt: skip
 
 

@@ -467,13 +467,16 @@ class Service:
         self,
         key: str,
         request: type[Req],
-        handler: Callable[[Req], BaseModel | Future[Any]],
+        handler: Callable[..., BaseModel | Future[Any]],
         *,
         max_bytes: int | None = None,
         allow_empty: bool = False,
         queue_size: int | None = None,
+        with_key: bool = False,
     ) -> None:
-        """Serve ``key``: each query is validated into ``request`` and answered by ``handler``.
+        """Serve ``key``: each query is validated into ``request`` and answered by ``handler``
+        (``with_key``: ``handler(request, key)``, the key the query came on, for a
+        key-expression with wildcards whose chunks say what is asked).
 
         The handler returns the reply model, or raises :class:`RequestError` (an error
         reply naming the problem). It runs in this queryable's worker thread. Work that
@@ -486,6 +489,7 @@ class Service:
         qos = keys.qos_for(key)
         limit = max_bytes if max_bytes is not None else qos.max_bytes
         q = _BoundedQueue(queue_size or self._queue_size or qos.queue, qos.queue_bytes)
+        call = with_key_handler(handler, with_key)
 
         def on_query(query: zenoh.Query) -> None:  # zenoh thread: never block, never raise
             payload = query.payload
@@ -496,7 +500,7 @@ class Service:
 
         worker = threading.Thread(
             target=self._query_worker,
-            args=(key, q, request, handler, limit, allow_empty),
+            args=(key, q, request, call, limit, allow_empty),
             name=f"{self.name}:{key}",
             daemon=True,
         )
@@ -553,7 +557,7 @@ class Service:
         key: str,
         q: _BoundedQueue,
         request: type[Req],
-        handler: Callable[[Req], BaseModel | Future[Any]],
+        handler: Callable[[Req, str], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
     ) -> None:
@@ -584,7 +588,7 @@ class Service:
         key: str,
         query: zenoh.Query,
         request: type[Req],
-        handler: Callable[[Req], BaseModel | Future[Any]],
+        handler: Callable[[Req, str], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
     ) -> Future[BaseModel] | None:
@@ -607,7 +611,7 @@ class Service:
                          f"invalid {request.__name__}: {text}", path)  # fmt: skip
             return None
         try:
-            reply = handler(req)
+            reply = handler(req, str(query.key_expr))
         except Exception as exc:  # noqa: BLE001 - mapped: a refusal, or a bug (traceback logged)
             self._fail(key, query, exc)
             return None
@@ -847,6 +851,15 @@ def _drain(q: _BoundedQueue) -> None:
             key = str(item.key_expr)
             _reply_error(item, key, ErrorCode.BUSY, "the service is shutting down; retry later")
             item.drop()  # type: ignore[no-untyped-call]
+
+
+def with_key_handler(
+    handler: Callable[..., BaseModel | Future[Any]], with_key: bool
+) -> Callable[[Any, str], BaseModel | Future[Any]]:
+    """``handler`` as ``(request, key)``: itself (``with_key``), or dropping the key."""
+    if with_key:
+        return handler
+    return lambda req, _key: handler(req)
 
 
 def _direct(fn: Callable[[Any], None]) -> zenoh.handlers.Callback[Any]:

@@ -59,6 +59,8 @@ OPERATOR = "operator"
 #: The Zenoh users: one per service, in ``registry.SERVICES`` order, then the operator.
 SERVICE_ROLES: tuple[str, ...] = ("robot-sim", "speech", "learning", "executor")
 ROLES: tuple[str, ...] = (*SERVICE_ROLES, OPERATOR)
+#: The library service's role and Zenoh user (one for every cell: it is no cell's).
+LIBRARY_ROLE = "library"
 #: Marker in :data:`GRANTS`: every role.
 EVERYONE = "*"
 #: Marker in :data:`GRANTS`: each role for the key with its own name (``alive/<role>``).
@@ -125,6 +127,12 @@ GRANTS: tuple[Grant, ...] = (
     # a service may also ask its own status: its container's healthcheck (`lap health
     # <name>` in compose.yaml) runs with that service's credentials only
     Grant("status/<service>", (OPERATOR, SELF), (SELF,)),
+    # the skill library (lap/library/..., outside the cells): a cell's learning service
+    # publishes under its own cell only (<cell> is the querier's) and fetches any cell's
+    # releases; its operator lists them; the library service serves them
+    Grant("publish/<cell>/<skill>", ("learning",), (LIBRARY_ROLE,)),
+    Grant("skills/<source>/<skill>", ("learning",), (LIBRARY_ROLE,)),
+    Grant(keys.LIBRARY_INDEX, ("learning", OPERATOR), (LIBRARY_ROLE,)),
 )
 
 #: Roles that may subscribe to everything of their cell, ``lap/<cell>/**`` (monitoring,
@@ -199,17 +207,48 @@ class Capabilities:
     cell: str = keys.DEFAULT_CELL
 
 
+def _library_expr(grant: Grant, cell: str | None) -> str:
+    """A library key as the role of ``cell`` may use it: ``<cell>`` is that cell (None:
+    any, for the library service), every other placeholder any chunk."""
+    key = grant.key if cell is None else grant.key.replace("<cell>", cell)
+    return f"{keys.LIBRARY_NAMESPACE}/{key_pattern(key)}"
+
+
+def _library_capabilities() -> Capabilities:
+    """The library service: serves the library's keys, its own token and status."""
+    serve = {_library_expr(g, None) for g in GRANTS if g.spec.space == keys.LIBRARY}
+    status = f"{keys.LIBRARY_NAMESPACE}/{keys.status(LIBRARY_ROLE)}"
+    return Capabilities(
+        LIBRARY_ROLE,
+        publish=(),
+        subscribe=(),
+        query=(status,),
+        serve=tuple(sorted(serve | {status})),
+        serve_patterns=tuple(sorted(serve | {f"{keys.LIBRARY_NAMESPACE}/status/*"})),
+        tokens=(f"{keys.LIBRARY_NAMESPACE}/{keys.alive(LIBRARY_ROLE)}",),
+        observe=(),
+        cell=keys.LIBRARY,
+    )
+
+
 def capabilities(role: str, cell: str = keys.DEFAULT_CELL) -> Capabilities:
-    """Read :data:`GRANTS` (and :data:`WATCHERS`) for one role of one cell."""
+    """Read :data:`GRANTS` (and :data:`WATCHERS`) for one role of one cell (the library
+    service, :data:`LIBRARY_ROLE`, is no cell's: ``cell`` is ignored)."""
+    if role == LIBRARY_ROLE:
+        return _library_capabilities()
     keys.check_cell(cell)
     if role not in ROLES:
-        raise ValueError(f"unknown role {role!r} (roles: {', '.join(ROLES)})")
+        raise ValueError(f"unknown role {role!r} (roles: {', '.join(ROLES)}, {LIBRARY_ROLE})")
     sets: dict[str, set[str]] = {
         k: set()
         for k in ("publish", "subscribe", "query", "serve", "serve_patterns", "tokens", "observe")
     }
     for g in GRANTS:
         kind = g.spec.kind
+        if g.spec.space == keys.LIBRARY:  # queries only, served by the library service
+            if _names(g.starts, role):
+                sets["query"].add(_library_expr(g, cell))
+            continue
         starts, takes = _names(g.starts, role), _names(g.takes, role)
         if kind == "pubsub":
             if starts:
@@ -265,7 +304,7 @@ def role_rules(role: str, cell: str = keys.DEFAULT_CELL) -> list[dict[str, Any]]
       receive ``lap/<cell>/status/*``, hence ``serve_patterns``.
     """
     c = capabilities(role, cell)
-    user = user_name(role, cell)
+    user = LIBRARY_ROLE if role == LIBRARY_ROLE else user_name(role, cell)
     rules: list[dict[str, Any]] = []
 
     def add(
@@ -284,21 +323,32 @@ def role_rules(role: str, cell: str = keys.DEFAULT_CELL) -> list[dict[str, Any]]
     add("token", ("ingress",), ("liveliness_token",), c.tokens)
     add("observe", ("ingress",), ("liveliness_query", "declare_liveliness_subscriber"), c.observe)
     add("receive-tokens", ("egress",), ("liveliness_token",), c.observe)
-    declarations = (keys.in_cell(ALL_KEYS, cell),)
+    library = f"{keys.LIBRARY_NAMESPACE}/{ALL_KEYS}"
+    if role == LIBRARY_ROLE:
+        declarations: tuple[str, ...] = (library,)
+    elif any(q.startswith(f"{keys.LIBRARY_NAMESPACE}/") for q in c.query):
+        declarations = (keys.in_cell(ALL_KEYS, cell), library)
+    else:
+        declarations = (keys.in_cell(ALL_KEYS, cell),)
     add("declarations", ("egress",), ("declare_subscriber", "declare_queryable"), declarations)
     return rules
 
 
 def acl_config(
-    roles: Iterable[str] = ROLES, cells: Iterable[str] = (keys.DEFAULT_CELL,)
+    roles: Iterable[str] = ROLES,
+    cells: Iterable[str] = (keys.DEFAULT_CELL,),
+    library: bool = True,
 ) -> dict[str, Any]:
-    """The router's ``access_control`` section: default deny, one subject per role and cell.
+    """The router's ``access_control`` section: default deny, one subject per role and cell,
+    and (``library``) the library service's, user :data:`LIBRARY_ROLE`.
 
     A session's subject is its authenticated user name (``usernames``), so a role of a
     cell is exactly a Zenoh user (:func:`user_name`). Anything not granted (another
     user, another cell, another key, ``delete``, the admin space ``@/**``) is denied.
     """
     users = [(role, cell, user_name(role, cell)) for cell in cells for role in roles]
+    if library:
+        users.append((LIBRARY_ROLE, keys.DEFAULT_CELL, LIBRARY_ROLE))
     return {
         "enabled": True,
         "default_permission": "deny",

@@ -75,6 +75,9 @@ def _cell(cfg: zenoh.Config, cell: str | None, env: Mapping[str, str]) -> None:
     if cell == ALL_CELLS:
         _insert(cfg, "namespace", None)
         return
+    if cell == keys.LIBRARY:  # the skill library's space, outside the cells
+        _insert(cfg, "namespace", keys.LIBRARY_NAMESPACE)
+        return
     try:
         ns = keys.namespace(cell if cell is not None else keys.current_cell(env))
     except keys.CellError as exc:
@@ -178,7 +181,8 @@ def client_config(
 
     ``connect`` overrides the endpoints; otherwise ``ZENOH_CONFIG`` (a file) or
     ``LAP_ZENOH_CONNECT`` decides. ``cell``: the session's cell (namespace ``lap/<cell>``;
-    default ``LAP_CELL``, else ``default``), or :data:`ALL_CELLS` for none.
+    default ``LAP_CELL``, else ``default``), :data:`ALL_CELLS` for none, or
+    :data:`lap_common.bus.keys.LIBRARY` for the skill library's space ``lap/library``.
     """
     env = os.environ if env is None else env
     file = env.get("ZENOH_CONFIG")

@@ -23,13 +23,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     configure_logging("learning", args.log_level)
+    from lap_common import __version__
+    from lap_common.bus import keys
+    from lap_common.bus.session import current_session
+    from services.learning.library import LibraryLink
     from services.learning.service import Learning
     from services.learning.store import SkillStore
 
-    store = SkillStore(args.data_dir / "skills" if args.data_dir else None)
-    with Service("learning", announce=False) as svc:  # announced by run(), once ready
-        Learning(svc, store, rerun=not args.no_rerun)
-        svc.run()
+    cell = keys.current_cell()
+    origin = {"cell": cell, "session": current_session(), "software": __version__}
+    store = SkillStore(args.data_dir / "skills" if args.data_dir else None, origin=origin)
+    link = LibraryLink()
+    try:
+        with Service("learning", announce=False) as svc:  # announced by run(), once ready
+            Learning(svc, store, rerun=not args.no_rerun, library=link, cell=cell)
+            svc.run()
+    finally:
+        link.close()
     return 0
 
 

@@ -54,3 +54,20 @@ def request_error(exc: DomainError | LearningError, field: str | None = None) ->
     if isinstance(exc, LearningError):
         return RequestError(str(exc), code=ErrorCode.INVALID_REQUEST, field=field)
     return RequestError(str(exc), code=exc.code, field=exc.field)
+
+
+class NotAcceptedError(DomainError):
+    """Publishing a version that is not accepted."""
+
+    field = "version"
+
+
+class LibraryError(DomainError):
+    """The library refused, did not answer, or sent what its provenance does not say;
+    ``code`` is the library's (e.g. ``not_found``)."""
+
+    def __init__(self, message: str, code: ErrorCode = ErrorCode.INVALID_REQUEST,
+                 field: str | None = None) -> None:  # fmt: skip
+        super().__init__(message)
+        self.code = code  # type: ignore[misc]
+        self.field = field  # type: ignore[misc]

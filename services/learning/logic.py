@@ -5,6 +5,7 @@ No Zenoh here: functions over numpy arrays and the core, tested on their own.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -17,7 +18,8 @@ from lap_common.core.approximators import BSplineLS
 from lap_common.core.dmp import DMP, Rollout, learn
 from lap_common.core.rotation import geodesic_deg
 from lap_common.core.trajectory import Trajectory, resample_uniform
-from lap_common.robot.iiwa14 import ENVELOPE_M
+from lap_common.robot import checks as robot_checks
+from lap_common.robot.iiwa14 import ENVELOPE_M, HOME_POSTURE
 from lap_common.robot.iiwa14 import implausible_state as _implausible
 
 FloatArray = NDArray[np.float64]
@@ -51,6 +53,25 @@ def check_path(traj: Trajectory, what: str) -> None:
             f"{dist[i]:.2f} m from the robot's base, outside its workspace (it reaches about "
             f"{ENVELOPE_M:g} m): not metres?"
         )
+
+
+def check_producible(what: str, traj: Trajectory) -> None:
+    """A version brought in from elsewhere (an import, a library release) is a path this
+    robot can run: :func:`check_path` (3-D, long enough, inside the workspace envelope),
+    then the robot's own check of the whole path (every sample reachable by the IK, in
+    position and orientation, the joint path inside the joint ranges;
+    :func:`lap_common.robot.checks.check_path` from the home posture, without the approach,
+    which depends on where the arm is when it runs). Not the joint speeds: production
+    scales the timing to the limits (the executor), and a run at the taught timing is
+    checked by the robot when it is asked for. Raises :class:`LearningError` naming the
+    version and the problem."""
+    check_path(traj, what)
+    try:
+        robot_checks.check_path(traj.t, traj.y, 1.0, HOME_POSTURE, approach=False,
+                                velocity_margin=math.inf,
+                                orientation=traj.orientation)  # fmt: skip
+    except robot_checks.TrajectoryRejected as exc:
+        raise LearningError(f"{what}: the robot could not run it: {exc}") from None
 
 
 def implausible_state(st: RobotState) -> str | None:

@@ -18,6 +18,7 @@ from typing import Any
 from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import RequestError, Service
+from lap_common.bus.session import current_session
 from services.learning import logic
 from services.learning.errors import DomainError, request_error
 from services.learning.report import Reporter
@@ -32,12 +33,25 @@ class Learning:
     """Phases 1-2 over a :class:`Service` (or anything with its API), backed by a
     :class:`SkillStore`."""
 
-    def __init__(self, svc: Service | Any, store: SkillStore, *, rerun: bool = True) -> None:
+    def __init__(
+        self,
+        svc: Service | Any,
+        store: SkillStore,
+        *,
+        rerun: bool = True,
+        library: Any | None = None,
+        cell: str | None = None,
+    ) -> None:
+        """``library``: what queries the library's space (``lap/library``; a
+        :class:`~services.learning.library.LibraryLink`, or a fake bus's service in tests);
+        ``cell``: this service's cell (default ``LAP_CELL``)."""
         self.svc = svc
         self.store = store
         recording: Callable[[], Any] | None = (lambda: svc.recording) if rerun else None
         report = Reporter(svc.publisher(keys.LEARNING_EVENT, m.LearningEvent), recording)
-        self.flow = Workflow(Robot(svc), store, report, svc)
+        cell = cell or keys.current_cell()
+        self.flow = Workflow(Robot(svc), store, report, svc, library=library, cell=cell,
+                             session=current_session())  # fmt: skip
         bad = store.damaged()
         if bad:
             svc.counters.inc("store", "quarantined", len(bad))
@@ -115,6 +129,10 @@ class Learning:
                     return f.export(req.skill)
                 case m.ImportSkillRequest():
                     return f.import_(req)
+                case m.PublishSkillRequest():
+                    return f.publish(req)
+                case m.FetchSkillRequest():
+                    return f.fetch(req)
                 case m.LearnRequest():
                     return f.learn(req.skill, req.demonstration.trajectory, req.n_kernels,
                                    req.splice)  # fmt: skip

@@ -55,6 +55,11 @@ TABLE: tuple[Row, ...] = (
     Row("get, list, export", "query", ANY, "read the store"),
     Row("configure, delete, import", "query", ANY,
         "change the store (refused for the skill being run)"),
+    Row("publish", "query", ANY,
+        "an accepted version → the library shared by the cells, with its provenance"),
+    Row("fetch", "query", ANY,
+        "a library release → the store, checked as an import (refused for the skill "
+        "being run)"),
 )  # fmt: skip
 
 #: command → its row (a row naming several commands serves each)

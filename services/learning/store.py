@@ -43,7 +43,7 @@ import time
 import zipfile
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -52,12 +52,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
+from lap_common.bus import library
 from lap_common.bus.messages import (
     ARCHIVE_PART_BYTES,
     MAX_ARCHIVE_BYTES,
     DamagedSkill,
     ErrorCode,
     SkillInfo,
+    SkillProvenance,
     Splice,
     VersionInfo,
     is_name,
@@ -287,6 +289,11 @@ def _version_arrays(dmp: DMP, traj: Trajectory) -> dict[str, NDArray[Any]]:
     return arrays
 
 
+#: A check of an imported version's trajectory (``what`` names it): raises a
+#: :class:`DomainError` (or a LearningError) naming the problem.
+Verify = Callable[[str, Trajectory], None]
+
+
 # ================================================================ the index
 
 
@@ -302,6 +309,8 @@ class Skill:
     current: int = 1
     redo: tuple[int, ...] = ()
     demos: tuple[str, ...] = ()
+    #: fetched from the library: where it comes from (None: taught here, or imported)
+    provenance: SkillProvenance | None = None
 
     def version(self, n: int | None = None) -> VersionInfo:
         n = self.current if n is None else n
@@ -322,10 +331,22 @@ class Skill:
             created_s=self.created_s,
             splice=self.splice,
             versions=self.versions,
+            provenance=self.provenance,
         )
 
+    def lineage(self, n: int | None = None) -> tuple[VersionInfo, ...]:
+        """The versions from L1 to L``n`` (default: the current one), parent by parent."""
+        chain = [self.version(n)]
+        while chain[-1].parent is not None:
+            chain.append(self.version(chain[-1].parent))
+        return tuple(reversed(chain))
+
     def to_json(self) -> dict[str, Any]:
+        extra: dict[str, Any] = {}
+        if self.provenance is not None:
+            extra["provenance"] = self.provenance.model_dump(mode="json")
         return {
+            **extra,
             "format": FORMAT,
             "name": self.name,
             "created_s": self.created_s,
@@ -365,6 +386,9 @@ class Skill:
                 current=int(obj["current"]),
                 redo=tuple(int(v) for v in obj.get("redo", [])),
                 demos=tuple(str(d) for d in obj.get("demos", [])),
+                provenance=None
+                if obj.get("provenance") is None
+                else SkillProvenance.model_validate(obj["provenance"]),
             )
         except KeyError as exc:
             raise ValueError(f"no {exc.args[0]!r}") from None
@@ -408,7 +432,10 @@ class StoredVersion:
 class SkillStore:
     """All skills under ``root`` (default ``$LAP_DATA_DIR/skills``); thread-safe."""
 
-    def __init__(self, root: Path | None = None) -> None:
+    def __init__(self, root: Path | None = None, origin: Mapping[str, Any] | None = None) -> None:
+        """``origin``: the fields of :class:`VersionInfo` stamped on every version made here
+        (``cell``, ``session``, ``software``: where, in which session, by which LAP)."""
+        self.origin = dict(origin or {})
         self.root = (root or data_dir() / "skills").resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
@@ -597,6 +624,7 @@ class SkillStore:
         """A new skill with L1 learned from ``demo`` (stored as D1), or a new L1 of an
         existing skill (re-teaching: appended, made current; ``splice`` changes the
         skill's setting when given)."""
+        info = info.model_copy(update=self.origin)
         with self._lock:
             d = self._writable(name)
             old = self._skills.get(name)
@@ -670,6 +698,7 @@ class SkillStore:
     ) -> VersionInfo:
         """Append L(n+1) (adapted to ``demo``, stored with it) and make it current (the
         redo stack is cleared)."""
+        info = info.model_copy(update=self.origin)
         with self._lock:
             skill = self.skill(name)
             d = self._writable(name)
@@ -695,7 +724,8 @@ class SkillStore:
             skill = self.skill(name)
             self._writable(name)
             cur = skill.version()
-            new = cur.model_copy(update={"accepted": True})
+            when = cur.accepted_s if cur.accepted and cur.accepted_s else time.time()
+            new = cur.model_copy(update={"accepted": True, "accepted_s": when})
             versions = tuple(new if v.version == cur.version else v for v in skill.versions)
             self._commit(dataclasses.replace(skill, versions=versions, redo=()))
             return new
@@ -776,10 +806,47 @@ class SkillStore:
             )
         return base64.b64encode(buf.getbuffer()).decode("ascii")
 
-    def import_(self, archive: str, name: str | None = None, replace: bool = False) -> Skill:
+    def import_(
+        self, archive: str, name: str | None = None, replace: bool = False,
+        verify: Verify | None = None,
+    ) -> Skill:  # fmt: skip
         """Import an archive ``export`` wrote. Everything is checked before anything is
-        written; the skill becomes visible whole (a staging folder renamed into place)."""
-        return self._import(_b64(archive), name, replace)
+        written (with ``verify``: each version's trajectory too); the skill becomes visible
+        whole (a staging folder renamed into place)."""
+        return self._import(_b64(archive), name, replace, verify)
+
+    def import_release(
+        self, raw: bytes, provenance: SkillProvenance, name: str | None, replace: bool,
+        verify: Verify | None,
+    ) -> Skill:  # fmt: skip
+        """Import a library release (an archive's bytes) with its provenance, checked as
+        :meth:`import_` checks an archive."""
+        return self._import(raw, name, replace, verify, provenance)
+
+    def library_archive(
+        self, name: str, version: int, demonstrations: bool = True
+    ) -> tuple[bytes, tuple[VersionInfo, ...], int]:
+        """The archive of L``version``'s lineage (L1 → it) for the library: its index (the
+        lineage's versions only, ``version`` current) and files, packed deterministically
+        (the same content gives the same bytes); the lineage and the demonstrations held."""
+        with self._lock:
+            skill = self.skill(name)
+            chain = skill.lineage(version)
+            d = self._dir(name)
+            demos = sorted({v.demonstration for v in chain} & set(skill.demos)) \
+                if demonstrations else []  # fmt: skip
+            index = dataclasses.replace(skill, versions=chain, current=version, redo=(),
+                                        demos=tuple(demos))  # fmt: skip
+            files = {INDEX: index.to_bytes()}
+            members = [_version_file(v.version) for v in chain]
+            members += [f"demos/{x}.npz" for x in demos]
+            for f in members:
+                try:
+                    files[f] = (d / f).read_bytes()
+                except FileNotFoundError:
+                    raise MissingFileError(f"skill {name!r}: {f} is missing; cannot publish "
+                                           "it") from None  # fmt: skip
+        return library.pack(files), chain, len(demos)
 
     def upload_part(self, upload: str, part: int, archive: str) -> int:
         """Keep ``part`` (base64) of the archive being uploaded as ``upload``; the bytes
@@ -816,7 +883,10 @@ class SkillStore:
                 raise
             return total
 
-    def import_upload(self, upload: str, name: str | None = None, replace: bool = False) -> Skill:
+    def import_upload(
+        self, upload: str, name: str | None = None, replace: bool = False,
+        verify: Verify | None = None,
+    ) -> Skill:  # fmt: skip
         """Import the archive uploaded in parts as ``upload`` (the upload is removed)."""
         with self._lock:
             d = self._upload_dir(upload)
@@ -824,7 +894,7 @@ class SkillStore:
                 raise UploadError(f"no upload {upload!r} (start with part 0)")
             try:
                 raw = b"".join(f.read_bytes() for f in _parts(d))
-                return self._import(raw, name, replace)
+                return self._import(raw, name, replace, verify)
             finally:
                 shutil.rmtree(d, ignore_errors=True)
 
@@ -833,7 +903,10 @@ class SkillStore:
             raise UploadError(f"{upload!r} is not a valid upload id")
         return self.root / f".upload-{upload}"
 
-    def _import(self, raw: bytes, name: str | None, replace: bool) -> Skill:
+    def _import(
+        self, raw: bytes, name: str | None, replace: bool, verify: Verify | None = None,
+        provenance: SkillProvenance | None = None,
+    ) -> Skill:  # fmt: skip
         if len(raw) > MAX_ARCHIVE_BYTES:
             raise BadArchiveError(f"{len(raw)} bytes; at most {MAX_ARCHIVE_BYTES}")
         try:
@@ -853,11 +926,19 @@ class SkillStore:
                     "_ . -, at most 64, not starting with . or -)"
                 )
             skill = dataclasses.replace(skill, name=target)
+            if provenance is not None:
+                skill = dataclasses.replace(skill, provenance=provenance)
             needed = {_version_file(v.version) for v in skill.versions}
             needed |= {f"demos/{x}.npz" for x in skill.demos}
             missing = sorted(needed - set(members))
             if missing:
                 raise BadArchiveError(f"{INDEX} names {missing[0]}, which it does not hold")
+            if verify is not None:  # every version's trajectory, before anything is written
+                for v in skill.versions:
+                    member = _version_file(v.version)
+                    _check_file(member, data := _read_member(z, members[member]))
+                    _, traj = _decode_version(_load_npz(io.BytesIO(data)))
+                    verify(f"L{v.version} of {target!r}", traj)
             with self._lock:
                 if target in self._skills and not replace:
                     raise SkillExistsError(f"skill {target!r} exists (set replace to overwrite)")

@@ -9,6 +9,7 @@ states of a run are appended under their own small lock.
 
 from __future__ import annotations
 
+import base64
 import logging
 import threading
 import time
@@ -18,13 +19,21 @@ from typing import Any, Protocol
 
 from lap_common.bus import keys
 from lap_common.bus import messages as m
+from lap_common.bus.library import ReleaseError, check_release, decode_archive
 from lap_common.bus.runtime import NoReplyError, RemoteError
 from lap_common.core.trajectory import Trajectory
-from services.learning import logic, states
-from services.learning.errors import NoSkillError, ProduceError, RobotError, SkillBusyError
+from services.learning import library, logic, states
+from services.learning.errors import (
+    LibraryError,
+    NoSkillError,
+    NotAcceptedError,
+    ProduceError,
+    RobotError,
+    SkillBusyError,
+)
 from services.learning.report import Reporter
 from services.learning.robot import Robot
-from services.learning.store import SkillStore, StoreError
+from services.learning.store import SkillExistsError, SkillStore, StoreError
 
 log = logging.getLogger("lap.learning")
 
@@ -38,6 +47,8 @@ SETTLE_WALL_S = 0.05
 MAX_STATE_GAP_S = 2.0
 #: The executor gets this long to accept a production run, s.
 PRODUCE_TIMEOUT_S = 60.0
+#: The library gets this long to store or send a release (up to 32 MiB), s.
+LIBRARY_TIMEOUT_S = 60.0
 
 
 class Producer(Protocol):
@@ -67,12 +78,19 @@ class Workflow:
         report: Reporter,
         producer: Producer,
         clock: Callable[[], float] = time.time,
+        library: Producer | None = None,
+        cell: str = keys.DEFAULT_CELL,
+        session: str | None = None,
     ) -> None:
         self.robot = robot
         self.store = store
         self.report = report
         self.producer = producer
         self.clock = clock
+        #: the skill library's space (lap/library), None: no library
+        self.library = library
+        self.cell = cell
+        self.session = session
         self.lock = threading.RLock()
         self.samples_lock = threading.Lock()
         self.state: m.LearningState = "idle"
@@ -147,16 +165,121 @@ class Workflow:
         """A whole archive, or one part of an upload (the last part imports)."""
         self._check("import")
         self._not_running(req.skill)
+        verify = logic.check_producible
         if req.upload is None:
-            skill = self.store.import_(req.archive, req.skill, req.replace)
+            skill = self.store.import_(req.archive, req.skill, req.replace, verify)
         else:
             size = self.store.upload_part(req.upload, req.part, req.archive)
             if not req.last:
                 return self.reply(message=f"upload {req.upload}: part {req.part} received "
                                   f"({size} bytes so far)")  # fmt: skip
-            skill = self.store.import_upload(req.upload, req.skill, req.replace)
+            skill = self.store.import_upload(req.upload, req.skill, req.replace, verify)
         self.event("imported", skill=skill.name, message=f"imported {skill.name}")
         return self.reply([skill.info()], message=f"imported {skill.name}")
+
+    # ================================================================ the library
+
+    def _library(self) -> Producer:
+        if self.library is None:
+            raise LibraryError("this learning service has no skill library")
+        return self.library
+
+    def _ask_library(self, key: str, msg: Any, timeout: float) -> m.LibraryReply:
+        try:
+            reply: m.LibraryReply = self._library().request(key, msg, m.LibraryReply,
+                                                            timeout=timeout)  # fmt: skip
+        except RemoteError as exc:
+            raise LibraryError(f"the library refused: {exc.reply.message}", exc.reply.code,
+                               exc.reply.field) from None  # fmt: skip
+        except NoReplyError as exc:
+            raise LibraryError(f"the library does not answer on lap/library/{key} ({exc}); "
+                               "start it: lap up --library, or python -m services.library"
+                               ) from None  # fmt: skip
+        return reply
+
+    def publish(self, req: m.PublishSkillRequest) -> m.LearningReply:
+        """An accepted version with its lineage and provenance → a library release."""
+        self._check("publish")
+        skill = self.store.skill(req.skill)
+        v = skill.version(req.version)
+        if not v.accepted:
+            raise NotAcceptedError(
+                f"publish {req.skill}: L{v.version} is not accepted; accept it first (the "
+                f"voice command accept, or lap skills accept {req.skill})"
+            )
+        raw, lineage, demos = self.store.library_archive(req.skill, v.version,
+                                                         req.demonstrations)  # fmt: skip
+        if len(raw) > m.MAX_LIBRARY_ARCHIVE_BYTES:
+            raise LibraryError(
+                f"publish {req.skill}: L{v.version}'s archive is {len(raw) / 2**20:.1f} MiB; the "
+                f"library holds at most {m.MAX_LIBRARY_ARCHIVE_BYTES >> 20} MiB (publish it "
+                "without demonstrations: --no-demos)"
+            )
+        prov = library.provenance(self.cell, req.skill, lineage, skill.splice, raw, demos,
+                                  self.session, self.clock())  # fmt: skip
+        msg = m.LibraryPublishRequest(provenance=prov,
+                                      archive=base64.b64encode(raw).decode("ascii"))  # fmt: skip
+        reply = self._ask_library(keys.library_publish(self.cell, req.skill), msg,
+                                  LIBRARY_TIMEOUT_S)  # fmt: skip
+        self.event("published", skill=req.skill, version=v, message=reply.message,
+                   command="publish")  # fmt: skip
+        return self.reply([skill.info()], message=reply.message)
+
+    def fetch(self, req: m.FetchSkillRequest) -> m.LearningReply:
+        """A library release → this cell's store, checked as an import (every version's
+        trajectory against the robot's limits and workspace), with its provenance."""
+        self._check("fetch")
+        target = req.name or req.skill
+        self._not_running(target)
+        self.store.writable(target)
+        cell = req.source_cell or self._only_source(req.skill)
+        reply = self._ask_library(keys.library_skill(cell, req.skill),
+                                  m.LibraryFetchRequest(release=req.release),
+                                  LIBRARY_TIMEOUT_S)  # fmt: skip
+        if len(reply.releases) != 1 or reply.archive is None:
+            raise LibraryError(f"fetch {cell}/{req.skill}: the library sent no release")
+        prov = reply.releases[0]
+        try:
+            raw = decode_archive(reply.archive)
+            check_release(prov, raw, cell, req.skill)
+        except ReleaseError as exc:
+            raise LibraryError(f"fetch {cell}/{req.skill}: {exc}") from None
+        if req.release is not None and prov.release != req.release:
+            raise LibraryError(f"fetch {cell}/{req.skill}: asked for release {req.release}, "
+                               f"got {prov.release}")  # fmt: skip
+        if self.store.has(target):
+            have = self.store.skill(target)
+            was = have.provenance
+            if was is not None and was.content_sha256 == prov.content_sha256:
+                text = f"{target} is already {library.describe(was)}; nothing changed"
+                return self.reply([have.info()], message=text)
+            if not req.replace:
+                origin = "taught or imported here"
+                if was is not None:
+                    origin = f"fetched from {library.describe(was)}"
+                raise SkillExistsError(
+                    f"fetch {cell}/{req.skill}: cell {self.cell} has a skill {target!r} already "
+                    f"(L{have.current}, {len(have.versions)} version(s), {origin}); fetch it "
+                    "under another name (--name NEW) or replace it (--replace)"
+                )
+        got = prov.model_copy(update={"fetched_s": self.clock()})
+        skill = self.store.import_release(raw, got, target, req.replace, logic.check_producible)
+        msg = f"fetched {library.describe(got)} as {target}"
+        self.active = target
+        self.event("fetched", skill=target, message=msg, command="fetch")
+        return self.reply([skill.info()], message=msg)
+
+    def _only_source(self, skill: str) -> str:
+        """The one cell that published ``skill`` (fetch without a source cell)."""
+        found = self._ask_library(keys.LIBRARY_INDEX, m.LibraryListRequest(skill=skill), 10.0)
+        cells = sorted({p.source_cell for p in found.releases})
+        if not cells:
+            raise LibraryError(f"fetch {skill}: the library has no skill {skill!r}",
+                               m.ErrorCode.NOT_FOUND, "skill")  # fmt: skip
+        if len(cells) > 1:
+            raise LibraryError(f"fetch {skill}: published by the cells {', '.join(cells)}; name "
+                               "one (--from CELL)", field="source_cell")  # fmt: skip
+        return cells[0]
 
     # ================================================================ phase 1
 

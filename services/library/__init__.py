@@ -1,0 +1,1 @@
+"""The skill library shared by every cell: releases of accepted skills with provenance."""
