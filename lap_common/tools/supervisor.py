@@ -571,18 +571,18 @@ def prepare_service_users(
         home = data_dir / "home" / role
         home.mkdir(parents=True, exist_ok=True)
         (data_dir / "home").chmod(0o755)
-        _chown_tree(home, u.uid, u.gid)
+        chown_tree(home, u.uid, u.gid)
         home.chmod(0o700)
     if "learning" in users:
         skills = data_dir / "skills"
         skills.mkdir(parents=True, exist_ok=True)
-        _chown_tree(skills, users["learning"].uid, users["learning"].gid)
+        chown_tree(skills, users["learning"].uid, users["learning"].gid)
     os.chown(recordings_dir, 0, lap_gid)
     recordings_dir.chmod(0o1775)
     return users
 
 
-def _chown_tree(root: Path, uid: int, gid: int) -> None:
+def chown_tree(root: Path, uid: int, gid: int) -> None:
     """chown ``root`` and everything under it (symlinks themselves, never their targets)."""
     os.chown(root, uid, gid, follow_symlinks=False)
     for dirpath, dirnames, filenames in os.walk(root):

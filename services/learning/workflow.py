@@ -250,13 +250,17 @@ class Workflow:
         if self.store.has(target):
             have = self.store.skill(target)
             was = have.provenance
-            if was is not None and was.content_sha256 == prov.content_sha256:
-                text = f"{target} is already {library.describe(was)}; nothing changed"
+            same = was is not None and was.content_sha256 == prov.content_sha256
+            untouched = [v.version for v in have.versions] == [v.version for v in prov.lineage]
+            if same and untouched and have.current == prov.version:
+                text = f"{target} is already {library.describe(prov)}; nothing changed"
                 return self.reply([have.info()], message=text)
             if not req.replace:
                 origin = "taught or imported here"
                 if was is not None:
                     origin = f"fetched from {library.describe(was)}"
+                    if not (same and untouched):
+                        origin += ", changed here since"
                 raise SkillExistsError(
                     f"fetch {cell}/{req.skill}: cell {self.cell} has a skill {target!r} already "
                     f"(L{have.current}, {len(have.versions)} version(s), {origin}); fetch it "

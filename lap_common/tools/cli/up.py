@@ -33,6 +33,7 @@ from lap_common.tools.supervisor import (
     Child,
     OsUser,
     UserSetupError,
+    chown_tree,
     lap_command,
     port_open,
     prepare_service_users,
@@ -92,6 +93,12 @@ def register(sub: SubParsers) -> None:
         "--only", action="append", metavar="NAME", help="start only these services (repeatable)"
     )
     p.add_argument(
+        "--library",
+        action="store_true",
+        help="also run the skill library shared by every cell (lap/library; one per factory: "
+        "its releases in $LAP_DATA_DIR/library, or LAP_LIBRARY_DIR)",
+    )
+    p.add_argument(
         "--extra",
         action="append",
         default=[],
@@ -132,9 +139,17 @@ def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
             known = ", ".join(e[0] for e in entries) or "none"
             raise CommandError(f"--only: unknown service {sorted(unknown)[0]!r} (known: {known})")
         entries = [e for e in entries if e[0] in args.only]
-    return [
+    children = [
         Child(name, [sys.executable, "-m", module, *a], dict(env)) for name, module, a in entries
     ]
+    if getattr(args, "library", False):
+        children.append(Child(security.LIBRARY_ROLE, [sys.executable, "-m", LIBRARY_MODULE],
+                              dict(env)))  # fmt: skip
+    return children
+
+
+#: The library service (not in registry.SERVICES: one per factory, not one per cell).
+LIBRARY_MODULE = "services.library"
 
 
 def _own_credentials() -> dict[str, str]:
@@ -145,6 +160,8 @@ def _own_credentials() -> dict[str, str]:
 
 def _role(child: Child, secrets: security.Secrets) -> str:
     """A child's role: its name's (an unknown name, e.g. ``--extra``: the operator's)."""
+    if child.name == security.LIBRARY_ROLE:
+        return security.LIBRARY_ROLE
     return child.name if child.name in secrets.roles else security.OPERATOR
 
 
@@ -166,8 +183,12 @@ def _secure(
         os.environ.pop(var, None)
     for child in children:
         role = _role(child, secrets)
-        child.env["LAP_ZENOH_USER"] = secrets.user(role)
-        child.secret_file = secrets.password_file(role)
+        if role == security.LIBRARY_ROLE:  # no cell's: user "library"
+            child.env["LAP_ZENOH_USER"] = security.LIBRARY_ROLE
+            child.secret_file = security.password_file(secrets.directory, role)
+        else:
+            child.env["LAP_ZENOH_USER"] = secrets.user(role)
+            child.secret_file = secrets.password_file(role)
         if users is not None:
             child.user = users[role]
             if homes is not None:
@@ -306,6 +327,9 @@ def run(args: argparse.Namespace) -> int:
         "LAP_RECORDINGS_DIR": str(rec_root.resolve()),
         "LAP_DATA_DIR": str(data_dir.resolve()),
     }
+    library_dir = data_root / "library"
+    if args.library:  # the factory's, beside the cells' data
+        env["LAP_LIBRARY_DIR"] = str(library_dir.resolve())
     if args.secrets and not args.secure:
         raise CommandError("--secrets needs --secure")
     if args.same_user and not args.secure:
@@ -320,6 +344,8 @@ def run(args: argparse.Namespace) -> int:
         )
         try:
             secrets = security.init_secrets(secrets_dir, cell=cell)
+            if args.library:  # the library's user, "library" (in no cell)
+                security.init_secrets(secrets_dir, (security.LIBRARY_ROLE,))
         except security.SecretsError as exc:
             raise CommandError(f"credentials: {exc}") from None
         users: dict[str, OsUser] | None = None
@@ -327,6 +353,10 @@ def run(args: argparse.Namespace) -> int:
             roles = sorted({_role(c, secrets) for c in children})
             try:
                 users = prepare_service_users(roles, data_dir, rec_root / session)
+                if security.LIBRARY_ROLE in users:  # its releases are its own
+                    lib = users[security.LIBRARY_ROLE]
+                    library_dir.mkdir(parents=True, exist_ok=True)
+                    chown_tree(library_dir, lib.uid, lib.gid)
             except UserSetupError as exc:
                 raise CommandError(str(exc)) from None
         elif not args.same_user:
