@@ -53,6 +53,11 @@ def register(sub: SubParsers) -> None:
         metavar="PATH",
         help="where zenohd finds users.txt in its container (default: %(default)s)",
     )
+    init.add_argument(
+        "--library",
+        action="store_true",
+        help="also the skill library's user, 'library' (no cell's: one per factory)",
+    )
     init.add_argument("--json", action="store_true", help="print the files as one JSON object")
     init.set_defaults(handler=run_init)
 
@@ -77,6 +82,8 @@ def run_init(args: argparse.Namespace) -> int:
     cell = _cell(args)
     try:
         secrets = security.init_secrets(directory, rotate=args.rotate, cell=cell)
+        if args.library:
+            security.init_secrets(directory, (security.LIBRARY_ROLE,), rotate=args.rotate)
         cells = security.dictionary_cells(security.read_dictionary(secrets.dictionary))
         doc = zenohd_config(
             f"{args.container_dir.rstrip('/')}/{security.DICTIONARY_FILE}", cells=cells
