@@ -37,6 +37,15 @@ def examples() -> dict[type[BaseModel], BaseModel]:
     skill = m.SkillInfo(
         skill="eight", version=2, duration_s=20.0, created_s=1.7e9, versions=(version,)
     )
+    l1 = m.VersionInfo(version=1, created_s=1.7e9, demonstration="d0001", duration_s=20.0,
+                       cell="a", session="s1", software="0.1.0")  # fmt: skip
+    l2 = version.model_copy(update={"accepted": True, "accepted_s": 1.7e9 + 60, "cell": "a"})
+    provenance = m.SkillProvenance(
+        source_cell="a", skill="eight", version=2, session="s1", host="cell-a",
+        software="0.1.0", taught_s=1.7e9, corrected_s=(1.7e9,), accepted_s=1.7e9 + 60,
+        published_s=1.7e9 + 90, lineage=(l1, l2), demonstrations=2, archive_bytes=22,
+        content_sha256="0" * 64,
+    )  # fmt: skip
     joints = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
     out: list[BaseModel] = [
         m.RobotState(
@@ -114,6 +123,15 @@ def examples() -> dict[type[BaseModel], BaseModel]:
         m.DeleteSkillRequest(skill="eight"),
         m.ExportSkillRequest(skill="eight"),
         m.ImportSkillRequest(archive="UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA==", skill="eight2"),
+        m.PublishSkillRequest(skill="eight"),
+        m.FetchSkillRequest(skill="eight", source_cell="a", name="eight-a"),
+        m.LibraryPublishRequest(provenance=provenance, archive="UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA=="),
+        m.LibraryFetchRequest(release=1),
+        m.LibraryListRequest(source_cell="a"),
+        m.LibraryReply(
+            releases=(provenance.model_copy(update={"release": 1}),),
+            message="published a/eight release 1",
+        ),
         m.LearningEvent(
             skill=skill,
             kind="adapted",

@@ -213,7 +213,8 @@ def test_cell_keys() -> None:
     assert keys.in_cell(keys.STATUS_ALL, "*") == "lap/*/status/*"
     assert keys.split_cell("lap/a/status/x") == ("a", "status/x")
     assert keys.split_cell("robot/state") is None
-    assert all(s.full == f"lap/<cell>/{s.key}" for s in keys.KEYS)
+    assert all(s.full == f"lap/<cell>/{s.key}" for s in keys.KEYS if s.space == "cell")
+    assert all(s.full == f"lap/library/{s.key}" for s in keys.KEYS if s.space == "library")
 
 
 @pytest.mark.parametrize("doc", ["docs/backbone.md", "README.md"])

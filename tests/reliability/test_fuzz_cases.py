@@ -23,7 +23,7 @@ def _ids(t: fuzz.Target) -> str:
 def test_every_key_a_service_serves_or_consumes_has_a_target() -> None:
     assert fuzz.uncovered(TARGETS) == []
     served = {t.name for t in TARGETS if t.kind == "query"}
-    assert served == {s.key for s in keys.KEYS if s.kind == "query"}
+    assert served == {s.key for s in keys.KEYS if s.kind == "query" and s.space == "cell"}
     status = [t.key for t in TARGETS if t.name == "status/<service>"]
     assert status == [keys.status(s) for s in fuzz.SERVICE_NAMES]
     consumed = {t.name: t.consumers for t in TARGETS if t.kind == "pubsub"}

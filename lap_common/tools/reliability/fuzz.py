@@ -217,7 +217,12 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
 def uncovered(chosen: Sequence[Target]) -> list[str]:
     """Rows of :data:`lap_common.bus.keys.KEYS` (other than liveliness) no target covers."""
     covered = {t.name for t in chosen}
-    return [s.key for s in keys.KEYS if s.kind != "liveliness" and s.key not in covered]
+    return [
+        s.key
+        for s in keys.KEYS
+        # the library's keys (lap/library, outside the cells): tests/library attacks them
+        if s.kind != "liveliness" and s.space == "cell" and s.key not in covered
+    ]
 
 
 # ================================================================== cases
