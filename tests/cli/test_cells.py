@@ -251,8 +251,16 @@ def test_one_secrets_directory_holds_every_cell_s_users(tmp_path: Path) -> None:
     subjects = {s["id"] for s in acl["subjects"]}
     assert {"operator", "operator@a", "robot-sim@a"} <= subjects
     for rule in acl["rules"]:
-        cell = "a" if rule["id"].split("/")[0].endswith("@a") else "default"
-        assert all(k.startswith(f"lap/{cell}/") for k in rule["key_exprs"]), rule
+        user = rule["id"].split("/")[0]
+        if user == security.LIBRARY_ROLE:  # the skill library's service: no cell's
+            assert all(k.startswith("lap/library/") for k in rule["key_exprs"]), rule
+            continue
+        cell = "a" if user.endswith("@a") else "default"
+        for k in rule["key_exprs"]:
+            # its own cell's keys, or the library's (publishing under its own cell only)
+            assert k.startswith((f"lap/{cell}/", "lap/library/")), rule
+            if k.startswith("lap/library/publish/"):
+                assert k == f"lap/library/publish/{cell}/*", rule
 
 
 def test_lap_demo_cell_uses_that_cell_s_services_or_says_they_are_missing(

@@ -440,6 +440,19 @@ def test_policy_is_the_issue_s(cell: str) -> None:
     for role, c in caps.items():
         assert keys.alive(role) in c.tokens and keys.status(role) in c.serve
         assert c.observe == (keys.ALIVE_ALL,)
+    # the skill library: a cell's learning service publishes under its own cell only and
+    # fetches any cell's releases, its operator lists them, nobody else touches it
+    lib = {role: _library(security.capabilities(role, cell)) for role in ROLES}
+    assert lib == {
+        "learning": {f"lap/library/publish/{cell}/*", "lap/library/skills/*/*",
+                     "lap/library/index"},
+        OPERATOR: {"lap/library/index"},
+        **{r: set() for r in ("robot-sim", "speech", "executor")},
+    }  # fmt: skip
+    served = security.capabilities(security.LIBRARY_ROLE)
+    assert set(served.serve) == {"lap/library/publish/*/*", "lap/library/skills/*/*",
+                                 "lap/library/index", "lap/library/status/library"}  # fmt: skip
+    assert served.tokens == ("lap/library/alive/library",) and served.publish == ()
 
 
 def _relative(c: security.Capabilities, cell: str) -> security.Capabilities:
@@ -447,16 +460,25 @@ def _relative(c: security.Capabilities, cell: str) -> security.Capabilities:
     prefix = f"lap/{cell}/"
     out = {}
     for f in ("publish", "subscribe", "query", "serve", "serve_patterns", "tokens", "observe"):
-        exprs = getattr(c, f)
+        exprs = [e for e in getattr(c, f) if not e.startswith("lap/library/")]  # _library
         assert all(e.startswith(prefix) for e in exprs), (f, exprs)
         out[f] = tuple(e.removeprefix(prefix) for e in exprs)
     return security.Capabilities(c.role, **out, cell=cell)
 
 
+def _library(c: security.Capabilities) -> set[str]:
+    """What ``c`` may do in the skill library's space (queries only, for a cell's role)."""
+    fields = ("publish", "subscribe", "serve", "serve_patterns", "tokens", "observe")
+    assert not [e for f in fields for e in getattr(c, f) if e.startswith("lap/library/")]
+    return {e for e in c.query if e.startswith("lap/library/")}
+
+
 def test_the_acl_document_is_default_deny_and_accepted_by_zenoh(secrets: Secrets) -> None:
     acl = security.acl_config()
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert {s["id"]: s["usernames"] for s in acl["subjects"]} == {r: [r] for r in ROLES}
+    assert {s["id"]: s["usernames"] for s in acl["subjects"]} == {
+        r: [r] for r in (*ROLES, security.LIBRARY_ROLE)
+    }
     assert all(r["permission"] == "allow" for r in acl["rules"])
     cfg = router_config(
         ["tcp/127.0.0.1:17449"], env={}, secure=True, dictionary_file=secrets.dictionary
