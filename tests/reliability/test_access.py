@@ -127,7 +127,9 @@ def sessions(secure_router: SecureRouter) -> Iterator[dict[str, RoleSessions]]:
 
 
 def _grants(kind: str) -> list[security.Grant]:
-    return [g for g in security.GRANTS if g.spec.kind == kind]
+    """The grants of a cell's keys (the skill library's, in lap/library, are tested by
+    tests/cli/test_library_cells.py with sessions in that space)."""
+    return [g for g in security.GRANTS if g.spec.kind == kind and g.spec.space == "cell"]
 
 
 def _concrete(pattern: str, name: str = "t1") -> str:
