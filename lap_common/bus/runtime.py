@@ -500,7 +500,7 @@ class Service:
 
         worker = threading.Thread(
             target=self._query_worker,
-            args=(key, q, request, call, limit, allow_empty),
+            args=(key, q, request, call, limit, allow_empty, with_key),
             name=f"{self.name}:{key}",
             daemon=True,
         )
@@ -560,16 +560,17 @@ class Service:
         handler: Callable[[Req, str], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
+        with_key: bool = False,
     ) -> None:
         for query in _items(q):
-            deferred = self._answer(key, query, request, handler, limit, allow_empty)
+            deferred = self._answer(key, query, request, handler, limit, allow_empty, with_key)
             if deferred is None:
                 query.drop()  # the final reply
                 continue
             # the query stays open (the callback holds it) until its future is done
-            deferred.add_done_callback(functools.partial(self._finish, key, query))
+            deferred.add_done_callback(functools.partial(self._finish, key, query, with_key))
 
-    def _finish(self, key: str, query: zenoh.Query, fut: Future[BaseModel]) -> None:
+    def _finish(self, key: str, query: zenoh.Query, with_key: bool, fut: Future[BaseModel]) -> None:
         """Answer a deferred query (in whichever thread completed its future)."""
         try:
             if fut.cancelled():
@@ -577,7 +578,7 @@ class Service:
                 return
             exc = fut.exception()
             if exc is None:
-                self._send(key, query, fut.result())
+                self._send(key, query, fut.result(), with_key)
             else:
                 self._fail(key, query, exc)
         finally:
@@ -591,6 +592,7 @@ class Service:
         handler: Callable[[Req, str], BaseModel | Future[Any]],
         limit: int,
         allow_empty: bool,
+        with_key: bool = False,
     ) -> Future[BaseModel] | None:
         """Validate and handle one query; the future of a deferred reply, else None."""
         self.counters.inc(key, "received")
@@ -617,12 +619,20 @@ class Service:
             return None
         if isinstance(reply, Future):
             return reply
-        self._send(key, query, reply)
+        self._send(key, query, reply, with_key)
         return None
 
-    def _send(self, key: str, query: zenoh.Query, reply: BaseModel) -> None:
+    def _send(
+        self, key: str, query: zenoh.Query, reply: BaseModel, on_query_key: bool = False
+    ) -> None:
+        """Reply on the served key ``key``, or (``on_query_key``: a ``with_key`` queryable,
+        whose key has wildcards the query fills in) on the query's own key: the access
+        control matches a reply's key, and a querier granted ``lap/library/publish/a/*``
+        receives a reply on ``lap/library/publish/a/eight``, not on ``.../publish/*/*``
+        (measured: that reply was dropped). Counters stay per served key."""
+        where = str(query.key_expr) if on_query_key else key
         try:
-            query.reply(key, msgs.encode(reply), encoding=msgs.encoding_of(type(reply)))
+            query.reply(where, msgs.encode(reply), encoding=msgs.encoding_of(type(reply)))
         except zenoh.ZError as exc:
             log.warning("%s: could not reply on %s: %s", self.name, key, exc)
             return
