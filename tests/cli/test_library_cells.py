@@ -39,10 +39,18 @@ def _env() -> dict[str, str]:
             "LAP_SIM_FAST": "1"}  # fmt: skip
 
 
+def _credentials(up: Up, cell: str) -> dict[str, str]:
+    """The cell's operator's credentials, when its lap up is secure (else none)."""
+    secrets = up.data_dir.parents[1] / "secrets"
+    if not (secrets / "users.txt").exists():
+        return {}
+    return security.Secrets(secrets, cell=cell).client_env(security.OPERATOR)
+
+
 def _lap(up: Up, cell: str, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "lap_common.tools.cli", *args, "--connect", up.endpoint],
-        env={**_env(), "LAP_CELL": cell},
+        env={**_env(), "LAP_CELL": cell, **_credentials(up, cell)},
         capture_output=True,
         text=True,
         timeout=120,
@@ -51,7 +59,7 @@ def _lap(up: Up, cell: str, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 def _ask(up: Up, req: object) -> m.LearningReply:
-    with zenoh.open(client_config([up.endpoint], env={}, cell=up.cell)) as s:
+    with zenoh.open(client_config([up.endpoint], env=_credentials(up, up.cell), cell=up.cell)) as s:
         return request(s, keys.LEARNING_COMMAND, m.LearningCommand(req), m.LearningReply,
                        timeout=60)  # type: ignore[arg-type]  # fmt: skip
 
@@ -65,17 +73,27 @@ def _teach(up: Up) -> None:
     _ask(up, m.ActionRequest(command="accept", skill="eight"))
 
 
-def _cells(tmp: Path, b_services: list[str]) -> Iterator[tuple[Up, Up]]:
+def _cells(tmp: Path, b_services: list[str], secure: bool = False) -> Iterator[tuple[Up, Up]]:
+    """Cell a with the library, cell b; ``secure``: ``lap up --secure --same-user`` with
+    every cell's users (and the library's) created before the router starts."""
     port = free_port()
     data = tmp / "data"
+    extra: list[str] = []
+    creds: dict[str, dict[str, str]] = {"a": {}, "b": {}}
+    if secure:
+        extra = ["--secure", "--same-user"]
+        security.init_secrets(data / "secrets", (security.LIBRARY_ROLE,))
+        for cell in creds:
+            s = security.init_secrets(data / "secrets", cell=cell)
+            creds[cell] = s.client_env(security.OPERATOR)
     with ExitStack() as stack:
         a = stack.enter_context(lap_up_process(
             tmp / "a", port=port, env=_env(), services=["learning"], cell="a", data_root=data,
-            args=["--library", "--only", "learning"]))  # fmt: skip
+            args=["--library", "--only", "learning", *extra], client_env=creds["a"]))  # fmt: skip
         only = [x for name in b_services for x in ("--only", name)]
         b = stack.enter_context(lap_up_process(
             tmp / "b", port=port, env=_env(), services=b_services, cell="b", data_root=data,
-            args=only))  # fmt: skip
+            args=[*only, *extra], client_env=creds["b"]))  # fmt: skip
         yield a, b
 
 
@@ -159,6 +177,22 @@ def test_the_fetched_skill_is_produced_by_cell_b_s_executor(tmp_path: Path) -> N
         assert st.cycles_done == 1
         # cell a's robot never existed, and cell b's learning did not move it
     print(f"two cells, publish, fetch, produce: {time.monotonic() - t0:.1f} s")
+
+
+@pytest.mark.slow
+def test_publish_and_fetch_under_lap_up_secure(tmp_path: Path) -> None:
+    """The same with ``lap up --secure``: each service logs in as its role of its cell,
+    the library as ``library``; the operators use the CLI with their own credentials, and
+    the library's replies reach the learning services through the access control."""
+    t0 = time.monotonic()
+    for a, b in _cells(tmp_path, ["learning"], secure=True):
+        entry = _publish_and_fetch(a, b)
+        prov = entry["provenance"]
+        assert isinstance(prov, dict) and prov["source_cell"] == "a"
+        # b's copy goes back to the library under b's name only (its learning's grant)
+        again = _lap(b, "b", "skills", "publish", "eight")
+        assert again.returncode == 0 and "published b/eight release 1" in again.stdout
+    print(f"two secure cells, publish and fetch: {time.monotonic() - t0:.1f} s")
 
 
 def test_the_library_keys_are_per_role_and_per_cell_under_access_control(
