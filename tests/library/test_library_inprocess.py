@@ -271,3 +271,21 @@ def test_library_keys_and_the_reserved_cell_name() -> None:
     assert keys.spec_for("lap/library/skills/a/eight").full == "lap/library/skills/<source>/<skill>"  # type: ignore[union-attr]
     with pytest.raises(keys.CellError, match="skill library"):
         keys.check_cell("library")
+
+
+def test_without_a_library_publish_and_fetch_say_so_and_change_nothing(tmp_path: Path) -> None:
+    """The library not running (nobody serves lap/library/...): a clear error naming what
+    to start; the store is untouched."""
+    empty = FakeBus()
+    cell = _cell("a", tmp_path, empty)
+    try:
+        _teach_and_correct(cell)
+        for req in (m.PublishSkillRequest(skill="eight"), m.FetchSkillRequest(skill="nine")):
+            err = cell.refused(req)
+            assert "the library does not answer" in err.message and "lap up --library" in (
+                err.message
+            ), err.message
+        assert cell.store.names() == ["eight"] and cell.robot.calls == []
+    finally:
+        cell.bus.close()
+        empty.close()
