@@ -17,6 +17,7 @@ COMMANDS = (
     "adapt",
     "bench",
     "commands",
+    "compose",
     "demo",
     "example",
     "health",
