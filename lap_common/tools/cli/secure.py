@@ -114,10 +114,24 @@ def run_init(args: argparse.Namespace) -> int:
     owner = directory.stat()
     uid, gid = (owner.st_uid, owner.st_gid) if owner.st_uid != 0 else (10001, 10001)
     chown = f"chown -R {uid}:{gid} {directory.resolve()}; " if owner.st_uid == 0 else ""
+    # compose.yaml is the cell default; other cells run from the file of several cells
+    files = (
+        "-f compose.yaml -f compose.secure.yaml"
+        if cell == keys.DEFAULT_CELL
+        else "-f compose.cells.yaml -f compose.cells.secure.yaml"
+    )
     print(
         f"compose: {chown}LAP_SECRETS_DIR={directory.resolve()} LAP_UID={uid} LAP_GID={gid} "
-        "docker compose -f compose.yaml -f compose.secure.yaml up -d --wait"
+        f"docker compose {files} up -d --wait"
     )
+    others = [c for c in cells if c != keys.DEFAULT_CELL]
+    if cell != keys.DEFAULT_CELL and others != ["a", "b"]:
+        names = " ".join(others)
+        print(
+            f"         (those files hold the cells a and b; for this directory's, {names}: "
+            f"lap compose {names} --out compose.cells.yaml; lap compose {names} --secure "
+            "--out compose.cells.secure.yaml)"
+        )
     return 0
 
 
