@@ -8,11 +8,11 @@
 #   docker compose logs -f robot-sim
 #
 # Healthy means answering: each service's healthcheck is `lap health <name>` (its status
-# query, lap/status/<name>, through the router), and the router's is that this container's
-# zenohd holds the listening socket on 7447 (with host networking, another stack's router
-# started first on 7447 would otherwise serve ours: zenohd then cannot bind, and the stack
-# stops at the router instead of attaching to the stranger). Every service waits for a
-# healthy router, the demo for healthy services.
+# query, lap/<cell>/status/<name>, through the router: cell default here), and the router's
+# is that this container's zenohd holds the listening socket on 7447 (with host networking,
+# another stack's router started first on 7447 would otherwise serve ours: zenohd then
+# cannot bind, and the stack stops at the router instead of attaching to the stranger).
+# Every service waits for a healthy router, the demo for healthy services.
 #
 # One recording per lifetime of the stack: the one-shot `session` service writes a fresh
 # session id to /recordings/SESSION when the stack starts, before any service starts; each
@@ -22,6 +22,9 @@
 # `up` starts a new one. LAP_SESSION=ID docker compose up -d picks the id.
 # Live: LAP_RERUN_CONNECT=rerun+http://127.0.0.1:9876/proxy docker compose up -d streams
 # every service to the Rerun viewer on the host (start it first: `rerun --bind 127.0.0.1`).
+#
+# One cell, `default`. Several cells on one router: compose.cells.yaml (cells a and b),
+# which `lap compose a b` writes from this file (every service but the router once per cell).
 #
 # Host networking: every container talks to zenohd on tcp/127.0.0.1:7447 and nothing
 # listens beyond loopback (the router's configuration binds 127.0.0.1 only, and

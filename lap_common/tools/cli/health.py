@@ -1,10 +1,11 @@
 """``lap health``: exit 0 when the named services answer their status query (a healthcheck).
 
 compose.yaml's healthchecks run it in each container: a service is healthy when it answers
-``lap/status/<name>`` (through the router, with the container's credentials), not merely when
-its process runs. ``--listener PORT`` is the router's own check: healthy only when a process
-of this container holds the socket listening on PORT (with host networking, a router that
-another stack started first on the same port would otherwise answer for ours).
+``lap/<cell>/status/<name>`` (its cell: ``LAP_CELL``; through the router, with the
+container's credentials), not merely when its process runs. ``--listener PORT`` is the
+router's own check: healthy only when a process of this container holds the socket
+listening on PORT (with host networking, a router that another stack started first on the
+same port would otherwise answer for ours).
 """
 
 from __future__ import annotations
@@ -24,10 +25,11 @@ def register(sub: SubParsers) -> None:
         "health",
         help="exit 0 when the named services answer their status query (healthchecks)",
         description=(
-            "Asks each NAME's lap/status/<NAME> through the router (LAP_ZENOH_CONNECT or "
-            "--connect) and exits 0 when every one answered within --timeout, 1 naming those "
-            "that did not. --listener PORT: also require that a process of this container "
-            "(PID namespace) listens on PORT: the router container's check."
+            "Asks each NAME's lap/<cell>/status/<NAME> (the cell: LAP_CELL) through the router "
+            "(LAP_ZENOH_CONNECT or --connect) and exits 0 when every one answered within "
+            "--timeout, 1 naming those that did not. --listener PORT: also require that a "
+            "process of this container (PID namespace) listens on PORT: the router "
+            "container's check."
         ),
     )
     p.add_argument("names", nargs="*", metavar="NAME", help="services that must answer")
