@@ -219,7 +219,8 @@ def test_the_stack_is_healthy_and_the_demo_uses_it(down: None, tmp_path: Path) -
                "--out", "/recordings/demo", timeout=600)  # fmt: skip
     assert demo.returncode == 0, demo.stderr[-3000:]
     assert "(running)" in demo.stderr and "started" not in demo.stderr.split("(running)")[0][-80:]
-    assert f"recordings: rerun /recordings/{sid}/*.rrd (session {sid})" in demo.stdout
+    rec = f"/recordings/{sid}"
+    assert f"recordings: rerun {rec}/lap.rbl {rec}/*.rrd (session {sid})" in demo.stdout
     assert _session_file() == sid  # `run` re-ran the session service: the id was kept
     files = _dc("run", "--rm", "--no-deps", "--entrypoint", "ls", "session",
                 f"/recordings/{sid}").stdout.split()  # fmt: skip
