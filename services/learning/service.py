@@ -12,6 +12,7 @@ its traceback and answers ``internal``.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -26,6 +27,9 @@ from services.learning.store import SkillStore
 from services.learning.workflow import Workflow
 
 log = logging.getLogger("lap.learning")
+
+#: The robot driver whose liveliness the learning service watches.
+ROBOT = "robot-sim"
 
 
 class Learning:
@@ -47,6 +51,10 @@ class Learning:
         svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
         svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state, queue_size=8192)
         svc.subscribe(keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self.on_result)
+        # A robot that goes away (crashed, or its host cut off) never sends the result of
+        # the run it had: robot-sim stops a motion whose owner it loses, and its
+        # "stopped" cannot reach us. Without this the service would wait in `running`.
+        svc.watch_alive(keys.alive(ROBOT), self._on_robot_alive)
 
     @property
     def state(self) -> m.LearningState:
@@ -93,6 +101,16 @@ class Learning:
     def on_result(self, res: m.ExecutionResult, _key: str) -> None:
         with self.flow.lock:
             self.flow.finished(res)
+
+    def _on_robot_alive(self, _name: str, alive: bool) -> None:  # zenoh thread: never block
+        if not alive:  # the lock may be held by a step waiting on the robot: not here
+            threading.Thread(target=self.robot_lost, name="robot-lost", daemon=True).start()
+
+    def robot_lost(self) -> None:
+        """robot-sim's token went: end a recording or run in progress (nothing of it is
+        stored; what was acknowledged before, an L(n+1) included, stays)."""
+        with self.flow.lock:
+            self.flow.robot_lost(f"{ROBOT} went away (crashed or lost its connection)")
 
     # ================================================================ dispatch
 

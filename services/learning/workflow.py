@@ -412,6 +412,20 @@ class Workflow:
         self.event("state", skill=name, command="produce",
                    message=f"producing {name}: run {reply.run_id} {reply.state}")  # fmt: skip
 
+    def robot_lost(self, reason: str) -> None:
+        """Under the lock: the robot is gone (its token vanished). A recording or run in
+        progress cannot finish (its result will not come: the robot stopped it, or died),
+        so it ends here, nothing of it stored, and the state is idle; a lost robot that
+        comes back starts nothing by itself. Idle: nothing to do."""
+        previous = self.state
+        if previous == "idle":
+            return
+        self.state, self.run, self._record = "idle", None, None
+        what = "recording" if previous == "recording" else "run"
+        msg = f"{reason} while {previous}: the {what} is dropped, nothing of it stored"
+        log.warning("%s", msg)
+        self.event("state", message=msg)
+
     def end(self, reason: str, previous: m.LearningState) -> m.LearningReply:
         """Under the lock, after the robot was told to stop: end whatever was in progress
         (``previous``: the state when the halt came; nothing is stored) and go idle."""

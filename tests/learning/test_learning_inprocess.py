@@ -508,3 +508,34 @@ def test_assemble_d2_carries_the_robots_clock_and_orientation() -> None:
     half = d2.t < 0.02 * 59
     assert np.allclose(np.diff(d2.ref_t[half]), 0.01, atol=1e-9)  # half speed: 10 ms per 20 ms
     assert np.allclose(d2.orientation[-1], ref.orientation[-1])
+
+
+def test_the_robot_going_away_ends_a_run_or_recording_and_keeps_what_was_stored(
+    rig: Rig,
+) -> None:
+    """robot-sim's token vanishing (a crash, its host cut off) ends what was in progress:
+    its result cannot come. Idle again, nothing of the run stored, L1 kept; the robot
+    coming back starts nothing."""
+    rig.ask(_request("learn"))
+    for setup in ([m.RecordCommand()], [m.RunRequest()],
+                  [m.RunRequest(), m.ActionRequest(command="impedance")]):  # fmt: skip
+        for req in setup:
+            rig.ask(req)
+            if rig.robot.motion is not None:
+                rig.robot.advance(0.2)
+        state = rig.learning.state
+        assert state != "idle"
+        rig.bus.set_alive("robot-sim", False)
+        said = f"robot-sim went away (crashed or lost its connection) while {state}"
+        deadline = time.monotonic() + 30.0
+        while not any(e.message and said in e.message for e in rig.events):
+            assert time.monotonic() < deadline, [e.message for e in rig.events]
+            time.sleep(0.01)
+        assert rig.learning.state == "idle"
+        calls = len(rig.robot.calls)
+        rig.bus.set_alive("robot-sim", True)
+        rig.bus.settle(timeout=120)
+        assert len(rig.robot.calls) == calls  # nothing sent to the robot by itself
+        rig.robot.motion, rig.robot.recording = None, False  # the robot stopped it
+    assert [v.version for v in rig.disk()["eight"].versions] == [1]
+    assert rig.ask(m.ActionRequest(command="abort")).state == "idle"
