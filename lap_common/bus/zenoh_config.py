@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -50,17 +51,57 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
+#: The link protocols an endpoint may name (what zenoh 1.10.2's Python wheel carries), and
+#: those whose address is ``HOST:PORT``.
+PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
+HOST_PORT_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws")
+
+
+def check_endpoint(ep: str, what: str) -> str:
+    """``ep`` if it is an endpoint like ``tcp/HOST:PORT``, else :class:`ConfigError` naming
+    ``what`` (``--peer``, ``LAP_ZENOH_CONNECT``), the endpoint and what is wrong with it.
+
+    Zenoh itself takes ``tcp/host`` (no port) into a configuration and only fails when it
+    connects, in the background, with a log line; a router told to peer with it would run
+    alone. Checked here so the mistake is named when the command starts.
+    """
+    text = ep.strip()
+    proto, slash, rest = text.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    why = None
+    if not slash or not proto:
+        why = "no protocol"
+    elif proto not in PROTOCOLS:
+        why = f"unknown protocol {proto!r} (one of {', '.join(PROTOCOLS)})"
+    elif not address:
+        why = "no address"
+    elif proto in HOST_PORT_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+        if not colon or not host:
+            why = "no port" if not colon else "no host"
+        elif not port.isdigit() or not 0 < int(port) < 65536:
+            why = f"port {port!r} is not a TCP/UDP port (1-65535)"
+        elif any(c.isspace() or c in "/," for c in host):
+            why = f"host {host!r} is not a host name or address"
+    if why is not None:
+        raise ConfigError(f"{what}: {ep!r} is not an endpoint like tcp/HOST:PORT ({why})")
+    return text
+
+
+def check_endpoints(eps: Sequence[str], what: str) -> list[str]:
+    """:func:`check_endpoint` on each of ``eps``."""
+    return [check_endpoint(ep, what) for ep in eps]
+
+
 def connect_endpoints(env: Mapping[str, str] | None = None) -> list[str]:
-    """Endpoints from ``LAP_ZENOH_CONNECT`` (comma-separated), default ``tcp/127.0.0.1:7447``."""
+    """Endpoints from ``LAP_ZENOH_CONNECT`` (comma-separated), default ``tcp/127.0.0.1:7447``;
+    a malformed one is a :class:`ConfigError` naming it."""
     env = os.environ if env is None else env
     raw = env.get("LAP_ZENOH_CONNECT", "").strip()
     if not raw:
         return [DEFAULT_ENDPOINT]
-    eps = [e.strip() for e in raw.split(",") if e.strip()]
-    for e in eps:
-        if "/" not in e:
-            raise ConfigError(f"LAP_ZENOH_CONNECT: {e!r} is not an endpoint like tcp/HOST:PORT")
-    return eps
+    return check_endpoints([e for e in raw.split(",") if e.strip()], "LAP_ZENOH_CONNECT")
 
 
 def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
@@ -105,6 +146,20 @@ LEASE_MS = 3000
 #: within about a second of listening again.
 RETRY_INIT_MS = 200
 RETRY_MAX_MS = 1000
+
+
+def _peering(cfg: zenoh.Config) -> None:
+    """A router's connections to its peers: never give up (a host that is down or cut off
+    now is tried again until it answers), retried as fast as the clients' (200 ms doubling
+    to 1 s), so a restored link carries traffic again about a second after it is back."""
+    _insert(cfg, "connect/timeout_ms", -1)
+    _insert(cfg, "connect/exit_on_failure", False)
+    _insert(
+        cfg,
+        "connect/retry",
+        {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS,
+         "period_increase_factor": 2},
+    )  # fmt: skip
 
 
 def _tuning(cfg: zenoh.Config) -> None:
@@ -187,7 +242,8 @@ def client_config(
     else:
         cfg = zenoh.Config()
         _insert(cfg, "mode", mode)
-        _insert(cfg, "connect/endpoints", list(connect or connect_endpoints(env)))
+        eps = check_endpoints(connect, "--connect") if connect else connect_endpoints(env)
+        _insert(cfg, "connect/endpoints", eps)
         # Fail fast when the router is not there, instead of retrying for ever.
         _insert(cfg, "connect/timeout_ms", 3000)
         _insert(cfg, "connect/exit_on_failure", True)
@@ -207,8 +263,15 @@ def router_config(
     secure: bool = False,
     dictionary_file: str | Path | None = None,
     cell: str | None = None,
+    peers: Sequence[str] = (),
 ) -> zenoh.Config:
     """The embedded router's configuration: the repository's file, listening on ``listen``.
+
+    ``peers``: the routers on other hosts this one connects to (``tcp/HOST:PORT``, explicit:
+    there is no scouting). The connection is made in the background and retried for as
+    long as the router runs, also after the link was lost (:func:`_peering`); either router
+    may name the other, or both may. Routers so joined route every key between their
+    clients: services on any host (docs/backbone.md#several-hosts).
 
     The router routes every cell; ``cell`` (default ``LAP_CELL``, else ``default``) is only
     the namespace of its own session, where it holds ``alive/router`` and answers
@@ -225,8 +288,10 @@ def router_config(
     cfg = _from_file(file or ROUTER_CONFIG_FILE)
     _insert(cfg, "mode", "router")
     if listen is not None:
-        _insert(cfg, "listen/endpoints", list(listen))
-    _insert(cfg, "connect/endpoints", [])
+        _insert(cfg, "listen/endpoints", check_endpoints(listen, "--listen"))
+    _insert(cfg, "connect/endpoints", check_endpoints(peers, "--peer"))
+    if peers:
+        _peering(cfg)
     if secure:
         _secure(cfg, dictionary_path(dictionary_file, env))
     _cell(cfg, cell, env)

@@ -22,7 +22,9 @@ def register(sub: SubParsers) -> None:
         help="run the Zenoh router (router mode) until Ctrl-C",
         description=(
             "An embedded Zenoh router using config/zenoh-router.json5 (the file zenohd uses "
-            "in compose). Multicast scouting is off. It routes every cell; its own session is "
+            "in compose). Multicast scouting is off. --peer: routers on other hosts to join "
+            "(explicit endpoints; services on any host then reach each other). It routes "
+            "every cell; its own session is "
             "in --cell's: it holds the liveliness token lap/<cell>/alive/router and answers "
             "lap/<cell>/status/router. --secure: sessions must "
             "authenticate with a user/password of the dictionary file and LAP's access "
@@ -35,6 +37,14 @@ def register(sub: SubParsers) -> None:
         action="append",
         metavar="ENDPOINT",
         help=f"endpoint to listen on (repeatable; default from the config, {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--peer",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another host's router to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; "
+        "retried until it answers and after the link is lost; no scouting)",
     )
     p.add_argument("--config", metavar="FILE", help="router config file (json5)")
     add_cell_argument(p, "the cell of the router's own token and status")
@@ -92,7 +102,11 @@ def run(args: argparse.Namespace) -> int:
         if args.dictionary and not args.secure:
             raise CommandError("--dictionary needs --secure")
         cfg = router_config(
-            args.listen, file=args.config, secure=args.secure, dictionary_file=args.dictionary
+            args.listen,
+            file=args.config,
+            secure=args.secure,
+            dictionary_file=args.dictionary,
+            peers=args.peer,
         )
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
@@ -109,9 +123,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         service.open()
         log.info(
-            "router %s listening on %s%s",
+            "router %s listening on %s%s%s",
             service.session.zid(),
             listen,
+            f", peering with {args.peer}" if args.peer else "",
             " (secure: user/password + access control)" if args.secure else "",
         )
         service.run()
