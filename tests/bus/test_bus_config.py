@@ -27,6 +27,46 @@ def test_connect_from_the_environment() -> None:
         zc.client_config(env={"LAP_ZENOH_CONNECT": "localhost"})
 
 
+@pytest.mark.parametrize(
+    ("endpoint", "why"),
+    [
+        ("localhost", "no protocol"),
+        ("tcp/10.0.0.2", "no port"),
+        ("tcp/:7447", "no host"),
+        ("tcp/10.0.0.2:0", "port '0' is not"),
+        ("tcp/10.0.0.2:7447x", "port '7447x' is not"),
+        ("tpc/10.0.0.2:7447", "unknown protocol 'tpc'"),
+        ("tcp/", "no address"),
+    ],
+)
+def test_a_bad_endpoint_is_named_with_what_is_wrong(endpoint: str, why: str) -> None:
+    with pytest.raises(zc.ConfigError, match=f"--peer: '{endpoint}' .*{why}"):
+        zc.router_config(env={}, peers=[endpoint])
+    with pytest.raises(zc.ConfigError, match=f"LAP_ZENOH_CONNECT: '{endpoint}' .*{why}"):
+        zc.client_config(env={"LAP_ZENOH_CONNECT": endpoint})
+
+
+def test_good_endpoints_pass_unchanged() -> None:
+    good = ["tcp/10.0.0.2:7447", "tcp/[fe80::1]:7447", "tcp/host-b.local:7447#iface=eth0",
+            "tls/localhost:7447", "unixsock-stream//tmp/z.sock"]  # fmt: skip
+    assert zc.check_endpoints(good, "x") == good
+
+
+def test_a_router_peers_with_explicit_endpoints_and_keeps_retrying() -> None:
+    """Several hosts (issue 16): a router connects to the others' routers it is told of,
+    never scouts for them, and never gives up on one (a cut link comes back)."""
+    cfg = zc.router_config(["tcp/10.77.0.2:7447"], env={}, peers=["tcp/10.77.0.1:7447"])
+    assert zc.get_json(cfg, "connect/endpoints") == ["tcp/10.77.0.1:7447"]
+    assert zc.get_json(cfg, "connect/timeout_ms") == -1
+    assert zc.get_json(cfg, "connect/exit_on_failure") is False
+    retry = zc.get_json(cfg, "connect/retry")
+    assert isinstance(retry, dict) and retry["period_max_ms"] == zc.RETRY_MAX_MS
+    assert zc.get_json(cfg, "scouting/multicast/enabled") is False
+    assert zc.get_json(cfg, "scouting/gossip/enabled") is False
+    alone = zc.router_config(env={})
+    assert zc.get_json(alone, "connect/endpoints") == []
+
+
 def test_a_config_file_cannot_turn_multicast_on(tmp_path: Path) -> None:
     f = tmp_path / "z.json5"
     f.write_text(

@@ -19,6 +19,8 @@ from lap_common.bus.zenoh_config import (
     CREDENTIAL_VARS,
     DEFAULT_PORT,
     ConfigError,
+    check_endpoint,
+    check_endpoints,
     client_config,
     connect_endpoints,
     endpoint,
@@ -69,6 +71,32 @@ def register(sub: SubParsers) -> None:
     add_cell_argument(p, "the robot cell these services form")
     p.add_argument(
         "--no-router", action="store_true", help="use a router that already runs (e.g. zenohd)"
+    )
+    hosts = p.add_argument_group(
+        "several hosts", "a router per host, joined with explicit endpoints (no scouting)"
+    )
+    hosts.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="the router lap up starts also listens here, e.g. tcp/10.0.0.1:7447 (this host's "
+        "address, for the other hosts' routers; repeatable)",
+    )
+    hosts.add_argument(
+        "--peer",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="the router lap up starts connects to another host's router, e.g. "
+        "tcp/10.0.0.2:7447 (repeatable; retried until it answers and after the link is lost)",
+    )
+    hosts.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="start no router: the services connect to the router at ENDPOINT, e.g. "
+        "tcp/10.0.0.1:7447 (on a host without a router of its own; as --no-router with "
+        "LAP_ZENOH_CONNECT=ENDPOINT)",
     )
     p.add_argument("--session", help="session id (default: LAP_SESSION or a new one)")
     live = p.add_mutually_exclusive_group()
@@ -232,6 +260,29 @@ def _port(args: argparse.Namespace) -> int:
     return port
 
 
+def _router_args(args: argparse.Namespace) -> list[str]:
+    """``lap router`` arguments for ``--listen`` and ``--peer`` (each endpoint checked, a bad
+    one named); refused beside ``--connect`` or ``--no-router`` (no router of ours)."""
+    try:
+        if args.connect:
+            check_endpoint(args.connect, "--connect")
+        listen = check_endpoints(args.listen, "--listen")
+        peers = check_endpoints(args.peer, "--peer")
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
+    if args.connect and (args.port is not None or listen or peers):
+        raise CommandError(
+            "--connect starts no router: it cannot go with --port, --listen or --peer"
+        )
+    if args.no_router and (listen or peers):
+        raise CommandError(
+            "--listen/--peer configure the router lap up starts: not with --no-router"
+        )
+    return [a for ep in listen for a in ("--listen", ep)] + [
+        a for ep in peers for a in ("--peer", ep)
+    ]
+
+
 def _router_answers(port: int, cell: str, client_env: dict[str, str]) -> bool:
     """Whether a Zenoh router answers on 127.0.0.1:``port`` for ``cell`` (a session opens
     with ``client_env``'s credentials): join it. False when nothing listens; a listener
@@ -265,8 +316,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
     cell = use_cell(args)
-    # --no-router with LAP_ZENOH_CONNECT (and no --port): the services use that router
-    # as given, wherever it is (zenohd in compose, another host)
+    router_args = _router_args(args)
+    # --connect, or --no-router with LAP_ZENOH_CONNECT (and no --port): the services use
+    # that router as given, wherever it is (zenohd in compose, another host)
+    if args.connect:
+        os.environ["LAP_ZENOH_CONNECT"] = args.connect
+        args.no_router = True
     given = os.environ.get("LAP_ZENOH_CONNECT") if args.no_router and args.port is None else None
     if given:
         try:
@@ -350,8 +405,14 @@ def run(args: argparse.Namespace) -> int:
     router: Child | None = None
     probe_env = secrets.client_env(security.OPERATOR) if secrets is not None else _own_credentials()
     joined = not args.no_router and _router_answers(port, cell, probe_env)
+    if joined and router_args:
+        raise CommandError(
+            f"--listen/--peer configure the router lap up starts, but one already answers on "
+            f"127.0.0.1:{port}: give them to that router (`lap router --listen ... --peer "
+            "...`), or stop it"
+        )
     if not args.no_router and not joined:
-        argv = lap_command("router", "--listen", endpoint(port))
+        argv = lap_command("router", "--listen", endpoint(port), *router_args)
         if secrets is not None:
             argv += ["--secure", "--dictionary", str(secrets.dictionary.resolve())]
         router = Child("router", argv, env)
@@ -385,11 +446,11 @@ def run(args: argparse.Namespace) -> int:
         while not stop.wait(0.2):
             now = time.monotonic()
             if router is not None:
-                if router.proc is None and port_open(args.port):
+                if router.proc is None and port_open(port):
                     # Our router is down and someone else took its port: restarting ours
                     # would fail, and the services would reconnect to the stranger.
                     raise CommandError(
-                        f"127.0.0.1:{args.port} was taken by another process while the "
+                        f"127.0.0.1:{port} was taken by another process while the "
                         "router was down: stopping the stack (the services would attach to "
                         "it)"
                     )
