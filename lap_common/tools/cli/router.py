@@ -8,6 +8,7 @@ import resource
 
 import zenoh
 
+from lap_common.bus.messages import is_name
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import DEFAULT_ENDPOINT, ConfigError, get_json, router_config
 from lap_common.tools.cli.common import CommandError, SubParsers, add_cell_argument, use_cell
@@ -45,6 +46,13 @@ def register(sub: SubParsers) -> None:
         metavar="ENDPOINT",
         help="another host's router to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; "
         "retried until it answers and after the link is lost; no scouting)",
+    )
+    p.add_argument(
+        "--name",
+        default="router",
+        help="the name of its token and status, lap/<cell>/alive/NAME (default router; with "
+        "a router per host give each its own, e.g. router-a, or `lap status` sees their "
+        "replies conflict)",
     )
     p.add_argument("--config", metavar="FILE", help="router config file (json5)")
     add_cell_argument(p, "the cell of the router's own token and status")
@@ -101,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.dictionary and not args.secure:
             raise CommandError("--dictionary needs --secure")
+        if not is_name(args.name):
+            raise CommandError(
+                f"--name {args.name!r}: not a name (letters, digits, _ . -, at most 64)"
+            )
         cfg = router_config(
             args.listen,
             file=args.config,
@@ -119,11 +131,12 @@ def run(args: argparse.Namespace) -> int:
         )
     pending = get_json(cfg, "transport/unicast/accept_pending")
     raise_open_files(int(pending) if isinstance(pending, int) else 0)
-    service = Service("router", config=cfg)
+    service = Service(args.name, config=cfg)
     try:
         service.open()
         log.info(
-            "router %s listening on %s%s%s",
+            "%s %s listening on %s%s%s",
+            args.name,
             service.session.zid(),
             listen,
             f", peering with {args.peer}" if args.peer else "",

@@ -92,6 +92,12 @@ def register(sub: SubParsers) -> None:
         "tcp/10.0.0.2:7447 (repeatable; retried until it answers and after the link is lost)",
     )
     hosts.add_argument(
+        "--router-name",
+        metavar="NAME",
+        help="the started router's name (lap/<cell>/alive/NAME; default router): give each "
+        "host's router its own, e.g. router-a",
+    )
+    hosts.add_argument(
         "--connect",
         metavar="ENDPOINT",
         help="start no router: the services connect to the router at ENDPOINT, e.g. "
@@ -261,8 +267,9 @@ def _port(args: argparse.Namespace) -> int:
 
 
 def _router_args(args: argparse.Namespace) -> list[str]:
-    """``lap router`` arguments for ``--listen`` and ``--peer`` (each endpoint checked, a bad
-    one named); refused beside ``--connect`` or ``--no-router`` (no router of ours)."""
+    """``lap router`` arguments for ``--listen``, ``--peer`` and ``--router-name`` (each
+    endpoint checked, a bad one named); refused beside ``--connect`` or ``--no-router``
+    (no router of ours)."""
     try:
         if args.connect:
             check_endpoint(args.connect, "--connect")
@@ -270,17 +277,19 @@ def _router_args(args: argparse.Namespace) -> list[str]:
         peers = check_endpoints(args.peer, "--peer")
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
-    if args.connect and (args.port is not None or listen or peers):
+    named = ["--name", args.router_name] if args.router_name else []
+    if args.connect and (args.port is not None or listen or peers or named):
         raise CommandError(
-            "--connect starts no router: it cannot go with --port, --listen or --peer"
+            "--connect starts no router: it cannot go with --port, --listen, --peer or "
+            "--router-name"
         )
-    if args.no_router and (listen or peers):
+    if args.no_router and (listen or peers or named):
         raise CommandError(
-            "--listen/--peer configure the router lap up starts: not with --no-router"
+            "--listen, --peer and --router-name configure the router lap up starts: not "
+            "with --no-router"
         )
-    return [a for ep in listen for a in ("--listen", ep)] + [
-        a for ep in peers for a in ("--peer", ep)
-    ]
+    listening = [a for ep in listen for a in ("--listen", ep)]
+    return listening + [a for ep in peers for a in ("--peer", ep)] + named
 
 
 def _router_answers(port: int, cell: str, client_env: dict[str, str]) -> bool:
@@ -407,9 +416,9 @@ def run(args: argparse.Namespace) -> int:
     joined = not args.no_router and _router_answers(port, cell, probe_env)
     if joined and router_args:
         raise CommandError(
-            f"--listen/--peer configure the router lap up starts, but one already answers on "
-            f"127.0.0.1:{port}: give them to that router (`lap router --listen ... --peer "
-            "...`), or stop it"
+            "--listen, --peer and --router-name configure the router lap up starts, but one "
+            f"already answers on 127.0.0.1:{port}: give them to that router (`lap router "
+            "--listen ... --peer ...`), or stop it"
         )
     if not args.no_router and not joined:
         argv = lap_command("router", "--listen", endpoint(port), *router_args)
