@@ -6,7 +6,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 python="${PYTHON:-python3}"
 # Debian packages: espeak-ng and sox (speech test audio), libportaudio2 (the microphone),
-# mesa-vulkan-drivers (below).
+# mesa-vulkan-drivers and iproute2 (below).
 # Installed only when missing; that needs root (CI runs this as root on a fresh machine).
 need=()
 command -v espeak-ng > /dev/null 2>&1 || need+=(espeak-ng)
@@ -16,6 +16,8 @@ compgen -G "/usr/lib/*/libportaudio.so.2*" > /dev/null \
 # mesa-vulkan-drivers: Mesa's lavapipe, a Vulkan driver on the CPU, for `lap look` (a
 # headless Rerun viewer: screenshots of the recordings, checked for blank views)
 compgen -G "/usr/share/vulkan/icd.d/lvp_icd*.json" > /dev/null || need+=(mesa-vulkan-drivers)
+# iproute2: `ip netns` and veth pairs, the test hosts of the multi-host test (tests/hosts)
+[ -x /usr/sbin/ip ] || [ -x /sbin/ip ] || command -v ip > /dev/null 2>&1 || need+=(iproute2)
 if [ "${#need[@]}" -gt 0 ]; then
     if [ "$(id -u)" -ne 0 ] || ! command -v apt-get > /dev/null 2>&1; then
         echo "setup: missing Debian packages: ${need[*]}; install them as root:" \

@@ -320,12 +320,12 @@ def _router_answers(port: int, cell: str, client_env: dict[str, str]) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lap_common.bus import recording  # rerun is a heavy import: only for this command
-
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
     cell = use_cell(args)
-    router_args = _router_args(args)
+    router_args = _router_args(args)  # a bad endpoint is named before the slow import
+    from lap_common.bus import recording  # rerun is a heavy import: only for this command
+
     # --connect, or --no-router with LAP_ZENOH_CONNECT (and no --port): the services use
     # that router as given, wherever it is (zenohd in compose, another host)
     if args.connect:
