@@ -46,6 +46,9 @@ def unavailable() -> str | None:
                    check=False)  # fmt: skip
         if veth.returncode != 0:
             return f"cannot create a veth pair: {veth.stderr.strip()}"
+        run = _ip("netns", "exec", probe, "true", check=False)  # it mounts /sys: containers
+        if run.returncode != 0:
+            return f"cannot run a process in a network namespace: {run.stderr.strip()}"
     finally:
         _ip("netns", "delete", probe, check=False)
     return None
