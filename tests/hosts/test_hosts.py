@@ -125,6 +125,8 @@ def test_lap_up_names_a_bad_peering_before_starting_anything(
         (["up", "--no-router", "--peer", "tcp/10.77.0.2:7447"], "not with --no-router"),
         (["router", "--peer", "tcp/h:0"], "port '0' is not a TCP/UDP port"),
         (["router", "--name", "a/b"], "--name 'a/b': not a name"),
+        (["up", "--secure", "--peer", "tcp/10.77.0.2:7447"], "--secure with --peer"),
+        (["router", "--secure", "--peer", "tcp/10.77.0.2:7447"], "--secure with --peer"),
     ):  # fmt: skip
         assert main(argv) == 1, argv
         assert said in capsys.readouterr().err, argv

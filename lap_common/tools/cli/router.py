@@ -12,6 +12,7 @@ from lap_common.bus.messages import is_name
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import DEFAULT_ENDPOINT, ConfigError, get_json, router_config
 from lap_common.tools.cli.common import CommandError, SubParsers, add_cell_argument, use_cell
+from lap_common.tools.cli.up import SECURE_PEERING
 from lap_common.tools.supervisor import busy_endpoints
 
 log = logging.getLogger(__name__)
@@ -109,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.dictionary and not args.secure:
             raise CommandError("--dictionary needs --secure")
+        if args.secure and args.peer:
+            raise CommandError(SECURE_PEERING)
         if not is_name(args.name):
             raise CommandError(
                 f"--name {args.name!r}: not a name (letters, digits, _ . -, at most 64)"

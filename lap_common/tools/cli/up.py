@@ -266,6 +266,14 @@ def _port(args: argparse.Namespace) -> int:
     return port
 
 
+#: Why a secure router does not peer (yet).
+SECURE_PEERING = (
+    "--secure with --peer is not supported yet: the routers would have to log in to each "
+    "other and the access control cover the links between them; peer without --secure on a "
+    "network you trust (docs/backbone.md#several-hosts)"
+)
+
+
 def _router_args(args: argparse.Namespace) -> list[str]:
     """``lap router`` arguments for ``--listen``, ``--peer`` and ``--router-name`` (each
     endpoint checked, a bad one named); refused beside ``--connect`` or ``--no-router``
@@ -288,6 +296,8 @@ def _router_args(args: argparse.Namespace) -> list[str]:
             "--listen, --peer and --router-name configure the router lap up starts: not "
             "with --no-router"
         )
+    if args.secure and peers:
+        raise CommandError(SECURE_PEERING)
     listening = [a for ep in listen for a in ("--listen", ep)]
     return listening + [a for ep in peers for a in ("--peer", ep)] + named
 
