@@ -8,9 +8,11 @@ import resource
 
 import zenoh
 
+from lap_common.bus.messages import is_name
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import DEFAULT_ENDPOINT, ConfigError, get_json, router_config
 from lap_common.tools.cli.common import CommandError, SubParsers, add_cell_argument, use_cell
+from lap_common.tools.cli.up import SECURE_PEERING
 from lap_common.tools.supervisor import busy_endpoints
 
 log = logging.getLogger(__name__)
@@ -22,7 +24,9 @@ def register(sub: SubParsers) -> None:
         help="run the Zenoh router (router mode) until Ctrl-C",
         description=(
             "An embedded Zenoh router using config/zenoh-router.json5 (the file zenohd uses "
-            "in compose). Multicast scouting is off. It routes every cell; its own session is "
+            "in compose). Multicast scouting is off. --peer: routers on other hosts to join "
+            "(explicit endpoints; services on any host then reach each other). It routes "
+            "every cell; its own session is "
             "in --cell's: it holds the liveliness token lap/<cell>/alive/router and answers "
             "lap/<cell>/status/router. --secure: sessions must "
             "authenticate with a user/password of the dictionary file and LAP's access "
@@ -35,6 +39,21 @@ def register(sub: SubParsers) -> None:
         action="append",
         metavar="ENDPOINT",
         help=f"endpoint to listen on (repeatable; default from the config, {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--peer",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another host's router to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; "
+        "retried until it answers and after the link is lost; no scouting)",
+    )
+    p.add_argument(
+        "--name",
+        default="router",
+        help="the name of its token and status, lap/<cell>/alive/NAME (default router; with "
+        "a router per host give each its own, e.g. router-a, or `lap status` sees their "
+        "replies conflict)",
     )
     p.add_argument("--config", metavar="FILE", help="router config file (json5)")
     add_cell_argument(p, "the cell of the router's own token and status")
@@ -91,8 +110,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.dictionary and not args.secure:
             raise CommandError("--dictionary needs --secure")
+        if args.secure and args.peer:
+            raise CommandError(SECURE_PEERING)
+        if not is_name(args.name):
+            raise CommandError(
+                f"--name {args.name!r}: not a name (letters, digits, _ . -, at most 64)"
+            )
         cfg = router_config(
-            args.listen, file=args.config, secure=args.secure, dictionary_file=args.dictionary
+            args.listen,
+            file=args.config,
+            secure=args.secure,
+            dictionary_file=args.dictionary,
+            peers=args.peer,
         )
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
@@ -105,13 +134,15 @@ def run(args: argparse.Namespace) -> int:
         )
     pending = get_json(cfg, "transport/unicast/accept_pending")
     raise_open_files(int(pending) if isinstance(pending, int) else 0)
-    service = Service("router", config=cfg)
+    service = Service(args.name, config=cfg)
     try:
         service.open()
         log.info(
-            "router %s listening on %s%s",
+            "%s %s listening on %s%s%s",
+            args.name,
             service.session.zid(),
             listen,
+            f", peering with {args.peer}" if args.peer else "",
             " (secure: user/password + access control)" if args.secure else "",
         )
         service.run()
