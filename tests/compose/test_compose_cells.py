@@ -23,7 +23,7 @@ from typing import Any
 import pytest
 import yaml
 
-from lap_common.bus import security
+from lap_common.bus import keys, security
 from lap_common.bus.registry import SERVICES
 from lap_common.tools import compose_cells as cc
 from lap_common.tools.cli import main
@@ -185,7 +185,13 @@ def test_lap_secure_init_per_cell_writes_what_the_override_mounts(
         if not cell:
             continue
         for rid in policy["rules"]:
-            assert all(k.startswith(f"lap/{cell}/") for k in rules[rid]["key_exprs"]), rid
+            for k in rules[rid]["key_exprs"]:
+                # its own cell's keys; in the shared library, publishing only as its cell
+                library = f"{keys.LIBRARY_NAMESPACE}/"
+                if k.startswith(library + "publish/"):
+                    assert k == f"{library}publish/{cell}/*", (rid, k)
+                else:
+                    assert k.startswith((f"lap/{cell}/", library)), (rid, k)
 
 
 def test_lap_compose_refuses_bad_cells(
