@@ -581,6 +581,9 @@ class VoiceCommand(enum.StrEnum):
     UNDO = "undo"  # drop the adaptation
     PRODUCE = "produce"  # run the skill in production
     HALT = "halt"  # emergency stop
+    STATUS = "status"  # which skill is active, its version, the state: spoken back
+    RESET = "reset"  # start over: the active skill's current version back to its L1
+    NEW_SKILL = "new-skill"  # teach a new skill (the next free name): records a demonstration
 
 
 class SpeechCommand(Message):
@@ -609,17 +612,24 @@ class SpeechCommand(Message):
 
 
 class Feedback(Message):
-    """What the operator hears back about a command: a tone, ready to play (the speech
-    service makes it: services/speech/feedback.py)."""
+    """What the operator hears back about a command: a tone, and for answers a tone can
+    not carry (which skill, its version, the state) a few spoken words, ready to play (the
+    speech service makes it: services/speech/feedback.py)."""
 
     kind: Literal["taken", "refused", "halt"] = Field(
         description="the command was taken, refused, or a halt was taken"
     )
     command: str = Field(max_length=64, description="the command it answers")
     text: str = Field(max_length=4096, description="what happened, in words (the event's)")
+    spoken: str = Field(
+        default="",
+        max_length=500,
+        description="the words spoken after the tone, in the pack's language (empty: a tone "
+        "only); pcm holds both",
+    )
     stamp_s: Stamp = Field(description="UNIX time of the event, s")
     sample_rate_hz: int = Field(gt=0, le=192_000)
-    pcm: Int16Array = Field(description="the tone, mono int16")
+    pcm: Int16Array = Field(description="the tone (and the spoken words), mono int16")
 
 
 class Splice(enum.StrEnum):
@@ -688,9 +698,12 @@ class RunRequest(Message):
 
 class ActionRequest(Message):
     """A workflow step, the same as the voice command of that name (``redo`` and ``abort``
-    are queries only)."""
+    are queries only). ``reset``: the skill's current version back to the L1 it descends
+    from; ``status``: the active skill, its version and the state (published as a
+    ``status`` event too, which the speech service speaks)."""
 
-    command: Literal["stop-record", "impedance", "position", "accept", "undo", "redo", "abort"]
+    command: Literal["stop-record", "impedance", "position", "accept", "undo", "redo", "reset",
+                     "status", "abort"]  # fmt: skip
     skill: Name | None = Field(default=None, description="default: the active skill")
 
 
@@ -879,9 +892,15 @@ class LearningEvent(Message):
         "deleted",
         "imported",
         "state",
+        "reset",
+        "status",
         "rejected",
     ]
     state: LearningState = "idle"
+    active: Name | None = Field(
+        default=None,
+        description="the skill commands act on now (while recording: the one being taught)",
+    )
     version: VersionInfo | None = None
     message: str = Field(default="", description="what happened; for rejected: why")
     command: str | None = Field(default=None, description="the command (voice or query)")

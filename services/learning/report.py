@@ -66,9 +66,11 @@ class Reporter:
         version: m.VersionInfo | None = None,
         message: str = "",
         command: str | None = None,
+        active: str | None = None,
     ) -> None:
         ev = m.LearningEvent(skill=skill, kind=kind, state=state, version=version,
-                             message=message, command=command, stamp_s=time.time())  # fmt: skip
+                             message=message, command=command, active=active,
+                             stamp_s=time.time())  # fmt: skip
         try:
             self._events.put(ev)
         except zenoh.ZError as exc:

@@ -74,12 +74,15 @@ class Learning:
                 self.dispatch(m.RecordCommand())
             elif v == m.VoiceCommand.RUN:
                 self.dispatch(m.RunRequest())
+            elif v == m.VoiceCommand.NEW_SKILL:
+                with self.flow.lock:
+                    self.flow.new_skill()
             else:
                 self.dispatch(m.ActionRequest(command=v.value))
         except (DomainError, logic.LearningError) as exc:
             log.warning("voice command %s rejected: %s", v.value, exc)
             self.flow.report.event("rejected", self.flow.state, message=str(exc),
-                                   command=v.value)  # fmt: skip
+                                   command=v.value, active=self.flow.focus)  # fmt: skip
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
         why = logic.implausible_state(st)
@@ -130,6 +133,8 @@ class Learning:
                     return f.impedance()
                 case m.ActionRequest(command="position"):
                     return f.position()
+                case m.ActionRequest(command="status"):
+                    return f.status()
                 case m.ActionRequest():
                     return f.action(req.command, req.skill)
         raise TypeError(f"no step for {type(req).__name__}")  # the schema admits no other

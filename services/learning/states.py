@@ -32,7 +32,11 @@ class Row:
 
 TABLE: tuple[Row, ...] = (
     Row("record", "query, voice", ("idle",),
-        "robot in free-drive, robot records", "recording"),
+        "robot in free-drive, robot records (the active skill again: its next L1, the "
+        "history kept)", "recording"),
+    Row("new-skill", "voice", ("idle",),
+        "`record` of a new skill, the next free name (`skill`, `skill-2`, …), spoken back",
+        "recording"),
     Row("stop-record", "query, voice", ("recording",),
         "recording = D1 → L1 learned, stored, published (`learned`)", "idle"),
     Row("learn", "query (D1 in it)", ("idle",), "D1 → L1 without the robot"),
@@ -48,10 +52,15 @@ TABLE: tuple[Row, ...] = (
     Row("accept", "query, voice", ("idle", "finishing"), "marks the current version accepted"),
     Row("undo", "query, voice", ("idle", "finishing"), "current = its parent"),
     Row("redo", "query", ("idle", "finishing"), "current = the version undone last"),
+    Row("reset", "query, voice", ("idle", "finishing"),
+        "start over: current = the L1 it descends from (redo returns)"),
     Row("adapt", "query (D2 in it)", ("idle",), "L(n) + D2 → L(n+1) without the robot"),
     Row("produce", "voice", ("idle",), "`ProductionCommand(run)` of the active skill"),
     Row("abort", "query; voice `halt`", ANY,
         "robot stop; recording or run dropped, nothing stored", "idle"),
+    Row("status", "query, voice", ANY,
+        "the active skill, its version, the state and what is possible now (`status` "
+        "event; spoken back)"),
     Row("get, list, export", "query", ANY, "read the store"),
     Row("configure, delete, import", "query", ANY,
         "change the store (refused for the skill being run)"),
@@ -71,6 +80,11 @@ class WrongStateError(DomainError):
 def possible(state: LearningState) -> list[str]:
     """The commands possible in ``state`` (queries and voice; not the robot's result)."""
     return [c for c, r in ROWS.items() if state in r.states and r.via != "robot"]
+
+
+def voice_possible(state: LearningState) -> list[str]:
+    """The voice commands possible in ``state``."""
+    return [c for c in possible(state) if "voice" in ROWS[c].via and c != "abort"]
 
 
 def check(state: LearningState, command: str) -> Row:

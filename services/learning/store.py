@@ -712,6 +712,33 @@ class SkillStore:
             new = dataclasses.replace(skill, redo=(*skill.redo, cur.version), current=cur.parent)
             return self._commit(new).version()
 
+    def reset(self, name: str) -> VersionInfo:
+        """Start over: current = the learned L1 the current version descends from (the
+        versions after it stay; redo returns to the one current before)."""
+        with self._lock:
+            skill = self.skill(name)
+            self._writable(name)
+            cur = root = skill.version()
+            while root.parent is not None:
+                root = skill.version(root.parent)
+            if root.version == cur.version:
+                raise NothingToDoError(
+                    f"skill {name!r}: nothing to reset (L{cur.version} is learned)"
+                )
+            new = dataclasses.replace(skill, redo=(*skill.redo, cur.version), current=root.version)
+            return self._commit(new).version()
+
+    def free_name(self, base: str) -> str:
+        """``base``, else ``base-2``, ``base-3``, …: the first name no skill (nor a
+        quarantined folder) has."""
+        with self._lock:
+            n = 1
+            while True:
+                name = base if n == 1 else f"{base}-{n}"
+                if not self.has(name) and not (self.root / name).exists():
+                    return name
+                n += 1
+
     def redo(self, name: str) -> VersionInfo:
         with self._lock:
             skill = self.skill(name)

@@ -94,9 +94,15 @@ class Workflow:
     def reply(self, skills: list[m.SkillInfo] | None = None, **kw: Any) -> m.LearningReply:
         return m.LearningReply(skills=tuple(skills or ()), state=self.state, **kw)
 
+    @property
+    def focus(self) -> str | None:
+        """The skill commands act on now: while recording the one being taught, else the
+        active one."""
+        return self._record[0] if self._record is not None else self.active
+
     def event(self, kind: Any, *, skill: str | None = None, **kw: Any) -> None:
         info = self.store.skill(skill).info() if skill and self.store.has(skill) else None
-        self.report.event(kind, self.state, skill=info, **kw)
+        self.report.event(kind, self.state, skill=info, active=self.focus, **kw)
 
     def skill_name(self, name: str | None) -> str:
         """The named skill, or the active one; it must exist."""
@@ -188,8 +194,10 @@ class Workflow:
                           trajectory=m.TrajectoryMsg.from_trajectory(learned.trajectory),
                           message=f"L{version.version} from {version.demonstration}")  # fmt: skip
 
-    def record(self, name: str | None, n_kernels: int | None) -> m.LearningReply:
-        self._check("record")
+    def record(self, name: str | None, n_kernels: int | None,
+               command: str = "record") -> m.LearningReply:  # fmt: skip
+        """Teach ``name`` (default: the active skill again, its next L1; or ``skill``)."""
+        self._check(command)
         name = name or self.active or DEFAULT_SKILL
         self.store.writable(name)  # a bad or quarantined name: refused before the robot moves
         self.robot.mode(m.RobotMode.FREE_DRIVE)
@@ -200,8 +208,32 @@ class Workflow:
             raise
         self.state = "recording"
         self._record = (name, n_kernels)
-        self.event("state", message=f"recording a demonstration of {name}", command="record")
+        self.event("state", message=f"recording a demonstration of {name}", command=command)
         return self.reply(message=f"recording {name}: guide the robot, then stop-record")
+
+    def new_skill(self) -> m.LearningReply:
+        """Teach a new skill: the next free name (``skill``, ``skill-2``, ...), recorded."""
+        self._check("new-skill")
+        return self.record(self.store.free_name(DEFAULT_SKILL), None, command="new-skill")
+
+    def status(self) -> m.LearningReply:
+        """Where the operator is: the skill commands act on, its current version, the
+        state and what is possible now (a ``status`` event, which the speech service
+        speaks)."""
+        self._check("status")
+        name = self.focus
+        skill = self.store.skill(name) if name is not None and self.store.has(name) else None
+        if name is None:
+            where = "no skill yet"
+        elif skill is None:
+            where = f"{name} (not learned yet)"
+        else:
+            v = skill.version()
+            where = (f"{name}: L{v.version}{' (accepted)' if v.accepted else ''}, "
+                     f"{len(skill.versions)} version(s)")  # fmt: skip
+        msg = f"{where}; {self.state}; say now: {', '.join(states.voice_possible(self.state))}"
+        self.event("status", skill=name, message=msg, command="status")
+        return self.reply([skill.info()] if skill is not None else None, message=msg)
 
     def stop_record(self) -> m.LearningReply:
         self._check("stop-record")
@@ -375,7 +407,7 @@ class Workflow:
         self.event("state", skill=run.skill, message=msg)
 
     def action(self, command: str, name: str | None) -> m.LearningReply:
-        """accept / undo / redo of the named or active skill."""
+        """accept / undo / redo / reset of the named or active skill."""
         self._check(command)
         name = self.skill_name(name)
         if command == "accept":
@@ -384,6 +416,9 @@ class Workflow:
         elif command == "undo":
             v = self.store.undo(name)
             kind = "undone"
+        elif command == "reset":
+            v = self.store.reset(name)
+            kind = "reset"
         else:
             v = self.store.redo(name)
             kind = "redone"

@@ -15,11 +15,11 @@ import re
 import unicodedata
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Self
+from typing import Annotated, Self, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from lap_common.bus.messages import VoiceCommand, describe_error
+from lap_common.bus.messages import LearningState, VoiceCommand, describe_error
 
 PACKS_DIR = Path(__file__).resolve().parent / "packs"
 
@@ -34,6 +34,35 @@ class PackError(ValueError):
 def normalise(text: str) -> str:
     """NFC, lower case, single spaces: how phrases are compared with what Vosk returns."""
     return " ".join(unicodedata.normalize("NFC", text).lower().split())
+
+
+class FeedbackWords(BaseModel):
+    """The words the speech service speaks back (services/speech/feedback.py), as
+    ``str.format`` templates: ``{skill}``, ``{version}`` (the current version's number),
+    ``{state}`` (the state's word from ``states``). None of them may hold a command phrase."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    voice: str = Field(min_length=1, max_length=40, description="espeak-ng voice, e.g. ko")
+    status: str = Field(max_length=200, description="{skill} {version} {state}")
+    teaching: str = Field(max_length=200, description="a skill not learned yet: {skill} {state}")
+    no_skill: str = Field(max_length=200, description="no skill at all: {state}")
+    reset: str = Field(max_length=200, description="{skill} {version} {state}")
+    refused: str = Field(max_length=200, description="{state}")
+    states: dict[str, Phrase] = Field(description="the word of each learning state")
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        missing = [s for s in get_args(LearningState) if s not in self.states]
+        if missing:
+            raise ValueError(f"feedback.states: missing {', '.join(missing)}")
+        for field in ("status", "teaching", "no_skill", "reset", "refused"):
+            try:
+                getattr(self, field).format(skill="s", version=1, state="x")
+            except (KeyError, IndexError, ValueError) as exc:
+                raise ValueError(f"feedback.{field}: a bad template ({exc!r}); use "
+                                 "{skill}, {version}, {state}") from None  # fmt: skip
+        return self
 
 
 class LanguagePack(BaseModel):
@@ -70,6 +99,9 @@ class LanguagePack(BaseModel):
     min_confidence: float = Field(
         default=0.5, ge=0.0, le=1.0, description="lowest per-word confidence of a command"
     )
+    feedback: FeedbackWords | None = Field(
+        default=None, description="the spoken answers (none: tones only)"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Self:
@@ -104,6 +136,16 @@ class LanguagePack(BaseModel):
                 raise ValueError(f"garbage word {g!r} is a word of a command phrase")
         if len(set(self.garbage)) != len(self.garbage):
             raise ValueError("garbage words are listed more than once")
+        if self.feedback is not None:  # what the speaker says must never be a command
+            fb = self.feedback
+            texts = [fb.status, fb.teaching, fb.no_skill, fb.reset, fb.refused,
+                     *fb.states.values()]  # fmt: skip
+            for text in texts:
+                said = normalise(text.replace(",", " ").replace(".", " "))
+                for phrase, owner in seen.items():
+                    if f" {phrase} " in f" {said} ":
+                        raise ValueError(f"feedback {text!r} holds the phrase {phrase!r} of "
+                                         f"{owner}")  # fmt: skip
         return self
 
     @cached_property

@@ -124,7 +124,8 @@ def _request(command: str) -> Any:
         "run": m.RunRequest(skill="eight"),
         "adapt": m.AdaptRequest(skill="eight", correction=m.TrajectoryMsg.from_trajectory(d2)),
         **{c: m.ActionRequest(command=c, skill="eight")  # type: ignore[arg-type]
-           for c in ("stop-record", "impedance", "position", "accept", "undo", "redo")},
+           for c in ("stop-record", "impedance", "position", "accept", "undo", "redo",
+                     "reset")},
     }[command]  # fmt: skip
 
 
@@ -150,7 +151,7 @@ def _refusals_change_nothing(rig: Rig, state: str) -> int:
 
 
 _COMMANDS = ("record", "learn", "run", "adapt", "stop-record", "impedance", "position",
-             "accept", "undo", "redo")  # fmt: skip
+             "accept", "undo", "redo", "reset")  # fmt: skip
 
 
 def test_the_state_table_end_to_end(rig: Rig) -> None:
@@ -212,7 +213,7 @@ def test_the_state_table_end_to_end(rig: Rig) -> None:
     assert rig.ask(m.ActionRequest(command="undo")).skills[0].version == 2
     err = rig.refused(m.ActionRequest(command="undo"))
     assert "nothing to undo" in err.message and err.field == "command"
-    assert refused == 3 + 9 + 9 + 9 + 7  # every refusal of the table was tried
+    assert refused == 3 + 10 + 10 + 10 + 7  # every refusal of the table was tried
 
 
 def test_voice_commands_follow_the_same_table(rig: Rig) -> None:
@@ -242,6 +243,67 @@ def test_voice_commands_follow_the_same_table(rig: Rig) -> None:
     rig.say(V.PRODUCE)  # allowed now; nobody serves the executor's key
     assert rig.events[-1].kind == "rejected"
     assert rig.events[-1].message == "produce: the executor does not answer"
+
+
+def test_status_new_skill_and_reset_by_voice(rig: Rig) -> None:
+    """Never touching a keyboard: which skill and where (status, in every state), a new
+    skill (the next free name), starting over (reset to L1; redo returns), each refused
+    in the wrong state with the reason."""
+    rig.say(V.STATUS)  # nothing taught yet
+    ev = rig.events[-1]
+    assert (ev.kind, ev.command, ev.active, ev.state) == ("status", "status", None, "idle")
+    assert ev.message.startswith("no skill yet; idle; say now: record, new-skill, run")
+    rig.say(V.NEW_SKILL)  # → recording the first free name
+    ev = rig.events[-1]
+    assert (ev.kind, ev.command, ev.active, ev.state) == ("state", "new-skill", "skill",
+                                                          "recording")  # fmt: skip
+    assert rig.robot.mode == m.RobotMode.FREE_DRIVE and rig.robot.recording
+    rig.say(V.STATUS)  # while recording: the skill being taught, not learned yet
+    ev = rig.events[-1]
+    assert ev.kind == "status" and ev.active == "skill" and ev.skill is None
+    assert ev.message == "skill (not learned yet); recording; say now: stop-record, status, halt"
+    rig.say(V.NEW_SKILL)  # refused while recording, and said why
+    ev = rig.events[-1]
+    assert ev.kind == "rejected" and ev.command == "new-skill" and ev.active == "skill"
+    assert ev.message.startswith("new-skill: not possible while recording (only when idle)")
+    rig.robot.taught = _demo()
+    rig.say(V.STOP_RECORD)
+    assert rig.disk()["skill"].version == 1
+    # L2, L3 adapted offline; reset → L1; redo → L3 again
+    d2, _ = eight_correction(SPEC)
+    for _ in range(2):
+        rig.ask(m.AdaptRequest(skill="skill", correction=m.TrajectoryMsg.from_trajectory(d2)))
+    assert rig.disk()["skill"].version == 3
+    rig.say(V.STATUS)
+    ev = rig.events[-1]
+    assert ev.active == "skill" and ev.skill is not None and ev.skill.version == 3
+    assert ev.message.startswith("skill: L3, 3 version(s); idle; say now: record, ")
+    rig.say(V.RESET)
+    ev = rig.events[-1]
+    assert (ev.kind, ev.command) == ("reset", "reset") and ev.version is not None
+    assert ev.version.version == 1 and rig.disk()["skill"].version == 1
+    assert [v.version for v in rig.disk()["skill"].versions] == [1, 2, 3]  # history kept
+    rig.say(V.RESET)  # at L1: nothing to reset
+    assert rig.events[-1].kind == "rejected" and "nothing to reset" in rig.events[-1].message
+    assert rig.ask(m.ActionRequest(command="redo")).skills[0].version == 3
+    # a second new skill: the next free name; the first stays as it was
+    rig.say(V.NEW_SKILL)
+    assert rig.events[-1].active == "skill-2"
+    rig.say(V.STOP_RECORD)
+    assert set(rig.disk()) == {"skill", "skill-2"} and rig.disk()["skill"].version == 3
+    rig.say(V.RUN)  # the new skill is the active one
+    assert rig.robot.commands(keys.ROBOT_EXECUTE)[-1].execution_id.startswith(  # type: ignore[union-attr]
+        "adapt-skill-2-v1-"
+    )
+    rig.say(V.RESET)  # refused while running
+    assert rig.events[-1].message.startswith("reset: not possible while running")
+    rig.say(V.STATUS)  # possible in every state
+    assert rig.events[-1].kind == "status" and rig.events[-1].state == "running"
+    assert rig.events[-1].message.endswith("say now: impedance, status, halt")
+    # status by query too: the same answer
+    reply = rig.ask(m.ActionRequest(command="status"))
+    assert reply.state == "running"
+    assert reply.message == "skill-2: L1, 1 version(s); running; say now: impedance, status, halt"
 
 
 def test_the_robot_refuses_busy_while_another_owner_moves(rig: Rig) -> None:
