@@ -1,4 +1,5 @@
-"""What the operator hears back: a short tone for every voice command taken or refused.
+"""What the operator hears back: a short tone for every voice command taken or refused,
+and a few spoken words where a tone cannot carry the answer.
 
 A person with both hands on an arm cannot look at a screen. The learning service says, in
 its events on ``lap/learning/event``, what became of each command: an event that names a
@@ -15,9 +16,24 @@ Taken: two rising tones (660, 880 Hz). Refused: two falling, lower tones (440, 3
 longer. A halt taken: three short high tones.
 
 ``feedback/`` is not under ``lap/audio/*``: the recogniser listens there.
+
+**Spoken answers.** Which skill is active, its version and the state cannot be told by a
+tone: for ``status``, ``new-skill`` (the new skill's name) and ``reset`` (the version now
+current), and for every refusal (the state it was refused in), the tone is followed by a
+few words from the pack's ``feedback`` templates, synthesised by espeak-ng in the pack's
+voice (:func:`spoken_text`, :func:`speak`). Two defences keep a speaker beside the
+microphone from making a command: the words are chosen to hold no command phrase (the
+tests run every answer through the recogniser), and the recogniser ignores every command
+but ``halt`` heard while an answer plays (``SpeechEngine.quiet``).
 """
 
 from __future__ import annotations
+
+import io
+import shutil
+import subprocess
+import wave
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,3 +85,69 @@ def kind_of(event_kind: str, command: str | None) -> str | None:
     if command in ("halt", "abort"):
         return "halt"
     return "taken"
+
+
+#: Silence between the tone and the spoken words, s.
+SPEECH_GAP_S = 0.08
+#: The commands whose answer is spoken (besides every refusal).
+SPOKEN_COMMANDS = ("status", "new-skill", "reset")
+
+
+class SpeakError(RuntimeError):
+    """espeak-ng is missing or failed (the feedback goes out as a tone only)."""
+
+
+def _name(skill: str) -> str:
+    """A skill name as words: ``skill-2`` → ``skill 2``."""
+    return " ".join(skill.replace("-", " ").replace("_", " ").replace(".", " ").split())
+
+
+def spoken_text(ev: Any, words: Any) -> str:
+    """The words that answer the learning event ``ev`` (a ``LearningEvent``) in the pack's
+    language (``words``: the pack's ``FeedbackWords``), or "" (a tone says it all)."""
+    if words is None or ev.command is None:
+        return ""
+    state = words.states.get(ev.state, ev.state)
+    if ev.kind == "rejected":
+        return str(words.refused.format(state=state))
+    if ev.command not in SPOKEN_COMMANDS:
+        return ""
+    skill = ev.active or (ev.skill.skill if ev.skill is not None else None)
+    if skill is None:
+        return str(words.no_skill.format(state=state))
+    if ev.skill is None or ev.skill.skill != skill:  # being taught: no version yet
+        return str(words.teaching.format(skill=_name(skill), state=state))
+    template = words.reset if ev.command == "reset" else words.status
+    return str(template.format(skill=_name(skill), version=ev.skill.version, state=state))
+
+
+def speak(text: str, voice: str, rate_hz: int = TONE_RATE_HZ, speed_wpm: int = 160
+          ) -> NDArray[np.int16]:  # fmt: skip
+    """``text`` spoken by espeak-ng in ``voice`` (e.g. ``ko``, ``en-us``), mono int16 at
+    ``rate_hz``; :class:`SpeakError` if espeak-ng is missing or fails."""
+    from scipy.signal import resample_poly
+
+    exe = shutil.which("espeak-ng")
+    if exe is None:
+        raise SpeakError("espeak-ng is not installed (apt-get install espeak-ng)")
+    proc = subprocess.run([exe, "-v", voice, "-s", str(speed_wpm), "--stdout", text],
+                          capture_output=True, check=False, timeout=20)  # fmt: skip
+    if proc.returncode != 0 or not proc.stdout:
+        raise SpeakError(f"espeak-ng -v {voice} failed on {text!r}: "
+                         f"{proc.stderr.decode(errors='replace').strip()}")  # fmt: skip
+    with wave.open(io.BytesIO(proc.stdout), "rb") as w:
+        rate = w.getframerate()
+        pcm = np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")
+    if rate != rate_hz:
+        g = int(np.gcd(rate, rate_hz))
+        pcm = resample_poly(pcm.astype(np.float64), rate_hz // g, rate // g)
+    return np.clip(np.round(pcm), -32768, 32767).astype(np.int16)
+
+
+def answer(kind: str, speech: NDArray[np.int16] | None, rate_hz: int = TONE_RATE_HZ
+           ) -> NDArray[np.int16]:  # fmt: skip
+    """The tone of ``kind``, then (if given) the spoken words after a short gap."""
+    t = tone(kind, rate_hz)
+    if speech is None or not len(speech):
+        return t
+    return np.concatenate([t, np.zeros(int(SPEECH_GAP_S * rate_hz), np.int16), speech])

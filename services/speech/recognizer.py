@@ -319,6 +319,7 @@ class CommandStream:
         self._max_utterance = round(s.max_utterance_s * sample_rate_hz)
         self._segment_start = 0  # the sample the decoder started at (its last FinalResult)
         self.samples = 0  # fed to Vosk so far
+        self.received = 0  # given to feed() so far (the stream's time base, as samples)
         self._speech = 0  # voiced samples in the current utterance
         self._speech_start = 0
         self._last_voiced = 0
@@ -338,6 +339,7 @@ class CommandStream:
         """Mono int16 samples at the stream's rate → the commands completed by them."""
         if pcm.dtype != np.int16 or pcm.ndim != 1:
             raise ValueError(f"expected mono int16 samples, got {pcm.dtype} {pcm.shape}")
+        self.received += len(pcm)
         x = np.concatenate([self._pending, pcm]) if len(self._pending) else pcm
         out: list[Detection] = []
         i = 0

@@ -20,7 +20,8 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ from lap_common.bus.messages import (
     Int16Array,
     LearningEvent,
     SpeechCommand,
+    VoiceCommand,
 )
 from lap_common.bus.runtime import Service, TypedPublisher, configure_logging
 from services.speech.audio import AudioError, Pcm, check_channels, check_rate, read_wav
@@ -52,6 +54,12 @@ FORGET_S = 60.0
 #: service under its 600 MB goal in a flood (docs/speech.md); a cell has one or two
 #: microphones. It was 32.
 MAX_SOURCES = 8
+#: A spoken answer may start playing this long after it was published and the sound of
+#: the speaker reach the microphone this late (network, sound buffers), s.
+QUIET_MARGIN_S = 0.5
+#: A chunk's own time stamp is trusted for the quiet windows when it is this close to the
+#: service's clock, s (else the time it arrived: a source whose clock is off).
+STAMP_TRUST_S = 2.0
 
 
 @dataclass
@@ -59,6 +67,8 @@ class _Source:
     stream: CommandStream
     last_seq: int
     last_rx: float
+    #: stream-time spans (s) of audio that came while a spoken answer played
+    quiet: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=64))
 
 
 class SpeechEngine:
@@ -78,6 +88,19 @@ class SpeechEngine:
         self._counters = counters
         self._lock = threading.Lock()
         self._sources: dict[str, _Source] = {}
+        #: UNIX times (start, end) while a spoken answer plays (:meth:`quiet`)
+        self._quiet: deque[tuple[float, float]] = deque(maxlen=16)
+
+    def quiet(self, seconds: float, start_s: float | None = None) -> None:
+        """A spoken answer plays now for ``seconds``: every command but ``halt`` heard in
+        audio that arrives meanwhile (plus :data:`QUIET_MARGIN_S`) is ignored, so that a
+        speaker beside the microphone cannot make one. ``halt`` never is (a safety stop)."""
+        t0 = time.time() if start_s is None else start_s
+        with self._lock:
+            self._quiet.append((t0, t0 + seconds + QUIET_MARGIN_S))
+
+    def _in_quiet(self, t_end: float, duration: float) -> bool:
+        return any(a < t_end and t_end - duration < b for a, b in self._quiet)
 
     # -------------------------------------------------------------- input
 
@@ -88,10 +111,21 @@ class SpeechEngine:
             raise AudioError(f"chunk names source {msg.source!r} but came on {key}")
         check_channels(msg.channels, key)
         check_rate(msg.sample_rate_hz, key)
-        self.feed(source, msg.pcm.array, msg.sample_rate_hz, msg.seq)
+        self.feed(source, msg.pcm.array, msg.sample_rate_hz, msg.seq, msg.stamp_s)
 
-    def feed(self, source: str, pcm: Pcm, rate: int, seq: int | None = None) -> list[Detection]:
+    def feed(
+        self,
+        source: str,
+        pcm: Pcm,
+        rate: int,
+        seq: int | None = None,
+        stamp_s: float | None = None,
+    ) -> list[Detection]:
+        """Samples of ``source``; ``stamp_s``: UNIX time they were sent (default: now)."""
         now = time.monotonic()
+        wall = time.time()
+        if stamp_s is None or abs(stamp_s - wall) > STAMP_TRUST_S:
+            stamp_s = wall
         with self._lock:
             src = self._sources.get(source)
             dets: list[Detection] = []
@@ -123,19 +157,19 @@ class SpeechEngine:
                     self._counters.inc(keys.audio(source), "lost", seq - src.last_seq - 1)
                 src.last_seq = seq
             src.last_rx = now
+            t0 = src.stream.received / rate
+            if self._quiet and self._in_quiet(stamp_s, len(pcm) / rate):
+                src.quiet.append((t0, t0 + len(pcm) / rate))
             dets += src.stream.feed(np.asarray(pcm, dtype=np.int16))
-            for det in dets:
-                self._emit(det, source)
-        return dets
+            return self._deliver(dets, source, src)
 
     def finish(self, source: str) -> list[Detection]:
         """The source ended (end of a WAV file): decode what is left."""
         with self._lock:
             src = self._sources.pop(source, None)
-            dets = src.stream.flush() if src is not None else []
-            for det in dets:
-                self._emit(det, source)
-        return dets
+            if src is None:
+                return []
+            return self._deliver(src.stream.flush(), source, src)
 
     def tick(self) -> None:
         """Finish utterances of sources that went quiet; forget long-silent sources."""
@@ -143,8 +177,7 @@ class SpeechEngine:
         with self._lock:
             for source, src in self._sources.items():
                 if src.stream.in_utterance and now - src.last_rx >= IDLE_FLUSH_S:
-                    for det in src.stream.idle_flush():
-                        self._emit(det, source)
+                    self._deliver(src.stream.idle_flush(), source, src)
             self._forget(now)
 
     def _forget(self, now: float, force: bool = False) -> None:
@@ -156,6 +189,23 @@ class SpeechEngine:
             log.info("forgot audio source %s", s)
 
     # -------------------------------------------------------------- output
+
+    def _deliver(self, dets: list[Detection], source: str, src: _Source) -> list[Detection]:
+        """Publish ``dets``, but not a command (other than halt) heard while a spoken
+        answer played; returns the ones published."""
+        out = []
+        for det in dets:
+            heard_answer = any(a < det.t_end and det.t_start < b for a, b in src.quiet)
+            if heard_answer and det.command is not VoiceCommand.HALT:
+                log.info("ignored %s (%r) from %s at %.2f-%.2f s: heard while an answer "
+                         "played", det.command.value, det.phrase, source, det.t_start,
+                         det.t_end)  # fmt: skip
+                if self._counters is not None:
+                    self._counters.inc("feedback", "ignored")
+                continue
+            self._emit(det, source)
+            out.append(det)
+        return out
 
     def _emit(self, det: Detection, source: str) -> None:
         stamp = time.time()
@@ -197,13 +247,20 @@ class SpeechEngine:
 
 class FeedbackTones:
     """Answers every learning event that names a command with a tone on
-    ``lap/speech/feedback`` (:mod:`services.speech.feedback`), and logs it."""
+    ``lap/speech/feedback`` (:mod:`services.speech.feedback`), followed by a few spoken
+    words in the pack's language where a tone cannot say it (which skill, its version,
+    the state), and logs it. While spoken words play, ``speech`` (the
+    :class:`SpeechEngine`) ignores every command but halt."""
 
-    def __init__(self, put: Any, rec: Any = None) -> None:
+    def __init__(
+        self, put: Any, rec: Any = None, words: Any = None, speech: SpeechEngine | None = None
+    ) -> None:
         from services.speech import feedback
 
         self._put = put
         self._rec = rec
+        self._words = words  # the pack's FeedbackWords (None: tones only)
+        self._speech = speech
         self._tones = {k: Int16Array.encode(feedback.tone(k)) for k in feedback.TONES}
         self._rate = feedback.TONE_RATE_HZ
 
@@ -214,15 +271,27 @@ class FeedbackTones:
         if kind is None or ev.command is None:
             return
         text = f"{ev.command}: {ev.message}" if ev.message else ev.command
-        msg = Feedback(kind=kind, command=ev.command, text=text[:4096], stamp_s=time.time(),
-                       sample_rate_hz=self._rate, pcm=self._tones[kind])  # fmt: skip
+        spoken = feedback.spoken_text(ev, self._words)[:500]
+        pcm = self._tones[kind]
+        if spoken:
+            try:
+                words = feedback.speak(spoken, self._words.voice, self._rate)
+            except feedback.SpeakError as exc:
+                log.error("spoken feedback %r: %s (the tone only)", spoken, exc)
+                spoken = ""
+            else:
+                pcm = Int16Array.encode(feedback.answer(kind, words, self._rate))
+        msg = Feedback(kind=kind, command=ev.command, text=text[:4096], spoken=spoken,
+                       stamp_s=time.time(), sample_rate_hz=self._rate, pcm=pcm)  # fmt: skip
+        if spoken and self._speech is not None:
+            self._speech.quiet(len(pcm.array) / self._rate, msg.stamp_s)
         self._put(msg)
-        log.info("feedback %s: %s", kind, text)
+        said = f" (said: {spoken})" if spoken else ""
+        log.info("feedback %s: %s%s", kind, text, said)
         if self._rec is not None:
             self._rec.set_time("wall_time", timestamp=msg.stamp_s)
-            recording.log_command(
-                self._rec, f"feedback ({kind}): {text}", "WARN" if kind == "refused" else "INFO"
-            )
+            recording.log_command(self._rec, f"feedback ({kind}): {text}{said}",
+                                  "WARN" if kind == "refused" else "INFO")  # fmt: skip
 
 
 # ------------------------------------------------------------------ local sources
@@ -292,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             speech = SpeechEngine(engine, pub.put, rec=rec, counters=svc.counters)
             svc.subscribe(keys.AUDIO_ALL, AudioChunk, speech.on_chunk)
             fb: TypedPublisher[Feedback] = svc.publisher(keys.SPEECH_FEEDBACK, Feedback)
-            tones = FeedbackTones(fb.put, rec)
+            tones = FeedbackTones(fb.put, rec, engine.pack.feedback, speech)
             # a tone per command: 4 events waiting at most (at the key's 16 MiB each; its
             # own queue bound, 256 MiB, is for consumers that want every event)
             svc.subscribe(keys.LEARNING_EVENT, LearningEvent, tones.on_event, queue_size=4)

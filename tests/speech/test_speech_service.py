@@ -288,12 +288,17 @@ def test_every_command_taken_or_refused_is_answered_with_a_tone(  # type: ignore
     assert [(h["kind"], h["command"]) for h in heard] == [
         ("taken", "run"), ("refused", "position"), ("halt", "halt")]  # fmt: skip
     assert "not possible while idle" in heard[1]["text"]
+    assert heard[1]["spoken"] == "지금 불가, 대기 중 입니다"  # a refusal says the state
+    assert heard[0]["spoken"] == heard[2]["spoken"] == ""  # a tone says it all
     files = sorted(p.name for p in out.glob("*.wav"))
     assert files == ["0001-taken-run.wav", "0002-refused-position.wav", "0003-halt-halt.wav"]
     from services.speech.audio import read_wav
 
     tone = read_wav(out / files[1])
-    assert np.array_equal(tone.pcm, feedback.tone("refused"))
+    refused = feedback.tone("refused")
+    assert np.array_equal(tone.pcm[: len(refused)], refused)  # the tone, then the words
+    assert len(tone.pcm) > len(refused) + feedback.TONE_RATE_HZ // 2
+    assert np.array_equal(read_wav(out / files[0]).pcm, feedback.tone("taken"))
 
 
 def test_the_tones_are_short_distinct_and_click_free() -> None:

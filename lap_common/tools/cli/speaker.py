@@ -1,8 +1,9 @@
 """``lap speaker [--wav DIR] [--seconds S] [--count N] [--device D] [--connect ENDPOINT] [--json]``.
 
 Plays what the operator hears back (``lap/speech/feedback``: a tone for every command
-taken or refused, made by the speech service) on the sound device, and prints one line per
-feedback. ``--wav DIR`` writes each as ``DIR/<n>-<kind>-<command>.wav`` instead (headless
+taken or refused, made by the speech service, followed by a few spoken words for status,
+new-skill, reset and refusals) on the sound device, and prints one line per feedback.
+``--wav DIR`` writes each as ``DIR/<n>-<kind>-<command>.wav`` instead (headless
 cells, tests). Stops after ``--seconds`` or ``--count`` feedbacks, or at Ctrl-C.
 """
 
@@ -22,7 +23,7 @@ from lap_common.tools.cli.common import CommandError, SubParsers, open_client, p
 def register(sub: SubParsers) -> None:
     p = sub.add_parser(
         "speaker",
-        help="play the tones of lap/speech/feedback (commands taken or refused)",
+        help="play lap/speech/feedback (tones and spoken answers to commands)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -101,9 +102,11 @@ def run(args: argparse.Namespace) -> int:
                               fb.sample_rate_hz)  # fmt: skip
                 elif play is not None:
                     play(pcm, fb.sample_rate_hz)
-                heard.append({"kind": fb.kind, "command": fb.command, "text": fb.text})
+                heard.append({"kind": fb.kind, "command": fb.command, "text": fb.text,
+                              "spoken": fb.spoken})  # fmt: skip
                 if not args.json:
-                    print(f"{fb.kind:8} {fb.text}", flush=True)
+                    said = f"  (said: {fb.spoken})" if fb.spoken else ""
+                    print(f"{fb.kind:8} {fb.text}{said}", flush=True)
         finally:
             sub.undeclare()  # type: ignore[no-untyped-call]
     except KeyboardInterrupt:
