@@ -60,8 +60,8 @@ OPERATOR_SCRIPT = "operator/script"
 AUDIO_ALL = "audio/*"
 #: Recognised voice commands.
 SPEECH_COMMAND = "speech/command"
-#: What the operator hears back: a tone for each command taken or refused (not under
-#: lap/audio/*, which the recogniser listens to).
+#: What the operator hears back: a tone for each command taken or refused, and spoken
+#: words where a tone cannot say it (not under lap/audio/*, which the recogniser listens to).
 SPEECH_FEEDBACK = "speech/feedback"
 # -------------------------------------------------------------- learning / production
 #: Learning (phases 1-2): learn, adapt, get, list.
@@ -268,13 +268,14 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec(SPEECH_COMMAND, "pubsub", "SpeechCommand", None, "speech",
             "learning, executor", CONTROL, "a recognised voice command"),
     KeySpec(SPEECH_FEEDBACK, "pubsub", "Feedback", None, "speech",
-            "lap speaker, Rerun", RESULT, "a tone: a command taken or refused"),
+            "lap speaker, lap demo, Rerun", RESULT,
+            "a tone (+ spoken words): a command taken or refused"),
     KeySpec(LEARNING_COMMAND, "query", "LearningCommand", "LearningReply",
             "clients, lap CLI, executor", "learning", BULK_COMMAND,
             "teach / run / correct / accept / undo / get / list skills"),
     KeySpec(LEARNING_EVENT, "pubsub", "LearningEvent", None, "learning",
-            "speech (tones), lap demo, clients, Rerun", EVENT,
-            "a version was created / state changed / rejected"),
+            "speech (tones, spoken answers), lap demo, clients, Rerun", EVENT,
+            "a version was created / state changed / status / rejected"),
     KeySpec(PRODUCTION_COMMAND, "query", "ProductionCommand", "ProductionReply",
             "clients, lap CLI, learning", "executor", BULK_COMMAND,
             "run a skill in production (answered at once), halt, status"),
