@@ -56,7 +56,19 @@ def test_one_trial_meets_the_figures(report: tuple[dict, Path]) -> None:  # type
     smooth, hard = rows["smooth"], rows["hard"]
     # every voice command was heard
     assert all(c["recognised"] for c in smooth["commands"])
-    assert {c["command"] for c in smooth["commands"]} >= {"stop-record", "impedance", "position"}
+    assert {c["command"] for c in smooth["commands"]} >= {
+        "new-skill", "stop-record", "status", "run", "impedance", "position", "accept",
+        "produce"}  # fmt: skip
+    # by voice only: the skill was named by the learning service (new-skill), and the
+    # operator heard its name, its version and the state spoken back
+    skill = smooth["skill"]
+    assert skill.startswith("skill")
+    answers = {a["command"]: a for a in smooth["answers"]}
+    assert set(answers) == {"new-skill", "status"}
+    said = skill.replace("-", " ")
+    assert answers["new-skill"]["spoken"] == f"{said}, 시연 중 입니다"
+    assert answers["status"]["spoken"] == f"{said}, 버전 1, 대기 중 입니다"
+    assert 0.5 < answers["status"]["duration_s"] < 5.0
     # the correction is real (L1 far from D2 in the segment) and L2 follows it. (How
     # close depends on when the voice commands land on a loaded machine: the goal of
     # 1 mm² is reported by lap demo over five trials, not asserted on one.)
@@ -86,11 +98,15 @@ def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> Non
     docs = [e for e in data.entities if e.endswith(("/numbers", "/production"))]
     assert any(e.endswith("/production") for e in docs), docs
     assert any("| L1 vs D2 |" in t for e in docs for t in data.texts(e)), docs
-    # what the operator heard back: a tone for each command taken, logged by the speech
-    # service
+    # what the operator heard back: a tone for each command taken, and the spoken answers
+    # (new-skill: the name; status: skill, version, state), logged by the speech service
     said = data.texts()
-    for command in ("stop-record", "run", "impedance", "position", "accept", "produce"):
+    for command in ("new-skill", "stop-record", "status", "run", "impedance", "position",
+                    "accept", "produce"):  # fmt: skip
         assert any(t.startswith(f"feedback (taken): {command}") for t in said), command
+    for command, words in (("new-skill", "시연 중 입니다"), ("status", "버전 1, 대기 중 입니다")):
+        assert any(t.startswith(f"feedback (taken): {command}") and "(said: skill" in t
+                   and t.endswith(f"{words})") for t in said), command  # fmt: skip
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun is not None:
         verify = subprocess.run(

@@ -203,6 +203,8 @@ def _report(
                     "outside_rms_mm": a["outside_rms_mm"],
                     **({"orientation_deg": a["orientation_deg"]} if "orientation_deg" in a else {}),
                     "commands": tr.commands,
+                    "answers": tr.answers,
+                    "skill": tr.skill,
                     "production": tr.production,
                     "live": tr.live,
                 }

@@ -17,7 +17,17 @@ from services.speech.audio import Audio, read_wav, write_wav
 
 CLIP_DIR = Path(__file__).resolve().parent / "clips"
 #: The commands the demo speaks.
-COMMANDS = ("record", "stop-record", "run", "impedance", "position", "accept", "produce")
+COMMANDS = (
+    "record",
+    "new-skill",
+    "stop-record",
+    "status",
+    "run",
+    "impedance",
+    "position",
+    "accept",
+    "produce",
+)
 
 
 def clip_path(command: str, lang: str = "ko") -> Path:
@@ -35,8 +45,8 @@ def load_clip(command: str, lang: str = "ko") -> Audio:
     return read_wav(path)
 
 
-def make_clips(lang: str = "ko") -> list[Path]:
-    """Synthesise every clip of ``lang`` (needs espeak-ng)."""
+def make_clips(lang: str = "ko", commands: tuple[str, ...] = COMMANDS) -> list[Path]:
+    """Synthesise the clips of ``commands`` in ``lang`` (needs espeak-ng)."""
     from lap_common.bus.messages import VoiceCommand
     from lap_common.tools.speech import synth
     from services.speech.packs import load_pack
@@ -44,7 +54,7 @@ def make_clips(lang: str = "ko") -> list[Path]:
     pack = load_pack(lang)
     CLIP_DIR.mkdir(parents=True, exist_ok=True)
     out = []
-    for command in COMMANDS:
+    for command in commands:
         audio = synth.speak(pack.commands[VoiceCommand(command)][0], lang)
         path = clip_path(command, lang)
         write_wav(path, audio.pcm, audio.sample_rate_hz)
@@ -55,8 +65,9 @@ def make_clips(lang: str = "ko") -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m lap_common.tools.demo.clips", description=__doc__)
     p.add_argument("--lang", default="ko")
+    p.add_argument("commands", nargs="*", help="only these (default: every one)")
     args = p.parse_args(argv)
-    for path in make_clips(args.lang):
+    for path in make_clips(args.lang, tuple(args.commands) or COMMANDS):
         print(path)
     return 0
 

@@ -2,9 +2,11 @@
 
 Per trial (the seed sets the operator's tremor):
 
-1. teach: the learning service starts recording with the robot in free-drive;
-   robot-sim's simulated operator draws the deliberately wrong eight (lower
-   half 1.5x too big); the operator says "stop-record" → L1;
+1. teach: the operator says "new-skill" (the learning service names it, says
+   the name back and records with the robot in free-drive); robot-sim's simulated
+   operator draws the deliberately wrong eight (lower half 1.5x too big); the
+   operator says "stop-record" → L1, then "status" and hears the skill, L1 and
+   the state spoken back;
 2. adapt: the learning service runs L1; the operator says "impedance" where
    the lower loop begins, pushes it smaller, says "position" → D2 → L2 (with
    ``--splice both`` D2 is also adapted with the other splice, so the two
@@ -12,7 +14,9 @@ Per trial (the seed sets the operator's tremor):
 3. produce: "accept", "produce" → the executor runs T at optimised speed.
 
 The voice commands are WAV clips (``lap_common/tools/demo/clips``) streamed on
-``lap/audio/demo`` through the speech service.
+``lap/audio/demo`` through the speech service. Between teaching and production
+every step is spoken; the demo only reads (L1 from the store, to script the
+simulated operator's push, and the streams), never commands by query.
 """
 
 from __future__ import annotations
@@ -74,6 +78,10 @@ class DemoError(RuntimeError):
 class Trial:
     seed: int
     commands: list[dict[str, Any]] = field(default_factory=list)
+    #: what the operator heard spoken back (the answers to status, new-skill)
+    answers: list[dict[str, Any]] = field(default_factory=list)
+    #: the skill taught (named by the learning service at new-skill)
+    skill: str = ""
     #: per splice, on the same L1 and D2 (the robot's recording of the run)
     adaptations: dict[str, dict[str, Any]] = field(default_factory=dict)
     #: the learning service's own L2 (the default splice, D2 as it assembled it)
@@ -162,6 +170,7 @@ class Demo:
         self.heard: list[m.SpeechCommand] = []
         self.results: dict[str, m.ExecutionResult] = {}
         self.production_events: queue.Queue[m.ProductionEvent] = queue.Queue()
+        self.feedback: queue.Queue[m.Feedback] = queue.Queue()
         self._state: m.RobotState | None = None
         self._lock = threading.Lock()
         # Zenoh's callbacks only hand samples over; workers decode them
@@ -175,6 +184,7 @@ class Demo:
             Subscription(
                 self.session, keys.PRODUCTION_EVENT, m.ProductionEvent, self._on_production
             ),
+            Subscription(self.session, keys.SPEECH_FEEDBACK, m.Feedback, self._on_feedback),
         ]
 
     def close(self) -> None:
@@ -202,6 +212,30 @@ class Demo:
 
     def _on_production(self, ev: m.ProductionEvent, _key: str) -> None:
         self.production_events.put(ev)
+
+    def _on_feedback(self, fb: m.Feedback, _key: str) -> None:
+        self.feedback.put(fb)
+
+    def listen(self, command: str, trial: Trial, timeout: float = 30.0) -> m.Feedback:
+        """The spoken answer to ``command`` on lap/speech/feedback; returns once it has
+        played (the operator listens: the recogniser ignores commands meanwhile)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                fb = self.feedback.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if fb.command != command or not fb.spoken:
+                continue
+            played = len(fb.pcm.array) / fb.sample_rate_hz
+            # as long as a speaker takes to play it, from when it was made
+            time.sleep(max(0.0, fb.stamp_s + played + 0.5 - time.time()))
+            trial.answers.append({"command": command, "spoken": fb.spoken, "text": fb.text,
+                                  "duration_s": played})  # fmt: skip
+            self.progress(f"    heard back: {fb.spoken!r} ({fb.text})")
+            return fb
+        raise DemoError(f"no spoken answer to {command!r} on {keys.SPEECH_FEEDBACK} "
+                        f"within {timeout} s")  # fmt: skip
 
     def robot_rate(self) -> float:
         """Robot seconds per wall second, measured over the last half second or so."""
@@ -322,20 +356,28 @@ class Demo:
     def trial(self, seed: int, splices: tuple[str, ...], task: str = "eight") -> Trial:
         trial = Trial(seed)
         wrong, intended, (t0, t1) = task_paths(task, seed)
-        skill = f"{task}-{seed}"
 
         self.progress(f"  trial {seed}: teaching a wrong {task} in free-drive")
         self.move_to(wrong, f"to-start-{seed}")  # the operator starts where the task starts
-        self.learning(m.RecordCommand(skill=skill))
+        self.say("new-skill", trial)  # a skill of its own, whatever the store holds
+        skill = self.wait_event("state", command="new-skill").active
+        if skill is None:
+            raise DemoError("the learning service named no skill for new-skill")
+        trial.skill = skill
+        # the hand starts at once, while the name is spoken (the robot records: a wait
+        # here would be a rest of 8x as much robot time at the start of D1)
         path = m.TrajectoryMsg.from_trajectory(wrong)
         taught = self.script(
             m.OperatorScript(script_id=f"teach-{seed}", kind="teach", path=path, seed=seed)
         )
         assert taught.ends_at_s is not None
+        self.listen("new-skill", trial)  # heard to the end before speaking again
         self.wait_robot_time(taught.ends_at_s + 0.3)
         self.say("stop-record", trial)
         learned = self.wait_event("learned")
         self.progress(f"    L1 learned ({learned.message})")
+        self.say("status", trial)  # which skill, which version, which state: spoken back
+        self.listen("status", trial)
 
         self.progress(f"  trial {seed}: adaptation run (correcting the lower loop)")
         # the version just learned (a skill of that name may exist from an earlier demo)
