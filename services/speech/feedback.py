@@ -19,9 +19,9 @@ longer. A halt taken: three short high tones.
 
 **Spoken answers.** Which skill is active, its version and the state cannot be told by a
 tone: for ``status``, ``new-skill`` (the new skill's name) and ``reset`` (the version now
-current), and for every refusal (the state it was refused in), the tone is followed by a
-few words from the pack's ``feedback`` templates, synthesised by espeak-ng in the pack's
-voice (:func:`spoken_text`, :func:`speak`). Two defences keep a speaker beside the
+current), and for a refusal while idle (the state it was refused in), the tone is
+followed by a few words from the pack's ``feedback`` templates, synthesised by espeak-ng
+in the pack's voice (:func:`spoken_text`, :func:`speak`). Two defences keep a speaker beside the
 microphone from making a command: the words are chosen to hold no command phrase (the
 tests run every answer through the recogniser), and the recogniser ignores every command
 but ``halt`` heard while an answer plays (``SpeechEngine.quiet``).
@@ -109,7 +109,9 @@ def spoken_text(ev: Any, words: Any) -> str:
         return ""
     state = words.states.get(ev.state, ev.state)
     if ev.kind == "rejected":
-        return str(words.refused.format(state=state))
+        # only while idle: during a run the next command (position!) must not wait for
+        # words to end (commands heard while they play are ignored); the tone says no
+        return str(words.refused.format(state=state)) if ev.state == "idle" else ""
     if ev.command not in SPOKEN_COMMANDS:
         return ""
     skill = ev.active or (ev.skill.skill if ev.skill is not None else None)

@@ -36,9 +36,13 @@ def test_the_answers_in_each_language() -> None:
                    active="skill-2")  # fmt: skip
     assert feedback.spoken_text(reset, en) == "skill 2, back to version 1"
     assert feedback.spoken_text(_event("status", "status"), ko) == "작업 없음, 대기 중 입니다"
-    refused = _event("rejected", "run", "running", message="run: not possible while running")
-    assert feedback.spoken_text(refused, ko) == "지금 불가, 실행 중 입니다"
-    assert feedback.spoken_text(refused, en) == "not now, running"
+    refused = _event("rejected", "position", message="position: not possible while idle")
+    assert feedback.spoken_text(refused, ko) == "지금 불가, 대기 중 입니다"
+    assert feedback.spoken_text(refused, en) == "not now, waiting"
+    # during a run a refusal is a tone only: words would make the next command (position)
+    # wait until they end
+    running = _event("rejected", "run", "running", message="run: not possible while running")
+    assert feedback.spoken_text(running, ko) == ""
     # a tone says it all: taken commands other than status / new-skill / reset
     assert feedback.spoken_text(_event("accepted", "accept", skill=INFO), ko) == ""
     assert feedback.spoken_text(_event("state", None), ko) == ""
