@@ -123,7 +123,7 @@ def spoken_text(ev: Any, words: Any) -> str:
     return str(template.format(skill=_name(skill), version=ev.skill.version, state=state))
 
 
-def speak(text: str, voice: str, rate_hz: int = TONE_RATE_HZ, speed_wpm: int = 160
+def speak(text: str, voice: str, rate_hz: int = TONE_RATE_HZ, speed_wpm: int = 190
           ) -> NDArray[np.int16]:  # fmt: skip
     """``text`` spoken by espeak-ng in ``voice`` (e.g. ``ko``, ``en-us``), mono int16 at
     ``rate_hz``; :class:`SpeakError` if espeak-ng is missing or fails."""
