@@ -85,6 +85,10 @@ class Settings:
     early_silence_s: float = 0.1
     #: Trailing silence that ends an utterance, s.
     endpoint_silence_s: float = 0.2
+    #: ... or this much, s, when the partial result is a halt phrase then: the final result
+    #: is taken earlier and checked by every rule as any other (a partial result is only
+    #: the cue to end the utterance, it never fires a command). None: no such shortcut.
+    halt_endpoint_silence_s: float | None = None
     #: Audio is fed to Vosk in steps of this length, s.
     step_s: float = 0.05
     #: Longest audio fed to one Vosk decoder, s: then LAP calls ``FinalResult()``, the only
@@ -99,6 +103,11 @@ class Settings:
     #: ``endpoint_silence_s`` of silence), so cutting it loses no command, and it bounds the
     #: decoder's lattice of speech that never pauses.
     max_utterance_s: float = 10.0
+    #: Foreground speaker: words at either end of an utterance whose level is this many dB
+    #: below the utterance's loudest word are dropped before the exact-match rule (a second
+    #: person talking behind the operator, 15 dB quieter in the bench, is decoded as extra
+    #: command words around the phrase); None: keep every word. Measured in docs/speech.md.
+    foreground_margin_db: float | None = 10.0
     #: Energy VAD: a frame is speech when this many dB above the noise floor ...
     vad_margin_db: float = 9.0
     #: ... and above this absolute level, dBFS.
@@ -184,8 +193,19 @@ class Engine:
         s = self.stream(sample_rate_hz)
         return s.feed(pcm) + s.flush()
 
-    def decide(self, words: list[tuple[str, float, float, float]]) -> tuple[Detection | None, str]:
-        """A final result → a command, or None and why not."""
+    def decide(
+        self,
+        words: list[tuple[str, float, float, float]],
+        levels_db: list[float] | None = None,
+    ) -> tuple[Detection | None, str]:
+        """A final result → a command, or None and why not.
+
+        ``levels_db``: each word's level (dB), for the foreground rule
+        (``Settings.foreground_margin_db``); None: no such rule.
+        """
+        margin = self.settings.foreground_margin_db
+        if levels_db is not None and margin is not None:
+            words = trim_quiet_edges(words, levels_db, margin)
         text = normalise(" ".join(w for w, *_ in words))
         if not text:
             return None, "empty"
@@ -203,10 +223,13 @@ class Engine:
                         break
                 if span:
                     break
+        repeated = repeated_halt(tokens, self.halt_phrases) if span is None else None
+        if repeated is not None:
+            span = (0, len(tokens))
         if span is None:
             return None, "not exactly one command phrase"
         chosen = words[span[0] : span[1]]
-        phrase = " ".join(tokens[span[0] : span[1]])
+        phrase = repeated or " ".join(tokens[span[0] : span[1]])
         conf = min(c for _, c, _, _ in chosen)
         if conf < self.min_confidence:
             return None, f"confidence {conf:.2f} < {self.min_confidence:.2f}"
@@ -221,6 +244,30 @@ class Engine:
 
 
 Word = tuple[str, float, float, float]  # word, confidence, start s, end s
+
+
+def trim_quiet_edges(words: list[Word], levels_db: list[float], margin_db: float) -> list[Word]:
+    """``words`` without the leading and trailing ones quieter than the loudest by more
+    than ``margin_db``.
+
+    ``levels_db``: each word's mean level (dB, any reference; same length as ``words``).
+    Only the ends are cut: a quiet word inside the utterance stays, so the exact-match rule
+    still sees it. A command said over a quieter second speaker keeps its phrase; a single
+    speaker's sentence (words within a few dB of each other) is left whole.
+    """
+    if len(levels_db) != len(words):
+        raise ValueError(f"{len(words)} words but {len(levels_db)} levels")
+    if margin_db < 0:
+        raise ValueError(f"margin_db must be >= 0 dB, got {margin_db}")
+    if not words:
+        return []
+    floor = max(levels_db) - margin_db
+    lo, hi = 0, len(words)
+    while lo < hi and levels_db[lo] < floor:
+        lo += 1
+    while hi > lo and levels_db[hi - 1] < floor:
+        hi -= 1
+    return words[lo:hi]
 
 
 #: The second decoder starts hearing an utterance this long before its first voiced frame, s.
@@ -242,6 +289,23 @@ def second_opinion_agrees(det: Detection, heard: list[Word], slack_s: float = 0.
     return any(w in words and t1 >= lo and t0 <= hi for w, _, t0, t1 in heard)
 
 
+def repeated_halt(tokens: list[str], halt_phrases: frozenset[str]) -> str | None:
+    """The halt phrase that ``tokens`` repeat, or None.
+
+    A halt phrase made of one word said twice ("멈춰 멈춰", "halt halt") is also taken when
+    the word is said more often: people repeat a stop word, and the command grammar's bigram
+    model decodes a drawn-out "멈춰 멈춰" as three of them (measured, docs/speech.md). Only
+    halt: a safety stop is biased toward acting.
+    """
+    if len(tokens) < 2 or len(set(tokens)) != 1:
+        return None
+    for phrase in sorted(halt_phrases):
+        words = phrase.split()
+        if len(set(words)) == 1 and words[0] == tokens[0] and len(tokens) >= len(words):
+            return phrase
+    return None
+
+
 def syllables(word: str) -> int:
     """Syllables of a word: Hangul blocks, else groups of vowels (at least 1)."""
     hangul = sum(1 for ch in word if "\uac00" <= ch <= "\ud7a3")
@@ -258,9 +322,27 @@ class _Vad:
     floor_db: float = -70.0
     frame: int = 0
     rest: Pcm = field(default_factory=lambda: np.zeros(0, np.int16))
+    #: Mean power of the last ``LEVELS`` 10 ms frames (linear, full scale 1) and the index
+    #: of the next frame: word levels for :func:`trim_quiet_edges`.
+    levels: deque[float] = field(default_factory=lambda: deque(maxlen=_Vad.LEVELS))
+    frames: int = 0
+
+    LEVELS = 1500  # 15 s: longer than Settings.max_utterance_s
 
     def __post_init__(self) -> None:
         self.frame = max(1, self.rate // 100)  # 10 ms
+
+    def level_db(self, t0_s: float, t1_s: float) -> float:
+        """Mean level of the stream's audio from ``t0_s`` to ``t1_s`` (dBFS; -120 if it is
+        no longer kept)."""
+        first = self.frames - len(self.levels)
+        per_s = self.rate / self.frame  # frames per second (100, or nearly: 22050 // 100)
+        a = max(round(t0_s * per_s), first)
+        b = min(max(round(t1_s * per_s), a + 1), self.frames)
+        if b <= a:
+            return -120.0
+        p = [self.levels[i - first] for i in range(a, b)]
+        return 10.0 * float(np.log10(sum(p) / len(p) + 1e-12))
 
     def voiced(self, pcm: Pcm) -> np.ndarray:
         """Per 10 ms frame of ``pcm`` (with the remainder of the previous call): speech?"""
@@ -270,7 +352,10 @@ class _Vad:
         if n == 0:
             return np.zeros(0, dtype=bool)
         f = x[: n * self.frame].astype(np.float64).reshape(n, self.frame) / 32768.0
-        e = 10.0 * np.log10(np.mean(f * f, axis=1) + 1e-12)
+        power = np.mean(f * f, axis=1)
+        self.levels.extend(power.tolist())
+        self.frames += n
+        e = 10.0 * np.log10(power + 1e-12)
         out = np.empty(n, dtype=bool)
         for i, ei in enumerate(e):
             out[i] = ei > max(self.floor_db + self.margin_db, self.min_dbfs)
@@ -314,6 +399,11 @@ class CommandStream:
         self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
         self._step = max(1, round(s.step_s * sample_rate_hz))
         self._endpoint = round(s.endpoint_silence_s * sample_rate_hz)
+        self._halt_endpoint = (
+            None
+            if s.halt_endpoint_silence_s is None
+            else round(s.halt_endpoint_silence_s * sample_rate_hz)
+        )
         self._pending = np.zeros(0, np.int16)
         self._max_segment = round(s.max_segment_s * sample_rate_hz)
         self._max_utterance = round(s.max_utterance_s * sample_rate_hz)
@@ -383,7 +473,15 @@ class CommandStream:
         if self._speech and s.early_halt and self._early is None:
             out += self._check_partial()
         min_speech = int(0.1 * self.rate)
-        if self._speech >= min_speech and self.samples - self._last_voiced >= self._endpoint:
+        quiet = self.samples - self._last_voiced
+        if self._speech >= min_speech and (
+            quiet >= self._endpoint
+            or (
+                self._halt_endpoint is not None
+                and quiet >= self._halt_endpoint
+                and self._partial_is_halt()
+            )
+        ):
             out += self._final_result()
         elif self.samples - self._segment_start >= self._max_segment and (
             not self._speech or self.samples - self._speech_start >= self._max_utterance
@@ -442,6 +540,10 @@ class CommandStream:
         self._segment_start = self.samples
         return self._final(self.rec.FinalResult())
 
+    def _partial_is_halt(self) -> bool:
+        partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
+        return partial in self.engine.halt_phrases
+
     def _check_partial(self) -> list[Detection]:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
         if partial in self.engine.halt_phrases:
@@ -473,7 +575,8 @@ class CommandStream:
         self._check_stale = True
         if not words:
             return []
-        det, reason = self.engine.decide(words)
+        levels = [self._vad.level_db(t0, t1) for _, _, t0, t1 in words]
+        det, reason = self.engine.decide(words, levels)
         text = " ".join(w for w, *_ in words)
         if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:
             heard = self._second_opinion()
@@ -518,5 +621,7 @@ __all__ = [
     "Settings",
     "Utterance",
     "engine_for",
+    "repeated_halt",
     "second_opinion_agrees",
+    "trim_quiet_edges",
 ]

@@ -1,0 +1,50 @@
+"""The recogniser's decision rules as pure functions (fast, no model)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.speech.recognizer import _Vad, repeated_halt, trim_quiet_edges
+
+
+def _w(word: str, t0: float, t1: float) -> tuple[str, float, float, float]:
+    return (word, 1.0, t0, t1)
+
+
+def test_trim_quiet_edges_keeps_the_loud_middle() -> None:
+    words = [_w("정지", 0.0, 0.3), _w("보정", 0.4, 0.7), _w("모드", 0.7, 1.0), _w("시작", 1.1, 1.4)]
+    assert trim_quiet_edges(words, [-40.0, -20.0, -22.0, -36.0], 10.0) == words[1:3]
+    # a quiet word inside stays (the exact-match rule then refuses the utterance)
+    inner = [-20.0, -40.0, -21.0, -20.0]
+    assert trim_quiet_edges(words, inner, 10.0) == words
+    # one speaker: levels within a few dB, nothing cut
+    assert trim_quiet_edges(words, [-24.0, -20.0, -23.0, -27.0], 10.0) == words
+    assert trim_quiet_edges([], [], 10.0) == []
+    with pytest.raises(ValueError, match="2 words but 1 levels"):
+        trim_quiet_edges(words[:2], [-20.0], 10.0)
+    with pytest.raises(ValueError, match="margin_db must be >= 0"):
+        trim_quiet_edges(words, [-20.0] * 4, -1.0)
+
+
+@pytest.mark.parametrize("rate", [16000, 22050, 48000])
+def test_vad_word_levels(rate: int) -> None:
+    vad = _Vad(rate, 9.0, -50.0)
+    t = np.arange(rate) / rate
+    loud = (0.5 * np.sin(2 * np.pi * 440 * t) * 32767).astype(np.int16)  # -9 dBFS
+    quiet = (loud // 10).astype(np.int16)  # 20 dB below
+    for piece in np.array_split(np.concatenate([quiet, loud]), 37):  # any chunking
+        vad.voiced(piece)
+    assert vad.level_db(0.1, 0.9) == pytest.approx(-29.0, abs=0.5)
+    assert vad.level_db(1.1, 1.9) == pytest.approx(-9.0, abs=0.5)
+    assert vad.level_db(5.0, 6.0) == -120.0  # not heard yet
+
+
+def test_repeated_halt_word() -> None:
+    halts = frozenset({"비상 정지", "멈춰 멈춰"})
+    assert repeated_halt(["멈춰", "멈춰", "멈춰"], halts) == "멈춰 멈춰"
+    assert repeated_halt(["멈춰", "멈춰"], halts) == "멈춰 멈춰"
+    assert repeated_halt(["멈춰"], halts) is None  # once is not the phrase
+    assert repeated_halt(["정지", "정지", "정지"], halts) is None  # not a repeated halt word
+    assert repeated_halt(["멈춰", "녹화", "멈춰"], halts) is None
+    assert repeated_halt(["halt", "halt", "halt"], frozenset({"halt halt"})) == "halt halt"
