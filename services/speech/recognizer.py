@@ -108,6 +108,9 @@ class Settings:
     #: person talking behind the operator, 15 dB quieter in the bench, is decoded as extra
     #: command words around the phrase); None: keep every word. Measured in docs/speech.md.
     foreground_margin_db: float | None = 10.0
+    #: A halt phrase of one repeated word ("멈춰 멈춰") is also taken said more often
+    #: (:func:`repeated_halt`).
+    repeated_halt: bool = True
     #: Energy VAD: a frame is speech when this many dB above the noise floor ...
     vad_margin_db: float = 9.0
     #: ... and above this absolute level, dBFS.
@@ -223,7 +226,11 @@ class Engine:
                         break
                 if span:
                     break
-        repeated = repeated_halt(tokens, self.halt_phrases) if span is None else None
+        repeated = (
+            repeated_halt(tokens, self.halt_phrases)
+            if span is None and self.settings.repeated_halt
+            else None
+        )
         if repeated is not None:
             span = (0, len(tokens))
         if span is None:

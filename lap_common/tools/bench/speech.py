@@ -62,8 +62,11 @@ DISTRACTOR_VARIANTS = COMMAND_VARIANTS[:3]
 CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 
 DEFENCES: dict[str, Settings] = {
-    "first decoder only (the default)": Settings(),
-    "+ second opinion (opt-in: Settings(second_opinion=True))": Settings(second_opinion=True),
+    "the default (foreground rule, repeated halt word)": Settings(),
+    "without them (the rules before issue 15)": Settings(
+        foreground_margin_db=None, repeated_halt=False
+    ),
+    "default + second opinion (opt-in)": Settings(second_opinion=True),
 }
 
 
@@ -106,8 +109,9 @@ def _corpus(engine: Engine, quick: bool) -> dict[str, Any]:
     variants = COMMAND_VARIANTS[:3] if quick else COMMAND_VARIANTS
     conds = CONDITIONS[:2] if quick else CONDITIONS
     background = _speech("오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", COMMAND_VARIANTS[1])
+    # (command, phrase, voice, condition, audio, the clean audio's end of speech (sample))
     commands = [
-        (c.value, p, v.name, cond, _condition(a, cond, k, background))
+        (c.value, p, v.name, cond, _condition(a, cond, k, background), _speech_end(a.pcm))
         for c, phrases in engine.pack.commands.items()
         for p in phrases
         for k, v in enumerate(variants)
@@ -134,9 +138,35 @@ def _evaluate(engine: Engine, corpus: dict[str, Any]) -> dict[str, Any]:
     per_phrase: dict[str, dict[str, Any]] = {}
     per_variant: dict[str, dict[str, list[int]]] = {}
     missed: list[dict[str, Any]] = []
-    for command, phrase, variant, cond, a in corpus["commands"]:
+    # Audio-time latency: how much audio after the end of speech the recogniser needed
+    # before it emitted the command (fed in 50 ms chunks, as the service is; independent of
+    # the machine's load). A command found only at the end of the input (the endpoint never
+    # came, e.g. over a second speaker) counts with the whole padding after the speech.
+    audio_ms: dict[str, list[float]] = {"all": [], "halt": []}
+    cpu_s = audio_s = 0.0
+    for command, phrase, variant, cond, a, end in corpus["commands"]:
         s = engine.stream(a.sample_rate_hz)
-        dets = s.feed(a.pcm) + s.flush()
+        chunk = a.sample_rate_hz // 20
+        dets = []
+        t_cpu = time.process_time()
+        for i in range(0, len(a.pcm), chunk):
+            got = s.feed(a.pcm[i : i + chunk])
+            dets += got
+            at = min(i + chunk, len(a.pcm))
+            if got and [d.command.value for d in got] == [command]:
+                lat = (at - end) * 1000.0 / a.sample_rate_hz
+                audio_ms["all"].append(lat)
+                if command == VoiceCommand.HALT.value:
+                    audio_ms["halt"].append(lat)
+        tail = s.flush()
+        cpu_s += time.process_time() - t_cpu
+        audio_s += a.duration_s
+        if tail and not dets and [d.command.value for d in tail] == [command]:
+            lat = (len(a.pcm) - end) * 1000.0 / a.sample_rate_hz
+            audio_ms["all"].append(lat)
+            if command == VoiceCommand.HALT.value:
+                audio_ms["halt"].append(lat)
+        dets += tail
         ok = [d.command.value for d in dets] == [command]
         row = per_phrase.setdefault(phrase, {"command": command, "recognised": 0, "of": 0})
         row["recognised"] += ok
@@ -162,6 +192,8 @@ def _evaluate(engine: Engine, corpus: dict[str, Any]) -> dict[str, Any]:
         counts["noise"] += len(dets)
         false += [{"said": name, "set": "noise", "variant": "", "heard": d.phrase} for d in dets]
     return {
+        "audio_latency_ms": {k: _pct(v) for k, v in audio_ms.items()},
+        "decode_rtf": round(cpu_s / max(audio_s, 1e-9), 4),
         "per_phrase": per_phrase,
         "per_variant": per_variant,
         "recognised": sum(r["recognised"] for r in per_phrase.values()),
@@ -170,6 +202,16 @@ def _evaluate(engine: Engine, corpus: dict[str, Any]) -> dict[str, Any]:
         "false_commands": counts,
         "non_command_utterances": totals,
         "false_detail": false,
+    }
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.array(xs) if xs else np.array([np.nan])
+    return {
+        "p50": round(float(np.nanpercentile(a, 50)), 1),
+        "p95": round(float(np.nanpercentile(a, 95)), 1),
+        "max": round(float(np.nanmax(a)), 1),
+        "n": len(xs),
     }
 
 
@@ -272,15 +314,6 @@ def _live(engine: Engine, quick: bool) -> dict[str, Any]:
         if msg.command is VoiceCommand.HALT:
             halt_latencies.append(latencies[-1])
 
-    def pct(xs: list[float]) -> dict[str, float]:
-        a = np.array(xs) if xs else np.array([np.nan])
-        return {
-            "p50": round(float(np.nanpercentile(a, 50)), 1),
-            "p95": round(float(np.nanpercentile(a, 95)), 1),
-            "max": round(float(np.nanmax(a)), 1),
-            "n": len(xs),
-        }
-
     n_cmd = sum(1 for e in expected if e)
     return {
         "utterances": len(items),
@@ -288,8 +321,8 @@ def _live(engine: Engine, quick: bool) -> dict[str, Any]:
         "commands_received": len(latencies),
         "wrong_or_false": false,
         "mismatches": matched,
-        "latency_ms": pct(latencies),
-        "halt_latency_ms": pct(halt_latencies),
+        "latency_ms": _pct(latencies),
+        "halt_latency_ms": _pct(halt_latencies),
         "halts_sent": sum(1 for e in expected if e == VoiceCommand.HALT.value),
         "service_startup_s": round(startup_s, 2),
         **_rss_mb_or(mem),
@@ -302,6 +335,7 @@ def _rss_mb_or(mem: dict[str, float]) -> dict[str, float]:
 
 def run(quick: bool = False) -> dict[str, Any]:
     t0 = time.perf_counter()
+    load_start = os.getloadavg()
     engine = engine_for("ko")
     corpus = _corpus(engine, quick)
     main = _evaluate(engine, corpus)
@@ -316,6 +350,18 @@ def run(quick: bool = False) -> dict[str, Any]:
             defence.append(
                 {
                     "settings": name,
+                    "halt_recognised": sum(
+                        row["recognised"]
+                        for row in r["per_phrase"].values()
+                        if row["command"] == VoiceCommand.HALT.value
+                    ),
+                    "halt_attempts": sum(
+                        row["of"]
+                        for row in r["per_phrase"].values()
+                        if row["command"] == VoiceCommand.HALT.value
+                    ),
+                    "audio_latency_ms": r["audio_latency_ms"],
+                    "decode_rtf": r["decode_rtf"],
                     "recognised": r["recognised"],
                     "attempts": r["attempts"],
                     "false_commands": r["false_commands"],
@@ -368,7 +414,13 @@ def run(quick: bool = False) -> dict[str, Any]:
         "offline": main,
         "defence": defence,
         "live": live,
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            # 1-min load average at the start and the end: wall-clock latencies depend on it
+            "load_start": round(load_start[0], 2),
+            "load_end": round(os.getloadavg()[0], 2),
+        },
         "elapsed_s": round(time.perf_counter() - t0, 1),
     }
 
@@ -397,14 +449,28 @@ def format_table(r: dict[str, Any]) -> str:
     ]
     for f in off["false_detail"]:
         lines.append(f"  {f['said']!r} ({f['set']}, {f['variant']}) -> {f['heard']!r}")
+    al = off["audio_latency_ms"]
+    lines.append(
+        f"audio after the end of speech until the command (load-independent): p50 "
+        f"{al['all']['p50']} ms, p95 {al['all']['p95']} ms; halt p50 {al['halt']['p50']} ms, "
+        f"p95 {al['halt']['p95']} ms; decode CPU {off['decode_rtf']:.3f} x real time"
+    )
     if r["defence"]:
-        lines += ["", f"{'defence':62}{'recognised':>12}  false per set"]
+        lines += [
+            "",
+            f"{'defence':50}{'recognised':>11}{'halt':>7}  {'false per set':22}"
+            f"{'audio p95 all/halt':>19}",
+        ]
         for d in r["defence"]:
             fcd = d["false_commands"]
+            dl = d["audio_latency_ms"]
+            false = " ".join(f"{fcd[k]}" for k in fcd) + (
+                f" = {sum(fcd.values())}/{sum(d['non_command_utterances'].values())}"
+            )
             lines.append(
-                f"{d['settings']:62}{d['recognised']:>7}/{d['attempts']:<4}  "
-                + " ".join(f"{fcd[k]}" for k in fcd)
-                + f" = {sum(fcd.values())}/{sum(d['non_command_utterances'].values())}"
+                f"{d['settings']:50}{d['recognised']:>7}/{d['attempts']:<3}"
+                f"{d['halt_recognised']:>4}/{d['halt_attempts']:<3} {false:22}"
+                f"{dl['all']['p95']:>10}/{dl['halt']['p95']} ms"
             )
     lat, hl = live["latency_ms"], live["halt_latency_ms"]
     lines += [
@@ -415,6 +481,9 @@ def format_table(r: dict[str, Any]) -> str:
         f"ms ({hl['n']}/{live['halts_sent']})",
         f"service RSS {live['service_rss_mb']} MB (peak {live['service_peak_rss_mb']} MB), "
         f"start-up {live['service_startup_s']} s",
+        f"load average (1 min) {r['machine']['load_start']} at the start, "
+        f"{r['machine']['load_end']} at the end, {r['machine']['cpus']} CPUs; "
+        f"{r['elapsed_s']:.0f} s",
         "",
         "goals: "
         + ", ".join(f"{k} {'met' if v['met'] else 'NOT met'} ({v['value']})" for k, v in g.items()),
