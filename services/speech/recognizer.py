@@ -111,6 +111,10 @@ class Settings:
     #: A halt phrase of one repeated word ("멈춰 멈춰") is also taken said more often
     #: (:func:`repeated_halt`).
     repeated_halt: bool = True
+    #: The VAD's noise floor starts at the stream's first 10 ms frame (else at -70 dBFS,
+    #: from where it rises in ~5 s: a stream that starts in steady noise had no endpoint
+    #: for its first seconds, and a command waited for the end of the input).
+    vad_floor_from_first_frame: bool = True
     #: Energy VAD: a frame is speech when this many dB above the noise floor ...
     vad_margin_db: float = 9.0
     #: ... and above this absolute level, dBFS.
@@ -327,6 +331,8 @@ class _Vad:
     margin_db: float
     min_dbfs: float
     floor_db: float = -70.0
+    #: Start the floor at the first frame's level (Settings.vad_floor_from_first_frame).
+    floor_from_first: bool = False
     frame: int = 0
     rest: Pcm = field(default_factory=lambda: np.zeros(0, np.int16))
     #: Mean power of the last ``LEVELS`` 10 ms frames (linear, full scale 1) and the index
@@ -363,6 +369,8 @@ class _Vad:
         self.levels.extend(power.tolist())
         self.frames += n
         e = 10.0 * np.log10(power + 1e-12)
+        if self.floor_from_first and self.frames == n:  # the stream's first frames
+            self.floor_db = float(e[0])
         out = np.empty(n, dtype=bool)
         for i, ei in enumerate(e):
             out[i] = ei > max(self.floor_db + self.margin_db, self.min_dbfs)
@@ -403,7 +411,12 @@ class CommandStream:
         self._preroll: deque[tuple[int, Pcm]] = deque()
         self._preroll_n = round(CHECK_PREROLL_S * sample_rate_hz)
         s = engine.settings
-        self._vad = _Vad(sample_rate_hz, s.vad_margin_db, s.vad_min_dbfs)
+        self._vad = _Vad(
+            sample_rate_hz,
+            s.vad_margin_db,
+            s.vad_min_dbfs,
+            floor_from_first=s.vad_floor_from_first_frame,
+        )
         self._step = max(1, round(s.step_s * sample_rate_hz))
         self._endpoint = round(s.endpoint_silence_s * sample_rate_hz)
         self._halt_endpoint = (
