@@ -33,6 +33,12 @@ def test_bench_speech_quick_json() -> None:
     assert set(off["false_commands"]) == {"ko-shared", "ko-everyday", "en", "noise"}
     assert sum(off["non_command_utterances"].values()) >= 100
     assert r["goals"]["false_commands"]["met"]
+    # the load-independent latency: audio after the end of speech until the command
+    al = off["audio_latency_ms"]
+    assert al["all"]["n"] >= 0.6 * off["attempts"] and al["halt"]["n"] >= 1
+    assert 0 < al["all"]["p50"] < 600
+    assert 0 < off["decode_rtf"] < 1
+    assert {"load_start", "load_end"} <= set(r["machine"])
     assert set(off["per_variant"]) == {"ko-150", "m3-130", "f2-190"}
     assert off["recognised"] >= 0.6 * off["attempts"]
     # halt is not checked by the second opinion; 멈춰 멈춰 in ko+m3 at 130 wpm is the one

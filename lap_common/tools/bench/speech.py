@@ -334,20 +334,38 @@ def _rss_mb_or(mem: dict[str, float]) -> dict[str, float]:
     return {"service_rss_mb": mem["rss_mb"], "service_peak_rss_mb": mem["peak_rss_mb"]}
 
 
+_WORKER_CORPUS: dict[str, Any] = {}
+
+
+def _evaluate_settings(settings: Settings) -> dict[str, Any]:
+    """One defence row in a worker process (its own model; the corpus inherited by fork)."""
+    return _evaluate(engine_for("ko", settings), _WORKER_CORPUS)
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     t0 = time.perf_counter()
     load_start = os.getloadavg()
     engine = engine_for("ko")
     corpus = _corpus(engine, quick)
-    main = _evaluate(engine, corpus)
     defence: list[dict[str, Any]] = []
+    others = [s for s in DEFENCES.values() if s != engine.settings] if not quick else []
+    if others:
+        # The other rows in worker processes beside the main pass (each decode is
+        # single-threaded; a row is ~570 utterances): the full run in the time of ~2 passes.
+        import multiprocessing
+
+        _WORKER_CORPUS.update(corpus)
+        ctx = multiprocessing.get_context("fork")
+        with ctx.Pool(len(others)) as pool:
+            pending = pool.map_async(_evaluate_settings, others)
+            main = _evaluate(engine, corpus)
+            results = dict(zip(map(repr, others), pending.get(), strict=True))
+        _WORKER_CORPUS.clear()
+    else:
+        main = _evaluate(engine, corpus)
     if not quick:
         for name, settings in DEFENCES.items():
-            r = (
-                main
-                if settings == engine.settings
-                else _evaluate(engine.with_settings(settings), corpus)
-            )
+            r = main if settings == engine.settings else results[repr(settings)]
             defence.append(
                 {
                     "settings": name,
