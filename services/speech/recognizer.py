@@ -31,6 +31,7 @@ import json
 import logging
 import re
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -89,6 +90,11 @@ class Settings:
     #: is taken earlier and checked by every rule as any other (a partial result is only
     #: the cue to end the utterance, it never fires a command). None: no such shortcut.
     halt_endpoint_silence_s: float | None = None
+    #: ... but up to this much, s, while the partial result is the start of a phrase and
+    #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
+    #: in noise reads as silence to the VAD, and "멈춰 멈춰" was cut into two utterances
+    #: that are no command (measured, docs/speech.md). None: no such wait.
+    prefix_endpoint_silence_s: float | None = 0.5
     #: Audio is fed to Vosk in steps of this length, s.
     step_s: float = 0.05
     #: Longest audio fed to one Vosk decoder, s: then LAP calls ``FinalResult()``, the only
@@ -182,6 +188,9 @@ class Engine:
             else self.settings.min_confidence
         )
         self.halt_phrases = frozenset(pack.commands[VoiceCommand.HALT])
+        #: The starts of phrases that are no phrase themselves ("멈춰", "녹화"): words that
+        #: the endpoint waits after (Settings.prefix_endpoint_silence_s).
+        self.phrase_prefixes = phrase_prefixes(pack.phrase_to_command)
         #: The second opinion's grammar (None: off, or the pack has no garbage words).
         self.check_grammar: str | None = None
         if self.settings.second_opinion and pack.garbage:
@@ -298,6 +307,16 @@ def second_opinion_agrees(det: Detection, heard: list[Word], slack_s: float = 0.
     words = set(det.phrase.split())
     lo, hi = det.t_start - slack_s, det.t_end + slack_s
     return any(w in words and t1 >= lo and t0 <= hi for w, _, t0, t1 in heard)
+
+
+def phrase_prefixes(phrases: Iterable[str]) -> frozenset[str]:
+    """The word-level starts of ``phrases`` that are not a phrase themselves."""
+    whole = set(phrases)
+    out: set[str] = set()
+    for p in whole:
+        words = p.split()
+        out.update(" ".join(words[:i]) for i in range(1, len(words)))
+    return frozenset(out - whole)
 
 
 def repeated_halt(tokens: list[str], halt_phrases: frozenset[str]) -> str | None:
@@ -424,6 +443,11 @@ class CommandStream:
             if s.halt_endpoint_silence_s is None
             else round(s.halt_endpoint_silence_s * sample_rate_hz)
         )
+        self._prefix_endpoint = (
+            None
+            if s.prefix_endpoint_silence_s is None
+            else round(s.prefix_endpoint_silence_s * sample_rate_hz)
+        )
         self._pending = np.zeros(0, np.int16)
         self._max_segment = round(s.max_segment_s * sample_rate_hz)
         self._max_utterance = round(s.max_utterance_s * sample_rate_hz)
@@ -495,7 +519,7 @@ class CommandStream:
         min_speech = int(0.1 * self.rate)
         quiet = self.samples - self._last_voiced
         if self._speech >= min_speech and (
-            quiet >= self._endpoint
+            (quiet >= self._endpoint and not self._partial_is_prefix(quiet))
             or (
                 self._halt_endpoint is not None
                 and quiet >= self._halt_endpoint
@@ -559,6 +583,13 @@ class CommandStream:
         """``FinalResult()``: ends the utterance and frees Vosk's decoder and features."""
         self._segment_start = self.samples
         return self._final(self.rec.FinalResult())
+
+    def _partial_is_prefix(self, quiet: int) -> bool:
+        """Wait for the rest of a phrase? (``Settings.prefix_endpoint_silence_s``)"""
+        if self._prefix_endpoint is None or quiet >= self._prefix_endpoint:
+            return False
+        partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
+        return partial in self.engine.phrase_prefixes
 
     def _partial_is_halt(self) -> bool:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
@@ -641,6 +672,7 @@ __all__ = [
     "Settings",
     "Utterance",
     "engine_for",
+    "phrase_prefixes",
     "repeated_halt",
     "second_opinion_agrees",
     "trim_quiet_edges",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.speech.recognizer import _Vad, repeated_halt, trim_quiet_edges
+from services.speech.recognizer import _Vad, phrase_prefixes, repeated_halt, trim_quiet_edges
 
 
 def _w(word: str, t0: float, t1: float) -> tuple[str, float, float, float]:
@@ -48,3 +48,13 @@ def test_repeated_halt_word() -> None:
     assert repeated_halt(["정지", "정지", "정지"], halts) is None  # not a repeated halt word
     assert repeated_halt(["멈춰", "녹화", "멈춰"], halts) is None
     assert repeated_halt(["halt", "halt", "halt"], frozenset({"halt halt"})) == "halt halt"
+
+
+def test_phrase_prefixes() -> None:
+    assert phrase_prefixes(["멈춰 멈춰", "녹화 시작", "녹화 종료", "취소 해"]) == {
+        "멈춰",
+        "녹화",
+        "취소",
+    }
+    assert phrase_prefixes(["a b c", "a b"]) == {"a"}  # "a b" is a phrase itself
+    assert phrase_prefixes([]) == frozenset()
