@@ -94,7 +94,7 @@ class Settings:
     #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
     #: in noise reads as silence to the VAD, and "멈춰 멈춰" was cut into two utterances
     #: that are no command (measured, docs/speech.md). None: no such wait.
-    prefix_endpoint_silence_s: float | None = 0.5
+    prefix_endpoint_silence_s: float | None = None
     #: Audio is fed to Vosk in steps of this length, s.
     step_s: float = 0.05
     #: Longest audio fed to one Vosk decoder, s: then LAP calls ``FinalResult()``, the only
@@ -120,7 +120,7 @@ class Settings:
     #: The VAD's noise floor starts at the stream's first 10 ms frame (else at -70 dBFS,
     #: from where it rises in ~5 s: a stream that starts in steady noise had no endpoint
     #: for its first seconds, and a command waited for the end of the input).
-    vad_floor_from_first_frame: bool = True
+    vad_floor_from_first_frame: bool = False
     #: Energy VAD: a frame is speech when this many dB above the noise floor ...
     vad_margin_db: float = 9.0
     #: ... and above this absolute level, dBFS.

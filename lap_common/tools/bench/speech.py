@@ -62,12 +62,13 @@ DISTRACTOR_VARIANTS = COMMAND_VARIANTS[:3]
 CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 
 DEFENCES: dict[str, Settings] = {
-    "the default (foreground rule, repeated halt word, VAD floor)": Settings(),
+    "the default (foreground rule, repeated halt word)": Settings(),
     "without them (the rules before issue 15)": Settings(
-        foreground_margin_db=None, repeated_halt=False, vad_floor_from_first_frame=False
+        foreground_margin_db=None, repeated_halt=False
     ),
     "default + second opinion (opt-in)": Settings(second_opinion=True),
     "default + halt-cued endpoint 0.1 s (opt-in)": Settings(halt_endpoint_silence_s=0.1),
+    "default + VAD floor from the first frame (opt-in)": Settings(vad_floor_from_first_frame=True),
 }
 
 
