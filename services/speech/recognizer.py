@@ -89,7 +89,9 @@ class Settings:
     #: ... or this much, s, when the partial result is a halt phrase then: the final result
     #: is taken earlier and checked by every rule as any other (a partial result is only
     #: the cue to end the utterance, it never fires a command). None: no such shortcut.
-    halt_endpoint_silence_s: float | None = None
+    #: Measured: halt's audio-time latency p95 247 -> 147 ms clean, no false halt in 479
+    #: non-command utterances, halts 33 -> 34 / 36 -> 37 of 50 (docs/speech.md).
+    halt_endpoint_silence_s: float | None = 0.1
     #: ... but up to this much, s, while the partial result is the start of a phrase and
     #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
     #: in noise reads as silence to the VAD, and "멈춰 멈춰" was cut into two utterances

@@ -62,12 +62,12 @@ DISTRACTOR_VARIANTS = COMMAND_VARIANTS[:3]
 CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 
 DEFENCES: dict[str, Settings] = {
-    "the default (foreground rule, repeated halt word)": Settings(),
+    "the default (foreground rule, repeated halt word, halt-cued endpoint)": Settings(),
     "without them (the rules before issue 15)": Settings(
-        foreground_margin_db=None, repeated_halt=False
+        foreground_margin_db=None, repeated_halt=False, halt_endpoint_silence_s=None
     ),
     "default + second opinion (opt-in)": Settings(second_opinion=True),
-    "default + halt-cued endpoint 0.1 s (opt-in)": Settings(halt_endpoint_silence_s=0.1),
+    "default without the halt-cued endpoint": Settings(halt_endpoint_silence_s=None),
     "default + VAD floor from the first frame (opt-in)": Settings(vad_floor_from_first_frame=True),
 }
 
