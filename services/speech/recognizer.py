@@ -4,6 +4,10 @@ against false commands. The service, ``lap transcribe`` and ``lap bench speech``
 A grammar forces any speech onto grammar words, so non-command speech would come out as
 command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 
+0. **foreground rule** (:func:`trim_quiet_edges`): words at either end more than
+   ``foreground_margin_db`` quieter than the loudest are dropped first (a second speaker
+   behind the operator); a halt word said more than twice is still halt
+   (:func:`repeated_halt`);
 1. the grammar holds the model's out-of-vocabulary word (``[unk]`` / ``<UNK>``) and the
    pack's filler words next to the phrases, so other speech has somewhere else to go;
 2. **whole-utterance exact match**: an utterance is a command only if everything said is
@@ -21,8 +25,10 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 Endpointing, tuned for short commands: an energy voice-activity detector with an adaptive
 noise floor ends an utterance after ``endpoint_silence_s`` of trailing silence (Vosk 0.3.45
 has no API to shorten its own 0.5 s rule; its endpoint remains the fallback, e.g. in
-noise). With ``Settings.early_halt`` (off: measured, docs/speech.md) ``halt`` fires from the
-partial result once it equals a halt phrase for ``early_steps`` consecutive steps.
+noise); when the partial result is a halt phrase, after ``halt_endpoint_silence_s`` (the
+final result then goes through every rule). With ``Settings.early_halt`` (off: measured,
+docs/speech.md) ``halt`` fires from the partial result once it equals a halt phrase for
+``early_steps`` consecutive steps.
 """
 
 from __future__ import annotations
