@@ -157,12 +157,31 @@ def learning_kills(
     return audit_skill(session, "reliability", acked, kills, unanswered)
 
 
+def _list_when_back(session: zenoh.Session, timeout: float = 120.0) -> m.LearningReply:
+    """The learning service's skill list, once it serves its command again.
+
+    Its status answers before its command queryable is declared (the store loads in
+    between): a list sent right after a restart gets no reply at all, at once, and on a
+    loaded machine that window is seconds long. No reply is retried until ``timeout``."""
+    deadline = time.monotonic() + timeout
+    cmd = m.LearningCommand(m.ListSkillsRequest())
+    while True:
+        try:
+            reply: m.LearningReply = request(
+                session, keys.LEARNING_COMMAND, cmd, m.LearningReply, timeout=30
+            )
+            return reply
+        except NoReplyError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def audit_skill(
     session: zenoh.Session, skill: str, acked: set[int], kills: int, unanswered: int
 ) -> StoreAudit:
     problems: list[str] = []
-    listed = request(session, keys.LEARNING_COMMAND, m.LearningCommand(m.ListSkillsRequest()),
-                     m.LearningReply, timeout=30)  # fmt: skip
+    listed = _list_when_back(session)
     info = next((s for s in listed.skills if s.skill == skill), None)
     present: set[int] = set()
     if info is None:
