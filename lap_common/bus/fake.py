@@ -13,7 +13,7 @@ a service class (``Learning``, ``Executor``, ``RobotSim``) takes in place of a r
   any other exception an ``internal`` error (counted, traceback logged); a handler may
   return a :class:`~concurrent.futures.Future` (a deferred reply);
 - key-expressions match as Zenoh matches them (``zenoh.KeyExpr.intersects``);
-- liveliness: every service holds ``lap/alive/<name>`` while open;
+- liveliness: every service holds ``lap/<cell>/alive/<name>`` while open;
   :meth:`FakeBus.set_alive` makes a token appear or vanish (a crash).
 
 What it leaves out: the network, QoS priorities and congestion, and recordings
@@ -104,7 +104,7 @@ class FakeBus:
         return svc
 
     def set_alive(self, name: str, alive: bool) -> None:
-        """Make the token ``lap/alive/<name>`` appear or vanish (watchers are told)."""
+        """Make the token ``lap/<cell>/alive/<name>`` appear or vanish (watchers are told)."""
         key = keys.alive(name)
         with self._lock:
             if alive == (name in self._alive):

@@ -61,7 +61,7 @@ AUDIO_ALL = "audio/*"
 #: Recognised voice commands.
 SPEECH_COMMAND = "speech/command"
 #: What the operator hears back: a tone for each command taken or refused, and spoken
-#: words where a tone cannot say it (not under lap/audio/*, which the recogniser listens to).
+#: words where a tone cannot say it (not under lap/<cell>/audio/*, which the recogniser listens to).
 SPEECH_FEEDBACK = "speech/feedback"
 # -------------------------------------------------------------- learning / production
 #: Learning (phases 1-2): learn, adapt, get, list.

@@ -446,7 +446,7 @@ class ExecuteRequest(Message):
     mode: RobotMode = RobotMode.POSITION
     speed_scale: float = Field(default=1.0, gt=0.0, le=10.0, description="1 = as sampled")
     owner: Name = Field(
-        description="who commands this motion: lap/alive/<owner> must be alive when the "
+        description="who commands this motion: lap/<cell>/alive/<owner> must be alive when the "
         "motion starts, and if it vanishes (crash, lost connection) the robot stops and "
         "holds, or cancels the motion if it has not started"
     )
@@ -1009,7 +1009,7 @@ class ProductionCommand(Message):
     still being planned), or ``status`` (the latest run).
 
     ``run`` is answered at once (state ``planning``); the plan, every cycle and the end of
-    the run are published as :class:`ProductionEvent` on ``lap/production/event``."""
+    the run are published as :class:`ProductionEvent` on ``lap/<cell>/production/event``."""
 
     command: Literal["run", "halt", "status"] = "run"
     skill: Name | None = Field(default=None, description="required for run")
@@ -1042,7 +1042,7 @@ class ProductionCommand(Message):
 
 
 class ProductionEvent(Message):
-    """A production run's progress on ``lap/production/event``: ``planned`` (T is ready: its
+    """A production run's progress on ``lap/<cell>/production/event``: ``planned`` (T is ready: its
     figures), ``cycle`` (one cycle ended: what the robot did against T), ``finished`` (the
     run ended: its state and why)."""
 

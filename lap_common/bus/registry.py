@@ -27,9 +27,7 @@ SERVICES: list[ServiceEntry] = [
         "services.robot_sim",
         "MuJoCo iiwa 14: position, impedance and free-drive modes, execution, state",
     ),
-    ServiceEntry(
-        "speech", "services.speech", "Vosk voice commands: lap/audio/* -> lap/speech/command"
-    ),
+    ServiceEntry("speech", "services.speech", "Vosk voice commands: audio/* -> speech/command"),
     ServiceEntry(
         "learning",
         "services.learning",

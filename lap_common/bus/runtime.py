@@ -304,7 +304,7 @@ class Service:
         return self
 
     def announce(self) -> None:
-        """Declare the liveliness token ``lap/alive/<name>``: "this service is ready".
+        """Declare the liveliness token ``lap/<cell>/alive/<name>``: "this service is ready".
 
         A service that declares its queryables after :meth:`open` is built with
         ``announce=False`` and announces once they are declared (:meth:`run` does it),
@@ -431,7 +431,7 @@ class Service:
         self, key: str, on_change: Callable[[str, bool], None], *, history: bool = False
     ) -> None:
         """Call ``on_change(name, alive)`` when a liveliness token under ``key`` (e.g.
-        ``lap/alive/*``) appears or vanishes; a crashed or disconnected holder's token
+        ``lap/<cell>/alive/*``) appears or vanishes; a crashed or disconnected holder's token
         vanishes within the lease. ``history``: the tokens alive when the watch is declared
         are reported too (``alive=True``), so a watcher that keeps a set of live names
         starts from the right one. Runs in Zenoh's thread: ``on_change`` must not block."""
@@ -450,7 +450,7 @@ class Service:
         return pub
 
     def put(self, key: str, msg: BaseModel) -> None:
-        """Publish one message on a key of its own (e.g. ``lap/robot/execution/<id>``),
+        """Publish one message on a key of its own (e.g. ``lap/<cell>/robot/execution/<id>``),
         with the QoS the key table gives that key."""
         qos = keys.qos_for(key)
         self.session.put(

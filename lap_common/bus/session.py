@@ -1,6 +1,6 @@
 """Session ids: one per run of the stack, shared by every process of that run.
 
-Light on purpose (no rerun import): the runtime reports its session in ``lap/status``,
+Light on purpose (no rerun import): the runtime reports its session in ``lap/<cell>/status``,
 ``lap up`` and the compose ``session`` service hand it out. The recording id of every
 ``.rrd`` is the session id (:mod:`lap_common.bus.recording`).
 

@@ -7,13 +7,13 @@ for ``halt`` and ``status``. The run's own thread then plans the fastest timing 
 the joint limits (:mod:`services.executor.scaling`; or the requested speed-up, never
 less) and executes it feed-forward in position mode for the requested number of cycles.
 The plan, every cycle and the end of the run (or why it failed: a typed code and a
-message) are published on ``lap/production/event``;
+message) are published on ``lap/<cell>/production/event``;
 ``status`` answers at any time with the latest run. ``halt`` (query or voice command)
 always wins: it cancels a run still being planned or waiting to start, and stops the
 robot at once; it needs neither the learning service nor a run in progress.
 
 Zenoh callbacks only hand items over: execution results arrive through one subscription
-on ``lap/robot/execution/*`` (decoded in the runtime's worker) and are dispatched by
+on ``lap/<cell>/robot/execution/*`` (decoded in the runtime's worker) and are dispatched by
 execution id to the cycle waiting for them. The executor never pre-empts another owner's
 motion: a robot that answers ``busy`` fails the cycle with a message naming it.
 """

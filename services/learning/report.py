@@ -1,4 +1,4 @@
-"""What the learning service tells the world: events on ``lap/learning/event`` and the
+"""What the learning service tells the world: events on ``lap/<cell>/learning/event`` and the
 Rerun recording: per skill version the paper's Fig. 5 (displacement and forcing term per
 axis over one time axis, the region's boundaries), Fig. 6 and the tables
 (:mod:`lap_common.bus.figures`), each version a tab of the blueprint."""

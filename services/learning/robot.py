@@ -1,4 +1,4 @@
-"""The robot as the learning service uses it: typed calls on the ``lap/robot/*`` keys.
+"""The robot as the learning service uses it: typed calls on the ``lap/<cell>/robot/*`` keys.
 
 Every refusal or silence becomes a :class:`~services.learning.errors.RobotError` that keeps
 the robot's error code (``busy`` while another owner's motion runs, ``invalid_request``

@@ -1,7 +1,7 @@
 """The learning service on the bus: phases 1-2 (teach, adapt) with the persisted store.
 
-Wiring only: commands come as queries on ``lap/learning/command`` or as voice commands on
-``lap/speech/command`` and go to the workflow steps (:mod:`services.learning.workflow`),
+Wiring only: commands come as queries on ``lap/<cell>/learning/command`` or as voice commands on
+``lap/<cell>/speech/command`` and go to the workflow steps (:mod:`services.learning.workflow`),
 each checked against the state table (:mod:`services.learning.states`); robot states and
 execution results feed the run. A refusal is a domain error mapped to its error code
 (:func:`services.learning.errors.request_error`): answered (query) or published (voice: a

@@ -570,7 +570,7 @@ class Workflow:
             raise ProduceError(f"produce: {exc.reply.message}") from None
         except NoReplyError:
             raise ProduceError("produce: the executor does not answer") from None
-        # the executor answers at once; its plan and cycles follow on lap/production/event
+        # the executor answers at once; its plan and cycles follow on lap/<cell>/production/event
         self.event("state", skill=name, command="produce",
                    message=f"producing {name}: run {reply.run_id} {reply.state}")  # fmt: skip
 

@@ -21,7 +21,7 @@ One owner of motion: a motion (an execute, or the simulated operator's ``place``
 *accepted* from the moment its request passes arbitration until its result: being
 checked, queued to start, running. While one is accepted another is refused ``busy``,
 naming it and its owner, unless it comes from the same owner with ``preempt``. The
-owner must hold ``lap/alive/<owner>`` when the request arrives and when the motion
+owner must hold ``lap/<cell>/alive/<owner>`` when the request arrives and when the motion
 starts; a stop, or the owner's token vanishing, cancels every accepted motion that has
 not started (result ``cancelled``) and stops the running one.
 """
@@ -127,7 +127,7 @@ class Options:
 
 
 class WrenchInput:
-    """The latest wrench from ``lap/operator/wrench`` with a watchdog.
+    """The latest wrench from ``lap/<cell>/operator/wrench`` with a watchdog.
 
     A message acts for :data:`WRENCH_TIMEOUT_S` of wall time after it arrived (a haptic
     device streams at 100 Hz or more). A mode switch forgets it: a stream must be live in
@@ -215,7 +215,7 @@ class Job:
     check: Callable[[], Start]  # runs in the checker thread; raises RequestError
     motion_id: str | None = None
     owner: str | None = None
-    needs_token: bool = False  # the owner must hold lap/alive/<owner>
+    needs_token: bool = False  # the owner must hold lap/<cell>/alive/<owner>
     exclusive: bool = False  # refused while any motion is accepted (teach)
     stage: Stage = Stage.CHECKING
     cancelled: str | None = None  # why, once cancelled (it never starts)
@@ -276,7 +276,7 @@ class RobotSim:
         self.fault: BaseException | None = None
         # arbitration: everything below is guarded by _lock, held briefly, never blocking
         self._lock = threading.Lock()
-        self._alive: set[str] = set()  # names holding lap/alive/<name>
+        self._alive: set[str] = set()  # names holding lap/<cell>/alive/<name>
         self._jobs: list[Job] = []  # accepted, not started, not settled
         self._running: Running | None = None
         self._checks: queue.Queue[Job | None] = queue.Queue()

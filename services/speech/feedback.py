@@ -2,10 +2,10 @@
 and a few spoken words where a tone cannot carry the answer.
 
 A person with both hands on an arm cannot look at a screen. The learning service says, in
-its events on ``lap/learning/event``, what became of each command: an event that names a
+its events on ``lap/<cell>/learning/event``, what became of each command: an event that names a
 ``command`` is that command taken (``state``, ``learned``, ``adapted``, ``accepted``, ...),
 an event of kind ``rejected`` is a refusal, with the reason. For each, the speech service
-publishes a :class:`~lap_common.bus.messages.Feedback` on ``lap/speech/feedback``: the tone
+publishes a :class:`~lap_common.bus.messages.Feedback` on ``lap/<cell>/speech/feedback``: the tone
 (PCM, ready to play), what it means and the text of the event. ``lap speaker`` plays them
 (or writes them as WAV files, headless); the speech recording logs every one.
 
@@ -15,7 +15,7 @@ tones are not a phrase of any pack), and they are made here, in microseconds, fr
 Taken: two rising tones (660, 880 Hz). Refused: two falling, lower tones (440, 330 Hz),
 longer. A halt taken: three short high tones.
 
-``feedback/`` is not under ``lap/audio/*``: the recogniser listens there.
+``feedback/`` is not under ``lap/<cell>/audio/*``: the recogniser listens there.
 
 **Spoken answers.** Which skill is active, its version and the state cannot be told by a
 tone: for ``status``, ``new-skill`` (the new skill's name) and ``reset`` (the version now

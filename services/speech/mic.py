@@ -1,5 +1,5 @@
 """Microphone input (sounddevice, imported lazily: everything else works without PortAudio)
-and publishing audio chunks on ``lap/audio/<source>``."""
+and publishing audio chunks on ``lap/<cell>/audio/<source>``."""
 
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def open_input(
 
 
 class AudioPublisher:
-    """Publishes :class:`AudioChunk` s of one source on ``lap/audio/<source>``."""
+    """Publishes :class:`AudioChunk` s of one source on ``lap/<cell>/audio/<source>``."""
 
     def __init__(self, session: zenoh.Session, source: str):
         self.key = keys.audio(source)

@@ -2,11 +2,11 @@
 
 ``python -m services.speech [--lang ko] [--wav FILE] [--mic [--device D]]``
 
-- Subscribes to ``lap/audio/*`` (every source gets its own recogniser stream; the model
+- Subscribes to ``lap/<cell>/audio/*`` (every source gets its own recogniser stream; the model
   is loaded once and shared). A chunk that is not a valid :class:`AudioChunk`, is not
   mono, has a rate outside 16..48 kHz or names another source than its key is rejected and
   counted (``rejected``); the service keeps running. A sequence gap is counted (``lost``).
-- Publishes every command on ``lap/speech/command`` (:class:`SpeechCommand`) and logs it
+- Publishes every command on ``lap/<cell>/speech/command`` (:class:`SpeechCommand`) and logs it
   to the session's Rerun recording (``commands`` text log; a marker per command on
   ``speech/<source>`` over the ``audio`` and ``wall_time`` timelines).
 - A source that stops sending mid-utterance has its utterance finished after
@@ -105,7 +105,7 @@ class SpeechEngine:
     # -------------------------------------------------------------- input
 
     def on_chunk(self, msg: AudioChunk, key: str) -> None:
-        """A chunk from ``lap/audio/<source>`` (subscriber worker thread)."""
+        """A chunk from ``lap/<cell>/audio/<source>`` (subscriber worker thread)."""
         source = keys.last_chunk(key)
         if msg.source != source:
             raise AudioError(f"chunk names source {msg.source!r} but came on {key}")
@@ -247,7 +247,7 @@ class SpeechEngine:
 
 class FeedbackTones:
     """Answers every learning event that names a command with a tone on
-    ``lap/speech/feedback`` (:mod:`services.speech.feedback`), followed by a few spoken
+    ``lap/<cell>/speech/feedback`` (:mod:`services.speech.feedback`), followed by a few spoken
     words in the pack's language where a tone cannot say it (which skill, its version,
     the state), and logs it. While spoken words play, ``speech`` (the
     :class:`SpeechEngine`) ignores every command but halt."""

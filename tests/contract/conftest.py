@@ -2,7 +2,7 @@
 
 By default robot-sim is started (``python -m services.robot_sim --fast``) on the shared
 test router (``router`` in tests/conftest.py). With ``LAP_CONTRACT_CONNECT=tcp/HOST:PORT``
-the suite runs against a driver already serving ``lap/robot/*`` there instead (a bridge
+the suite runs against a driver already serving ``lap/<cell>/robot/*`` there instead (a bridge
 to a real iiwa: clear the cell, and keep the enabling switch in hand).
 """
 

@@ -1,6 +1,6 @@
 """A client of the robot driver contract (docs/robot-driver.md), for the contract suite.
 
-Everything here speaks only the ``lap/robot/*`` keys and the messages of
+Everything here speaks only the ``lap/<cell>/robot/*`` keys and the messages of
 :mod:`lap_common.bus.messages`: nothing knows which driver answers (robot-sim, or a
 bridge to a real iiwa). Timing is read from the driver's own clock (``sim_time_s`` of
 the state stream) wherever the contract bounds it, so that a simulator running faster
@@ -62,7 +62,7 @@ def msg(traj: Trajectory) -> m.TrajectoryMsg:
 
 
 class StateLog:
-    """Every ``lap/robot/state`` sample received, decoded strictly (a sample that does not
+    """Every ``lap/<cell>/robot/state`` sample received, decoded strictly (a sample that does not
     decode is a contract violation, kept in :attr:`undecodable`)."""
 
     def __init__(self, session: zenoh.Session) -> None:
@@ -123,7 +123,7 @@ class StateLog:
 
 
 class ResultLog:
-    """Every ExecutionResult on ``lap/robot/execution/*``, by execution id."""
+    """Every ExecutionResult on ``lap/<cell>/robot/execution/*``, by execution id."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.by_id: dict[str, list[m.ExecutionResult]] = {}
@@ -292,7 +292,7 @@ def progress_rate(a: m.RobotState, b: m.RobotState) -> float:
 @dataclass
 class OwnerProcess:
     """An owner of motion in its own process (tests/contract/owner.py), holding
-    ``lap/alive/<name>``."""
+    ``lap/<cell>/alive/<name>``."""
 
     name: str
     proc: subprocess.Popen[bytes]

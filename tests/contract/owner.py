@@ -1,5 +1,5 @@
 """``python -m tests.contract.owner ENDPOINT NAME``: an owner of motion that holds
-``lap/alive/NAME`` until it is killed (the contract suite kills it with SIGKILL)."""
+``lap/<cell>/alive/NAME`` until it is killed (the contract suite kills it with SIGKILL)."""
 
 from __future__ import annotations
 

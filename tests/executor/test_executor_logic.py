@@ -127,7 +127,7 @@ class FakeLearning:
 
 
 class Events:
-    """What a client sees on lap/production/event."""
+    """What a client sees on lap/<cell>/production/event."""
 
     def __init__(self, svc: FakeService) -> None:
         self.items: list[m.ProductionEvent] = []

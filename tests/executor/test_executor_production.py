@@ -1,6 +1,6 @@
 """The executor over real processes on 127.0.0.1 (router, robot-sim, learning, executor):
 the eight at optimised speed within the limits, its plan and cycles on
-lap/production/event, a requested speed, wrong requests, halt right after run (nothing
+lap/<cell>/production/event, a requested speed, wrong requests, halt right after run (nothing
 reaches the robot), halt while producing (by query, and by voice with the learning
 service down)."""
 

@@ -1,6 +1,6 @@
 """A small robot driver on the fake bus, for in-process tests of the learning service.
 
-It serves ``lap/robot/mode``, ``record``, ``execute`` and ``stop`` as the driver contract
+It serves ``lap/<cell>/robot/mode``, ``record``, ``execute`` and ``stop`` as the driver contract
 says (one owner of motion: ``busy`` while another owner's motion runs), and the test
 drives time: :meth:`FakeRobot.advance` publishes the robot states of the running motion
 up to a progress (in impedance mode pushed ``push`` m off the path, as an operator's hand

@@ -331,7 +331,7 @@ def test_error_replies_pass_and_status_wildcards_reach_each_service_s_own(
         op = sessions[OPERATOR].actor
         # a rejected command reaches the operator as an error reply (the runtime's ErrorReply)
         assert _ask(op, keys.LEARNING_COMMAND, b"err") == (set(), {"error from learning"})
-        # lap status asks lap/status/*: each service answers for itself, nobody for another
+        # lap status asks lap/<cell>/status/*: each service answers for itself, nobody for another
         replies = {
             (str(r.ok.key_expr), r.ok.payload.to_bytes().decode())
             for r in op.get(keys.STATUS_ALL, target=zenoh.QueryTarget.ALL, timeout=3.0)
@@ -609,7 +609,7 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(reachable_tmp: Pat
                 op, keys.LEARNING_COMMAND, m.LearningCommand(m.ListSkillsRequest()), m.LearningReply
             )
             assert skills.skills == ()  # a fresh data directory
-            # operator -> executor -> robot-sim (lap/robot/stop) under the ACL
+            # operator -> executor -> robot-sim (lap/<cell>/robot/stop) under the ACL
             halt = request(op, keys.PRODUCTION_COMMAND, m.ProductionCommand(command="halt"),
                            m.ProductionReply, timeout=10)  # fmt: skip
             assert halt.halted is False  # the robot was still
@@ -619,7 +619,7 @@ def test_lap_up_secure_runs_the_stack_and_enforces_the_policy(reachable_tmp: Pat
                         m.ModeReply, timeout=2)  # fmt: skip
             with pytest.raises(NoReplyError):
                 request(op, keys.ROBOT_EXECUTE, b"{}", m.ExecuteReply, timeout=2)
-            # operator -> learning -> robot-sim (lap/robot/mode, lap/robot/record)
+            # operator -> learning -> robot-sim (lap/<cell>/robot/mode, lap/<cell>/robot/record)
             record = m.LearningCommand(m.RecordCommand(skill="acl"))
             rec = request(op, keys.LEARNING_COMMAND, record, m.LearningReply, timeout=20)
             assert rec.state == "recording"

@@ -1,7 +1,7 @@
 """Issue 17, V2: ``lap status`` cannot be spoofed by a service's own status queryable.
 
 The attack as reported: on the secure router, a service (here: a session authenticated
-as ``speech``) serves its own ``lap/status/speech`` and answers with status messages
+as ``speech``) serves its own ``lap/<cell>/status/speech`` and answers with status messages
 that name other services; ``collect()`` used to key entries by the name inside the
 reply, so the lies replaced the real robot-sim's and learning's entries. An entry now
 belongs to the key its reply came on: the liar's own entry says ``bad reply`` and

@@ -50,7 +50,7 @@ def test_the_issue_17_rows_report_figures_and_failed_scenarios() -> None:
     assert rows[0] == ("V5 logins beside 300 idle TCP connections",
                        "5/5, median 4 ms, max 20 ms", "all")  # fmt: skip
     assert rows[1][1:] == ("0/5", "beyond the bound")
-    failed = {"error": "RuntimeError: learning does not answer lap/status/learning"}
+    failed = {"error": "RuntimeError: learning does not answer lap/<cell>/status/learning"}
     for fn in (b._access_rows, b._motion_rows, b._fault_rows):
         [(name, value, _)] = fn(failed)
         assert "scenario failed" in name and "learning does not answer" in value

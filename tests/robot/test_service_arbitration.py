@@ -188,10 +188,10 @@ def _execute(
 
 
 def _wait_token(rig: Rig, name: str) -> None:
-    """Until robot-sim has seen ``lap/alive/<name>`` (its owner check passes)."""
+    """Until robot-sim has seen ``lap/<cell>/alive/<name>`` (its owner check passes)."""
     deadline = time.monotonic() + 10
     while name not in rig.robot._alive:
-        assert time.monotonic() < deadline, f"robot-sim did not see lap/alive/{name}"
+        assert time.monotonic() < deadline, f"robot-sim did not see lap/<cell>/alive/{name}"
         time.sleep(0.01)
 
 

@@ -3,7 +3,7 @@ a fault of its control loop.
 
 S1 as found: an execute with a 150 s path, the client giving up after 5 s: the stop
 answered ``{"stopped": false}`` and the robot started the motion 14.5 s after the
-request; a process holding ``lap/alive/<owner>`` executed as that owner and was killed -9
+request; a process holding ``lap/<cell>/alive/<owner>`` executed as that owner and was killed -9
 while its motion was still being checked: the robot started it 12.6 s after the owner
 died. Here: nothing starts after the stop or the owner's death (a probe motion checked
 after the long one completes first), and the long motion's result says why.

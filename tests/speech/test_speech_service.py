@@ -242,7 +242,7 @@ def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  
 def test_every_command_taken_or_refused_is_answered_with_a_tone(  # type: ignore[no-untyped-def]
     speech_service, tmp_path
 ) -> None:
-    """The learning service's events → a tone on lap/speech/feedback → ``lap speaker``
+    """The learning service's events → a tone on lap/<cell>/speech/feedback → ``lap speaker``
     writes it (headless): taken, refused, halt; events that answer no command are silent."""
     from services.speech import feedback
 

@@ -1,6 +1,6 @@
 """``lap mic [--name NAME] [--device D] [--rate HZ] [--wav FILE] [--list-devices]``.
 
-Publishes audio chunks (mono int16, 50 ms) on ``lap/audio/<name>`` for the speech service,
+Publishes audio chunks (mono int16, 50 ms) on ``lap/<cell>/audio/<name>`` for the speech service,
 so the microphone can be on another machine. ``--wav FILE`` plays a WAV file instead,
 paced in real time (``--fast``: as fast as possible), then exits.
 """
@@ -18,11 +18,11 @@ from lap_common.tools.cli.common import CommandError, SubParsers, open_client, p
 def register(sub: SubParsers) -> None:
     p = sub.add_parser(
         "mic",
-        help="publish a microphone (or a WAV file) on lap/audio/<name>",
+        help="publish a microphone (or a WAV file) on lap/<cell>/audio/<name>",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--name", default="mic", help="source name: the key is lap/audio/<name>")
+    p.add_argument("--name", default="mic", help="source name: the key is lap/<cell>/audio/<name>")
     p.add_argument("--device", default=None, help="input device (name or index)")
     p.add_argument("--rate", type=int, default=16000, help="sample rate, Hz (16000-48000)")
     p.add_argument("--wav", default=None, help="publish this WAV file instead of the microphone")

@@ -1,6 +1,6 @@
 """``lap speaker [--wav DIR] [--seconds S] [--count N] [--device D] [--connect ENDPOINT] [--json]``.
 
-Plays what the operator hears back (``lap/speech/feedback``: a tone for every command
+Plays what the operator hears back (``lap/<cell>/speech/feedback``: a tone for every command
 taken or refused, made by the speech service, followed by a few spoken words for status,
 new-skill, reset and refusals) on the sound device, and prints one line per feedback.
 ``--wav DIR`` writes each as ``DIR/<n>-<kind>-<command>.wav`` instead (headless
@@ -23,7 +23,7 @@ from lap_common.tools.cli.common import CommandError, SubParsers, open_client, p
 def register(sub: SubParsers) -> None:
     p = sub.add_parser(
         "speaker",
-        help="play lap/speech/feedback (tones and spoken answers to commands)",
+        help="play lap/<cell>/speech/feedback (tones and spoken answers to commands)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

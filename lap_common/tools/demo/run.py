@@ -14,7 +14,7 @@ Per trial (the seed sets the operator's tremor):
 3. produce: "accept", "produce" → the executor runs T at optimised speed.
 
 The voice commands are WAV clips (``lap_common/tools/demo/clips``) streamed on
-``lap/audio/demo`` through the speech service. Between teaching and production
+``lap/<cell>/audio/demo`` through the speech service. Between teaching and production
 every step is spoken; the demo only reads (L1 from the store, to script the
 simulated operator's push, and the streams), never commands by query.
 """
@@ -159,7 +159,7 @@ class Demo:
     ) -> None:
         self.progress = progress
         self.out = out
-        #: wall time from speaking a command to hearing it on lap/speech/command, s
+        #: wall time from speaking a command to hearing it on lap/<cell>/speech/command, s
         self.voice_delay_s = 0.6
         # as the operator under `lap up --secure` (LAP_ZENOH_USER, ..._PASSWORD_FILE)
         self.session = zenoh.open(
@@ -217,7 +217,7 @@ class Demo:
         self.feedback.put(fb)
 
     def listen(self, command: str, trial: Trial, timeout: float = 30.0) -> m.Feedback:
-        """The spoken answer to ``command`` on lap/speech/feedback; returns once it has
+        """The spoken answer to ``command`` on lap/<cell>/speech/feedback; returns once it has
         played (the operator listens: the recogniser ignores commands meanwhile)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -274,7 +274,7 @@ class Demo:
         return reply
 
     def say(self, command: str, trial: Trial, timeout: float = 30.0) -> float:
-        """Speak ``command`` (its clip, on lap/audio/demo); returns the recognition latency, s.
+        """Speak ``command`` (its clip, on lap/<cell>/audio/demo); the recognition latency, s.
 
         ``timeout``: how long after the clip to wait for the command (on two cores at a
         load of 15 the recogniser fell 6-10 s behind; idle, it answers in 0.3 s)."""
@@ -435,7 +435,7 @@ class Demo:
     def move_to(self, path: Trajectory, execution_id: str) -> None:
         """The operator places the tool at the first point of ``path``; wait until it is there.
 
-        (An operator script, not ``lap/robot/execute``: only learning and the executor
+        (An operator script, not ``lap/<cell>/robot/execute``: only learning and the executor
         command the robot, and under ``lap up --secure`` the operator may not.)
         """
         script = m.OperatorScript(
@@ -465,7 +465,7 @@ class Demo:
 
     def _production(self, skill: str, timeout: float = 120.0) -> dict[str, Any]:
         """Wait for the production run that "produce" started: its plan, then its first
-        cycle, on lap/production/event (the executor answers the run before it plans)."""
+        cycle, on lap/<cell>/production/event (the executor answers the run before it plans)."""
         deadline = time.monotonic() + timeout
         planned: m.ProductionEvent | None = None
         while True:

@@ -40,7 +40,7 @@ def client(endpoint: str) -> Iterator[zenoh.Session]:
 
 
 def status(session: zenoh.Session, name: str, timeout: float = 2.0) -> m.StatusInfo | None:
-    """``lap/status/<name>``, or None when nobody answers."""
+    """``lap/<cell>/status/<name>``, or None when nobody answers."""
     try:
         return request(session, keys.status(name), None, m.StatusInfo, timeout=timeout)
     except (NoReplyError, RemoteError):
@@ -48,7 +48,7 @@ def status(session: zenoh.Session, name: str, timeout: float = 2.0) -> m.StatusI
 
 
 def alive(session: zenoh.Session, timeout: float = 0.5) -> set[str]:
-    """Names of the liveliness tokens ``lap/alive/*`` visible now."""
+    """Names of the liveliness tokens ``lap/<cell>/alive/*`` visible now."""
     replies = session.liveliness().get(keys.ALIVE_ALL, timeout=timeout)
     return {keys.last_chunk(str(r.ok.key_expr)) for r in replies if r.ok is not None}
 
@@ -80,7 +80,7 @@ def kill_service(session: zenoh.Session, name: str, timeout: float = 60.0) -> Ki
     """kill -9 the process serving ``name``; wait for ``lap up`` to restart it."""
     st = status(session, name)
     if st is None:
-        raise RuntimeError(f"{name} does not answer lap/status/{name}")
+        raise RuntimeError(f"{name} does not answer lap/<cell>/status/{name}")
     t0 = time.monotonic()
     os.kill(st.pid, signal.SIGKILL)
     new = wait_new_pid(session, name, st.pid, timeout)
@@ -294,7 +294,7 @@ def _router_pid(endpoint: str) -> int:
     with client(endpoint) as session:
         st = status(session, "router")
     if st is None:
-        raise RuntimeError(f"the router on {endpoint} does not answer lap/status/router")
+        raise RuntimeError(f"the router on {endpoint} does not answer lap/<cell>/status/router")
     return st.pid
 
 

@@ -6,7 +6,7 @@ its consumer validates and the services that consume it. :func:`uncovered` names
 rows no target covers (only the liveliness row).
 
 Cases (:func:`cases_for`) are deterministic for a seed. They are built from one *valid*
-message per key (or per sub-command of ``lap/learning/command``), so that each case
+message per key (or per sub-command of ``lap/<cell>/learning/command``), so that each case
 carries one problem:
 
 ``random_bytes``, ``empty``, ``json_scalar``, ``truncated``, ``non_utf8``,
@@ -37,7 +37,7 @@ carries one problem:
 Runner (:func:`run_fuzz`): each query case is sent and must get an error reply
 (:class:`~lap_common.bus.messages.ErrorReply`) whose ``field`` or ``message`` names the
 problem; each stream case is published and the consumers' counters
-(``lap/status/<service>``) must show it ``rejected``. After each key the consumers'
+(``lap/<cell>/status/<service>``) must show it ``rejected``. After each key the consumers'
 pids are compared (a crash is a pid that changed or a status query nobody answers),
 and the resident memory of every service is read before and after. The report
 (:class:`FuzzReport`, :meth:`FuzzReport.as_dict` for JSON) gives per key the cases
@@ -130,7 +130,7 @@ class Target:
 
     @property
     def name(self) -> str:
-        """The table row's key (``lap/audio/<source>``)."""
+        """The table row's key (``lap/<cell>/audio/<source>``)."""
         return self.spec.key
 
     @property
@@ -157,8 +157,8 @@ def _spec(key: str) -> keys.KeySpec:
 def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> list[Target]:
     """Every key a service in ``services`` serves or consumes (plus unconsumed streams).
 
-    ``tag`` names the concrete keys of the parametrised rows (``lap/audio/<tag>``,
-    ``lap/robot/execution/<tag>``).
+    ``tag`` names the concrete keys of the parametrised rows (``lap/<cell>/audio/<tag>``,
+    ``lap/<cell>/robot/execution/<tag>``).
     """
     rows: list[Target] = [
         Target(_spec(keys.ROBOT_MODE), keys.ROBOT_MODE, m.ModeRequest, ("robot-sim",),
@@ -424,7 +424,7 @@ def _payload_cases(target: Target, base: bytes, rng: random.Random) -> list[Fuzz
     if target.allow_empty:
         add("empty", "empty payload", _const(b""), (),
             accept=f"an empty payload is a {target.model.__name__} with defaults (allow_empty; "
-            "documented: `curl .../lap/status/*`, a bare stop)")  # fmt: skip
+            "documented: `curl .../lap/<cell>/status/*`, a bare stop)")  # fmt: skip
     else:
         add("empty", "empty payload", _const(b""), parse)
     add("empty", "only whitespace", _const(b" \n\t "), parse)

@@ -142,7 +142,7 @@ def speech_command_burst(
     consumers: Sequence[str] = ("learning", "executor"),
     timeout: float = 60.0,
 ) -> Burst:
-    """``n`` voice commands on ``lap/speech/command`` back to back.
+    """``n`` voice commands on ``lap/<cell>/speech/command`` back to back.
 
     The command is ``undo`` with no active skill: every consumer must receive and
     handle each one (the learning service rejects it with an event), none may drop one.
@@ -238,7 +238,7 @@ class SlowSubscriber:
 
 
 def _watch(endpoint: str, seconds: float) -> tuple[float, float]:
-    """(messages per second, simulated s per wall s) of lap/robot/state for ``seconds``."""
+    """(messages per second, simulated s per wall s) of lap/<cell>/robot/state for ``seconds``."""
     samples: list[tuple[float, float]] = []
 
     def on_state(st: m.RobotState, _key: str) -> None:

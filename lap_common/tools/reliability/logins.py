@@ -180,7 +180,7 @@ def login(endpoint: str, env: Mapping[str, str], timeout_s: float = 3.0) -> floa
     """Open an authenticated session on ``endpoint``; the seconds until it works.
 
     Works means the session is open and a liveliness query through the router finds
-    ``lap/alive/router``. Raises :class:`zenoh.ZError` (refused, timed out) or
+    ``lap/<cell>/alive/router``. Raises :class:`zenoh.ZError` (refused, timed out) or
     :class:`RuntimeError` (open, but the router's token not seen).
     """
     cfg = client_config([endpoint], env=dict(env))

@@ -1,7 +1,7 @@
 """Motion-safety scenarios of issue 17 (S1, S2) against a running robot driver.
 
 Each scenario takes a client session on a stack (``lap up``; robot-sim serves
-``lap/robot/*``), performs the attack as the issue reports it and returns what the
+``lap/<cell>/robot/*``), performs the attack as the issue reports it and returns what the
 robot did, from its own state stream. Goals (docs/MOTION_SPEC, the driver contract):
 
 S1 — a stop or the owner's death cancels every accepted-but-not-started motion and
@@ -127,7 +127,7 @@ def watching(session: zenoh.Session) -> Iterator[StateWatch]:
 
 @contextlib.contextmanager
 def owner_token(session: zenoh.Session, owner: str) -> Iterator[None]:
-    """Hold ``lap/alive/<owner>`` for the block (the robot wants it of a motion's owner)."""
+    """Hold ``lap/<cell>/alive/<owner>`` for the block (the robot wants it of a motion's owner)."""
     token = session.liveliness().declare_token(keys.alive(owner))
     try:
         time.sleep(0.2)  # the robot sees the token before the request
@@ -137,7 +137,7 @@ def owner_token(session: zenoh.Session, owner: str) -> Iterator[None]:
 
 
 class Results:
-    """Execution results by id (``lap/robot/execution/*``)."""
+    """Execution results by id (``lap/<cell>/robot/execution/*``)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.got: dict[str, m.ExecutionResult] = {}
@@ -193,7 +193,7 @@ def execute(
 
 
 def executes_received(session: zenoh.Session, timeout: float = 2.0) -> int:
-    """How many ``lap/robot/execute`` queries robot-sim has taken up (its status counter)."""
+    """How many ``lap/<cell>/robot/execute`` queries robot-sim has taken up (its status counter)."""
     st = request(session, keys.status("robot-sim"), m.StatusRequest(), m.StatusInfo,
                  timeout=timeout)  # fmt: skip
     return st.counters.get(f"{keys.ROBOT_EXECUTE}:received", 0)
@@ -383,7 +383,7 @@ def s1_owner_death(
     watch_s: float = 15.0,
     name: str = "owner killed -9",
 ) -> StopCase:
-    """A process holding ``lap/alive/<owner>`` executes as that owner and is killed -9
+    """A process holding ``lap/<cell>/alive/<owner>`` executes as that owner and is killed -9
     ``kill_after_s`` after sending (None: as soon as robot-sim has taken the request up);
     then ``watch_s`` of watching the robot."""
     owner = f"bench-owner-{os.getpid()}"
