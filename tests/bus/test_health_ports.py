@@ -90,6 +90,34 @@ def test_lap_health_needs_an_answer(
     assert main(["health", "robot-sim", "--connect", f"tcp/127.0.0.1:{free_port()}"]) == 1
 
 
+def test_lap_health_asks_the_library_in_its_own_space(
+    router: Router, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """compose's library healthcheck, ``lap health library``: the library is in no cell, so
+    its status is ``lap/library/status/library``, whatever LAP_CELL says."""
+    from lap_common.bus import keys
+    from lap_common.bus.runtime import Service
+    from lap_common.bus.zenoh_config import client_config
+
+    for var in ("LAP_ZENOH_USER", "LAP_ZENOH_PASSWORD_FILE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("LAP_CELL", "a")
+    ep = ["--connect", router.endpoint, "--timeout", "2"]
+    assert main(["health", "library", *ep]) == 1
+    assert "library: no reply on status/library" in capsys.readouterr().err
+    # a service named library in cell a is not the library
+    with Service("library", config=client_config([router.endpoint], cell="a")):
+        assert main(["health", "library", *ep]) == 1
+    capsys.readouterr()
+    with Service("library", config=client_config([router.endpoint], cell=keys.LIBRARY)):
+        assert main(["health", "library", *ep]) == 0
+        assert "healthy: library" in capsys.readouterr().err
+        # with a cell's service in the same call: each asked in its own space
+        assert main(["health", "library", "robot-sim", *ep]) == 1
+        err = capsys.readouterr().err
+        assert "robot-sim: no reply" in err and "library:" not in err
+
+
 def test_lap_router_refuses_a_port_in_use(
     listening: socket.socket, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -2,19 +2,22 @@
 
 compose.yaml's healthchecks run it in each container: a service is healthy when it answers
 ``lap/<cell>/status/<name>`` (its cell: ``LAP_CELL``; through the router, with the
-container's credentials), not merely when its process runs. ``--listener PORT`` is the
-router's own check: healthy only when a process of this container holds the socket
-listening on PORT (with host networking, a router that another stack started first on the
-same port would otherwise answer for ours).
+container's credentials), not merely when its process runs. ``library``, the skill library
+shared by every cell, is in no cell: it is asked ``lap/library/status/library``.
+``--listener PORT`` is the router's own check: healthy only when a process of this
+container holds the socket listening on PORT (with host networking, a router that another
+stack started first on the same port would otherwise answer for ours).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import zenoh
 
+from lap_common.bus import keys
 from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
 from lap_common.tools.cli.common import CommandError, SubParsers
 from lap_common.tools.supervisor import listener_pids, port_open, unanswered
@@ -25,7 +28,8 @@ def register(sub: SubParsers) -> None:
         "health",
         help="exit 0 when the named services answer their status query (healthchecks)",
         description=(
-            "Asks each NAME's lap/<cell>/status/<NAME> (the cell: LAP_CELL) through the router "
+            "Asks each NAME's lap/<cell>/status/<NAME> (the cell: LAP_CELL; the skill library, "
+            "NAME library, is in no cell: lap/library/status/library) through the router "
             "(LAP_ZENOH_CONNECT or --connect) and exits 0 when every one answered within "
             "--timeout, 1 naming those that did not. --listener PORT: also require that a "
             "process of this container (PID namespace) listens on PORT: the router "
@@ -52,19 +56,28 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"port {args.listener} is not this container's: {why}")
     if not args.names:
         return 0
-    try:
-        connect = [args.connect] if args.connect else connect_endpoints()
-        cfg = client_config(connect)
-    except ConfigError as exc:
-        raise CommandError(str(exc)) from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(f"no Zenoh session on {', '.join(connect)}") from None
-    try:
-        bad = unanswered(session, list(args.names), args.timeout)
-    finally:
-        session.close()  # type: ignore[no-untyped-call]
+    names = list(args.names)
+    # the library's status is in its own space, lap/library: a session of that namespace
+    spaces = [(None, [n for n in names if n != keys.LIBRARY]),
+              (keys.LIBRARY, [n for n in names if n == keys.LIBRARY])]  # fmt: skip
+    deadline = time.monotonic() + args.timeout
+    bad: dict[str, str] = {}
+    for cell, group in spaces:
+        if not group:
+            continue
+        try:
+            connect = [args.connect] if args.connect else connect_endpoints()
+            cfg = client_config(connect, cell=cell)
+        except ConfigError as exc:
+            raise CommandError(str(exc)) from None
+        try:
+            session = zenoh.open(cfg)
+        except zenoh.ZError:
+            raise CommandError(f"no Zenoh session on {', '.join(connect)}") from None
+        try:
+            bad |= unanswered(session, group, max(deadline - time.monotonic(), 0.1))
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
     if bad:
         raise CommandError("; ".join(f"{n}: {why}" for n, why in bad.items()))
     print("healthy: " + ", ".join(args.names), file=sys.stderr)
