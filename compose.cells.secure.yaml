@@ -1,15 +1,18 @@
 # Written by `lap compose a b --secure` from compose.secure.yaml:
 # do not edit, write it again. Compose v2 (2.20 or later), like compose.yaml.
-# Cells a, b side by side on one router (zenohd): every other service of
-# compose.yaml once per cell, named <service>-<cell>, with LAP_CELL=<cell> (keys
-# lap/<cell>/...) and the cell's own volumes data-<cell> and recordings-<cell>.
+# Cells a, b side by side on one router (zenohd) and one skill library
+# (library, lap/library): every other service of compose.yaml once per cell, named
+# <service>-<cell>, with LAP_CELL=<cell> (keys lap/<cell>/...) and the cell's own
+# volumes data-<cell> and recordings-<cell>.
 #
 #   docker compose -f compose.cells.yaml -f compose.cells.secure.yaml up -d --wait
 #   docker compose -f compose.cells.yaml -f compose.cells.secure.yaml run --rm demo-a   # the demo in cell a
 #   docker compose -f compose.cells.yaml -f compose.cells.secure.yaml cp robot-sim-a:/recordings ./recordings/a
+#   docker compose -f compose.cells.yaml -f compose.cells.secure.yaml run --rm demo-a lap skills publish NAME   # to the library
 #
 # Users <role>@<cell>, each container with only its own password file. First:
-#   for c in a b; do lap secure init --out ./secrets --cell $c; done
+#   for c in a b; do lap secure init --out ./secrets --cell $c --library; done
+#   (--library: the library's user, library, in no cell; made once, then kept)
 #   export LAP_SECRETS_DIR=$PWD/secrets LAP_UID=$(id -u) LAP_GID=$(id -g)
 name: lap-cells
 services:
@@ -22,6 +25,13 @@ services:
     volumes:
     - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/zenohd.json5:/run/lap-secrets/zenohd.json5:ro
     - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/users.txt:/run/lap-secrets/users.txt:ro
+  library:
+    user: ${LAP_UID:?set LAP_UID to the owner of the secrets files (id -u)}:${LAP_GID:?set LAP_GID (id -g)}
+    environment:
+      LAP_ZENOH_USER: library
+      LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/library.password
+    volumes:
+    - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/library.password:/run/lap-secrets/library.password:ro
   session-a:
     user: ${LAP_UID:?set LAP_UID to the owner of the secrets files (id -u)}:${LAP_GID:?set LAP_GID (id -g)}
   robot-sim-a:

@@ -1,12 +1,14 @@
 # Written by `lap compose a b` from compose.yaml:
 # do not edit, write it again. Compose v2 (2.20 or later), like compose.yaml.
-# Cells a, b side by side on one router (zenohd): every other service of
-# compose.yaml once per cell, named <service>-<cell>, with LAP_CELL=<cell> (keys
-# lap/<cell>/...) and the cell's own volumes data-<cell> and recordings-<cell>.
+# Cells a, b side by side on one router (zenohd) and one skill library
+# (library, lap/library): every other service of compose.yaml once per cell, named
+# <service>-<cell>, with LAP_CELL=<cell> (keys lap/<cell>/...) and the cell's own
+# volumes data-<cell> and recordings-<cell>.
 #
 #   docker compose -f compose.cells.yaml up -d --wait
 #   docker compose -f compose.cells.yaml run --rm demo-a   # the demo in cell a
 #   docker compose -f compose.cells.yaml cp robot-sim-a:/recordings ./recordings/a
+#   docker compose -f compose.cells.yaml run --rm demo-a lap skills publish NAME   # to the library
 name: lap-cells
 services:
   zenohd:
@@ -26,6 +28,36 @@ services:
       retries: 5
       start_period: 10s
     restart: unless-stopped
+  library:
+    image: lap:0.1.0
+    build:
+      context: .
+      args:
+        BASE_IMAGE: ${LAP_BASE_IMAGE:-python:3.11-slim-bookworm}
+    network_mode: host
+    environment:
+      LAP_ZENOH_CONNECT: tcp/127.0.0.1:7447
+      LAP_DATA_DIR: /data
+    volumes:
+    - library:/data
+    depends_on:
+      zenohd:
+        condition: service_healthy
+    restart: unless-stopped
+    command:
+    - python
+    - -m
+    - services.library
+    healthcheck:
+      interval: 10s
+      timeout: 20s
+      retries: 3
+      start_period: 240s
+      test:
+      - CMD
+      - lap
+      - health
+      - library
   session-a:
     image: lap:0.1.0
     build:
@@ -484,6 +516,7 @@ services:
     - /recordings/demo
 volumes:
   cache: {}
+  library: {}
   data-a: {}
   recordings-a: {}
   data-b: {}

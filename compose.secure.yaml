@@ -2,7 +2,7 @@
 # authenticates as its own Zenoh user with only its own password, and every Zenoh user gets
 # only its flows (lap_common/bus/security.py). Compose v2, like compose.yaml.
 #
-#   lap secure init --out ./secrets        # once: dictionary, passwords, zenohd.json5 (0600)
+#   lap secure init --out ./secrets --library   # once: dictionary, passwords, zenohd.json5 (0600)
 #   export LAP_SECRETS_DIR=$PWD/secrets LAP_UID=$(id -u) LAP_GID=$(id -g)
 #   docker compose -f compose.yaml -f compose.secure.yaml up -d
 #   docker compose -f compose.yaml -f compose.secure.yaml run --rm demo
@@ -67,6 +67,14 @@ services:
       LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/executor.password
     volumes:
       - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/executor.password:/run/lap-secrets/executor.password:ro
+
+  library:  # the skill library's own user, made by `lap secure init --library`
+    user: *lap-user
+    environment:
+      LAP_ZENOH_USER: library
+      LAP_ZENOH_PASSWORD_FILE: /run/lap-secrets/library.password
+    volumes:
+      - ${LAP_SECRETS_DIR:?run lap secure init --out DIR and set LAP_SECRETS_DIR=DIR}/library.password:/run/lap-secrets/library.password:ro
 
   demo:
     user: *lap-user

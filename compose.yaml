@@ -2,13 +2,14 @@
 # Needs Docker Compose v2 (`docker compose`, 2.20 or later): the top-level `name:` and the
 # healthcheck conditions below are v2's; Debian's docker-compose 1.29 refuses this file.
 #
-#   docker compose up -d --wait               # router + services, returns once all are healthy
+#   docker compose up -d --wait               # router + services + library, returns once all are healthy
 #   LAP_BASE_IMAGE=IMAGE docker compose up -d --build   # build on another base image
 #   docker compose run --rm demo              # the eight-figure experiment (profile "demo")
 #   docker compose logs -f robot-sim
 #
 # Healthy means answering: each service's healthcheck is `lap health <name>` (its status
-# query, lap/<cell>/status/<name>, through the router: cell default here), and the router's
+# query, lap/<cell>/status/<name>, through the router: cell default here; the library's is
+# lap/library/status/library), and the router's
 # is that this container's zenohd holds the listening socket on 7447 (with host networking,
 # another stack's router started first on 7447 would otherwise serve ours: zenohd then
 # cannot bind, and the stack stops at the router instead of attaching to the stranger).
@@ -23,8 +24,9 @@
 # Live: LAP_RERUN_CONNECT=rerun+http://127.0.0.1:9876/proxy docker compose up -d streams
 # every service to the Rerun viewer on the host (start it first: `rerun --bind 127.0.0.1`).
 #
-# One cell, `default`. Several cells on one router: compose.cells.yaml (cells a and b),
-# which `lap compose a b` writes from this file (every service but the router once per cell).
+# One cell, `default`, and the skill library (`library`, lap/library: shared by every cell).
+# Several cells on one router: compose.cells.yaml (cells a and b), which `lap compose a b`
+# writes from this file (the router and the library once, every other service once per cell).
 #
 # Host networking: every container talks to zenohd on tcp/127.0.0.1:7447 and nothing
 # listens beyond loopback (the router's configuration binds 127.0.0.1 only, and
@@ -119,6 +121,25 @@ services:
       <<: *health
       test: ["CMD", "lap", "health", "executor"]
 
+  # The skill library shared by every cell (lap/library, outside the cells; `lap skills
+  # publish/fetch/library` reach it through a cell's learning service). One per factory,
+  # like the router: compose.cells.yaml has it once. Its releases are in its own volume
+  # (/data/library in `library`), no cell's data; it records nothing, so it needs no session.
+  library:
+    <<: *lap
+    environment:
+      LAP_ZENOH_CONNECT: tcp/127.0.0.1:7447
+      LAP_DATA_DIR: /data
+    volumes:
+      - library:/data
+    depends_on:
+      zenohd:
+        condition: service_healthy
+    command: ["python", "-m", "services.library"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "lap", "health", "library"]  # asks lap/library/status/library
+
   # `docker compose run --rm demo`: the experiment against the services above
   # (robot-sim then runs in real time: add LAP_SIM_FAST=1 and LAP_SIM_MAX_RATE=8 to
   # its environment to run it fast, as the local `lap demo` does).
@@ -144,3 +165,4 @@ volumes:
   data: {}
   recordings: {}
   cache: {}
+  library: {}

@@ -1,19 +1,22 @@
 """Several robot cells in one compose project, on one router (issue 16).
 
-``compose.yaml`` is one cell (``default``): the router ``zenohd`` and, around it, the
-cell's services (``session``, ``robot-sim``, ``speech``, ``learning``, ``executor`` and the
-``demo``). A factory runs several cells on one router; Compose has no templating, so
-:func:`cells_compose` writes the file of N cells from ``compose.yaml`` itself: the router
-once, and every other service once per cell, as the same service with
+``compose.yaml`` is one cell (``default``): the router ``zenohd``, the skill library
+``library`` (``lap/library``, in no cell) and, around them, the cell's services
+(``session``, ``robot-sim``, ``speech``, ``learning``, ``executor`` and the ``demo``). A
+factory runs several cells on one router; Compose has no templating, so
+:func:`cells_compose` writes the file of N cells from ``compose.yaml`` itself: the
+factory's services (:data:`FACTORY_SERVICES`: the router and the library) once, and every
+other service once per cell, as the same service with
 
 - ``-<cell>`` appended to its name (``robot-sim-a``, ``demo-b``) and to the names of the
-  services it depends on (the router excepted: there is one);
+  services it depends on (the router and the library excepted: there is one of each);
 - ``LAP_CELL=<cell>`` in its environment, so every key it uses is under ``lap/<cell>/``
   (Zenoh's session namespace) and its healthcheck, ``lap health <name>``, asks
   ``lap/<cell>/status/<name>``;
 - the cell's own volumes: ``data-<cell>`` (its skill store) and ``recordings-<cell>``
   (its session file and its recordings, ``/recordings/<session>/``); the Vosk model
-  cache (:data:`SHARED_VOLUMES`) stays one, since it holds no cell's data.
+  cache and the library's releases (:data:`SHARED_VOLUMES`) stay one, since they hold no
+  cell's data.
 
 :func:`cells_secure_compose` does the same for ``compose.secure.yaml``: the Zenoh user of
 a role in cell ``a`` is ``<role>@a`` (:func:`lap_common.bus.security.user_name`) and each
@@ -31,8 +34,13 @@ from lap_common.bus import keys, security
 
 #: The router service: one for all cells.
 ROUTER = "zenohd"
-#: Named volumes every cell shares (no cell's data: the speech model's cache).
-SHARED_VOLUMES: tuple[str, ...] = ("cache",)
+#: The skill library's service (``lap/library``, in no cell): one for all cells.
+LIBRARY = keys.LIBRARY
+#: The services of the factory, not of a cell: once in the file of several cells, unchanged.
+FACTORY_SERVICES: tuple[str, ...] = (ROUTER, LIBRARY)
+#: Named volumes every cell shares (no cell's data: the speech model's cache, the library's
+#: releases).
+SHARED_VOLUMES: tuple[str, ...] = ("cache", "library")
 #: The project name of the file of several cells (its containers, volumes: lap-cells_*).
 PROJECT = "lap-cells"
 
@@ -105,7 +113,7 @@ def _cell_copy(name: str, svc: dict[str, Any], cell: str, cell_names: set[str],
         out["depends_on"] = {
             (cell_service(d, cell) if d in cell_names else d): v for d, v in deps.items()
         }
-    unknown = set(deps or {}) - cell_names - {ROUTER}
+    unknown = set(deps or {}) - cell_names - set(FACTORY_SERVICES)
     if unknown:
         raise CellsError(f"{name}: depends on {sorted(unknown)[0]!r}, not a service of the file")
     return out
@@ -114,20 +122,23 @@ def _cell_copy(name: str, svc: dict[str, Any], cell: str, cell_names: set[str],
 def cells_compose(base: Compose, cells: Sequence[str]) -> Compose:
     """The compose file of ``cells`` on one router, from ``compose.yaml`` (parsed).
 
-    Returns a new document: ``name`` :data:`PROJECT`, the router as in ``base``, every
-    other service of ``base`` once per cell (in ``base``'s order, cell by cell) and the
-    volumes: each named volume of ``base`` once per cell, the :data:`SHARED_VOLUMES`
-    once. Top-level ``x-`` extension fields (the YAML anchors' sources) are left out:
-    their contents are already in the services.
+    Returns a new document: ``name`` :data:`PROJECT`, the :data:`FACTORY_SERVICES` of
+    ``base`` as in ``base`` (the router, the library if ``base`` has it), every other
+    service of ``base`` once per cell (in ``base``'s order, cell by cell) and the volumes:
+    each named volume of ``base`` once per cell, the :data:`SHARED_VOLUMES` once.
+    Top-level ``x-`` extension fields (the YAML anchors' sources) are left out: their
+    contents are already in the services.
     """
     cells = check_cells(cells)
     services = _services(base, "compose.yaml")
     named = set(base.get("volumes") or {})
-    cell_names = set(services) - {ROUTER}
-    out_services: dict[str, Any] = {ROUTER: copy.deepcopy(services[ROUTER])}
+    cell_names = set(services) - set(FACTORY_SERVICES)
+    out_services: dict[str, Any] = {
+        name: copy.deepcopy(services[name]) for name in FACTORY_SERVICES if name in services
+    }
     for cell in cells:
         for name, svc in services.items():
-            if name != ROUTER:
+            if name in cell_names:
                 out_services[cell_service(name, cell)] = _cell_copy(
                     name, svc, cell, cell_names, named
                 )
@@ -151,17 +162,20 @@ def cells_secure_compose(secure: Compose, cells: Sequence[str]) -> Compose:
     """The access-control override of :func:`cells_compose`'s file, from
     ``compose.secure.yaml`` (parsed).
 
-    The router's settings as in ``secure`` (its configuration and dictionary, written by
-    ``lap secure init``, hold every cell's users); every other service once per cell as in
-    ``secure``, authenticating as the cell's user ``<role>@<cell>`` with only that user's
-    password file mounted.
+    The router's and the library's settings as in ``secure`` (the router's configuration
+    and dictionary, written by ``lap secure init``, hold every cell's users and the
+    library's, user ``library``, which is no cell's); every other service once per cell as
+    in ``secure``, authenticating as the cell's user ``<role>@<cell>`` with only that
+    user's password file mounted.
     """
     cells = check_cells(cells)
     services = _services(secure, "compose.secure.yaml")
-    out: dict[str, Any] = {ROUTER: copy.deepcopy(services[ROUTER])}
+    out: dict[str, Any] = {
+        name: copy.deepcopy(services[name]) for name in FACTORY_SERVICES if name in services
+    }
     for cell in cells:
         for name, svc in services.items():
-            if name == ROUTER:
+            if name in FACTORY_SERVICES:
                 continue
             mine = copy.deepcopy(svc)
             env = mine.get("environment") or {}
@@ -188,19 +202,23 @@ def header(cells: Sequence[str], secure: bool) -> str:
     lines = [
         f"# Written by `lap compose {names}{' --secure' if secure else ''}` from {source}:",
         "# do not edit, write it again. Compose v2 (2.20 or later), like compose.yaml.",
-        f"# Cells {', '.join(cells)} side by side on one router (zenohd): every other service of",
-        "# compose.yaml once per cell, named <service>-<cell>, with LAP_CELL=<cell> (keys",
-        "# lap/<cell>/...) and the cell's own volumes data-<cell> and recordings-<cell>.",
+        f"# Cells {', '.join(cells)} side by side on one router (zenohd) and one skill library",
+        "# (library, lap/library): every other service of compose.yaml once per cell, named",
+        "# <service>-<cell>, with LAP_CELL=<cell> (keys lap/<cell>/...) and the cell's own",
+        "# volumes data-<cell> and recordings-<cell>.",
         "#",
         f"#   docker compose {files} up -d --wait",
         f"#   docker compose {files} run --rm demo-{first}   # the demo in cell {first}",
         f"#   docker compose {files} cp robot-sim-{first}:/recordings ./recordings/{first}",
+        f"#   docker compose {files} run --rm demo-{first} lap skills publish NAME"
+        "   # to the library",
     ]
     if secure:
         lines += [
             "#",
             "# Users <role>@<cell>, each container with only its own password file. First:",
-            f"#   for c in {names}; do lap secure init --out ./secrets --cell $c; done",
+            f"#   for c in {names}; do lap secure init --out ./secrets --cell $c --library; done",
+            "#   (--library: the library's user, library, in no cell; made once, then kept)",
             "#   export LAP_SECRETS_DIR=$PWD/secrets LAP_UID=$(id -u) LAP_GID=$(id -g)",
         ]
     return "\n".join(lines) + "\n"

@@ -79,7 +79,7 @@ def test_every_stack_start_gets_a_fresh_session_and_can_stream_live(
     cmd = session["command"]
     assert cmd[:3] == ["lap", "session", "--write"]
     for name, svc in compose["services"].items():
-        if name in ("zenohd", "session"):
+        if name in ("zenohd", "session", "library"):  # the library records nothing: no session
             continue
         env = svc["environment"]
         assert env["LAP_SESSION"] == "${LAP_SESSION:-}", name  # no fixed default
@@ -159,7 +159,7 @@ def test_secure_override_gives_every_service_its_own_user(
     compose: dict,  # type: ignore[type-arg]
     secure: dict,  # type: ignore[type-arg]
 ) -> None:
-    from lap_common.bus.security import CONTAINER_SECRETS_DIR, OPERATOR, ROLES
+    from lap_common.bus.security import CONTAINER_SECRETS_DIR, LIBRARY_ROLE, OPERATOR, ROLES
 
     for name in compose["services"]:
         if name == "zenohd":
@@ -168,7 +168,7 @@ def test_secure_override_gives_every_service_its_own_user(
         if name == "session":  # no Zenoh: a non-root user, no secret
             assert set(svc) == {"user"}
             continue
-        role = name if name in ROLES else OPERATOR
+        role = name if name in (*ROLES, LIBRARY_ROLE) else OPERATOR
         pw = f"{CONTAINER_SECRETS_DIR}/{role}.password"
         assert svc["environment"] == {"LAP_ZENOH_USER": role, "LAP_ZENOH_PASSWORD_FILE": pw}
         # only its own password file, read-only, from the host's secrets directory
@@ -194,7 +194,7 @@ def test_secure_init_writes_what_compose_mounts(
     tmp_path: Path,
     secure: dict,  # type: ignore[type-arg]
 ) -> None:
-    """``lap secure init --out DIR``: the files compose.secure.yaml mounts, private."""
+    """``lap secure init --out DIR --library``: the files compose.secure.yaml mounts, private."""
     import json
     import stat
 
@@ -204,7 +204,7 @@ def test_secure_init_writes_what_compose_mounts(
     from lap_common.tools.cli import main
 
     out = tmp_path / "secrets"
-    assert main(["secure", "init", "--out", str(out)]) == 0
+    assert main(["secure", "init", "--out", str(out), "--library"]) == 0
     mounted = {
         src.split("}/", 1)[1].removesuffix(":ro")
         for svc in secure["services"].values()

@@ -78,10 +78,14 @@ def test_check_names_a_stale_file(
 def test_one_router_and_every_service_once_per_cell(
     base: dict[str, Any], cells: dict[str, Any]
 ) -> None:
-    per_cell = [n for n in base["services"] if n != cc.ROUTER]
+    per_cell = [n for n in base["services"] if n not in cc.FACTORY_SERVICES]
     assert set(LAP) <= set(per_cell) and {"session", "demo"} <= set(per_cell)
-    assert set(cells["services"]) == {cc.ROUTER} | {f"{n}-{c}" for n in per_cell for c in CELLS}
-    assert cells["services"][cc.ROUTER] == base["services"][cc.ROUTER]  # one, unchanged
+    assert set(cc.FACTORY_SERVICES) == {cc.ROUTER, "library"} <= set(base["services"])
+    assert set(cells["services"]) == set(cc.FACTORY_SERVICES) | {
+        f"{n}-{c}" for n in per_cell for c in CELLS
+    }
+    for name in cc.FACTORY_SERVICES:
+        assert cells["services"][name] == base["services"][name]  # one, unchanged
     assert cells["name"] == cc.PROJECT != base["name"]  # its own project: its own volumes
 
 
@@ -92,7 +96,7 @@ def test_a_cell_s_service_is_compose_yaml_s_with_its_cell(
     same image, command, healthcheck, restart policy, host networking."""
     for cell in CELLS:
         for name, svc in base["services"].items():
-            if name == cc.ROUTER:
+            if name in cc.FACTORY_SERVICES:
                 continue
             mine = copy.deepcopy(cells["services"][f"{name}-{cell}"])
             assert mine["environment"].pop("LAP_CELL") == cell
@@ -110,7 +114,7 @@ def test_a_cell_s_service_is_compose_yaml_s_with_its_cell(
 
 def test_a_cell_depends_on_its_own_services_and_the_router_only(cells: dict[str, Any]) -> None:
     for name, svc in cells["services"].items():
-        if name == cc.ROUTER:
+        if name in cc.FACTORY_SERVICES:
             continue
         cell = svc["environment"]["LAP_CELL"]
         for dep in svc.get("depends_on") or {}:
@@ -121,12 +125,12 @@ def test_a_cell_depends_on_its_own_services_and_the_router_only(cells: dict[str,
 
 
 def test_each_cell_has_its_own_volumes_and_healthchecks(cells: dict[str, Any]) -> None:
-    assert set(cells["volumes"]) == {"cache"} | {
+    assert set(cells["volumes"]) == {"cache", "library"} | {
         f"{v}-{c}" for v in ("data", "recordings") for c in CELLS
     }
     mounts: dict[str, set[str]] = {c: set() for c in CELLS}
     for name, svc in cells["services"].items():
-        if name == cc.ROUTER:
+        if name in cc.FACTORY_SERVICES:
             continue
         cell = svc["environment"]["LAP_CELL"]
         mounts[cell] |= {v.split(":")[0] for v in svc["volumes"]}
@@ -144,7 +148,8 @@ def test_the_secure_override_gives_each_cell_s_role_its_own_user(
     cells: dict[str, Any], secure_cells: dict[str, Any]
 ) -> None:
     base = _load("compose.secure.yaml")
-    assert secure_cells["services"][cc.ROUTER] == base["services"][cc.ROUTER]
+    for name in cc.FACTORY_SERVICES:
+        assert secure_cells["services"][name] == base["services"][name]
     assert set(secure_cells["services"]) <= set(cells["services"])
     for cell in CELLS:
         for name in [*LAP, "demo"]:
@@ -163,8 +168,8 @@ def test_lap_secure_init_per_cell_writes_what_the_override_mounts(
     tmp_path: Path, secure_cells: dict[str, Any], capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "secrets"
-    for cell in CELLS:
-        assert main(["secure", "init", "--out", str(out), "--cell", cell]) == 0
+    for cell in CELLS:  # as the file's header says: --library each time (made once, kept)
+        assert main(["secure", "init", "--out", str(out), "--cell", cell, "--library"]) == 0
         # it says how to start these cells: the file of several cells, not compose.yaml
         said = capsys.readouterr().out
         assert "docker compose -f compose.cells.yaml -f compose.cells.secure.yaml up" in said
@@ -174,18 +179,22 @@ def test_lap_secure_init_per_cell_writes_what_the_override_mounts(
         for v in svc.get("volumes", [])
     }
     assert mounted == {p.name for p in out.iterdir()}
-    # the router's ACL holds both cells' users, each granted its own cell's keys only
+    # the router's ACL holds both cells' users and the library's, each cell's granted its
+    # own cell's keys and the library's (publishing under its own cell's name only)
     text = (out / security.ZENOHD_CONFIG_FILE).read_text()
     acl = json.loads(text[text.index("{") :])["access_control"]
     subjects = {s["id"] for s in acl["subjects"]}
-    assert {f"{r}@{c}" for r in security.ROLES for c in CELLS} <= subjects
+    assert {f"{r}@{c}" for r in security.ROLES for c in CELLS} | {"library"} <= subjects
     rules = {r["id"]: r for r in acl["rules"]}
     for policy in acl["policies"]:
         _, _, cell = policy["id"].partition("@")
         if not cell:
             continue
         for rid in policy["rules"]:
-            assert all(k.startswith(f"lap/{cell}/") for k in rules[rid]["key_exprs"]), rid
+            for k in rules[rid]["key_exprs"]:
+                assert k.startswith((f"lap/{cell}/", "lap/library/")), (rid, k)
+                if k.startswith("lap/library/publish/"):
+                    assert k.startswith(f"lap/library/publish/{cell}/"), (rid, k)
 
 
 def test_lap_compose_refuses_bad_cells(

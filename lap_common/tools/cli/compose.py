@@ -15,9 +15,10 @@ def register(sub: SubParsers) -> None:
         help="write the compose file that runs several cells side by side on one router",
         description=(
             "Reads compose.yaml (one cell) and writes the compose file of the named cells: "
-            "the router once, every other service once per cell as <service>-<cell> with "
-            "LAP_CELL=<cell>, its dependencies in its own cell and its own volumes "
-            "data-<cell> and recordings-<cell> (the speech model's cache is shared). "
+            "the router and the skill library once, every other service once per cell as "
+            "<service>-<cell> with LAP_CELL=<cell>, its dependencies in its own cell and its "
+            "own volumes data-<cell> and recordings-<cell> (the speech model's cache and the "
+            "library's volume are shared). "
             "--secure reads compose.secure.yaml instead and writes its override for those "
             "cells: users <role>@<cell>, each container with only its own password file. "
             "The repository holds both for the cells a and b (compose.cells.yaml, "
