@@ -221,5 +221,5 @@ def test_compose_runs_every_lap_container_as_a_non_root_user_with_only_its_secre
         if name == "session":  # writes the session id only: no Zenoh, so no secret at all
             assert mounted == [] and "environment" not in svc, name
             continue
-        role = name if name in security.ROLES else security.OPERATOR
+        role = name if name in (*security.ROLES, security.LIBRARY_ROLE) else security.OPERATOR
         assert mounted == [f"{security.CONTAINER_SECRETS_DIR}/{role}.password"], name
