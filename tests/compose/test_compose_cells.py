@@ -7,7 +7,8 @@ generator writes, and per cell the structure holds (names, LAP_CELL, its own vol
 healthchecks, dependencies inside the cell, one router; with access control, the users
 <role>@<cell>, each with its own password only, and the files ``lap secure init --cell``
 writes). The engine test (skipped with the reason when no Docker engine, image or router
-image is there) brings two cells up and shows that neither hears the other.
+image is there) brings two cells up and shows that neither hears the other, and that the
+one library of both answers.
 """
 
 from __future__ import annotations
@@ -299,3 +300,10 @@ def test_two_cells_run_side_by_side_and_neither_hears_the_other(two_cells_up: No
     key = "learning/command:received"
     assert after[("a", "learning")].get(key, 0) == before[("a", "learning")].get(key, 0) + 1
     assert after[("b", "learning")].get(key, 0) == before[("b", "learning")].get(key, 0) == 0
+    # the one library of both cells is up (its healthcheck passed: up --wait) and answers
+    # a cell's container in the library's space
+    ps = _dc("ps", "--format", "{{.Service}}")
+    assert [n for n in ps.stdout.split() if n.startswith("library")] == ["library"], ps.stdout
+    lib = _dc("exec", "-T", "learning-b", "lap", "skills", "library", "--json")
+    assert lib.returncode == 0, lib.stderr[-2000:]
+    assert json.loads(lib.stdout) == {"releases": []}
