@@ -7,7 +7,8 @@ generator writes, and per cell the structure holds (names, LAP_CELL, its own vol
 healthchecks, dependencies inside the cell, one router; with access control, the users
 <role>@<cell>, each with its own password only, and the files ``lap secure init --cell``
 writes). The engine test (skipped with the reason when no Docker engine, image or router
-image is there) brings two cells up and shows that neither hears the other.
+image is there) brings two cells up and shows that neither hears the other, and that the
+one library of both answers.
 """
 
 from __future__ import annotations
@@ -78,10 +79,14 @@ def test_check_names_a_stale_file(
 def test_one_router_and_every_service_once_per_cell(
     base: dict[str, Any], cells: dict[str, Any]
 ) -> None:
-    per_cell = [n for n in base["services"] if n != cc.ROUTER]
+    per_cell = [n for n in base["services"] if n not in cc.FACTORY_SERVICES]
     assert set(LAP) <= set(per_cell) and {"session", "demo"} <= set(per_cell)
-    assert set(cells["services"]) == {cc.ROUTER} | {f"{n}-{c}" for n in per_cell for c in CELLS}
-    assert cells["services"][cc.ROUTER] == base["services"][cc.ROUTER]  # one, unchanged
+    assert set(cc.FACTORY_SERVICES) == {cc.ROUTER, "library"} <= set(base["services"])
+    assert set(cells["services"]) == set(cc.FACTORY_SERVICES) | {
+        f"{n}-{c}" for n in per_cell for c in CELLS
+    }
+    for name in cc.FACTORY_SERVICES:
+        assert cells["services"][name] == base["services"][name]  # one, unchanged
     assert cells["name"] == cc.PROJECT != base["name"]  # its own project: its own volumes
 
 
@@ -92,7 +97,7 @@ def test_a_cell_s_service_is_compose_yaml_s_with_its_cell(
     same image, command, healthcheck, restart policy, host networking."""
     for cell in CELLS:
         for name, svc in base["services"].items():
-            if name == cc.ROUTER:
+            if name in cc.FACTORY_SERVICES:
                 continue
             mine = copy.deepcopy(cells["services"][f"{name}-{cell}"])
             assert mine["environment"].pop("LAP_CELL") == cell
@@ -110,7 +115,7 @@ def test_a_cell_s_service_is_compose_yaml_s_with_its_cell(
 
 def test_a_cell_depends_on_its_own_services_and_the_router_only(cells: dict[str, Any]) -> None:
     for name, svc in cells["services"].items():
-        if name == cc.ROUTER:
+        if name in cc.FACTORY_SERVICES:
             continue
         cell = svc["environment"]["LAP_CELL"]
         for dep in svc.get("depends_on") or {}:
@@ -121,12 +126,12 @@ def test_a_cell_depends_on_its_own_services_and_the_router_only(cells: dict[str,
 
 
 def test_each_cell_has_its_own_volumes_and_healthchecks(cells: dict[str, Any]) -> None:
-    assert set(cells["volumes"]) == {"cache"} | {
+    assert set(cells["volumes"]) == {"cache", "library"} | {
         f"{v}-{c}" for v in ("data", "recordings") for c in CELLS
     }
     mounts: dict[str, set[str]] = {c: set() for c in CELLS}
     for name, svc in cells["services"].items():
-        if name == cc.ROUTER:
+        if name in cc.FACTORY_SERVICES:
             continue
         cell = svc["environment"]["LAP_CELL"]
         mounts[cell] |= {v.split(":")[0] for v in svc["volumes"]}
@@ -144,7 +149,8 @@ def test_the_secure_override_gives_each_cell_s_role_its_own_user(
     cells: dict[str, Any], secure_cells: dict[str, Any]
 ) -> None:
     base = _load("compose.secure.yaml")
-    assert secure_cells["services"][cc.ROUTER] == base["services"][cc.ROUTER]
+    for name in cc.FACTORY_SERVICES:
+        assert secure_cells["services"][name] == base["services"][name]
     assert set(secure_cells["services"]) <= set(cells["services"])
     for cell in CELLS:
         for name in [*LAP, "demo"]:
@@ -163,8 +169,8 @@ def test_lap_secure_init_per_cell_writes_what_the_override_mounts(
     tmp_path: Path, secure_cells: dict[str, Any], capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "secrets"
-    for cell in CELLS:
-        assert main(["secure", "init", "--out", str(out), "--cell", cell]) == 0
+    for cell in CELLS:  # as the file's header says: --library each time (made once, kept)
+        assert main(["secure", "init", "--out", str(out), "--cell", cell, "--library"]) == 0
         # it says how to start these cells: the file of several cells, not compose.yaml
         said = capsys.readouterr().out
         assert "docker compose -f compose.cells.yaml -f compose.cells.secure.yaml up" in said
@@ -174,11 +180,12 @@ def test_lap_secure_init_per_cell_writes_what_the_override_mounts(
         for v in svc.get("volumes", [])
     }
     assert mounted == {p.name for p in out.iterdir()}
-    # the router's ACL holds both cells' users, each granted its own cell's keys only
+    # the router's ACL holds both cells' users and the library's, each cell's granted its
+    # own cell's keys and the library's (publishing under its own cell's name only)
     text = (out / security.ZENOHD_CONFIG_FILE).read_text()
     acl = json.loads(text[text.index("{") :])["access_control"]
     subjects = {s["id"] for s in acl["subjects"]}
-    assert {f"{r}@{c}" for r in security.ROLES for c in CELLS} <= subjects
+    assert {f"{r}@{c}" for r in security.ROLES for c in CELLS} | {"library"} <= subjects
     rules = {r["id"]: r for r in acl["rules"]}
     for policy in acl["policies"]:
         _, _, cell = policy["id"].partition("@")
@@ -296,3 +303,10 @@ def test_two_cells_run_side_by_side_and_neither_hears_the_other(two_cells_up: No
     key = "learning/command:received"
     assert after[("a", "learning")].get(key, 0) == before[("a", "learning")].get(key, 0) + 1
     assert after[("b", "learning")].get(key, 0) == before[("b", "learning")].get(key, 0) == 0
+    # the one library of both cells is up (its healthcheck passed: up --wait) and answers
+    # a cell's container in the library's space
+    ps = _dc("ps", "--format", "{{.Service}}")
+    assert [n for n in ps.stdout.split() if n.startswith("library")] == ["library"], ps.stdout
+    lib = _dc("exec", "-T", "learning-b", "lap", "skills", "library", "--json")
+    assert lib.returncode == 0, lib.stderr[-2000:]
+    assert json.loads(lib.stdout) == {"releases": []}
