@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 
 from lap_common.bus import library
+from lap_common.bus.files import atomic_write, fsync_dir
 from lap_common.bus.messages import (
     ARCHIVE_PART_BYTES,
     MAX_ARCHIVE_BYTES,
@@ -197,7 +198,7 @@ def _staged(root: Path, target: Path, what: str, *, replace: bool = False) -> It
                 os.replace(target, trash)
                 shutil.rmtree(trash, ignore_errors=True)
             os.replace(staging, target)
-            _fsync_dir(root)
+            fsync_dir(root)
     finally:
         if staging.exists():  # not moved into place: an error on the way
             shutil.rmtree(staging, ignore_errors=True)
@@ -208,31 +209,6 @@ def _staged(root: Path, target: Path, what: str, *, replace: bool = False) -> It
 
 def data_dir() -> Path:
     return Path(os.environ.get("LAP_DATA_DIR", "data"))
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file + fsync + rename + dir fsync)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
 
 
 def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
@@ -794,7 +770,7 @@ class SkillStore:
             trash = self.root / f".deleted-{os.getpid()}-{time.monotonic_ns()}"
             with _writing(f"the store (deleting {name!r})"):
                 os.replace(d, trash)
-                _fsync_dir(self.root)
+                fsync_dir(self.root)
             self._skills.pop(name, None)
             self._damaged.pop(name, None)
             for key in [k for k in self._cache if k[0] == name]:

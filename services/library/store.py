@@ -15,16 +15,15 @@ release number is not given again).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import re
-import tempfile
 import threading
 from pathlib import Path
 
 from pydantic import ValidationError
 
+from lap_common.bus.files import atomic_write
 from lap_common.bus.library import content_sha256
 from lap_common.bus.messages import SkillProvenance, is_name
 
@@ -49,26 +48,6 @@ def library_dir() -> Path:
     if explicit:
         return Path(explicit)
     return Path(os.environ.get("LAP_DATA_DIR", "data")) / "library"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 class LibraryStore:
@@ -140,8 +119,8 @@ class LibraryStore:
             stored = prov.model_copy(update={"release": number, "published_s": now})
             d = self._dir(*key)
             try:
-                _atomic_write(d / f"r{number:04d}.zip", raw)
-                _atomic_write(d / f"r{number:04d}.json", stored.model_dump_json().encode())
+                atomic_write(d / f"r{number:04d}.zip", raw)
+                atomic_write(d / f"r{number:04d}.json", stored.model_dump_json().encode())
             except OSError as exc:
                 raise LibraryStoreError(
                     f"cannot write release {number} of {prov.source_cell}/{prov.skill}: "

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lap_common.bus.files import atomic_write
 from lap_common.bus.messages import Splice
 from lap_common.core.examples import EightSpec, eight_correction, eight_demo
 from lap_common.core.trajectory import Trajectory
 from services.learning import logic
-from services.learning.store import SkillStore, StoreError, atomic_write
+from services.learning.store import SkillStore, StoreError
 
 
 @pytest.fixture(scope="module")
