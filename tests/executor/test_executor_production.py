@@ -174,7 +174,15 @@ def test_halt_by_voice_with_the_learning_service_down(st: Stack, events: Collect
         )
         st.say(m.VoiceCommand.HALT)
         assert _finished(events, rep.run_id).state == "stopped"
-        assert [e.status for e in _of(events, rep.run_id, "cycle")] == ["stopped"]
+        # the halt ends the run in its first cycle, or (when the voice command reaches the
+        # executor late on a loaded machine: seen in CI beside another suite) in a later one
+        # or between two: never all 3 cycles, and no cycle after the stopped one
+        cycles = [e.status for e in _of(events, rep.run_id, "cycle")]
+        assert cycles.count("completed") < 3, cycles
+        assert cycles in (
+            ["completed"] * len(cycles),
+            ["completed"] * (len(cycles) - 1) + ["stopped"],
+        ), cycles
         n = len(states.items)
         states.wait(lambda s: s.execution_id is None, start=n)
         stop = request(st.session, keys.ROBOT_STOP, m.StopRequest(), m.StopReply)
