@@ -136,9 +136,11 @@ def test_on_an_open_router_a_second_status_on_a_key_is_a_conflict(
     assert "learning" not in rows
 
 
-def _lap_status(endpoint: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+def _lap_status(
+    endpoint: str, env: dict[str, str], command: tuple[str, ...] = ("status",)
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "lap_common.tools.cli", "status", "--connect", endpoint],
+        [sys.executable, "-m", "lap_common.tools.cli", *command, "--connect", endpoint],
         env={**clean_env(), **env},
         capture_output=True,
         text=True,
@@ -168,3 +170,19 @@ def test_a_wrong_password_is_named_not_an_unreachable_router(router: lg.SecureRo
     )
     assert "cannot reach the Zenoh router" in nobody.stderr
     assert right.returncode == 0, right.stderr
+
+
+@pytest.mark.parametrize(
+    "command", [("health", "robot-sim"), ("skills", "list"), ("skills", "library")]
+)
+def test_every_command_that_opens_a_session_says_auth(
+    router: lg.SecureRouter, command: tuple[str, ...]
+) -> None:
+    """Issue 16, item 5: not only `lap status`: each command that opens a session names a
+    refused login as such (`lap health` said "no Zenoh session on ...")."""
+    wrong = _lap_status(
+        router.endpoint, {"LAP_ZENOH_USER": "operator", "LAP_ZENOH_PASSWORD": "wrong"}, command
+    )
+    assert wrong.returncode == 1, wrong.stderr
+    assert "authentication refused" in wrong.stderr and "wrong user or password" in wrong.stderr
+    assert "no Zenoh session" not in wrong.stderr and "cannot reach" not in wrong.stderr

@@ -77,22 +77,29 @@ def open_failed(connect: Sequence[str], env: Mapping[str, str] | None = None) ->
     )
 
 
-def open_client(connect: str | None) -> zenoh.Session:
-    """A client session to ``connect`` (an endpoint), else to ``LAP_ZENOH_CONNECT``; a
-    bad configuration or a session that does not open is a :class:`CommandError` saying
-    why (:func:`open_failed`)."""
+def open_client(connect: str | Sequence[str] | None, *, cell: str | None = None) -> zenoh.Session:
+    """A client session to ``connect`` (an endpoint or several), else to the configured
+    router (``ZENOH_CONFIG``, ``LAP_ZENOH_CONNECT``); ``cell``: the session's namespace, as
+    :func:`lap_common.bus.zenoh_config.client_config` takes it. A bad configuration or a
+    session that does not open is a :class:`CommandError` saying why (:func:`open_failed`:
+    nothing listens, or the router refused the login)."""
     import zenoh
 
     from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
 
+    endpoints = [connect] if isinstance(connect, str) else list(connect or ()) or None
     try:
-        cfg = client_config([connect] if connect else None)
+        cfg = client_config(endpoints, cell=cell)
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     try:
         return zenoh.open(cfg)
     except zenoh.ZError:
-        raise CommandError(open_failed([connect] if connect else connect_endpoints())) from None
+        try:
+            tried = endpoints or connect_endpoints()
+        except ConfigError as exc:
+            raise CommandError(str(exc)) from None
+        raise CommandError(open_failed(tried)) from None
 
 
 def tcp_listens(hostport: str) -> bool:

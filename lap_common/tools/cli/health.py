@@ -15,11 +15,8 @@ import argparse
 import sys
 import time
 
-import zenoh
-
 from lap_common.bus import keys
-from lap_common.bus.zenoh_config import ConfigError, client_config, connect_endpoints
-from lap_common.tools.cli.common import CommandError, SubParsers
+from lap_common.tools.cli.common import CommandError, SubParsers, open_client
 from lap_common.tools.supervisor import listener_pids, port_open, unanswered
 
 
@@ -65,15 +62,7 @@ def run(args: argparse.Namespace) -> int:
     for cell, group in spaces:
         if not group:
             continue
-        try:
-            connect = [args.connect] if args.connect else connect_endpoints()
-            cfg = client_config(connect, cell=cell)
-        except ConfigError as exc:
-            raise CommandError(str(exc)) from None
-        try:
-            session = zenoh.open(cfg)
-        except zenoh.ZError:
-            raise CommandError(f"no Zenoh session on {', '.join(connect)}") from None
+        session = open_client(args.connect, cell=cell)
         try:
             bad |= unanswered(session, group, max(deadline - time.monotonic(), 0.1))
         finally:

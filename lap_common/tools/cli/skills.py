@@ -20,7 +20,7 @@ from lap_common.tools.cli.common import (
     CommandError,
     SubParsers,
     add_cell_argument,
-    open_failed,
+    open_client,
     print_json,
     use_cell,
 )
@@ -186,14 +186,7 @@ def show_lines(s: m.SkillInfo) -> list[str]:
 
 def _library(args: argparse.Namespace, connect: list[str]) -> int:
     """``lap skills library``: the releases, asked of the library itself."""
-    try:
-        cfg = client_config(connect, cell=keys.LIBRARY)
-    except ConfigError as exc:
-        raise CommandError(str(exc)) from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(open_failed(connect)) from None
+    session = open_client(connect, cell=keys.LIBRARY)
     try:
         reply = request(session, keys.LIBRARY_INDEX, m.LibraryListRequest(source_cell=args.source),
                         m.LibraryReply, timeout=args.timeout)  # fmt: skip
@@ -222,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
     use_cell(args)
     try:
         connect = [args.connect] if args.connect else connect_endpoints()
-        cfg = client_config(connect)
+        client_config(connect)  # a bad configuration is told before any file is read
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     if args.action == "library":
@@ -237,10 +230,7 @@ def run(args: argparse.Namespace) -> int:
             raw = path.read_bytes()
         except OSError as exc:
             raise CommandError(f"{path}: {exc.strerror}") from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(open_failed(connect)) from None
+    session = open_client(connect)
     try:
         if args.action == "list":
             reply = _ask(session, m.ListSkillsRequest(), args.timeout)

@@ -13,8 +13,8 @@ from pydantic import ValidationError
 
 from lap_common.bus import keys, security
 from lap_common.bus.messages import StatusInfo, StatusRequest, encode, encoding_of
-from lap_common.bus.zenoh_config import ALL_CELLS, ConfigError, client_config, connect_endpoints
-from lap_common.tools.cli.common import CommandError, SubParsers, open_failed, print_json
+from lap_common.bus.zenoh_config import ALL_CELLS, ConfigError, connect_endpoints
+from lap_common.tools.cli.common import CommandError, SubParsers, open_client, print_json
 
 
 def register(sub: SubParsers) -> None:
@@ -155,13 +155,9 @@ def run(args: argparse.Namespace) -> int:
         cell = parsed[1]
     try:
         connect = [args.connect] if args.connect else connect_endpoints()
-        cfg = client_config(connect, cell=ALL_CELLS)  # whole keys: every cell
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError:
-        raise CommandError(open_failed(connect)) from None
+    session = open_client(connect, cell=ALL_CELLS)  # whole keys: every cell
     try:
         t0 = time.monotonic()
         services = collect(session, args.timeout, cell)
