@@ -151,30 +151,30 @@ RETRY_INIT_MS = 200
 RETRY_MAX_MS = 1000
 
 
+def _retry(cfg: zenoh.Config) -> None:
+    """Connections are retried after 200 ms, doubling to 1 s (clients and peering routers)."""
+    _insert(
+        cfg,
+        "connect/retry",
+        {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS,
+         "period_increase_factor": 2},
+    )  # fmt: skip
+
+
 def _peering(cfg: zenoh.Config) -> None:
     """A router's connections to its peers: never give up (a host that is down or cut off
     now is tried again until it answers), retried as fast as the clients' (200 ms doubling
     to 1 s), so a restored link carries traffic again about a second after it is back."""
     _insert(cfg, "connect/timeout_ms", -1)
     _insert(cfg, "connect/exit_on_failure", False)
-    _insert(
-        cfg,
-        "connect/retry",
-        {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS,
-         "period_increase_factor": 2},
-    )  # fmt: skip
+    _retry(cfg)
 
 
 def _tuning(cfg: zenoh.Config) -> None:
     for prio in TX_QUEUE_PRIORITIES:
         _insert(cfg, f"transport/link/tx/queue/size/{prio}", TX_QUEUE_SIZE)
     _insert(cfg, "transport/link/tx/lease", LEASE_MS)
-    _insert(
-        cfg,
-        "connect/retry",
-        {"period_init_ms": RETRY_INIT_MS, "period_max_ms": RETRY_MAX_MS,
-         "period_increase_factor": 2},
-    )  # fmt: skip
+    _retry(cfg)
 
 
 #: The environment variables that carry a client's credentials.
