@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ import yaml
 
 from lap_common.bus.registry import SERVICES
 from lap_common.tools.cli import build_parser
+from tests.compose.docker import ENGINE
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -112,16 +112,7 @@ def test_dockerfile_has_a_base_image_argument() -> None:
     assert "FROM ${BASE_IMAGE}" in text
 
 
-def _docker_compose() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    for args in (["docker", "compose", "version"], ["docker", "info"]):
-        if subprocess.run(args, capture_output=True, check=False).returncode != 0:
-            return False
-    return True
-
-
-@pytest.mark.skipif(not _docker_compose(), reason="no Docker engine with compose here")
+@pytest.mark.skipif(not ENGINE, reason="no Docker engine with compose here")
 def test_compose_config_is_accepted_by_docker() -> None:
     out = subprocess.run(
         ["docker", "compose", "-f", str(REPO / "compose.yaml"), "config", "--quiet"],
@@ -236,7 +227,7 @@ def test_credentials_are_never_in_the_image_or_the_repository() -> None:
     assert not [ln for ln in copies if "secrets" in ln or "password" in ln or " data" in ln]
 
 
-@pytest.mark.skipif(not _docker_compose(), reason="no Docker engine with compose here")
+@pytest.mark.skipif(not ENGINE, reason="no Docker engine with compose here")
 def test_secure_override_is_accepted_by_docker(tmp_path: Path) -> None:
     import os
 

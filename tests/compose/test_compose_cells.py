@@ -28,6 +28,7 @@ from lap_common.bus import keys, security
 from lap_common.bus.registry import SERVICES
 from lap_common.tools import compose_cells as cc
 from lap_common.tools.cli import main
+from tests.compose.docker import ENGINE, has_image
 
 REPO = Path(__file__).resolve().parents[2]
 CELLS = ("a", "b")
@@ -228,30 +229,9 @@ def test_n_cells(base: dict[str, Any]) -> None:
 # ------------------------------------------------------------------ with a Docker engine
 
 
-def _engine() -> bool:
-    import shutil
-
-    if shutil.which("docker") is None:
-        return False
-    for args in (["docker", "compose", "version"], ["docker", "info"]):
-        if subprocess.run(args, capture_output=True, check=False).returncode != 0:
-            return False
-    return True
-
-
-def _has_image(name: str) -> bool:
-    return (
-        subprocess.run(
-            ["docker", "image", "inspect", name], capture_output=True, check=False
-        ).returncode
-        == 0
-    )
-
-
-ENGINE = _engine()
 stack = pytest.mark.skipif(
-    not (ENGINE and _has_image("lap:0.1.0") and (
-        _has_image("eclipse/zenoh:1.10.2") or os.environ.get("LAP_COMPOSE_OVERRIDE"))),
+    not (ENGINE and has_image("lap:0.1.0") and (
+        has_image("eclipse/zenoh:1.10.2") or os.environ.get("LAP_COMPOSE_OVERRIDE"))),
     reason="needs a Docker engine with compose, the image lap:0.1.0 and zenohd's "
     "(or LAP_COMPOSE_OVERRIDE)" if ENGINE else "no Docker engine with compose here",
 )  # fmt: skip

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import socket
 import subprocess
 import time
@@ -25,6 +24,7 @@ import yaml
 
 from lap_common.bus.registry import SERVICES
 from lap_common.tools.cli import build_parser
+from tests.compose.docker import ENGINE, has_image
 
 REPO = Path(__file__).resolve().parents[2]
 LAP = [e.name for e in SERVICES]
@@ -97,27 +97,7 @@ def test_the_files_say_what_they_need_and_do() -> None:
 # ------------------------------------------------------------------ with a Docker engine
 
 
-def _engine() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    for args in (["docker", "compose", "version"], ["docker", "info"]):
-        if subprocess.run(args, capture_output=True, check=False).returncode != 0:
-            return False
-    return True
-
-
-ENGINE = _engine()
 engine = pytest.mark.skipif(not ENGINE, reason="no Docker engine with compose here")
-
-
-def _has_image(name: str) -> bool:
-    return (
-        ENGINE
-        and subprocess.run(
-            ["docker", "image", "inspect", name], capture_output=True, check=False
-        ).returncode
-        == 0
-    )
 
 
 def _files(*extra: str) -> list[str]:
@@ -162,8 +142,8 @@ def test_missing_secrets_are_named_with_the_fix() -> None:
 
 
 stack = pytest.mark.skipif(
-    not (_has_image("lap:0.1.0") and (
-        _has_image("eclipse/zenoh:1.10.2") or os.environ.get("LAP_COMPOSE_OVERRIDE"))),
+    not (has_image("lap:0.1.0") and (
+        has_image("eclipse/zenoh:1.10.2") or os.environ.get("LAP_COMPOSE_OVERRIDE"))),
     reason="needs the image lap:0.1.0 and zenohd's (or LAP_COMPOSE_OVERRIDE)",
 )  # fmt: skip
 
