@@ -324,15 +324,21 @@ def test_the_robot_refuses_busy_while_another_owner_moves(rig: Rig) -> None:
     assert rig.ask(m.RunRequest()).state == "running"  # free again
 
 
+def _enter(rig: Rig, requests: list[Any]) -> m.LearningState:
+    """Ask ``requests`` in turn (the robot moving 0.2 s after each that starts a motion):
+    the learning service's state then."""
+    for req in requests:
+        rig.ask(req)
+        if rig.robot.motion is not None:
+            rig.robot.advance(0.2)
+    return rig.learning.state
+
+
 def test_abort_from_every_state_stores_nothing(rig: Rig) -> None:
     rig.ask(_request("learn"))
     for setup in ([], [m.RecordCommand()], [m.RunRequest()],
                   [m.RunRequest(), m.ActionRequest(command="impedance")]):  # fmt: skip
-        for req in setup:
-            rig.ask(req)
-            if rig.robot.motion is not None:
-                rig.robot.advance(0.2)
-        state = rig.learning.state
+        state = _enter(rig, setup)
         reply = rig.ask(m.ActionRequest(command="abort"))
         assert reply.state == "idle" and reply.message == f"halted while {state}"
         assert not rig.robot.recording and rig.robot.motion is None
@@ -581,11 +587,7 @@ def test_the_robot_going_away_ends_a_run_or_recording_and_keeps_what_was_stored(
     rig.ask(_request("learn"))
     for setup in ([m.RecordCommand()], [m.RunRequest()],
                   [m.RunRequest(), m.ActionRequest(command="impedance")]):  # fmt: skip
-        for req in setup:
-            rig.ask(req)
-            if rig.robot.motion is not None:
-                rig.robot.advance(0.2)
-        state = rig.learning.state
+        state = _enter(rig, setup)
         assert state != "idle"
         rig.bus.set_alive("robot-sim", False)
         said = f"robot-sim went away (crashed or lost its connection) while {state}"
