@@ -11,9 +11,14 @@ service publish only under its own cell, and this makes the payload agree with t
 the archive has the size and SHA-256 the provenance gives; the lineage is a chain from a
 learned L1 to the published version, which is accepted; the archive is a zip of a skill
 store's files, within bounds, whose index names that skill, that current version and
-exactly the lineage's versions. What is not: decoding each file and checking each
-trajectory against the robot's limits and workspace, which the receiving cell does when
-it imports (the same checks as ``lap skills import``).
+exactly the lineage's versions, and each version file of the lineage is an ``.npz`` whose
+trajectory (``traj/t``, ``traj/y``, ``traj/orientation``) is one any trajectory message
+must be (:class:`~lap_common.bus.messages.TrajectoryMsg`: finite, time increasing from
+0, within the bounds of samples, duration and ±100 m) with x, y, z positions (a release
+is kept for ever: a broken one would stay in the library). What is not: checking each
+trajectory against a robot's reach, joint ranges and workspace, which depend on the robot
+and which the receiving cell does when it imports (the same checks as ``lap skills
+import``): the library runs no robot.
 """
 
 from __future__ import annotations
@@ -25,7 +30,12 @@ import io
 import json
 import re
 import zipfile
+from typing import Any
 
+import numpy as np
+from pydantic import ValidationError
+
+from lap_common.bus import messages as msgs
 from lap_common.bus.messages import MAX_LIBRARY_ARCHIVE_BYTES, SkillProvenance
 
 #: The files of a skill archive (the store's: its index, versions, demonstrations).
@@ -42,6 +52,14 @@ ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 class ReleaseError(ValueError):
     """A release that is not what its provenance (or its key) says."""
+
+    @property
+    def field(self) -> str:
+        """What is wrong, as its message begins: ``provenance.source_cell``, ``archive``, ...
+        (``provenance`` when it names no field)."""
+        head = str(self).split(":", 1)[0]
+        return head if head.startswith(("provenance", "archive")) and " " not in head else (
+            "provenance")  # fmt: skip
 
 
 def content_sha256(raw: bytes) -> str:
@@ -163,6 +181,87 @@ def check_index(prov: SkillProvenance, raw: bytes) -> None:
     missing = [f"v{n:04d}.npz" for n in wanted if f"v{n:04d}.npz" not in names]
     if missing:
         raise ReleaseError(f"archive: {missing[0]} (a version of the lineage) is missing")
+    with zipfile.ZipFile(io.BytesIO(raw)) as z:
+        for n in wanted:
+            member = f"v{n:04d}.npz"
+            try:
+                data = z.read(member)
+            except (zipfile.BadZipFile, ValueError, EOFError, OSError) as exc:
+                raise ReleaseError(f"archive: {member} cannot be read ({exc})") from None
+            check_version_file(f"archive: {member} (L{n})", data)
+
+
+#: The arrays of a version file the library reads (its trajectory); the others are the
+#: cells' (the DMP, the forcing term).
+TRAJECTORY_ARRAYS = ("traj/t", "traj/y", "traj/orientation")
+
+
+def _npy(what: str, data: bytes) -> np.ndarray[Any, Any]:
+    """A float64 array from the bytes of an ``.npy``, its header checked against its size
+    before anything is allocated (a header may claim any shape), never unpickled."""
+    f = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, EOFError, SyntaxError) as exc:
+        raise ReleaseError(f"{what}: not an .npy array ({str(exc)[:200]})") from None
+    if dtype != np.dtype("<f8"):
+        raise ReleaseError(f"{what}: dtype {str(dtype)[:40]}; a trajectory is float64 (<f8)")
+    count = 1
+    for d in shape:
+        count *= int(d)
+    body = len(data) - f.tell()
+    if count * 8 != body:
+        raise ReleaseError(f"{what}: its header says shape {tuple(shape)} ({count * 8} bytes), "
+                           f"it holds {body} bytes")  # fmt: skip
+    arr = np.frombuffer(data, dtype="<f8", count=count, offset=f.tell())
+    return arr.reshape(shape, order="F" if fortran else "C")
+
+
+def check_version_file(what: str, data: bytes) -> None:
+    """``data`` is a version file (``vNNNN.npz``) whose trajectory is a valid
+    :class:`~lap_common.bus.messages.TrajectoryMsg` of x, y, z positions; else
+    :class:`ReleaseError` naming ``what`` and the problem."""
+    try:
+        z = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, ValueError, EOFError) as exc:
+        raise ReleaseError(f"{what}: not an .npz file ({exc})") from None
+    arrays: dict[str, np.ndarray[Any, Any]] = {}
+    with z:
+        infos = z.infolist()
+        if len(infos) > MAX_MEMBERS or sum(i.file_size for i in infos) > MAX_UNPACKED_BYTES:
+            raise ReleaseError(f"{what}: more than {MAX_MEMBERS} arrays or "
+                               f"{MAX_UNPACKED_BYTES} bytes unpacked")  # fmt: skip
+        names = {i.filename for i in infos}
+        for key in TRAJECTORY_ARRAYS:
+            if f"{key}.npy" not in names:
+                continue
+            try:
+                raw = z.read(f"{key}.npy")
+            except (zipfile.BadZipFile, ValueError, EOFError, OSError) as exc:
+                raise ReleaseError(f"{what}: {key} cannot be read ({exc})") from None
+            arrays[key] = _npy(f"{what}: {key}", raw)
+    for key in TRAJECTORY_ARRAYS[:2]:
+        if key not in arrays:
+            raise ReleaseError(f"{what}: holds no {key} (a version's trajectory)")
+    t, y, quat = arrays["traj/t"], arrays["traj/y"], arrays.get("traj/orientation")
+    try:
+        msgs.TrajectoryMsg(
+            t=msgs.Float64Array.encode(t),
+            y=msgs.Float64Array.encode(y),
+            orientation=None if quat is None else msgs.Float64Array.encode(quat),
+        )
+    except (ValidationError, ValueError) as exc:
+        text = msgs.describe_error(exc)[0] if isinstance(exc, ValidationError) else str(exc)
+        raise ReleaseError(f"{what}: its trajectory is no valid trajectory: {text}") from None
+    if y.shape[1] != 3:
+        raise ReleaseError(f"{what}: its trajectory has {y.shape[1]} position columns; a "
+                           "skill's path is x, y, z (3)")  # fmt: skip
 
 
 def pack(files: dict[str, bytes]) -> bytes:

@@ -32,6 +32,10 @@ def cell_and_skill(key: str) -> tuple[str, str]:
     parts = key.split("/")
     if len(parts) < 3 or not (m.is_name(parts[-2]) and m.is_name(parts[-1])):
         raise RequestError(f"{key!r} names no cell and skill (.../<cell>/<skill>)")
+    try:
+        keys.check_cell(parts[-2])  # "library" is no cell's name (lap/library is this space)
+    except keys.CellError as exc:
+        raise RequestError(f"{key!r}: {exc}") from None
     return parts[-2], parts[-1]
 
 
@@ -57,7 +61,7 @@ class Library:
             check_release(prov, raw, cell, skill)
         except ReleaseError as exc:
             log.warning("publish on %s refused: %s", key, exc)
-            raise RequestError(f"publish {cell}/{skill}: {exc}", field="provenance") from None
+            raise RequestError(f"publish {cell}/{skill}: {exc}", field=exc.field) from None
         try:
             stored, new = self.store.publish(prov, raw, self.clock())
         except LibraryStoreError as exc:

@@ -229,6 +229,87 @@ def _repack(raw: bytes, change: Any) -> bytes:
     return library.pack(files)
 
 
+def _npz_arrays(data: bytes) -> dict[str, Any]:
+    with np.load(io.BytesIO(data)) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _npz(arrays: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def test_a_release_whose_version_file_is_no_trajectory_is_refused(rig: Rig) -> None:
+    """Found by the fuzzing (lap_common.tools.reliability.fuzz): the library stored, for
+    ever, a release whose version file was not an npz, held no trajectory, a pickled array,
+    NaN, time running backwards or a header claiming 10^12 samples; it only checked the
+    file's name. Each is now refused naming the file, under the field ``archive``."""
+    prov, raw = _release(rig)
+    prov = prov.model_copy(update={"release": None})
+
+    def changed(fn: Any) -> dict[str, Any]:
+        with zipfile.ZipFile(io.BytesIO(raw)) as z:
+            arrays = _npz_arrays(z.read("v0002.npz"))
+        fn(arrays)
+        return arrays
+
+    def nan(a: dict[str, Any]) -> None:
+        a["traj/y"] = a["traj/y"].copy()
+        a["traj/y"][7, 2] = np.nan
+
+    def backwards(a: dict[str, Any]) -> None:
+        a["traj/t"] = a["traj/t"][::-1].copy()
+
+    def flat(a: dict[str, Any]) -> None:
+        a["traj/y"] = a["traj/y"][:, :2].copy()
+
+    def pickled(a: dict[str, Any]) -> None:
+        a["traj/y"] = np.array([{"x": 1}], dtype=object)
+
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (1000000000000,), }"
+    header += b" " * (63 - (len(header) + 10) % 64) + b"\n"
+    claims = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header
+    bad = {
+        "not an .npz": b"not a zip",
+        "holds no traj/t": _npz({"x": np.zeros(3)}),
+        "not a finite number": _npz(changed(nan)),
+        "time must start at 0": _npz(changed(backwards)),
+        "2 position columns": _npz(changed(flat)),
+        "dtype object": _npz(changed(pickled)),  # savez pickles it; np.load would refuse
+        "header says shape": library.pack({"traj/t.npy": claims, "traj/y.npy": claims}),
+    }  # fmt: skip
+    for words, data in bad.items():
+        forged = _repack(raw, lambda n, d, data=data: data if n == "v0002.npz" else d)
+        fp = prov.model_copy(update={"archive_bytes": len(forged),
+                                     "content_sha256": library.content_sha256(forged)})  # fmt: skip
+        err = _publish_raw(rig, keys.library_publish("a", "eight"), fp, forged)
+        assert "v0002.npz (L2)" in err.message and words in err.message, (words, err.message)
+        assert err.field == "archive" and err.code == m.ErrorCode.INVALID_REQUEST
+    assert [p.release for p in rig.library.releases()] == [1]  # nothing stored
+
+
+def test_the_key_names_the_problem_field_and_library_is_no_cell(rig: Rig) -> None:
+    """Found by the fuzzing: every refused release said ``field="provenance"``, an archive's
+    problem included; and a release could be published under the cell ``library`` (no
+    cell may be named so). Now the field is the one the message names."""
+    prov, raw = _release(rig)
+    prov = prov.model_copy(update={"release": None})
+    err = _publish_raw(rig, keys.library_publish("c", "eight"), prov, raw)
+    assert err.field == "provenance.source_cell"
+    bad = bytearray(raw)
+    bad[len(bad) // 2] ^= 0xFF
+    assert _publish_raw(rig, keys.library_publish("a", "eight"), prov, bytes(bad)).field == (
+        "archive")  # fmt: skip
+    lib_cell = prov.model_copy(update={"source_cell": "library"})
+    err = _publish_raw(rig, keys.library_publish("library", "eight"), lib_cell, raw)
+    assert "not a valid cell name" in err.message and "skill library" in err.message
+    with pytest.raises(RemoteError, match="not a valid cell name"):
+        rig.raw.request(keys.library_skill("library", "eight"), m.LibraryFetchRequest(),
+                        m.LibraryReply)  # fmt: skip
+    assert [p.release for p in rig.library.releases()] == [1]
+
+
 def test_a_release_the_robot_cannot_run_is_not_fetched(rig: Rig) -> None:
     """A release whose L2 lies 0.5 m lower (under the plate, out of reach) passes the
     library's checks (it is consistent) but not the receiving cell's import checks."""
