@@ -1,8 +1,11 @@
-"""Bad input against the real stack (``lap up``: router and every service, on 127.0.0.1).
+"""Bad input against the real stack (``lap up --library``: router, every service and the
+skill library, on 127.0.0.1).
 
-Default: a sample of every key (``FAST_PER_KEY`` generic cases per key, and every
+``-m slow``: a sample of every key (``FAST_PER_KEY`` generic cases per key, and every
 trajectory, semantic and forged case), twice with two seeds: the first pass warms the
-services up, the second measures their memory. ``-m slow``: every case, twice.
+services up, the second measures their memory; and every case, three times. Default: the
+same sample of the library's keys (``lap/library/...``: publish, skills, index, its
+status), twice, then real work of the library with a cell's learning service.
 
 Asserted: no service crashes (same pid, still answering); every query case gets an
 error reply naming the problem, or is a documented acceptance; every stream case is
@@ -11,6 +14,12 @@ counted ``rejected`` by every consumer; resident memory rises at most
 most ``RSS_COLD_LIMIT`` over any pass:
 zenoh keeps a buffer for the largest message it received, 64 MiB, and allocators keep
 a high-water mark); the services still do real work afterwards.
+
+The library's documented acceptances: an empty index query (every release), and a
+release whose trajectory a robot cannot run (beyond its reach, below its table, through
+its base, shorter than its shortest motion): the library runs no robot, so it stores it,
+and the cell that fetches it refuses it naming the reason (checked here after the fuzzing,
+with the real learning service).
 """
 
 from __future__ import annotations
@@ -42,7 +51,12 @@ JUSTIFIED = {
     ("robot/stop", "empty"),
     ("status/<service>", "empty"),
     ("robot/execution/<id>", "forged"),
+    ("index", "empty"),
+    ("publish/<cell>/<skill>", "trajectory"),
 }
+#: The library's keys, for a pass over them alone.
+LIBRARY_KEYS = ("publish/<cell>/<skill>", "skills/<source>/<skill>", keys.LIBRARY_INDEX,
+                "status/<service>")  # fmt: skip
 
 
 def _check(reports: list[fuzz.FuzzReport], out: Path | None = None) -> None:
@@ -82,10 +96,12 @@ def _check(reports: list[fuzz.FuzzReport], out: Path | None = None) -> None:
             assert (h.new_high_bytes or 0) < RSS_WARM_LIMIT, h.as_dict()
 
 
-def _still_working(client: zenoh.Session) -> None:
+def _still_working(client: zenoh.Session, library: zenoh.Session | None = None) -> None:
     for name in fuzz.SERVICE_NAMES:
         info = request(client, keys.status(name), m.StatusRequest(), m.StatusInfo)
         assert info.name == name
+    if library is not None:
+        _library_still_working(client, library)
     listed = request(client, keys.LEARNING_COMMAND, m.LearningCommand(m.ListSkillsRequest()),
                      m.LearningReply, timeout=30)  # fmt: skip
     assert all(not s.skill.startswith("fuzz") for s in listed.skills)  # nothing slipped in
@@ -97,15 +113,76 @@ def _still_working(client: zenoh.Session) -> None:
     assert not prod.running
 
 
+def _library_still_working(client: zenoh.Session, library: zenoh.Session) -> None:
+    """The library answers, stored only the documented acceptances, and does real work:
+    the valid release the cases were made from is published, and this cell's learning
+    service fetches it as a skill; the releases a robot cannot run it refuses, naming why."""
+    info = request(library, keys.status(keys.LIBRARY), m.StatusRequest(), m.StatusInfo)
+    assert info.name == keys.LIBRARY
+    index = request(library, keys.LIBRARY_INDEX, m.LibraryListRequest(), m.LibraryReply)
+    unrunnable = [f"fuzz-unrunnable-{i}" for i in range(1, len(fuzz.ROBOT_ONLY_VARIANTS) + 1)]
+    stored = {(p.source_cell, p.skill) for p in index.releases}
+    assert stored - {("fuzz", "fuzz-skill")} == {("fuzz", s) for s in unrunnable}, stored
+    for skill in unrunnable:  # why storing them is right: a cell refuses them on fetch
+        with pytest.raises(RemoteError, match=f"L1 of '{skill}'") as err:
+            request(client, keys.LEARNING_COMMAND, m.LearningCommand(
+                m.FetchSkillRequest(skill=skill, source_cell="fuzz")),
+                m.LearningReply, timeout=120)  # fmt: skip
+        assert "workspace" in err.value.reply.message or "too short" in err.value.reply.message
+    target = next(t for t in fuzz.targets([keys.LIBRARY]) if t.name == "publish/<cell>/<skill>")
+    (example,) = fuzz._examples(target, "fuzz")
+    pub = request(library, target.key, example, m.LibraryReply, timeout=60)
+    assert pub.releases[0].skill == "fuzz-skill" and pub.releases[0].release == 1, pub.message
+    got = request(client, keys.LEARNING_COMMAND, m.LearningCommand(
+        m.FetchSkillRequest(skill="fuzz-skill", source_cell="fuzz", name="library-fetched",
+                            replace=True)), m.LearningReply, timeout=120)  # fmt: skip
+    assert "fetched fuzz/fuzz-skill release 1: L1" in got.message, got.message
+    try:
+        skill = request(client, keys.LEARNING_COMMAND, m.LearningCommand(
+            m.GetSkillRequest(skill="library-fetched")), m.LearningReply, timeout=60)  # fmt: skip
+        assert skill.trajectory is not None and skill.trajectory.trajectory.n > 20
+    finally:  # the store as it was (other tests list it)
+        delete = m.LearningCommand(m.DeleteSkillRequest(skill="library-fetched"))
+        request(client, keys.LEARNING_COMMAND, delete, m.LearningReply, timeout=60)
+
+
+def test_bad_input_on_the_library(
+    stack: Up,
+    client: zenoh.Session,
+    library: zenoh.Session,
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """The library's keys alone (``lap/library/...``), a sample twice: its own checks
+    refuse every case naming the problem, it keeps its pid and its memory, then works."""
+    t0 = time.monotonic()
+    reports = [fuzz.run_fuzz(client, library=library, services=[keys.LIBRARY],
+                             only=LIBRARY_KEYS, seed=seed, per_key=FAST_PER_KEY)
+               for seed in (0, 1)]  # fmt: skip
+    print(f"fuzzing the library took {time.monotonic() - t0:.1f} s")
+    assert {k.key for k in reports[0].keys} == set(LIBRARY_KEYS)
+    assert {k.concrete_key for k in reports[0].keys} == {
+        keys.library_publish("fuzz", "fuzz-skill"), keys.library_skill("fuzz", "fuzz-none"),
+        keys.LIBRARY_INDEX, keys.status(keys.LIBRARY)}  # fmt: skip
+    _check(reports, tmp_path_factory.mktemp("fuzz") / "fuzz-library.json")
+    _library_still_working(client, library)
+
+
 @pytest.mark.slow  # a fuzz pass over a live stack (the cases: test_fuzz_cases)
 def test_bad_input_on_every_key(
-    stack: Up, client: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
+    stack: Up,
+    client: zenoh.Session,
+    library: zenoh.Session,
+    tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
     t0 = time.monotonic()
-    reports = [fuzz.run_fuzz(client, seed=seed, per_key=FAST_PER_KEY) for seed in (0, 1)]
+    reports = [fuzz.run_fuzz(client, library=library, seed=seed, per_key=FAST_PER_KEY)
+               for seed in (0, 1)]  # fmt: skip
     print(f"fuzzing took {time.monotonic() - t0:.1f} s")
+    covered = {k.key for k in reports[0].keys}  # every key, the library's too
+    assert [s.key for s in keys.KEYS if s.kind != "liveliness" and s.key not in covered] == []
+    assert {h.name for h in reports[0].services} == set(fuzz.FUZZ_SERVICES)
     _check(reports, tmp_path_factory.mktemp("fuzz") / "fuzz.json")
-    _still_working(client)
+    _still_working(client, library)
 
 
 def test_a_production_run_at_margin_1_stays_within_what_the_robot_accepts(
@@ -161,10 +238,13 @@ def test_operator_scripts_outside_the_workspace_are_refused(client: zenoh.Sessio
 
 @pytest.mark.slow
 def test_every_bad_input_on_every_key(
-    stack: Up, client: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
+    stack: Up,
+    client: zenoh.Session,
+    library: zenoh.Session,
+    tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
     t0 = time.monotonic()
-    reports = [fuzz.run_fuzz(client, seed=seed) for seed in (0, 1, 2)]
+    reports = [fuzz.run_fuzz(client, library=library, seed=seed) for seed in (0, 1, 2)]
     print(f"fuzzing took {time.monotonic() - t0:.1f} s")
     _check(reports, tmp_path_factory.mktemp("fuzz") / "fuzz-full.json")
-    _still_working(client)
+    _still_working(client, library)

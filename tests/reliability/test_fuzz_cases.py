@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,11 +22,11 @@ def _ids(t: fuzz.Target) -> str:
 
 
 def test_every_key_a_service_serves_or_consumes_has_a_target() -> None:
-    assert fuzz.uncovered(TARGETS) == []
+    assert fuzz.uncovered(TARGETS) == []  # the library's keys too (lap/library)
     served = {t.name for t in TARGETS if t.kind == "query"}
-    assert served == {s.key for s in keys.KEYS if s.kind == "query" and s.space == "cell"}
+    assert served == {s.key for s in keys.KEYS if s.kind == "query"}
     status = [t.key for t in TARGETS if t.name == "status/<service>"]
-    assert status == [keys.status(s) for s in fuzz.SERVICE_NAMES]
+    assert status == [keys.status(s) for s in (*fuzz.SERVICE_NAMES, "library")]
     consumed = {t.name: t.consumers for t in TARGETS if t.kind == "pubsub"}
     assert consumed[keys.ROBOT_STATE] == ("learning", "executor")  # a forged state: both
     assert consumed[keys.LEARNING_EVENT] == ("speech",)  # the tones; clients and Rerun too
@@ -40,6 +41,21 @@ def test_targets_follow_the_services_asked_for() -> None:
                                      keys.robot_execution("fuzz"), keys.SPEECH_FEEDBACK,
                                      keys.PRODUCTION_EVENT}  # fmt: skip
     assert all(t.consumers in ((), ("learning",)) for t in only)
+
+
+def test_the_library_keys_are_in_its_space_and_only_with_it() -> None:
+    """The library's keys (and its status) are sent in the space lap/library; a stack
+    without the library (``services`` without it) leaves exactly them uncovered."""
+    lib = [t for t in TARGETS if t.space == keys.LIBRARY]
+    assert {t.name for t in lib} == {s.key for s in keys.KEYS if s.space == keys.LIBRARY} | {
+        "status/<service>"}  # fmt: skip
+    assert all(t.consumers == ("library",) for t in lib)
+    assert {t.key for t in lib} == {keys.library_publish("fuzz", "fuzz-skill"),
+                                    keys.library_skill("fuzz", "fuzz-none"), keys.LIBRARY_INDEX,
+                                    keys.status("library")}  # fmt: skip
+    cells = fuzz.targets(fuzz.SERVICE_NAMES)
+    assert all(t.space == "cell" for t in cells)
+    assert fuzz.uncovered(cells) == [s.key for s in keys.KEYS if s.space == keys.LIBRARY]
 
 
 @pytest.mark.parametrize("target", TARGETS, ids=_ids)
@@ -237,3 +253,49 @@ def test_trajectory_limits() -> None:
         m.TrajectoryMsg.model_validate_json(
             json.dumps({"t": fuzz._enc(np.arange(50.0)), "y": fuzz._enc(np.full((50, 3), 550.0))})
         )
+
+
+def test_library_cases_are_refused_by_the_library_naming_the_problem(tmp_path: Path) -> None:
+    """Every case of the library's publish and fetch keys against the real ``Library`` on a
+    fake bus (the runtime's size limits and schemas): an error naming the problem, or (a
+    release a robot cannot run) stored, as documented; the valid example is stored."""
+    from lap_common.bus.fake import FakeBus
+    from lap_common.bus.runtime import RemoteError
+    from services.library.service import Library
+    from services.library.store import LibraryStore
+
+    bus = FakeBus()
+    try:
+        store = LibraryStore(tmp_path / "library")
+        Library(bus.service("library"), store)
+        client = bus.service("fuzz")
+        accepted: list[str] = []
+        for target in TARGETS:
+            if target.space != keys.LIBRARY or target.name == "status/<service>":
+                continue
+            for case in fuzz.cases_for(target, seed=0).cases:
+                reply: m.ErrorReply | None = None
+                try:
+                    client.request_raw(case.key, case.payload(), m.LibraryReply, timeout=60)
+                except RemoteError as err:
+                    reply = err.reply
+                if reply is None:
+                    assert case.accept_reason is not None, case.description
+                    accepted.append(f"{target.name}: {case.family}: {case.description}")
+                    continue
+                assert fuzz._matches(case.expect, reply), (case.description, reply)
+                assert reply.code != m.ErrorCode.INTERNAL, case.description
+        unrunnable = len(fuzz.ROBOT_ONLY_VARIANTS)
+        assert len(accepted) == unrunnable + 1, accepted  # and the empty index query
+        stored = store.releases()
+        assert sorted(p.skill for p in stored) == [f"fuzz-unrunnable-{i}"
+                                                   for i in range(1, unrunnable + 1)]  # fmt: skip
+        # the valid example is a release the library stores, and sends back as it was
+        target = next(t for t in TARGETS if t.name == "publish/<cell>/<skill>")
+        (example,) = fuzz._examples(target, "fuzz")
+        client.request(target.key, example, m.LibraryReply)
+        got = client.request(keys.library_skill("fuzz", "fuzz-skill"), m.LibraryFetchRequest(),
+                             m.LibraryReply)  # fmt: skip
+        assert got.archive == example.archive  # type: ignore[attr-defined]
+    finally:
+        bus.close()

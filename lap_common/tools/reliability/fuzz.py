@@ -3,7 +3,11 @@
 Targets (:func:`targets`) are the rows of :data:`lap_common.bus.keys.KEYS` that a service
 serves (queries) or subscribes to (streams), each bound to a concrete key, the message
 its consumer validates and the services that consume it. :func:`uncovered` names the
-rows no target covers (only the liveliness row).
+rows no target covers (only the liveliness row). The skill library's keys
+(``lap/library/publish/<cell>/<skill>``, ``skills/<source>/<skill>``, ``index`` and its
+``status/library``, served by ``lap up --library``) are targets in the library's space
+(``Target.space``): the runner sends them on a session opened with
+``client_config(..., cell=keys.LIBRARY)``.
 
 Cases (:func:`cases_for`) are deterministic for a seed. They are built from one *valid*
 message per key (or per sub-command of ``lap/<cell>/learning/command``), so that each case
@@ -32,7 +36,18 @@ carries one problem:
     schema-valid messages the service must refuse by its own checks (the state it is
     in, unknown skills, zip-bomb and path-traversal archives; for streams: robot states
     beyond the joint ranges or the workspace, audio at the wrong rate or naming another
-    source).
+    source). For the library (each case on its own concrete key where the key is the
+    point): a release published under another cell's or skill's key, under the cell
+    ``library`` or the chunks ``..``; a size or SHA-256 that is not the archive's, an
+    archive altered on the way; a lineage not accepted, not from a learned L1, broken or
+    ending before the published version; archives that are not base64 or no zip, without
+    or with a bad ``skill.json`` (a list, not JSON, nested 100 000 deep, another skill,
+    another current version, other versions), without L1's file, with path-traversal or
+    absolute members, a member twice, 10 002 members, a 136 MiB zip bomb; version files
+    that are no npz, hold no trajectory, a pickled array, a header claiming 10^12 samples,
+    an inner zip bomb; and (family ``trajectory``) a version whose trajectory is one of
+    the trajectory cases above. Fetches of skills and cells nobody published (or the cell
+    ``library``, or ``..``).
 
 Runner (:func:`run_fuzz`): each query case is sent and must get an error reply
 (:class:`~lap_common.bus.messages.ErrorReply`) whose ``field`` or ``message`` names the
@@ -43,18 +58,32 @@ and the resident memory of every service is read before and after. The report
 (:class:`FuzzReport`, :meth:`FuzzReport.as_dict` for JSON) gives per key the cases
 tried, error replies, acceptances (justified by design or not), silences, crashes and
 memory growth.
+
+Acceptances justified by design (``FuzzCase.accept_reason``; everything else accepted is
+a failure): an empty payload on the keys that take one (status, a bare stop, the
+library's index: every release); the result of an execution nobody runs (ignored); and a
+library release whose trajectory a robot cannot run (beyond its reach, below its table,
+through its base, shorter than its shortest motion: :data:`ROBOT_ONLY_VARIANTS`). The
+library runs no robot: it checks a release's trajectories as trajectories (what any
+:class:`~lap_common.bus.messages.TrajectoryMsg` must be), and the cell that fetches a
+release checks it against its own robot and refuses it naming why
+(:data:`UNRUNNABLE_REASON`; tests/reliability/test_fuzz.py checks that refusal live).
+Speeds are not in those cases: production scales a skill's timing to the robot's limits.
 """
 
 from __future__ import annotations
 
 import base64
 import copy
+import dataclasses
 import functools
+import hashlib
 import io
 import json
 import math
 import random
 import time
+import warnings
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -66,6 +95,7 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from lap_common.bus import keys
+from lap_common.bus import library as lib
 from lap_common.bus import messages as m
 from lap_common.core.examples import EightSpec, eight_demo
 from lap_common.core.trajectory import Trajectory
@@ -103,6 +133,10 @@ _POSTURE = tuple(HOME_POSTURE.tolist())  # the robot layer's posture
 _HOME = (0.55, 0.0, 0.132)
 #: The owner the fuzzer's execute requests name (the fuzzing client holds its token).
 FUZZ_OWNER = "fuzz"
+#: The skill library's service (``lap up --library``), in the space ``lap/library``.
+LIBRARY_SERVICE: str = keys.LIBRARY
+#: Every service whose keys :func:`targets` knows: a cell's, and the library.
+FUZZ_SERVICES: tuple[str, ...] = (*SERVICE_NAMES, LIBRARY_SERVICE)
 
 
 # ================================================================== targets
@@ -117,7 +151,9 @@ class Target:
     that serve (query) or subscribe to (stream) it; counter_key : the key-expression they
     count it under in ``StatusInfo.counters``; allow_empty : an empty payload is a valid
     request (status, stop); noisy : live traffic moves the counters (the robot state
-    stream), so only ``rejected`` can be attributed to a case.
+    stream), so only ``rejected`` can be attributed to a case; space : where ``key`` is,
+    ``cell`` (``lap/<cell>/``, the fuzzing session's cell) or ``library`` (``lap/library/``,
+    sent on a session in the library's space).
     """
 
     spec: keys.KeySpec
@@ -127,6 +163,7 @@ class Target:
     counter_key: str
     allow_empty: bool = False
     noisy: bool = False
+    space: str = "cell"
 
     @property
     def name(self) -> str:
@@ -154,11 +191,12 @@ def _spec(key: str) -> keys.KeySpec:
     raise KeyError(key)
 
 
-def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> list[Target]:
+def targets(services: Sequence[str] = FUZZ_SERVICES, *, tag: str = "fuzz") -> list[Target]:
     """Every key a service in ``services`` serves or consumes (plus unconsumed streams).
 
     ``tag`` names the concrete keys of the parametrised rows (``lap/<cell>/audio/<tag>``,
-    ``lap/<cell>/robot/execution/<tag>``).
+    ``lap/<cell>/robot/execution/<tag>``, ``lap/library/publish/<tag>/<tag>-skill``).
+    The library's keys (``services`` naming :data:`LIBRARY_SERVICE`) are in its space.
     """
     rows: list[Target] = [
         Target(_spec(keys.ROBOT_MODE), keys.ROBOT_MODE, m.ModeRequest, ("robot-sim",),
@@ -178,8 +216,21 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
     ]  # fmt: skip
     rows += [
         Target(_spec("status/<service>"), keys.status(s), m.StatusRequest, (s,),
-               keys.status(s), allow_empty=True)
+               keys.status(s), allow_empty=True,
+               space=keys.LIBRARY if s == LIBRARY_SERVICE else "cell")
         for s in services
+    ]  # fmt: skip
+    lib_ = LIBRARY_SERVICE
+    rows += [
+        # the library (lap/library, outside the cells): a publish of the fuzzer's cell, a
+        # fetch of a skill nobody published (every case is refused, none finds a release)
+        Target(_spec("publish/<cell>/<skill>"), keys.library_publish(tag, f"{tag}-skill"),
+               m.LibraryPublishRequest, (lib_,), keys.LIBRARY_PUBLISH_ALL, space=keys.LIBRARY),
+        Target(_spec("skills/<source>/<skill>"), keys.library_skill(tag, f"{tag}-none"),
+               m.LibraryFetchRequest, (lib_,), keys.LIBRARY_SKILLS_ALL, allow_empty=True,
+               space=keys.LIBRARY),
+        Target(_spec(keys.LIBRARY_INDEX), keys.LIBRARY_INDEX, m.LibraryListRequest, (lib_,),
+               keys.LIBRARY_INDEX, allow_empty=True, space=keys.LIBRARY),
     ]  # fmt: skip
     rows += [
         Target(_spec(keys.ROBOT_STATE), keys.ROBOT_STATE, m.RobotState,
@@ -209,20 +260,14 @@ def targets(services: Sequence[str] = SERVICE_NAMES, *, tag: str = "fuzz") -> li
         consumers = tuple(c for c in t.consumers if c in chosen)
         if t.consumers and not consumers:
             continue
-        out.append(Target(t.spec, t.key, t.model, consumers, t.counter_key, t.allow_empty,
-                          t.noisy))  # fmt: skip
+        out.append(dataclasses.replace(t, consumers=consumers))
     return out
 
 
 def uncovered(chosen: Sequence[Target]) -> list[str]:
     """Rows of :data:`lap_common.bus.keys.KEYS` (other than liveliness) no target covers."""
     covered = {t.name for t in chosen}
-    return [
-        s.key
-        for s in keys.KEYS
-        # the library's keys (lap/library, outside the cells): tests/library attacks them
-        if s.kind != "liveliness" and s.space == "cell" and s.key not in covered
-    ]
+    return [s.key for s in keys.KEYS if s.kind != "liveliness" and s.key not in covered]
 
 
 # ================================================================== cases
@@ -352,7 +397,180 @@ def _examples(target: Target, tag: str) -> list[BaseModel]:
     if n == keys.PRODUCTION_EVENT:
         return [m.ProductionEvent(run_id=f"{tag}-run", kind="finished", state="completed",
                                   skill="eight", version=1, cycles=1, cycles_done=1)]  # fmt: skip
+    if n == "publish/<cell>/<skill>":
+        cell, skill = target.key.split("/")[-2:]
+        return [release_request(cell, skill)]
+    if n == "skills/<source>/<skill>":
+        return [m.LibraryFetchRequest(release=1)]
+    if n == keys.LIBRARY_INDEX:
+        return [m.LibraryListRequest(source_cell=tag, skill=f"{tag}-skill")]
     raise KeyError(n)
+
+
+# ------------------------------------------------------------------ library releases
+
+
+def _npz(arrays: dict[str, np.ndarray[Any, Any]]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def _index(skill: str, versions: Sequence[int] = (1,), current: int = 1) -> dict[str, Any]:
+    """A skill store's index (``skill.json``) holding ``versions``, as the library reads it."""
+    return {"format": 1, "name": skill, "created_s": 1.7e9, "splice": "smooth",
+            "n_kernels": None, "current": current, "redo": [], "demos": [],
+            "versions": [{"version": v, "created_s": 1.7e9, "parent": v - 1 if v > 1 else None,
+                          "demonstration": "d0001", "duration_s": 10.0, "accepted": True}
+                         for v in versions]}  # fmt: skip
+
+
+@functools.lru_cache(maxsize=1)
+def _eight_dmp() -> dict[str, np.ndarray[Any, Any]]:
+    """The DMP of the eight, as a version file holds it (``dmp/...``)."""
+    from lap_common.core.approximators import BSplineLS
+    from lap_common.core.dmp import learn
+    from lap_common.core.serialize import dmp_to_arrays
+
+    return {f"dmp/{k}": v for k, v in dmp_to_arrays(learn(_traj(), BSplineLS(50))).items()}
+
+
+def release_files(
+    skill: str, t: np.ndarray[Any, Any] | None = None, y: np.ndarray[Any, Any] | None = None
+) -> dict[str, bytes]:
+    """The members of a release of ``skill`` with one version, L1, the eight on the plate
+    (its DMP and rollout, as a cell's store writes it: a cell can fetch it), or the eight's
+    DMP with the trajectory ``t``, ``y``."""
+    base = _traj()
+    arrays = {**_eight_dmp(), "traj/t": base.t if t is None else t,
+              "traj/y": base.y if y is None else y}  # fmt: skip
+    return {"skill.json": json.dumps(_index(skill)).encode(), "v0001.npz": _npz(arrays)}
+
+
+def provenance_doc(cell: str, skill: str, raw: bytes, **changes: Any) -> dict[str, Any]:
+    """The provenance of ``raw`` as release L1 of ``skill`` of ``cell`` (JSON), changed."""
+    v1 = m.VersionInfo(version=1, created_s=1.7e9, demonstration="d0001", duration_s=10.0,
+                       accepted=True, accepted_s=1.7e9, cell=cell, software="fuzz")  # fmt: skip
+    prov = m.SkillProvenance(source_cell=cell, skill=skill, version=1, software="fuzz",
+                             taught_s=1.7e9, accepted_s=1.7e9, published_s=1.7e9,
+                             lineage=(v1,), archive_bytes=len(raw),
+                             content_sha256=hashlib.sha256(raw).hexdigest())  # fmt: skip
+    return {**_doc(prov), **changes}
+
+
+def release_request(cell: str, skill: str) -> m.LibraryPublishRequest:
+    """A valid publish of ``skill`` of ``cell`` (the library stores it as a release)."""
+    raw = lib.pack(release_files(skill))
+    return m.LibraryPublishRequest.model_validate(
+        {"provenance": provenance_doc(cell, skill, raw),
+         "archive": base64.b64encode(raw).decode("ascii")})  # fmt: skip
+
+
+def _publish_doc(
+    cell: str, skill: str, raw: bytes, archive: str | None = None, **changes: Any
+) -> dict[str, Any]:
+    """A publish of the archive ``raw`` whose provenance matches it (size, SHA-256), changed."""
+    text = base64.b64encode(raw).decode("ascii") if archive is None else archive
+    return {"provenance": provenance_doc(cell, skill, raw, **changes), "archive": text}
+
+
+def _zipped(members: dict[str, bytes] | list[tuple[str, bytes]]) -> bytes:
+    """A zip of exactly these members (any names, duplicates included)."""
+    buf = io.BytesIO()
+    items = members.items() if isinstance(members, dict) else members
+    with warnings.catch_warnings(), zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        warnings.simplefilter("ignore")  # "Duplicate name": on purpose
+        for name, data in items:
+            info = zipfile.ZipInfo(name, date_time=lib.ZIP_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            z.writestr(info, data)
+    return buf.getvalue()
+
+
+def _npy_claiming(shape: tuple[int, ...], body: bytes, descr: str = "<f8") -> bytes:
+    """An ``.npy`` whose header says ``shape`` and ``descr`` whatever ``body`` holds."""
+    header = repr({"descr": descr, "fortran_order": False, "shape": shape}).encode()
+    header += b" " * (63 - (len(header) + 10) % 64) + b"\n"
+    return b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + body
+
+
+@functools.lru_cache(maxsize=4)
+def _bad_releases(cell: str, skill: str) -> tuple[tuple[str, str, bytes], ...]:
+    """(description, words the refusal names, the publish's JSON) of schema-valid publishes
+    whose archive the library must refuse; each provenance matches its archive (size and
+    SHA-256), so that the check reached is the archive's."""
+    files = release_files(skill)
+    index = json.loads(files["skill.json"])
+    npz = files["v0001.npz"]
+
+    def publish(desc: str, members: dict[str, bytes] | list[tuple[str, bytes]] | bytes,
+                *words: str) -> tuple[str, str, bytes]:  # fmt: skip
+        raw = members if isinstance(members, bytes) else _zipped(members)
+        return desc, "|".join(words), _dumps(_publish_doc(cell, skill, raw))
+
+    def with_index(**changes: Any) -> dict[str, bytes]:
+        return {**files, "skill.json": json.dumps({**index, **changes}).encode()}
+
+    eight = _traj()
+    bomb = io.BytesIO()
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        z.writestr("skill.json", files["skill.json"])
+        with z.open("v0001.npz", "w", force_zip64=True) as f:
+            block = bytes(1 << 20)
+            for _ in range((lib.MAX_UNPACKED_BYTES >> 20) + 8):
+                f.write(block)
+    inner_bomb = io.BytesIO()
+    with zipfile.ZipFile(inner_bomb, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        z.writestr("traj/t.npy", b"")
+        with z.open("traj/y.npy", "w", force_zip64=True) as f:
+            block = bytes(1 << 20)
+            for _ in range((lib.MAX_UNPACKED_BYTES >> 20) + 8):
+                f.write(block)
+    t_npy = io.BytesIO()
+    np.save(t_npy, eight.t)
+    pickled = io.BytesIO()
+    np.save(pickled, np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    many = [("skill.json", files["skill.json"]), ("v0001.npz", npz)]
+    many += [(f"demos/d{i:04d}.npz", b"") for i in range(1, lib.MAX_MEMBERS + 1)]
+    return (
+        publish("a zip without skill.json", {"v0001.npz": npz}, "skill.json"),
+        publish("whose skill.json is a list", {**files, "skill.json": b"[1, 2, 3]"},
+                "skill.json", "object"),
+        publish("whose skill.json is not JSON", {**files, "skill.json": b"\xff\x00{"},
+                "skill.json", "json"),
+        publish("whose skill.json is nested 100000 deep",
+                {**files, "skill.json": b"[" * 100_000 + b"]" * 100_000}, "skill.json"),
+        publish("whose skill.json names another skill", with_index(name=f"{skill}-other"),
+                "skill.json", "names"),
+        publish("whose current version is not the published one", with_index(current=2),
+                "current"),
+        publish("whose current version is an object", with_index(current={}), "current"),
+        publish("whose versions are not the lineage's", with_index(versions=[]), "versions"),
+        publish("without the version file of L1", {"skill.json": files["skill.json"]},
+                "v0001.npz", "missing"),
+        publish("with a path-traversal member", {**files, "../../escape.npz": npz},
+                "member", "../"),
+        publish("with an absolute-path member", {**files, "/etc/cron.d/lap": b"x"},
+                "member", "/etc"),
+        publish("with a member twice", [*files.items(), ("v0001.npz", npz)], "twice"),
+        publish(f"with {len(many)} members", many, "files"),
+        publish(f"with {(lib.MAX_UNPACKED_BYTES >> 20) + 8} MiB of zeros (a zip bomb)",
+                bomb.getvalue(), "unpacked"),
+        publish("whose version file is not an npz", {**files, "v0001.npz": b"not a zip"},
+                "v0001.npz", "npz"),
+        publish("whose version file holds no trajectory",
+                {**files, "v0001.npz": _npz({"x": np.zeros(3)})}, "v0001.npz", "traj"),
+        publish("whose version file holds a pickled object",
+                {**files, "v0001.npz": _zipped({"traj/t.npy": t_npy.getvalue(),
+                                                "traj/y.npy": pickled.getvalue()})},
+                "traj/y", "dtype"),
+        publish("whose version file's header claims 10^12 samples",
+                {**files, "v0001.npz": _zipped({"traj/t.npy": _npy_claiming((10**12,), b""),
+                                                "traj/y.npy": b""})},
+                "traj/t", "shape"),
+        publish("whose version file is a zip bomb",
+                {**files, "v0001.npz": inner_bomb.getvalue()}, "v0001.npz", "unpacked"),
+    )  # fmt: skip
 
 
 def _state(**changes: Any) -> m.RobotState:
@@ -971,6 +1189,148 @@ def _semantic_cases(target: Target, tag: str) -> list[FuzzCase]:
             family="forged",
             accept="results of executions the learning service did not start are ignored "
             "(no effect); who may publish results is access control's concern")  # fmt: skip
+    return out + _library_cases(target, tag)
+
+
+#: Why the library stores a release whose trajectory a robot cannot run (documented in
+#: lap_common.bus.library and the module docstring).
+UNRUNNABLE_REASON = (
+    "the library runs no robot: a release's trajectories are checked as trajectories "
+    "(finite, increasing time, within ±100 m, x y z), a robot's reach, workspace and "
+    "shortest motion by the cell that fetches it, against its own robot (tests/library: "
+    "such a release is not fetched)"
+)
+#: The trajectory variants a robot's own checks refuse, not a trajectory message's (the
+#: library stores them: :data:`UNRUNNABLE_REASON`): beyond the robot's reach, below its
+#: table, through its base, shorter than its shortest motion
+#: (:data:`lap_common.robot.checks.MIN_DURATION_S`). Speeds are left out: production
+#: scales a skill's timing to the robot's limits, so a fast release is a valid one.
+ROBOT_ONLY_VARIANTS = ("one point 5 m away", "dips 0.5 m below the table",
+                       "passes through the robot's base", "lasts 10 ms",
+                       "samples 1e-300 s apart")  # fmt: skip
+_SPEED_VARIANTS = ("the eight in 0.5 s (too fast)",
+                   "a 2 cm wiggle at 100 Hz between the 50 Hz samples")  # fmt: skip
+
+
+def _dec(enc: dict[str, Any]) -> np.ndarray[Any, Any]:
+    raw = base64.b64decode(enc["data"])
+    return np.frombuffer(raw, dtype=np.dtype(enc["dtype"])).reshape(enc["shape"])
+
+
+def _library_cases(target: Target, tag: str) -> list[FuzzCase]:
+    """The library's own checks: a release that is not what its key and provenance say, an
+    archive that is no skill store's, a version whose trajectory is none; unknown skills."""
+    n = target.name
+    out: list[FuzzCase] = []
+
+    def add(desc: str, data: bytes | dict[str, Any], *expect: str, key: str | None = None,
+            family: str = "semantic", accept: str | None = None) -> None:  # fmt: skip
+        raw = data if isinstance(data, bytes) else _dumps(data)
+        out.append(FuzzCase(n, key or target.key, family, desc, _const(raw), expect, accept))
+
+    if n == "publish/<cell>/<skill>":
+        cell, skill = target.key.split("/")[-2:]
+        raw = lib.pack(release_files(skill))
+        good = _publish_doc(cell, skill, raw)
+        prov = good["provenance"]
+        v1 = prov["lineage"][0]
+        f = "forged"
+        add(
+            "a release of this cell published under another cell's key",
+            good,
+            "source_cell",
+            key=keys.library_publish(f"{cell}-other", skill),
+            family=f,
+        )
+        add(
+            "a release published under another skill's key",
+            good,
+            "provenance.skill",
+            key=keys.library_publish(cell, f"{skill}-other"),
+            family=f,
+        )
+        add(
+            "a release under the cell 'library' (no cell's name)",
+            _publish_doc("library", skill, raw),
+            "cell name",
+            key=keys.library_publish("library", skill),
+            family=f,
+        )
+        add(
+            "a release under the key chunks '..'",
+            good,
+            "cell and skill",
+            key="publish/../..",
+            family=f,
+        )
+        add("archive_bytes one byte off", _publish_doc(cell, skill, raw,
+            archive_bytes=len(raw) + 1), "archive_bytes", family=f)  # fmt: skip
+        add("the SHA-256 of other content", _publish_doc(cell, skill, raw,
+            content_sha256=hashlib.sha256(b"other").hexdigest()), "sha-256", family=f)  # fmt: skip
+        altered = bytearray(raw)
+        altered[len(altered) // 2] ^= 0xFF
+        add(
+            "an archive altered on the way (one byte)",
+            {**good, "archive": base64.b64encode(bytes(altered)).decode()},
+            "sha-256",
+            family=f,
+        )
+        add("a published version that is not accepted", _publish_doc(cell, skill, raw,
+            lineage=[{**v1, "accepted": False}]), "not accepted", family=f)  # fmt: skip
+        add("a lineage that starts at an adapted version", _publish_doc(cell, skill, raw,
+            lineage=[{**v1, "parent": 3}]), "lineage", family=f)  # fmt: skip
+        add("a lineage whose L2 is not adapted from L1", _publish_doc(cell, skill, raw,
+            version=2, lineage=[v1, {**v1, "version": 2, "parent": None}]), "lineage",
+            family=f)  # fmt: skip
+        add("a lineage that ends before the published version", _publish_doc(cell, skill, raw,
+            version=2), "lineage", family=f)  # fmt: skip
+        add("an archive that is not base64", _publish_doc(cell, skill, raw,
+            archive="not base64 at all!"), "archive", "base64", family=f)  # fmt: skip
+        add(
+            "an archive that is not a zip",
+            _publish_doc(cell, skill, b"hello world"),
+            "zip",
+            family=f,
+        )
+        for desc, words, data in _bad_releases(cell, skill):
+            add(f"an archive {desc}", data, *words.split("|"), family=f)
+        # a version whose trajectory is no trajectory, or one a robot cannot run
+        for desc, build, _words in _trajectory_variants(_traj(), robot=True):
+            if desc in _SPEED_VARIANTS or "impedance" in desc or desc.startswith("10^6"):
+                continue  # no impedance in a version file; 10^6 samples: beyond 32 MiB
+            doc = build()
+            t, y = _dec(doc["t"]), _dec(doc["y"])
+            if desc in ROBOT_ONLY_VARIANTS:  # one skill each: a second pass adds nothing
+                name = f"{tag}-unrunnable-{ROBOT_ONLY_VARIANTS.index(desc) + 1}"
+                raw_bad = lib.pack(release_files(name, t, y))
+                add(f"L1's trajectory: {desc} (a robot cannot run it)",
+                    _publish_doc(cell, name, raw_bad), key=keys.library_publish(cell, name),
+                    family="trajectory", accept=UNRUNNABLE_REASON)  # fmt: skip
+                continue
+            raw_bad = lib.pack(release_files(skill, t, y))
+            add(
+                f"L1's trajectory: {desc}",
+                _publish_doc(cell, skill, raw_bad),
+                "v0001.npz",
+                family="trajectory",
+            )
+    elif n == "skills/<source>/<skill>":
+        cell, skill = target.key.split("/")[-2:]
+        add("the latest release of a skill nobody published", {}, "skill")
+        add("release 10^6 of a skill nobody published", {"release": 10**6}, "skill")
+        add(
+            "a skill of a cell that published none",
+            {},
+            "cell",
+            key=keys.library_skill(f"{cell}-none", skill),
+        )
+        add(
+            "a skill of the cell 'library' (no cell's name)",
+            {},
+            "cell name",
+            key=keys.library_skill("library", skill),
+        )
+        add("the key chunks '..'", {}, "cell and skill", key="skills/../..")
     return out
 
 
@@ -1296,7 +1656,7 @@ def _send_query(session: zenoh.Session, target: Target, case: FuzzCase) -> CaseR
     data = case.payload()
     qos = target.spec.qos
     t0 = time.perf_counter()
-    replies = session.get(target.key, payload=data or None, timeout=target.timeout_s,
+    replies = session.get(case.key, payload=data or None, timeout=target.timeout_s,
                           congestion_control=qos.congestion, priority=qos.priority,
                           express=qos.express)  # fmt: skip
     result = CaseResult(case.family, case.description, len(data), "silent", 0.0)
@@ -1385,10 +1745,12 @@ def _send_sample(
     return result
 
 
-def _wait_back(session: zenoh.Session, name: str, timeout: float) -> m.StatusInfo | None:
+def _wait_back(
+    status: Callable[[str, float], m.StatusInfo | None], name: str, timeout: float
+) -> m.StatusInfo | None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        st = _status(session, name, timeout=1.0)
+        st = status(name, 1.0)
         if st is not None:
             return st
         time.sleep(0.2)
@@ -1400,7 +1762,8 @@ def run_fuzz(
     *,
     seed: int = 0,
     per_key: int | None = None,
-    services: Sequence[str] = SERVICE_NAMES,
+    services: Sequence[str] | None = None,
+    library: zenoh.Session | None = None,
     only: Sequence[str] | None = None,
     tag: str = "fuzz",
     settle_s: float = 3.0,
@@ -1413,7 +1776,9 @@ def run_fuzz(
 
     session : a client session on the stack's router; seed : makes the cases (and their
     sample with ``per_key``) reproducible; per_key : cases per key (None: all); services :
-    the services to fuzz (their keys, their status); only : restrict to these target
+    the services to fuzz (their keys, their status; default: the cell's, and the library
+    with ``library``); library : a session in the library's space (``client_config(...,
+    cell=keys.LIBRARY)``), where the library's keys and status are; only : restrict to these target
     names (``KeySpec.key``); settle_s : how long a stream case may take to show in the
     consumers' counters; restart_timeout_s : after a crash, how long to wait for
     ``lap up`` to restart the service before going on; progress : called with one line
@@ -1421,10 +1786,21 @@ def run_fuzz(
     the pause before the services' memory is read at the end.
     """
     t_start = time.monotonic()
+    if services is None:
+        services = (*SERVICE_NAMES, LIBRARY_SERVICE) if library is not None else SERVICE_NAMES
+    if LIBRARY_SERVICE in services and library is None:
+        raise ValueError("fuzzing the library needs a session in its space (library=...)")
+
+    def on(space: str) -> zenoh.Session:
+        return library if space == keys.LIBRARY and library is not None else session
+
+    def status(name: str, timeout: float = 2.0) -> m.StatusInfo | None:
+        return _status(on(keys.LIBRARY if name == LIBRARY_SERVICE else "cell"), name, timeout)
+
     # the owner the execute cases name holds its token: robot-sim refuses an owner without
     # one before anything else, and each case must reach the check it is about
     with session.liveliness().declare_token(keys.alive(FUZZ_OWNER)):
-        before = {n: _status(session, n) for n in services}
+        before = {n: status(n) for n in services}
         pids: dict[str, int | None] = {n: (s.pid if s else None) for n, s in before.items()}
         restarts: dict[str, list[int]] = {n: [] for n in services}
         reports: list[KeyReport] = []
@@ -1439,12 +1815,12 @@ def run_fuzz(
                 if case_filter is not None and not case_filter(case):
                     continue
                 if target.kind == "query":
-                    res = _send_query(session, target, case)
+                    res = _send_query(on(target.space), target, case)
                 else:
                     res = _send_sample(session, target, case, settle_s)
                 rep.results.append(res)
             for name in target.consumers or tuple(services):
-                st = _status(session, name) or _wait_back(session, name, restart_timeout_s)
+                st = status(name) or _wait_back(status, name, restart_timeout_s)
                 if st is None:
                     rep.crashed.append(name)  # gone, and not back
                 elif st.pid != pids.get(name):
@@ -1463,7 +1839,7 @@ def run_fuzz(
         time.sleep(settle_after_s)  # let transient buffers of the last cases go
         health: list[ServiceHealth] = []
         for name in services:
-            after = _status(session, name)
+            after = status(name)
             b = before[name]
             health.append(ServiceHealth(
                 name, None if b is None else b.pid, None if after is None else after.pid,
