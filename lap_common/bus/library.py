@@ -249,16 +249,19 @@ def check_version_file(what: str, data: bytes) -> None:
     for key in TRAJECTORY_ARRAYS[:2]:
         if key not in arrays:
             raise ReleaseError(f"{what}: holds no {key} (a version's trajectory)")
-    t, y, quat = arrays["traj/t"], arrays["traj/y"], arrays.get("traj/orientation")
+    encoded: dict[str, msgs.Float64Array] = {}
+    for key, arr in arrays.items():
+        try:
+            encoded[key] = msgs.Float64Array.encode(arr)  # finite, at most 4 dimensions
+        except ValueError as exc:
+            raise ReleaseError(f"{what}: {key}: {exc}") from None
     try:
-        msgs.TrajectoryMsg(
-            t=msgs.Float64Array.encode(t),
-            y=msgs.Float64Array.encode(y),
-            orientation=None if quat is None else msgs.Float64Array.encode(quat),
-        )
-    except (ValidationError, ValueError) as exc:
-        text = msgs.describe_error(exc)[0] if isinstance(exc, ValidationError) else str(exc)
+        msgs.TrajectoryMsg(t=encoded["traj/t"], y=encoded["traj/y"],
+                           orientation=encoded.get("traj/orientation"))  # fmt: skip
+    except ValidationError as exc:
+        text = msgs.describe_error(exc)[0].replace("Value error, ", "")
         raise ReleaseError(f"{what}: its trajectory is no valid trajectory: {text}") from None
+    y = arrays["traj/y"]
     if y.shape[1] != 3:
         raise ReleaseError(f"{what}: its trajectory has {y.shape[1]} position columns; a "
                            "skill's path is x, y, z (3)")  # fmt: skip

@@ -224,7 +224,7 @@ class _EncodedArray(BaseModel):
             raise ValueError(f"at most 4 dimensions, got {a.ndim}")
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
-            raise ValueError(f"element {list(idx)} is {a[idx]!r}, not a finite number")
+            raise ValueError(f"element {list(idx)} is {a[idx].item()!r}, not a finite number")
         data = pybase64.b64encode(a.data if a.flags.c_contiguous else a.tobytes()).decode("ascii")
         # Built from a checked array: skip re-decoding what was just encoded.
         out = cast(Self, cls.model_construct(dtype=cls.DTYPE, shape=tuple(a.shape), data=data))
@@ -322,7 +322,7 @@ class TrajectoryMsg(BaseModel):
         if y.ndim == 2 and y.shape[1] > MAX_DIMS:
             raise TrajectoryError(f"{y.shape[1]} position columns; at most {MAX_DIMS}")
         if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
-            raise TrajectoryError(f"time must start at 0 s, starts at {t[0]!r} s")
+            raise TrajectoryError(f"time must start at 0 s, starts at {float(t[0])!r} s")
         if quat is None:
             traj = Trajectory(t, y, imp, None, ref)
         else:  # normalised and made sign-continuous

@@ -273,8 +273,8 @@ def test_a_release_whose_version_file_is_no_trajectory_is_refused(rig: Rig) -> N
     bad = {
         "not an .npz": b"not a zip",
         "holds no traj/t": _npz({"x": np.zeros(3)}),
-        "not a finite number": _npz(changed(nan)),
-        "time must start at 0": _npz(changed(backwards)),
+        "traj/y: element [7, 2] is nan, not a finite number": _npz(changed(nan)),
+        "time must start at 0 s, starts at ": _npz(changed(backwards)),
         "2 position columns": _npz(changed(flat)),
         "dtype object": _npz(changed(pickled)),  # savez pickles it; np.load would refuse
         "header says shape": library.pack({"traj/t.npy": claims, "traj/y.npy": claims}),
@@ -285,6 +285,7 @@ def test_a_release_whose_version_file_is_no_trajectory_is_refused(rig: Rig) -> N
                                      "content_sha256": library.content_sha256(forged)})  # fmt: skip
         err = _publish_raw(rig, keys.library_publish("a", "eight"), fp, forged)
         assert "v0002.npz (L2)" in err.message and words in err.message, (words, err.message)
+        assert "np." not in err.message  # numbers as numbers: nan, 10.0 (not np.float64(...))
         assert err.field == "archive" and err.code == m.ErrorCode.INVALID_REQUEST
     assert [p.release for p in rig.library.releases()] == [1]  # nothing stored
 
