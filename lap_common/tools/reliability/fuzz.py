@@ -1197,8 +1197,8 @@ def _semantic_cases(target: Target, tag: str) -> list[FuzzCase]:
 UNRUNNABLE_REASON = (
     "the library runs no robot: a release's trajectories are checked as trajectories "
     "(finite, increasing time, within ±100 m, x y z), a robot's reach, workspace and "
-    "shortest motion by the cell that fetches it, against its own robot (tests/library: "
-    "such a release is not fetched)"
+    "shortest motion by the cell that fetches it, against its own robot, which refuses it "
+    "naming why (tests/library, tests/reliability/test_fuzz.py)"
 )
 #: The trajectory variants a robot's own checks refuse, not a trajectory message's (the
 #: library stores them: :data:`UNRUNNABLE_REASON`): beyond the robot's reach, below its
