@@ -371,3 +371,20 @@ def test_without_a_library_publish_and_fetch_say_so_and_change_nothing(tmp_path:
     finally:
         cell.bus.close()
         empty.close()
+
+
+def test_a_full_pose_version_file_is_a_valid_release_file() -> None:
+    """The library reads a version file's trajectory (x, y, z and, for a full-pose skill,
+    the orientation) as the learning store writes it: a tilt skill's file passes, and a
+    non-unit quaternion in it is refused naming the file and the array."""
+    from lap_common.core.examples import TiltSpec
+    from services.learning.store import _npz_bytes
+
+    traj = eight_demo(tilt=TiltSpec())
+    assert traj.orientation is not None
+    arrays = {"traj/t": traj.t, "traj/y": traj.y, "traj/orientation": traj.orientation}
+    library.check_version_file("v0001.npz", _npz_bytes(arrays))
+    bad = traj.orientation.copy()
+    bad[7] *= 2.0
+    with pytest.raises(library.ReleaseError, match=r"v0001.npz.*(quaternion|unit|norm)"):
+        library.check_version_file("v0001.npz", _npz_bytes({**arrays, "traj/orientation": bad}))
