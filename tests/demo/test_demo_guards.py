@@ -102,10 +102,15 @@ def test_plausible_results_pass() -> None:
 def test_the_hard_splice_may_be_worse_than_l1_but_not_absurd() -> None:
     """The baseline is shown because it can fail: worse than L1 in the segment is a result,
     an MSE of 10^6 mm² is not."""
-    report = _report(500.0, 600.0)
+    for l2 in (600.0, 1.18e4):  # 1.18e4: a hard splice measured beside two test suites
+        report = _report(500.0, l2)
+        for row in report["trials"]:
+            row["splice"] = "hard"
+        assert implausible(report) == [], l2
+    report = _report(1.18e4, 600.0)  # L1 vs D2 is a correction of centimetres, whatever splice
     for row in report["trials"]:
         row["splice"] = "hard"
-    assert implausible(report) == []
+    assert any("L1_vs_D2" in p for p in implausible(report))
     report = _report(500.0, 1.0e6)
     for row in report["trials"]:
         row["splice"] = "hard"
