@@ -61,6 +61,7 @@ covers rotations up to a half turn from the goal without a singularity.
 from __future__ import annotations
 
 import functools
+import weakref
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -260,31 +261,78 @@ class SegmentEdit(Protocol):
         ...
 
 
+def _copy_parts(parts: ForcingParts) -> ForcingParts:
+    known = (parts.known[0].copy(), parts.known[1].copy(), parts.known[2].copy())
+    return ForcingParts(known, None if parts.residual is None else parts.residual.copy())
+
+
+class _PartsMemo:
+    """The last few grids a forcing term was evaluated on and its parts there, before the
+    zeroing beyond ``u = 1`` (a cache, not part of the term's value: never compared,
+    copied in and out so that no caller can change it)."""
+
+    SIZE = 3
+
+    def __init__(self) -> None:
+        self._entries: dict[tuple[int, int, DMPParams], tuple[FloatArray, ForcingParts]] = {}
+
+    @staticmethod
+    def key(u: FloatArray, params: DMPParams) -> tuple[int, int, DMPParams]:
+        return (u.shape[0], hash(u.tobytes()), params)
+
+    def get(self, u: FloatArray, key: tuple[int, int, DMPParams]) -> ForcingParts | None:
+        hit = self._entries.get(key)
+        if hit is None or not np.array_equal(hit[0], u):  # (a hash is no proof)
+            return None
+        return _copy_parts(hit[1])
+
+    def put(self, u: FloatArray, key: tuple[int, int, DMPParams], parts: ForcingParts) -> None:
+        entries = dict(self._entries)  # replaced whole: a reader in another thread never
+        entries.pop(key, None)  # sees it half changed
+        entries[key] = (u.copy(), _copy_parts(parts))
+        while len(entries) > self.SIZE:
+            entries.pop(next(iter(entries)))
+        self._entries = entries
+
+
 @dataclass(frozen=True)
 class ForcingTerm:
     """A learned forcing term: a fitted base function and the edits of adaptations.
 
     A position-target base ``e`` contributes ``dmp_operator(e, e', e'')`` with
     known response ``e``; a forcing-target base (LWR) is a residual.
+
+    Evaluating it applies every edit since L1 in turn, so its cost grows with the number
+    of adaptations. A term made by :meth:`with_edit` reuses its parent's parts on the same
+    grid (``u`` and ``params`` equal) when the parent was evaluated there and is still
+    alive, applying only its own last edit: the same operations in the same order, so the
+    same numbers to the last bit, and an adaptation's cost stays flat as corrections
+    accumulate (``lap bench core``).
     """
 
     base: FittedFunction
     target: Target
     n_basis: int
     edits: tuple[SegmentEdit, ...] = ()
+    _memo: _PartsMemo = field(default_factory=_PartsMemo, compare=False, repr=False)
+    _parent: weakref.ReferenceType[ForcingTerm] | None = field(
+        default=None, compare=False, repr=False
+    )
 
     def parts(self, u: FloatArray, params: DMPParams) -> ForcingParts:
         """The forcing term at ``u`` (shape (n,)), split; zero beyond ``u = 1``."""
         u = np.asarray(u, dtype=np.float64)
-        if self.target == "position":
-            e, e1, e2 = self.base.derivatives(u, 3)
-            parts = ForcingParts((e, e1, e2))
-        else:
-            residual = self.base(u)
-            zero = np.zeros_like(residual)
-            parts = ForcingParts((zero, zero.copy(), zero.copy()), residual)
-        for edit in self.edits:
-            edit.apply(u, parts, params)
+        key = _PartsMemo.key(u, params)
+        parts = self._memo.get(u, key)
+        if parts is None:
+            parent = self._parent() if self._parent is not None else None
+            parts = parent._memo.get(u, key) if parent is not None else None
+            edits = self.edits[-1:] if parts is not None else self.edits
+            if parts is None:
+                parts = self._base_parts(u)
+            for edit in edits:
+                edit.apply(u, parts, params)
+            self._memo.put(u, key, parts)
         after = (u < 0.0) | (u > 1.0)
         if after.any():
             for a in (*parts.known, parts.residual):
@@ -292,12 +340,21 @@ class ForcingTerm:
                     a[after] = 0.0
         return parts
 
+    def _base_parts(self, u: FloatArray) -> ForcingParts:
+        if self.target == "position":
+            e, e1, e2 = self.base.derivatives(u, 3)
+            return ForcingParts((e, e1, e2))
+        residual = self.base(u)
+        zero = np.zeros_like(residual)
+        return ForcingParts((zero, zero.copy(), zero.copy()), residual)
+
     def __call__(self, u: FloatArray, params: DMPParams) -> FloatArray:
         """Forcing term at ``u`` (shape (n,)) → (n, d); zero beyond ``u = 1``."""
         return self.parts(u, params).total(params)
 
     def with_edit(self, edit: SegmentEdit) -> ForcingTerm:
-        return ForcingTerm(self.base, self.target, self.n_basis, (*self.edits, edit))
+        return ForcingTerm(self.base, self.target, self.n_basis, (*self.edits, edit),
+                           _parent=weakref.ref(self))  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -23,3 +23,10 @@ def test_the_pose_row_reports_both_libraries_with_sane_errors() -> None:
     assert lines[2].split()[0] == "lap" and lines[3].split()[0] == "movement_primitives"
     assert f"{p['lap_rmse_deg']:.5f}" in lines[2]
     assert lines[-1].startswith("lap is ")
+
+
+def test_the_many_corrections_row_is_measured_on_bit_identical_results() -> None:
+    r = core.bench_many_corrections(3, 1)
+    assert r["corrections"] == 3 and r["bit_identical"] is True, r
+    assert r["memo_ms"] > 0.0 and r["full_ms"] > 0.0 and r["first_ms"] > 0.0
+    assert r["speedup"] == r["full_ms"] / r["memo_ms"]

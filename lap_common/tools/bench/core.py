@@ -298,6 +298,33 @@ def bench_adapt(repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_many_corrections(corrections: int, repeat: int) -> dict[str, Any]:
+    """Adapt latency after ``corrections`` smooth corrections of one skill: L(N) as an
+    adaptation made it (its forcing term reuses its parent's evaluation and keeps its own:
+    every edit is applied once) against the same L(N) loaded from its arrays (each
+    evaluation applies all N edits, as before ``ForcingTerm``'s memo); the eight, 20 s at
+    1 kHz, seven corrections in turn."""
+    from lap_common.core.serialize import dmp_from_arrays, dmp_to_arrays
+
+    spec = EightSpec(duration_s=20.0, rate_hz=1000.0)
+    runs = [eight_correction(spec, CorrectionSpec(target_scale=0.7 + 0.05 * k, seed=k))[0]
+            for k in range(7)]  # fmt: skip
+    ln = dmp.learn(eight_demo(spec))
+    first = _median_ms(functools.partial(adapt, ln, runs[0]), repeat)
+    for i in range(corrections):
+        ln = adapt(ln, runs[i % 7]).after
+    d2 = runs[corrections % 7]
+    memo = _median_ms(functools.partial(adapt, ln, d2), repeat)
+    copies = [dmp_from_arrays(dmp_to_arrays(ln)) for _ in range(repeat + 1)]
+    full = _median_ms(lambda: adapt(copies.pop(), d2), repeat)
+    exact = bool(
+        np.array_equal(adapt(ln, d2).after.rollout().y,
+                       adapt(dmp_from_arrays(dmp_to_arrays(ln)), d2).after.rollout().y)
+    )  # fmt: skip
+    return {"corrections": corrections, "first_ms": first, "memo_ms": memo, "full_ms": full,
+            "speedup": full / memo, "bit_identical": exact}  # fmt: skip
+
+
 # ---------------------------------------------------------------- memory
 
 
@@ -342,6 +369,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         },
         "dtw": {**dtw1k, "case": "eight with correction, 20 s at 1 kHz", "100hz": dtw100},
         "adapt": bench_adapt(rep),
+        "many_corrections": bench_many_corrections(25 if quick else 100, max(3, rep // 3)),
         "peak_rss_mb": bench_peak_rss(),
         "machine": {
             "python": platform.python_version(),
@@ -366,6 +394,9 @@ def run(quick: bool = False) -> dict[str, Any]:
             "lap_retimed_rmse_mm is the alignment adaptation uses, with the flagged segment "
             "mapped linearly",
             "adapt latency: align + re-learn + rollout of L2, correction recorded at half speed",
+            "after N corrections: adapt of L(N+1) from L(N) as the adaptation made it (the "
+            "forcing term reuses its parent's evaluation) vs from L(N) loaded from its "
+            "arrays (every one of the N edits evaluated); the result is bit-identical",
             "times are medians after one warm-up call",
         ],
     }
@@ -417,9 +448,14 @@ def format_table(r: dict[str, Any]) -> str:
         full = " ".join(f"{v:8.3f}" for v in m["mse_mm2"]["L2_vs_D2"]["full"])
         seg = " ".join(f"{v:8.3f}" for v in m["mse_mm2"]["L2_vs_D2"]["segment"])
         lines.append(f"{name:22}{full:>28}{seg:>28}")
+    mc = r["many_corrections"]
     lines += [
         f"L2 outside the segment, RMS from L1: smooth {s['outside_rms_mm']:.5f} mm, "
         f"hard {h['outside_rms_mm']:.3f} mm",
+        f"after {mc['corrections']} corrections of one skill: adapt {mc['memo_ms']:.1f} ms "
+        f"(first correction {mc['first_ms']:.1f} ms); every edit evaluated anew "
+        f"{mc['full_ms']:.1f} ms ({mc['speedup']:.1f}x slower); "
+        f"{'bit-identical' if mc['bit_identical'] else 'NOT IDENTICAL'}",
         "paper (Tables 1-2, mean): L2 vs D2 whole X 443.5 Y 275.6, segment X 52.3 Y 102.1",
         "",
         f"peak RSS, 60 s at 1 kHz (learn + align + adapt, fresh process): "
