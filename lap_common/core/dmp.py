@@ -286,6 +286,15 @@ class _PartsMemo:
             return None
         return _copy_parts(hit[1])
 
+    def take(self, u: FloatArray, key: tuple[int, int, DMPParams]) -> ForcingParts | None:
+        """Like :meth:`get`, but the entry leaves the memo (a child takes its parent's)."""
+        entries = dict(self._entries)
+        hit = entries.pop(key, None)
+        if hit is None or not np.array_equal(hit[0], u):
+            return None
+        self._entries = entries
+        return hit[1]
+
     def put(self, u: FloatArray, key: tuple[int, int, DMPParams], parts: ForcingParts) -> None:
         entries = dict(self._entries)  # replaced whole: a reader in another thread never
         entries.pop(key, None)  # sees it half changed
@@ -303,11 +312,14 @@ class ForcingTerm:
     known response ``e``; a forcing-target base (LWR) is a residual.
 
     Evaluating it applies every edit since L1 in turn, so its cost grows with the number
-    of adaptations. A term made by :meth:`with_edit` reuses its parent's parts on the same
-    grid (``u`` and ``params`` equal) when the parent was evaluated there and is still
+    of adaptations. A term made by :meth:`with_edit` takes over its parent's parts on the
+    same grid (``u`` and ``params`` equal) when the parent was evaluated there and is still
     alive, applying only its own last edit: the same operations in the same order, so the
     same numbers to the last bit, and an adaptation's cost stays flat as corrections
-    accumulate (``lap bench core``).
+    accumulate (``lap bench core``). The parent gives its entry up (one skill's lineage
+    holds one set of evaluated parts, not one per version: a 60 s skill at 1 kHz is ~5 MB
+    a grid); evaluated again (an undo, an older version produced), it evaluates every edit
+    once more.
     """
 
     base: FittedFunction
@@ -326,7 +338,7 @@ class ForcingTerm:
         parts = self._memo.get(u, key)
         if parts is None:
             parent = self._parent() if self._parent is not None else None
-            parts = parent._memo.get(u, key) if parent is not None else None
+            parts = parent._memo.take(u, key) if parent is not None else None
             edits = self.edits[-1:] if parts is not None else self.edits
             if parts is None:
                 parts = self._base_parts(u)

@@ -87,3 +87,18 @@ def test_equality_and_serialisation_ignore_the_memo() -> None:
     for k, v in dmp_to_arrays(ln).items():
         assert np.array_equal(v, dmp_to_arrays(again)[k]), k
     assert "memo" not in repr(ln.forcing)
+
+
+def test_a_lineage_keeps_one_set_of_evaluated_parts_and_the_parent_still_evaluates() -> None:
+    """The child takes its parent's entry (memory: one per lineage, not one per version);
+    the parent evaluated again gives its numbers anew."""
+    chain = _chain(None, ["smooth", "smooth"])
+    u = np.linspace(0.0, 1.0, 700)
+    parent, child = chain[1], chain[2]
+    want = _fresh(parent).forcing(u, parent.params)
+    parent.forcing.parts(u, parent.params)
+    assert len(parent.forcing._memo._entries) >= 1
+    before = len(parent.forcing._memo._entries)
+    child.forcing.parts(u, child.params)
+    assert len(parent.forcing._memo._entries) == before - 1  # taken over by the child
+    assert np.array_equal(parent.forcing(u, parent.params), want)
