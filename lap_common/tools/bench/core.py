@@ -299,9 +299,9 @@ def bench_adapt(repeat: int) -> dict[str, Any]:
 
 
 def bench_many_corrections(corrections: int, repeat: int) -> dict[str, Any]:
-    """Adapt latency after ``corrections`` smooth corrections of one skill: L(N) as an
-    adaptation made it (its forcing term reuses its parent's evaluation and keeps its own:
-    every edit is applied once) against the same L(N) loaded from its arrays (each
+    """Adapt latency after ``corrections`` smooth corrections of one skill: the next
+    corrections, each of the version the previous one made (its forcing term took over
+    its parent's evaluation: one edit applied), against L(N) loaded from its arrays (every
     evaluation applies all N edits, as before ``ForcingTerm``'s memo); the eight, 20 s at
     1 kHz, seven corrections in turn."""
     from lap_common.core.serialize import dmp_from_arrays, dmp_to_arrays
@@ -314,13 +314,20 @@ def bench_many_corrections(corrections: int, repeat: int) -> dict[str, Any]:
     for i in range(corrections):
         ln = adapt(ln, runs[i % 7]).after
     d2 = runs[corrections % 7]
-    memo = _median_ms(functools.partial(adapt, ln, d2), repeat)
     copies = [dmp_from_arrays(dmp_to_arrays(ln)) for _ in range(repeat + 1)]
     full = _median_ms(lambda: adapt(copies.pop(), d2), repeat)
     exact = bool(
         np.array_equal(adapt(ln, d2).after.rollout().y,
                        adapt(dmp_from_arrays(dmp_to_arrays(ln)), d2).after.rollout().y)
     )  # fmt: skip
+    # the memo's case is the service's: each correction adapts the version the previous one
+    # made (a second correction of one parent evaluates it anew: the child took its parts)
+    chained = []
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        ln = adapt(ln, runs[(corrections + i) % 7]).after
+        chained.append((time.perf_counter() - t0) * 1000.0)
+    memo = float(np.median(chained))
     return {"corrections": corrections, "first_ms": first, "memo_ms": memo, "full_ms": full,
             "speedup": full / memo, "bit_identical": exact}  # fmt: skip
 
