@@ -12,7 +12,9 @@ timing ``s(t)`` gives joint velocities ``q' ṡ`` and accelerations ``q' s̈ + q
   as hard as the acceleration limits allow, bounded by the velocity limit curve and
   by the backward pass so that the path can always be decelerated). It is never slower
   than the uniform scaling, and checked afterwards by finite differences; a small
-  safety factor is applied if the discretisation overshoots.
+  safety factor is applied if the discretisation overshoots, and where that does not
+  bring it within the limits (a path that nearly stops somewhere) the uniform law is
+  used.
 
 A requested ``speed`` is the speed-up over the path's own timing (duration
 ``s_end / speed``). It is never lowered silently: ``uniform`` divides every time by it;
@@ -309,7 +311,12 @@ def time_scale(
             if over <= 1.005:
                 break
             factor /= over * 1.01
-        if t[-1] > s[-1] / k:  # never slower than the uniform scaling
+        # never slower than the uniform scaling, and never outside the limits: a path that
+        # nearly stops (a stretch where it moves by 1e-12 rad per sample, where ṡ may be
+        # anything) can leave the time-optimal profile over the finite-difference check
+        # however it is tightened (the stretch's ṡ is bounded by no limit that scales);
+        # the uniform law is within the limits by construction
+        if t[-1] > s[-1] / k or over > 1.005:
             t = s / k
             used = "uniform"
         fastest = float(s[-1] / t[-1])

@@ -102,3 +102,36 @@ def test_the_eight_through_the_robots_ik() -> None:
     assert p.trajectory.duration_s == pytest.approx(p.scaling.duration_s)
     rms, mx = tracking_error_mm(Trajectory(p.trajectory.t, p.trajectory.y), p.trajectory)
     assert rms == 0.0 and mx == 0.0
+
+
+def _nearly_stopping_path(drift: float) -> tuple[np.ndarray, np.ndarray]:
+    """Seven joints along a path whose progress nearly stops from s = 2 to 8 s (it moves
+    ``drift`` of its normal pace there): the shape of a skill whose correction paused."""
+    s = np.linspace(0.0, 10.0, 1000)
+    u = np.where(
+        s < 2.0, s, np.where(s < 8.0, 2.0 + drift * (s - 2.0), 2.0 + drift * 6.0 + s - 8.0)
+    )
+    amps = (0.3, -0.4, 0.2, 0.45, -0.25, 0.35, 0.1)
+    freqs = (0.5, 1.0, 1.5, 0.7, 1.2, 0.9, 1.8)
+    q = np.stack([a * np.sin(f * u + p) for p, (a, f) in enumerate(zip(amps, freqs, strict=True))],
+                 axis=1)  # fmt: skip
+    return s, q
+
+
+def test_a_path_that_nearly_stops_is_timed_within_the_limits() -> None:
+    """Found by two CI runs of `lap demo` beside other suites: 'no timing within the joint
+    limits was found (A2 acceleration: peaks v 0.07, a 1.53)'. Where the path moves by
+    1e-12 per sample, the time-optimal profile stayed over the finite-difference check
+    however it was tightened (1.67 here); the uniform law, within the limits by
+    construction, is taken instead: production runs, slower, never outside the limits."""
+    s, q = _nearly_stopping_path(1e-12)
+    r = scaling.time_scale(s, q)
+    assert r.within_limits, r
+    assert r.peak_acceleration <= 0.8 * 1.005 and r.peak_velocity <= 0.8 * 1.005
+    assert r.method == "uniform" and r.speedup == pytest.approx(r.max_speedup)
+    with pytest.raises(scaling.SpeedOutOfReachError, match="binds"):
+        scaling.time_scale(s, q, speed=r.max_speedup * 1.5)
+    # a path that slows to half its pace there keeps the time-optimal law
+    s2, q2 = _nearly_stopping_path(0.5)
+    r2 = scaling.time_scale(s2, q2)
+    assert r2.within_limits and r2.method == "optimal", r2
