@@ -42,8 +42,13 @@ DEFAULT_SKILL = "skill"
 #: (robot time, s) before assembling D2, or at most ``SETTLE_WALL_S`` of wall time.
 SETTLE_S = 0.02
 SETTLE_WALL_S = 0.05
-#: A robot state of the run this much robot time after the previous one is refused, s
-#: (the robot publishes every few ms; one state far ahead would hide the rest of the run).
+#: A robot state of the run this much robot time after the previous one is held back, s
+#: (the robot publishes every few ms; one state far ahead would hide the rest of the run):
+#: it is taken only when the next state follows it within this gap, i.e. the stream goes
+#: on from there (the states between were lost, e.g. dropped by a full queue on a loaded
+#: machine), and dropped when the next one follows the run's previous state instead. A
+#: run was locked out for good by one lost stretch: every later state was "24 s after the
+#: run's previous state" and the correction was never seen.
 MAX_STATE_GAP_S = 2.0
 #: The executor gets this long to accept a production run, s.
 PRODUCE_TIMEOUT_S = 60.0
@@ -66,6 +71,10 @@ class Run:
     correction_speed: float
     samples: logic.RunSamples
     corrected: bool = False
+    #: a state far ahead of the samples, held until the next one says whether the stream
+    #: goes on from it (MAX_STATE_GAP_S): (t, y, impedance, progress, orientation)
+    ahead: tuple[float, tuple[float, float, float], bool, float,
+                 tuple[float, float, float, float]] | None = None  # fmt: skip
 
 
 class Workflow:
@@ -496,12 +505,22 @@ class Workflow:
         run = self.run
         if run is None or execution_id != run.execution_id:
             return None
+        state = (t, y, impedance, progress, orientation_wxyz)
         with self.samples_lock:
             last = run.samples.t[-1] if run.samples.t else None
+            held, run.ahead = run.ahead, None
             if last is not None and t > last + MAX_STATE_GAP_S:
+                if held is not None and held[0] < t <= held[0] + MAX_STATE_GAP_S:
+                    # the stream goes on from the held state: a gap, not one stray state
+                    log.warning("run %s: no robot state from %.3f to %.3f s (lost); the run "
+                                "goes on from there", run.execution_id, last, held[0])  # fmt: skip
+                    run.samples.append(*held)
+                    run.samples.append(*state)
+                    return None
+                run.ahead = state
                 return (f"robot time {t:.6g} s is {t - last:.3g} s after the run's previous "
-                        "state")  # fmt: skip
-            run.samples.append(t, y, impedance, progress, orientation_wxyz)
+                        "state (held: taken if the next state follows it)")  # fmt: skip
+            run.samples.append(*state)
         return None
 
     def finished(self, res: m.ExecutionResult) -> None:

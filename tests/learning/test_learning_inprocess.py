@@ -603,3 +603,36 @@ def test_the_robot_going_away_ends_a_run_or_recording_and_keeps_what_was_stored(
         rig.robot.motion, rig.robot.recording = None, False  # the robot stopped it
     assert [v.version for v in rig.disk()["eight"].versions] == [1]
     assert rig.ask(m.ActionRequest(command="abort")).state == "idle"
+
+
+def test_a_stretch_of_lost_robot_states_does_not_lock_the_run_out(rig: Rig) -> None:
+    """Found by CI beside other suites (`lap demo --task tilt`): the learning service lost
+    24 s of a fast robot's states, and then refused every later one as "24 s after the
+    run's previous state", so the correction was never seen. One state far ahead is still
+    held back (it would hide the rest of the run); when the stream goes on from it, the
+    run goes on from there."""
+    r = rig.robot
+    rig.ask(_request("learn"))
+    assert rig.ask(m.RunRequest()).state == "running"
+    r.advance(0.2)
+    run = rig.learning.flow.run
+    assert run is not None
+    # one stray state far ahead: held, then dropped when the next follows the run
+    stray = r._state(np.zeros(3), r.motion)
+    r.svc.put(keys.ROBOT_STATE, stray.model_copy(update={"sim_time_s": r._time + 100.0}))
+    rig.bus.settle(timeout=120)
+    r.advance(0.25)
+    assert max(run.samples.t) < r._time + 1e-9  # the stray's time never entered the run
+    # a stretch lost (5 s of robot time: no state arrived), then the stream goes on
+    r._time += 5.0
+    r.advance(0.3)
+    assert run.samples.t[-1] == pytest.approx(r._time)
+    assert rig.ask(m.ActionRequest(command="impedance")).state == "correcting"
+    r.advance(0.6)  # the operator pushes 15 mm toward -y meanwhile
+    adapted = rig.ask(m.ActionRequest(command="position"))
+    v = adapted.skills[0].versions[-1]
+    assert adapted.state == "finishing" and v.segment is not None
+    assert v.metrics.mse_before_segment_mm2[1] > 10.0  # the push was seen
+    r.advance(1.0)
+    r.finish()
+    rig.bus.settle(timeout=120)
