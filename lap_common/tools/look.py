@@ -13,11 +13,11 @@ reports that it failed to draw something in it.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
-import shutil
+import signal
 import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -153,17 +153,6 @@ class Look:
         }
 
 
-def rerun_executable() -> str:
-    """The ``rerun`` viewer beside this Python (the venv's), else on PATH."""
-    here = Path(sys.executable).parent / "rerun"
-    if here.is_file() and os.access(here, os.X_OK):
-        return str(here)
-    found = shutil.which("rerun")
-    if found is None:
-        raise LookError("no rerun viewer found (it comes with the rerun-sdk package)")
-    return found
-
-
 def vulkan_available() -> bool:
     """Whether a Vulkan driver is installed (Mesa's lavapipe draws on the CPU)."""
     dirs = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d", "/usr/local/share/vulkan/icd.d")
@@ -218,18 +207,21 @@ def look(
     if not vulkan_available():
         raise LookError("no Vulkan driver: install Mesa's (apt-get install mesa-vulkan-drivers)")
     t0 = time.monotonic()
-    from lap_common.tools.supervisor import free_port
+    from lap_common.tools.supervisor import free_port, stop
+    from lap_common.tools.viewer import ViewerError, rerun_executable
 
     port = free_port()
     # the viewer opens the files itself, as `rerun FILE...` does for a person (a client's
     # `open` takes a different path: a blueprint file opened so is not applied)
+    # `rerun` is a Python wrapper that runs the viewer binary as its child: its own process
+    # group, stopped whole (stopping the wrapper alone left the viewer running, one per run)
     try:
         proc = subprocess.Popen(
             [rerun_executable(), "--headless", "--hide-welcome-screen", "--port", str(port),
              *[str(Path(f).resolve()) for f in files]],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )  # fmt: skip
-    except OSError as exc:
+    except (OSError, ViewerError) as exc:
         raise LookError(f"could not start a headless rerun viewer: {exc}") from exc
     try:
         client = _connect(port, proc, timeout_s)
@@ -275,12 +267,9 @@ def look(
                                       reports=reports))  # fmt: skip
         return Look([str(f) for f in files], views, shots, time.monotonic() - t0)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc, timeout=10)  # the group: the wrapper and the viewer
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)  # whatever of the group outlived the wrapper
 
 
 def format_look(result: Look) -> str:

@@ -157,3 +157,14 @@ def test_the_recordings_open_with_every_view_drawn(
     assert any(n.startswith("Fig. 6") for n in names), names
     assert any(n.startswith("robot 3-D") for n in names), names
     assert len(seen.screenshots) == 2  # the skill's tab and the robot's
+    # the viewer is gone with its wrapper (`rerun` runs the binary as its child: stopping
+    # the wrapper alone left one headless viewer per run)
+    left = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmd = (proc / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if "--headless" in cmd and str(files[0].resolve()) in cmd:
+            left.append(proc.name)
+    assert left == [], f"viewer processes left: {left}"
