@@ -122,7 +122,7 @@ class Settings:
     #: person talking behind the operator, 15 dB quieter in the bench, is decoded as extra
     #: command words around the phrase); None: keep every word. Measured in docs/speech.md.
     foreground_margin_db: float | None = 10.0
-    #: A halt phrase of one repeated word ("멈춰 멈춰") is also taken said more often
+    #: A halt phrase of one repeated word ("정지 정지") is also taken said more often
     #: (:func:`repeated_halt`).
     repeated_halt: bool = True
     #: The VAD's noise floor starts at the stream's first 10 ms frame (else at -70 dBFS,
@@ -330,9 +330,10 @@ def phrase_prefixes(phrases: Iterable[str]) -> frozenset[str]:
 def repeated_halt(tokens: list[str], halt_phrases: frozenset[str]) -> str | None:
     """The halt phrase that ``tokens`` repeat, or None.
 
-    A halt phrase made of one word said twice ("멈춰 멈춰", "halt halt") is also taken when
+    A halt phrase made of one word said twice ("정지 정지", "halt halt") is also taken when
     the word is said more often: people repeat a stop word, and the command grammar's bigram
-    model decodes a drawn-out "멈춰 멈춰" as three of them (measured, docs/speech.md). Only
+    model decoded a drawn-out "멈춰 멈춰" (the phrase before 정지 정지) as three of them
+    (measured, docs/speech.md). Only
     halt: a safety stop is biased toward acting.
     """
     if len(tokens) < 2 or len(set(tokens)) != 1:

@@ -37,7 +37,7 @@ def test_lap_commands_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["commands", "--lang", "ko", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert list(out) == [c.value for c in VoiceCommand]
-    assert out["halt"] == ["비상 정지", "멈춰 멈춰"]
+    assert out["halt"] == ["비상 정지", "정지 정지"]
     assert main(["commands", "--lang", "en"]) == 0
     assert "emergency stop" in capsys.readouterr().out
 

@@ -41,12 +41,13 @@ def test_vad_word_levels(rate: int) -> None:
 
 
 def test_repeated_halt_word() -> None:
-    halts = frozenset({"비상 정지", "멈춰 멈춰"})
-    assert repeated_halt(["멈춰", "멈춰", "멈춰"], halts) == "멈춰 멈춰"
-    assert repeated_halt(["멈춰", "멈춰"], halts) == "멈춰 멈춰"
-    assert repeated_halt(["멈춰"], halts) is None  # once is not the phrase
-    assert repeated_halt(["정지", "정지", "정지"], halts) is None  # not a repeated halt word
-    assert repeated_halt(["멈춰", "녹화", "멈춰"], halts) is None
+    halts = frozenset({"비상 정지", "정지 정지"})
+    assert repeated_halt(["정지", "정지", "정지"], halts) == "정지 정지"
+    assert repeated_halt(["정지", "정지"], halts) == "정지 정지"
+    assert repeated_halt(["정지"], halts) is None  # once is not the phrase
+    assert repeated_halt(["비상", "비상", "비상"], halts) is None  # not a repeated halt word
+    assert repeated_halt(["정지", "녹화", "정지"], halts) is None
+    assert repeated_halt(["멈춰", "멈춰", "멈춰"], frozenset({"멈춰 멈춰"})) == "멈춰 멈춰"
     assert repeated_halt(["halt", "halt", "halt"], frozenset({"halt halt"})) == "halt halt"
 
 

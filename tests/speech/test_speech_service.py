@@ -221,7 +221,7 @@ def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  
     """Runs last in this module: stops nothing itself, reads the file the service flushed."""
     session, got = bus
     pub = AudioPublisher(session, "t5")
-    a = synth.speak("멈춰 멈춰")
+    a = synth.speak("정지 정지")
     stream_pcm(pub, a.pcm, a.sample_rate_hz, realtime=False)
     assert [c.command for c in _drain(got, 1)] == [m.VoiceCommand.HALT]
     path = speech_service.recordings / speech_service.session_id / "speech.rrd"
@@ -232,10 +232,10 @@ def test_the_commands_are_in_the_rerun_recording(speech_service, bus) -> None:  
             texts = recording.read_rrd([path]).texts(recording.COMMANDS)
         except (KeyError, ValueError, OSError):
             texts = []
-        if any("멈춰 멈춰" in t for t in texts):
+        if any("정지 정지" in t for t in texts):
             break
         time.sleep(0.5)
-    assert any(t.startswith("voice: halt ('멈춰 멈춰'") for t in texts), texts
+    assert any(t.startswith("voice: halt ('정지 정지'") for t in texts), texts
     assert sys.executable
 
 
