@@ -37,9 +37,9 @@ def test_bench_speech_quick_json() -> None:
     assert set(off["false_commands"]) == {"ko-shared", "ko-everyday", "en", "noise"}
     assert sum(off["non_command_utterances"].values()) >= 100
     # No false command that could move the robot. A false halt only stops it: halt is biased
-    # toward acting (docs/speech.md), and with the 13 phrases one English sentence of the
-    # quick set ("the sensor is covered with dust", ko+m3) is now and then heard as
-    # "녹화 멈춰 멈춰", whose quieter first word the foreground rule drops.
+    # toward acting (docs/speech.md), and with 멈춰 멈춰 (halt's phrase before 정지 정지) one
+    # English sentence of the quick set ("the sensor is covered with dust", ko+m3) was now
+    # and then heard as "녹화 멈춰 멈춰", whose quieter first word the foreground rule drops.
     moving = [f for f in off["false_detail"] if f["heard"] not in HALT_PHRASES]
     assert moving == []
     # the load-independent latency: audio after the end of speech until the command
@@ -51,8 +51,8 @@ def test_bench_speech_quick_json() -> None:
     assert {"load_start", "load_end"} <= set(r["machine"])
     assert set(off["per_variant"]) == {"ko-150", "m3-130", "f2-190"}
     assert off["recognised"] >= 0.6 * off["attempts"]
-    # halt is not checked by the second opinion; 멈춰 멈춰 in ko+m3 at 130 wpm is the one
-    # utterance the first recogniser misses now and then (docs/speech.md)
+    # halt is not checked by the second opinion; a halt in ko+m3 at 130 wpm is the one
+    # utterance the first recogniser missed now and then (멈춰 멈춰, docs/speech.md)
     assert r["live"]["halt_latency_ms"]["n"] >= r["live"]["halts_sent"] - 1
     assert r["live"]["commands_received"] >= r["live"]["commands_sent"] - 4
     assert r["live"]["latency_ms"]["p95"] < 500
