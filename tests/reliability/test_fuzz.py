@@ -155,9 +155,13 @@ def test_bad_input_on_the_library(
     """The library's keys alone (``lap/library/...``), a sample twice: its own checks
     refuse every case naming the problem, it keeps its pid and its memory, then works."""
     t0 = time.monotonic()
+    # the same sample twice: the second pass sees exactly the first's cases, so a new
+    # high-water mark is growth, not a bigger case (with two samples, seeds 0 and 1, the
+    # second took a peak 56 MB higher in CI beside another suite: the library's largest
+    # cases, archives of up to 32 MiB, differ between samples; every case, twice: slow)
     reports = [fuzz.run_fuzz(client, library=library, services=[keys.LIBRARY],
-                             only=LIBRARY_KEYS, seed=seed, per_key=FAST_PER_KEY)
-               for seed in (0, 1)]  # fmt: skip
+                             only=LIBRARY_KEYS, seed=0, per_key=FAST_PER_KEY)
+               for _ in range(2)]  # fmt: skip
     print(f"fuzzing the library took {time.monotonic() - t0:.1f} s")
     assert {k.key for k in reports[0].keys} == set(LIBRARY_KEYS)
     assert {k.concrete_key for k in reports[0].keys} == {
