@@ -145,33 +145,59 @@ def test_an_execute_while_another_owner_s_motion_runs_is_busy_naming_it(driver: 
 def test_the_same_owner_may_pre_empt_its_own_motion(
     driver: Driver, measure: Callable[[str, float], None]
 ) -> None:
+    # the deceleration is judged on the state stream, which drops samples under load (by
+    # design: telemetry never waits); when every state of the first motion's deceleration
+    # was lost (a gap in ``seq`` there), its shape was not observed: the scenario runs again
+    # (found in CI beside another suite: "the motion never slowed down")
+    for attempt in range(3):
+        if _pre_empt_once(driver, measure, f"-{attempt}" if attempt else ""):
+            return
+    raise AssertionError("the state stream lost the deceleration in every one of 3 attempts")
+
+
+def _pre_empt_once(driver: Driver, measure: Callable[[str, float], None], tag: str) -> bool:
+    """One pre-emption; False when the stream lost the first motion's deceleration."""
+    first_id, second_id = f"first{tag}", f"second{tag}"
     start = len(driver.states)
-    driver.execute("first", eight(20.0), OWNER_A)
-    driver.running("first", 0.2)
+    driver.execute(first_id, eight(20.0), OWNER_A)
+    driver.running(first_id, 0.2)
     sent = len(driver.states)
     # 40 s (5 s of wall time at the suite's rate): still running when the stop below lands
     # on a loaded machine (a 10 s one had completed, 1.25 s of wall time, at a load of 18)
-    reply = driver.execute("second", eight(40.0), OWNER_A, preempt=True)
-    assert reply.execution_id == "second"
-    old = driver.results.wait("first")
+    reply = driver.execute(second_id, eight(40.0), OWNER_A, preempt=True)
+    assert reply.execution_id == second_id
+    old = driver.results.wait(first_id)
     assert old.status == "stopped"
-    assert re.search(r"pre-?empted", old.message) and "second" in old.message, old.message
-    driver.running("second", 0.05)  # then the second runs (its completion would add nothing)
-    assert driver.stop("contract: the second ran").execution_id == "second"
-    assert driver.results.wait("second").status == "stopped"
+    assert re.search(r"pre-?empted", old.message) and second_id in old.message, old.message
+    driver.running(second_id, 0.05)  # then the second runs (its completion would add nothing)
+    assert driver.stop("contract: the second ran").execution_id == second_id
+    assert driver.results.wait(second_id).status == "stopped"
     states = driver.states.since(start)
     ids = [s.execution_id for s in states if s.execution_id]
     # the first ran, then the second: never interleaved
-    assert ids and ids[0] == "first" and ids[-1] == "second"
-    assert ids.index("second") > len(ids) - 1 - ids[::-1].index("first")
+    assert ids and ids[0] == first_id and ids[-1] == second_id
+    assert ids.index(second_id) > len(ids) - 1 - ids[::-1].index(first_id)
     # the first was decelerated as a stop decelerates, not dropped at full speed: its
     # path's clock slowed down over several states, and came to rest within the stop's time
-    first = [s for s in states if s.execution_id == "first"]
-    began, rest, between = _slowdown(first, _first_after(first, states[sent - start]))
+    first = [s for s in states if s.execution_id == first_id]
+    at = _first_after(first, states[sent - start])
+    after = states[sent - start :]
+    to_second = next((i for i, st in enumerate(after) if st.execution_id == second_id), len(after))
+    window = [st.seq for st in after[: to_second + 1]]  # the first's end, up to the second's
+    lost = any(b - a > 1 for a, b in itertools.pairwise(window))
+    if lost:
+        try:
+            began, rest, between = _slowdown(first, at)
+        except AssertionError:
+            return False
+        if between < 3 or rest is None:
+            return False
+    began, rest, between = _slowdown(first, at)
     assert between >= 3 and rest is not None, "the first motion ended at full speed"
     measure("preempt_decel_s", round(rest - began, 4))
     period = float(np.median(np.diff([s.sim_time_s for s in states])))
     assert rest - began <= STOP_HOLD_S + period, f"decelerated over {rest - began:.3f} s"
+    return True
 
 
 def test_an_owner_without_a_liveliness_token_is_refused(driver: Driver) -> None:
