@@ -13,10 +13,7 @@ reports that it failed to draw something in it.
 
 from __future__ import annotations
 
-import contextlib
 import io
-import os
-import signal
 import subprocess
 import time
 from collections.abc import Sequence
@@ -268,8 +265,6 @@ def look(
         return Look([str(f) for f in files], views, shots, time.monotonic() - t0)
     finally:
         stop(proc, timeout=10)  # the group: the wrapper and the viewer
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)  # whatever of the group outlived the wrapper
 
 
 def format_look(result: Look) -> str:

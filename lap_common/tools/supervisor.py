@@ -201,11 +201,13 @@ def _die_with_parent() -> None:
 
 
 def stop(proc: subprocess.Popen[bytes], timeout: float = STOP_TIMEOUT_S) -> int:
-    """SIGINT to the child's process group; SIGKILL after ``timeout``. Returns the exit code."""
+    """SIGINT to the child's process group; SIGKILL after ``timeout``; then SIGKILL to
+    whatever of the group outlived the child (a wrapper's own child, e.g. the rerun viewer
+    binary that the ``rerun`` script runs). Returns the exit code."""
     if proc.poll() is None:
         _signal_group(proc, signal.SIGINT)
         try:
-            return proc.wait(timeout=timeout)
+            proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             log.warning(
                 "pid %d did not stop within %.1f s after SIGINT: killing", proc.pid, timeout
