@@ -339,9 +339,10 @@ class ForcingTerm:
         if parts is None:
             parent = self._parent() if self._parent is not None else None
             parts = parent._memo.take(u, key) if parent is not None else None
-            edits = self.edits[-1:] if parts is not None else self.edits
-            if parts is None:
-                parts = self._base_parts(u)
+            if parts is not None:  # the parent's parts: all edits but this term's last
+                edits = self.edits[-1:]
+            else:
+                parts, edits = self._base_parts(u), self.edits
             for edit in edits:
                 edit.apply(u, parts, params)
             self._memo.put(u, key, parts)
