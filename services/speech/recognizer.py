@@ -6,8 +6,8 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 
 0. **foreground rule** (:func:`trim_quiet_edges`): words at either end more than
    ``foreground_margin_db`` quieter than the loudest are dropped first (a second speaker
-   behind the operator); a halt word said more than twice is still halt
-   (:func:`repeated_halt`);
+   behind the operator); an utterance of nothing but halt words that holds a halt phrase
+   is halt ("비상 정지 정지", :func:`repeated_halt`);
 1. the grammar holds the model's out-of-vocabulary word (``[unk]`` / ``<UNK>``) and the
    pack's filler words next to the phrases, so other speech has somewhere else to go;
 2. **whole-utterance exact match**: an utterance is a command only if everything said is
@@ -122,8 +122,8 @@ class Settings:
     #: person talking behind the operator, 15 dB quieter in the bench, is decoded as extra
     #: command words around the phrase); None: keep every word. Measured in docs/speech.md.
     foreground_margin_db: float | None = 10.0
-    #: A halt phrase of one repeated word ("정지 정지") is also taken said more often
-    #: (:func:`repeated_halt`).
+    #: An utterance of nothing but halt words that holds a halt phrase is halt ("정지 정지
+    #: 정지", "비상 정지 정지"; :func:`repeated_halt`).
     repeated_halt: bool = True
     #: The VAD's noise floor starts at the stream's first 10 ms frame (else at -70 dBFS,
     #: from where it rises in ~5 s: a stream that starts in steady noise had no endpoint
@@ -328,19 +328,23 @@ def phrase_prefixes(phrases: Iterable[str]) -> frozenset[str]:
 
 
 def repeated_halt(tokens: list[str], halt_phrases: frozenset[str]) -> str | None:
-    """The halt phrase that ``tokens`` repeat, or None.
+    """The halt phrase in ``tokens`` when they are nothing but halt words, or None.
 
-    A halt phrase made of one word said twice ("정지 정지", "halt halt") is also taken when
-    the word is said more often: people repeat a stop word, and the command grammar's bigram
-    model decoded a drawn-out "멈춰 멈춰" (the phrase before 정지 정지) as three of them
-    (measured, docs/speech.md). Only
-    halt: a safety stop is biased toward acting.
+    An utterance made only of the words of halt phrases that holds a whole halt phrase is
+    halt: people repeat a stop word ("정지 정지 정지"), stutter ("비상 정지 정지", "비상 비상
+    정지"), and the command grammar's bigram model decodes a drawn-out phrase with one of
+    its words twice (measured, docs/speech.md: +2 halts of 50 held out, no false command).
+    Only halt: a safety stop is biased toward acting. A halt word alone ("정지") or
+    mixed with another command's word ("정지 녹화 정지") is not taken.
     """
-    if len(tokens) < 2 or len(set(tokens)) != 1:
+    if len(tokens) < 2:
         return None
-    for phrase in sorted(halt_phrases):
-        words = phrase.split()
-        if len(set(words)) == 1 and words[0] == tokens[0] and len(tokens) >= len(words):
+    words = {w for p in halt_phrases for w in p.split()}
+    if not set(tokens) <= words:
+        return None
+    text = f" {' '.join(tokens)} "
+    for phrase in sorted(halt_phrases, key=lambda p: (-len(p.split()), p)):
+        if f" {phrase} " in text:
             return phrase
     return None
 

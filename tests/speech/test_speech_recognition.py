@@ -99,3 +99,21 @@ def test_lap_transcribe_json(wav, capsys: pytest.CaptureFixture[str]) -> None:  
     assert [d["command"] for d in out[str(two)]] == ["halt", "position"]
     assert main(["transcribe", str(halt)]) == 0
     assert "halt" in capsys.readouterr().out
+
+
+def test_a_halt_phrase_said_with_a_word_twice_is_halt(engine: Engine) -> None:
+    """ "비상 정지" in 20 dB white noise, in the bench's two slowest voices, is decoded as
+    "비상 정지 정지" (measured, docs/speech.md): nothing but halt words, holding a halt
+    phrase, so it is halt (a safety stop is biased toward acting)."""
+    from lap_common.tools.bench import speech as bench
+
+    for k, v in enumerate(bench.COMMAND_VARIANTS):
+        if v.name not in ("m3-130", "ko-120"):
+            continue
+        a = bench._condition(
+            bench._speech("비상 정지", "ko", v), "white", k, Audio(np.zeros(1, np.int16), 16000)
+        )
+        s = engine.stream(a.sample_rate_hz)
+        got = [d.command.value for d in s.feed(a.pcm) + s.flush()]
+        heard = [u.text for u in s.utterances]
+        assert got == ["halt"], (v.name, heard)

@@ -51,6 +51,23 @@ def test_repeated_halt_word() -> None:
     assert repeated_halt(["halt", "halt", "halt"], frozenset({"halt halt"})) == "halt halt"
 
 
+def test_a_stuttered_halt_phrase_is_halt() -> None:
+    halts = frozenset({"비상 정지", "정지 정지"})
+    # a halt phrase with one of its words again (measured: "비상 정지 정지" in white noise)
+    assert repeated_halt(["비상", "정지", "정지"], halts) == "비상 정지"
+    assert repeated_halt(["비상", "비상", "정지"], halts) == "비상 정지"
+    assert repeated_halt(["정지", "비상", "정지"], halts) == "비상 정지"
+    # only halt words, but no whole halt phrase in order
+    assert repeated_halt(["정지", "비상"], halts) is None
+    assert repeated_halt(["비상", "비상"], halts) is None
+    # a halt phrase with another word is not halt: the exact-match rule refuses it
+    assert repeated_halt(["비상", "정지", "녹화"], halts) is None
+    assert repeated_halt(["보정", "비상", "정지"], halts) is None
+    en = frozenset({"emergency stop", "stop stop"})
+    assert repeated_halt(["emergency", "stop", "stop"], en) == "emergency stop"
+    assert repeated_halt(["stop", "stop", "stop", "stop"], en) == "stop stop"
+
+
 def test_phrase_prefixes() -> None:
     assert phrase_prefixes(["멈춰 멈춰", "녹화 시작", "녹화 종료", "취소 해"]) == {
         "멈춰",
