@@ -79,6 +79,14 @@ class Settings:
     #: A phrase word drawn out over more than this per syllable was not said as that word
     #: (non-command speech forced onto a phrase stretches it); None: no check.
     max_s_per_syllable: float | None = 0.45
+    #: A command other than halt is refused when the utterance had speech of the phrase's
+    #: own loudness (within ``lead_margin_db`` of its loudest word) more than this long, s,
+    #: before the decoder's first word: something else was said first, and the decoder put
+    #: it to silence (non-command sentences forced onto "녹화 종료" had 0.4-0.6 s of it;
+    #: commands at most 0.15 s outside a second speaker; measured, docs/speech.md). None: no
+    #: such check.
+    max_lead_s: float | None = 0.3
+    lead_margin_db: float = 6.0
     #: Check every non-halt command with the second opinion (the pack's ``garbage`` words).
     #: Off by default: it refuses real commands too (the bench: 174 -> 152 of 250 heard;
     #: two of the demo's seven clips), more than the false ones it saves (4 -> 1 of 323).
@@ -221,11 +229,14 @@ class Engine:
         self,
         words: list[tuple[str, float, float, float]],
         levels_db: list[float] | None = None,
+        lead_s: float | None = None,
     ) -> tuple[Detection | None, str]:
         """A final result → a command, or None and why not.
 
         ``levels_db``: each word's level (dB), for the foreground rule
-        (``Settings.foreground_margin_db``); None: no such rule.
+        (``Settings.foreground_margin_db``); None: no such rule. ``lead_s``: speech of the
+        words' loudness before the first word, s (:func:`foreground_lead_s`; the rule
+        ``Settings.max_lead_s``); None: not known, no such rule.
         """
         margin = self.settings.foreground_margin_db
         if levels_db is not None and margin is not None:
@@ -267,7 +278,16 @@ class Engine:
                 rate = (t1 - t0) / syllables(w)
                 if rate > limit:
                     return None, f"{w!r} lasts {rate:.2f} s per syllable > {limit:.2f}"
-        det = Detection(table[phrase], phrase, conf, chosen[0][2], chosen[-1][3])
+        command = table[phrase]
+        max_lead = self.settings.max_lead_s
+        if (
+            lead_s is not None
+            and max_lead is not None
+            and lead_s > max_lead
+            and command is not VoiceCommand.HALT
+        ):
+            return None, f"speech {lead_s:.2f} s before {tokens[0]!r} > {max_lead:.2f} s"
+        det = Detection(command, phrase, conf, chosen[0][2], chosen[-1][3])
         return det, "command"
 
 
@@ -296,6 +316,25 @@ def trim_quiet_edges(words: list[Word], levels_db: list[float], margin_db: float
     while hi > lo and levels_db[hi - 1] < floor:
         hi -= 1
     return words[lo:hi]
+
+
+def foreground_lead_s(
+    frames_db: np.ndarray, frame_s: float, t0_s: float, first_word_s: float, floor_db: float
+) -> float:
+    """How long before the first decoded word speech at least ``floor_db`` loud began, s.
+
+    ``frames_db``: the utterance's frame levels (dB, shape (n,)), frame ``i`` starting at
+    ``t0_s + i * frame_s`` s; ``first_word_s``: the decoder's first word's start, s (the same
+    time base). 0 when no frame before it is that loud. The decoder puts speech that fits no
+    grammar word to silence: a sentence whose end was forced onto a phrase leaves its start
+    out, while a command said alone starts with its first word.
+    """
+    if frame_s <= 0:
+        raise ValueError(f"frame_s must be > 0 s, got {frame_s}")
+    loud = np.flatnonzero(np.asarray(frames_db) >= floor_db)
+    if not len(loud):
+        return 0.0
+    return max(0.0, first_word_s - (t0_s + float(loud[0]) * frame_s))
 
 
 #: The second decoder starts hearing an utterance this long before its first voiced frame, s.
@@ -389,6 +428,18 @@ class _Vad:
         p = [self.levels[i - first] for i in range(a, b)]
         return 10.0 * float(np.log10(sum(p) / len(p) + 1e-12))
 
+    def frames_db(self, t0_s: float, t1_s: float) -> tuple[np.ndarray, float]:
+        """The frame levels (dBFS, shape (n,)) kept from ``t0_s`` to ``t1_s`` and the time of
+        the first of them, s."""
+        first = self.frames - len(self.levels)
+        per_s = self.rate / self.frame
+        a = max(round(t0_s * per_s), first)
+        b = min(round(t1_s * per_s), self.frames)
+        if b <= a:
+            return np.zeros(0), t0_s
+        p = np.array([self.levels[i - first] for i in range(a, b)])
+        return 10.0 * np.log10(p + 1e-12), a / per_s
+
     def voiced(self, pcm: Pcm) -> np.ndarray:
         """Per 10 ms frame of ``pcm`` (with the remainder of the previous call): speech?"""
         x = np.concatenate([self.rest, pcm]) if len(self.rest) else pcm
@@ -465,6 +516,7 @@ class CommandStream:
         self._max_segment = round(s.max_segment_s * sample_rate_hz)
         self._max_utterance = round(s.max_utterance_s * sample_rate_hz)
         self._segment_start = 0  # the sample the decoder started at (its last FinalResult)
+        self._utterance_start = 0  # the sample the current utterance started at (last final)
         self.samples = 0  # fed to Vosk so far
         self.received = 0  # given to feed() so far (the stream's time base, as samples)
         self._speech = 0  # voiced samples in the current utterance
@@ -640,9 +692,16 @@ class CommandStream:
         self._stable = 0
         self._check_stale = True
         if not words:
+            self._utterance_start = self.samples
             return []
         levels = [self._vad.level_db(t0, t1) for _, _, t0, t1 in words]
-        det, reason = self.engine.decide(words, levels)
+        since, self._utterance_start = self._utterance_start, self.samples
+        frames, t0 = self._vad.frames_db(since / self.rate, words[0][2])
+        lead = foreground_lead_s(
+            frames, self._vad.frame / self.rate, t0, words[0][2],
+            max(levels) - self.engine.settings.lead_margin_db,
+        )  # fmt: skip
+        det, reason = self.engine.decide(words, levels, lead)
         text = " ".join(w for w, *_ in words)
         if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:
             heard = self._second_opinion()
@@ -687,6 +746,7 @@ __all__ = [
     "Settings",
     "Utterance",
     "engine_for",
+    "foreground_lead_s",
     "phrase_prefixes",
     "repeated_halt",
     "second_opinion_agrees",

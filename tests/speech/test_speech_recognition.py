@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -117,3 +118,37 @@ def test_a_halt_phrase_said_with_a_word_twice_is_halt(engine: Engine) -> None:
         got = [d.command.value for d in s.feed(a.pcm) + s.flush()]
         heard = [u.text for u in s.utterances]
         assert got == ["halt"], (v.name, heard)
+
+
+def test_speech_before_the_phrase_refuses_a_command_but_not_halt(engine: Engine) -> None:
+    """Settings.max_lead_s in Engine.decide, with the lead the stream measures."""
+    words = [("녹화", 1.0, 1.0, 1.4), ("종료", 1.0, 1.4, 1.8)]
+    assert engine.decide(words, [-20.0, -20.0], 0.1)[0] is not None
+    det, why = engine.decide(words, [-20.0, -20.0], 0.62)
+    assert det is None and "0.62 s before '녹화'" in why
+    assert engine.decide(words, [-20.0, -20.0], None)[0] is not None  # not measured
+    halt = [("비상", 1.0, 1.0, 1.4), ("정지", 1.0, 1.4, 1.8)]
+    got = engine.decide(halt, [-20.0, -20.0], 2.0)[0]
+    assert got is not None and got.command is VoiceCommand.HALT  # biased toward acting
+
+
+def test_sentences_forced_onto_a_phrase_after_their_start_are_refused(engine: Engine) -> None:
+    """Three sentences the grammar decodes as "녹화 종료" (stop-record) from their second
+    half on, the start put to silence (measured, docs/speech.md): the speech before the
+    phrase refuses them. Without the rule each is a false command."""
+    from lap_common.tools.bench import speech as bench
+
+    voices = {v.name: v for v in bench.COMMAND_VARIANTS}
+    cases = [
+        ("택배가 도착했어요", synth.Variant("m1-140", "+m1", 140, 45)),  # the study's tune voices
+        ("긴급 회의가 잡혔어요", synth.Variant("m5-160", "+m5", 160, 35)),
+        ("배가 고파요", voices["m3-130"]),
+    ]
+    no_rule = engine.with_settings(replace(engine.settings, max_lead_s=None))
+    for text, v in cases:
+        a = bench._speech(text, "ko", v)
+        assert _commands(no_rule, a) == ["stop-record"], text  # what the rule is for
+        s = engine.stream(a.sample_rate_hz)
+        assert s.feed(a.pcm) + s.flush() == [], text
+        (u,) = s.utterances
+        assert u.text == "녹화 종료" and "before '녹화'" in u.reason, (text, u)

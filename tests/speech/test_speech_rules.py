@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.speech.recognizer import _Vad, phrase_prefixes, repeated_halt, trim_quiet_edges
+from services.speech.recognizer import (
+    _Vad,
+    foreground_lead_s,
+    phrase_prefixes,
+    repeated_halt,
+    trim_quiet_edges,
+)
 
 
 def _w(word: str, t0: float, t1: float) -> tuple[str, float, float, float]:
@@ -76,3 +82,15 @@ def test_phrase_prefixes() -> None:
     }
     assert phrase_prefixes(["a b c", "a b"]) == {"a"}  # "a b" is a phrase itself
     assert phrase_prefixes([]) == frozenset()
+
+
+def test_foreground_lead() -> None:
+    # 10 ms frames from t = 1.0 s: quiet, then loud from frame 20 (1.2 s)
+    frames = np.array([-60.0] * 20 + [-20.0] * 80)
+    assert foreground_lead_s(frames, 0.01, 1.0, 1.7, -26.0) == pytest.approx(0.5)
+    assert foreground_lead_s(frames, 0.01, 1.0, 1.2, -26.0) == 0.0  # starts with the word
+    assert foreground_lead_s(frames, 0.01, 1.0, 1.1, -26.0) == 0.0  # loud only after it
+    assert foreground_lead_s(frames, 0.01, 1.0, 1.7, -10.0) == 0.0  # nothing that loud
+    assert foreground_lead_s(np.zeros(0), 0.01, 1.0, 1.7, -26.0) == 0.0
+    with pytest.raises(ValueError, match="frame_s"):
+        foreground_lead_s(frames, 0.0, 1.0, 1.7, -26.0)

@@ -30,7 +30,8 @@ def test_agreement_rule() -> None:
 
 
 # Non-command sentences that the command grammar alone took for a command (measured with
-# Settings(second_opinion=False), docs/speech.md): (text, espeak-ng variant).
+# Settings(second_opinion=False, max_lead_s=None), docs/speech.md): (text, espeak-ng
+# variant). The first one is refused by the default too now: speech before the phrase.
 FORCED_ONTO_A_PHRASE = [
     ("파란 불이 깜빡이고 있어요", synth.Variant("m3", "+m3", 130, 40)),
     ("이 부품은 너무 무거워요", synth.Variant("f2", "+f2", 190, 70)),
@@ -42,10 +43,11 @@ def test_second_opinion_refuses_speech_forced_onto_a_phrase(
     engine: Engine, text: str, variant: synth.Variant
 ) -> None:
     a = synth.speak(text, "ko", variant)
-    assert [d.command for d in engine.transcribe(a.pcm, a.sample_rate_hz)] == [
+    alone = engine.with_settings(Settings(max_lead_s=None))
+    assert [d.command for d in alone.transcribe(a.pcm, a.sample_rate_hz)] == [
         VoiceCommand.STOP_RECORD
-    ]  # the default: the first decoder alone
-    checked = engine.with_settings(Settings(second_opinion=True))
+    ]  # the first decoder alone
+    checked = engine.with_settings(Settings(second_opinion=True, max_lead_s=None))
     s = checked.stream(a.sample_rate_hz)
     assert s.feed(a.pcm) + s.flush() == []
     assert any(u.reason.startswith("second opinion heard") for u in s.utterances)
