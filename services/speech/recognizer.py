@@ -15,6 +15,9 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
    so word salad such as "위치 모드 수정 모드" decodes too, and is refused);
 3. every word of the phrase has a confidence of at least the pack's ``min_confidence``;
 4. a phrase word drawn out over more than ``max_s_per_syllable`` per syllable is refused;
+4b. **speech before the phrase** (:func:`foreground_lead_s`): a command other than halt
+   is refused when speech as loud as the phrase began more than ``max_lead_s`` before the
+   decoder's first word (a sentence whose end was forced onto a phrase);
 5. **second opinion** (:func:`second_opinion_agrees`): a second grammar decoder, fed the same
    audio, holds the phrases and the pack's ``garbage`` words (one-syllable words: a syllable
    loop that can spell any Korean speech); a command other than ``halt`` needs a word of its
