@@ -62,16 +62,14 @@ DISTRACTOR_VARIANTS = COMMAND_VARIANTS[:3]
 CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 
 DEFENCES: dict[str, Settings] = {
-    "the default (foreground rule, halt words, halt-cued endpoint, speech before the phrase)": (
-        Settings()
-    ),
+    "default (foreground, halt words, halt cue, lead)": Settings(),
     "without them (the rules before issue 15)": Settings(
         foreground_margin_db=None,
         repeated_halt=False,
         halt_endpoint_silence_s=None,
         max_lead_s=None,
     ),
-    "default without the speech-before-the-phrase rule": Settings(max_lead_s=None),
+    "default without the lead rule": Settings(max_lead_s=None),
     "default + second opinion (opt-in)": Settings(second_opinion=True),
     "default without the halt-cued endpoint": Settings(halt_endpoint_silence_s=None),
     "default + VAD floor from the first frame (opt-in)": Settings(vad_floor_from_first_frame=True),
