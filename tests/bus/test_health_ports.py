@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from lap_common.bus import keys
 from lap_common.bus import session as sessions
 from lap_common.tools.cli import main
 from lap_common.tools.supervisor import (
@@ -24,6 +25,7 @@ from lap_common.tools.supervisor import (
     listener_pids,
     listening_inodes,
     port_open,
+    wait_for_token,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -163,6 +165,103 @@ def test_lap_up_stops_when_a_stranger_takes_the_router_port(tmp_path: Path) -> N
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
             up.wait(10)
+    assert not port_open(port)
+
+
+# `lap up` whose router, the first time, listens and is killed with SIGKILL at once: before
+# lap up's probe (every 50 ms) can see its port open. Later starts run the real router.
+_FIRST_ROUTER = """
+import os, signal, socket, sys
+if os.path.exists(sys.argv[1]):
+    os.execv(sys.argv[3], sys.argv[3:])
+s = socket.socket()
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(("127.0.0.1", int(sys.argv[2])))
+s.listen()
+open(sys.argv[1], "w").close()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+_UP_WITH_A_ROUTER_KILLED_AT_ONCE = """
+import os, sys
+from lap_common.tools.cli import main, up
+marker, port, first_router = sys.argv[1:4]
+real = up.lap_command
+def lap_command(*args):
+    if args[0] != "router":
+        return real(*args)
+    return [sys.executable, "-c", first_router, marker, port, *real(*args)]
+up.lap_command = lap_command
+sys.exit(main(["up", "--port", port, "--extra", "echo=tests.bus.echo_service", "--only", "echo"]))
+"""
+
+
+def _up_with_a_router_killed_at_once(tmp_path: Path, port: int) -> subprocess.Popen[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LAP_", "ZENOH_"))}
+    env |= {"PYTHONPATH": str(REPO), "LAP_RECORDINGS_DIR": str(tmp_path / "rec"),
+            "LAP_DATA_DIR": str(tmp_path / "data")}  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-c", _UP_WITH_A_ROUTER_KILLED_AT_ONCE, str(tmp_path / "listened"),
+         str(port), _FIRST_ROUTER],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        start_new_session=True,
+    )  # fmt: skip
+
+
+def test_a_router_killed_as_soon_as_it_listens_is_not_one_that_did_not_start(
+    tmp_path: Path,
+) -> None:
+    """The race of the test above, every time: the router is killed right after its
+    listen(), before lap up saw its port open, and a stranger takes the port. lap up names
+    the stranger (before: "the router did not start: process ... exited with -9")."""
+    port = free_port()
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stranger.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    up = _up_with_a_router_killed_at_once(tmp_path, port)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the router listened (and is being killed)
+            if (tmp_path / "listened").exists():
+                try:
+                    stranger.bind(("127.0.0.1", port))
+                    break
+                except OSError:
+                    pass
+            time.sleep(0.005)
+        stranger.listen()
+        out, _ = up.communicate(timeout=30)
+        assert up.returncode == 1, out
+        assert f"127.0.0.1:{port} was taken by another process while the router was down" in out
+        assert "did not start" not in out
+    finally:
+        stranger.close()
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait(10)
+
+
+def test_a_router_killed_as_soon_as_it_listens_is_restarted(tmp_path: Path) -> None:
+    """The same kill with no stranger: lap up restarts the router (the real one) and
+    starts its services, as after any later crash."""
+    port = free_port()
+    up = _up_with_a_router_killed_at_once(tmp_path, port)
+    try:
+        assert up.stdout is not None
+        lines: list[str] = []
+        for line in up.stdout:
+            lines.append(line)
+            if line.startswith(("up:", "lap up: error")):
+                break
+        assert lines and lines[-1].startswith("up: router + echo"), "".join(lines)
+        assert (tmp_path / "listened").exists()
+        wait_for_token(f"tcp/127.0.0.1:{port}", keys.alive("echo"), timeout=30)
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGINT)
+            try:
+                up.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(up.pid, signal.SIGKILL)
+                up.wait(10)
     assert not port_open(port)
 
 

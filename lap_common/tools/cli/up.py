@@ -186,6 +186,44 @@ def _children(args: argparse.Namespace, env: dict[str, str]) -> list[Child]:
 LIBRARY_MODULE = "services.library"
 
 
+def _refuse_a_stranger(router: Child, port: int) -> None:
+    """Our router is down (it exited, or its restart did) and someone else listens on its
+    port: restarting ours would fail, and the services would reconnect to the stranger."""
+    if router.proc is None and port_open(port):
+        raise CommandError(
+            f"127.0.0.1:{port} was taken by another process while the router was down: "
+            "stopping the stack (the services would attach to it)"
+        )
+
+
+def _start_router(router: Child, port: int, stop: threading.Event) -> None:
+    """Start the router and wait until it listens, before any service starts.
+
+    A router that exits with a code of its own before its port opened did not start (a port
+    in use, a bad configuration: its error is on stderr). One killed by a signal was stopped
+    from outside, perhaps after it listened (the probe here runs every 50 ms, so a kill
+    right after the router's listen() goes unseen): it is restarted like any later crash,
+    and a port that another process took meanwhile is reported as such, whether that is
+    seen while ours is down or when the restart fails.
+    """
+    router.start()
+    while not stop.is_set():
+        _refuse_a_stranger(router, port)
+        if router.proc is None:  # down: restarted after its back-off
+            router.check(time.monotonic())
+            stop.wait(0.05)
+            continue
+        try:
+            wait_for_port(port, proc=router.proc)
+            return
+        except TimeoutError as exc:
+            raise CommandError(f"the router did not start: {exc}") from None
+        except RuntimeError as exc:
+            if router.restarts == 0 and router.proc.returncode >= 0:
+                raise CommandError(f"the router did not start: {exc}") from None
+            router.check(time.monotonic())  # logs the exit, schedules the restart
+
+
 def _own_credentials() -> dict[str, str]:
     """This shell's credential variables (a router that wants them: ``lap up`` joins it
     as whoever runs it)."""
@@ -482,11 +520,9 @@ def run(args: argparse.Namespace) -> int:
         print("  operator clients: export " + " ".join(f"{k}={v}" for k, v in op.items()))
     try:
         if router is not None:
-            router.start()
-            try:
-                wait_for_port(port, proc=router.proc)
-            except (RuntimeError, TimeoutError) as exc:
-                raise CommandError(f"the router did not start: {exc}") from None
+            _start_router(router, port, stop)
+            if stop.is_set():  # Ctrl-C while it started
+                return 0
         for child in children:
             child.start()
         names = ", ".join(c.name for c in children) or "no services yet"
@@ -495,14 +531,7 @@ def run(args: argparse.Namespace) -> int:
         while not stop.wait(0.2):
             now = time.monotonic()
             if router is not None:
-                if router.proc is None and port_open(port):
-                    # Our router is down and someone else took its port: restarting ours
-                    # would fail, and the services would reconnect to the stranger.
-                    raise CommandError(
-                        f"127.0.0.1:{port} was taken by another process while the "
-                        "router was down: stopping the stack (the services would attach to "
-                        "it)"
-                    )
+                _refuse_a_stranger(router, port)
                 router.check(now)
             for child in children:
                 child.check(now)
