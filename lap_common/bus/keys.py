@@ -233,7 +233,12 @@ BULK_COMMAND = QoS(
 #: Emergency stop: highest user priority.
 STOP = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME, True, 64 << 10, 1 << 14)
 #: Telemetry: may drop under congestion, so a slow subscriber never stalls the producer.
-TELEMETRY = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW, True, 64 << 10)
+#: Batched, not express: an express sample is a batch of its own, so the 16-batch
+#: transmission queues (zenoh_config.TX_QUEUE_SIZE) held 16 ms of 1 kHz robot states and
+#: a sender descheduled longer on a loaded machine (robot-sim's session, the router)
+#: dropped a burst of them; batched, one batch carries some 80 states (the median latency
+#: stayed 0.3 ms: a batch goes out as soon as the link is free).
+TELEMETRY = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW, False, 64 << 10)
 #: Audio: may drop, bulk priority; a chunk at most 1 MiB (about 24 s of 16 kHz mono as
 #: base64 JSON; a microphone sends 50 ms), at most 16 MiB queued (over 8 minutes of 16 kHz
 #: audio): a flood of big chunks is dropped, counted, not held (the speech service's memory

@@ -31,6 +31,12 @@ log = logging.getLogger("lap.learning")
 
 #: The robot driver whose liveliness the learning service watches.
 ROBOT = "robot-sim"
+#: Robot states waiting for the run while its handler is held up (telemetry is never
+#: waited for: a state that finds the queue full is lost, counted as ``dropped``): 8 s of
+#: the demo's robot (8x real time, 2000 states a wall second), 16 s at 1 kHz, 65 s at
+#: robot-sim's default 250 Hz; at most 64 MiB of payloads (TELEMETRY.queue_bytes; a state
+#: is about 0.8 KB, so ~13 MB when full).
+STATE_QUEUE = 16384
 
 
 class Learning:
@@ -63,7 +69,8 @@ class Learning:
                 log.error("skill folder %s quarantined: %s", d.folder, d.problem)
         svc.queryable(keys.LEARNING_COMMAND, m.LearningCommand, self.on_command)
         svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
-        svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state, queue_size=8192)
+        svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state, queue_size=STATE_QUEUE)
+        self._last_seq: int | None = None
         svc.subscribe(keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self.on_result)
         # A robot that goes away (crashed, or its host cut off) never sends the result of
         # the run it had: robot-sim stops a motion whose owner it loses, and its
@@ -107,6 +114,12 @@ class Learning:
                                    command=v.value, active=self.flow.focus)  # fmt: skip
 
     def on_state(self, st: m.RobotState, _key: str) -> None:
+        # states lost anywhere on the way (a transmission queue of robot-sim's or the
+        # router's, or our full queue: that one is also ``dropped``) show as a gap in the
+        # robot's sequence numbers; ``dropped`` alone never saw the first two
+        last, self._last_seq = self._last_seq, st.seq
+        if last is not None and st.seq > last + 1:
+            self.svc.counters.inc(keys.ROBOT_STATE, "lost", st.seq - last - 1)
         why = logic.implausible_state(st)
         if why is None:
             why = self.flow.add_state(st.execution_id, st.sim_time_s, st.ee_position,
