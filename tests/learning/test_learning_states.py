@@ -30,6 +30,9 @@ from services.learning.store import SkillStore
 from services.learning.workflow import Run
 
 REPO = Path(__file__).resolve().parents[2]
+#: a cell of its own: no other test's robot on the session's router is heard (its states
+#: would interleave with ours, their seq gaps counted as lost)
+CELL = "held-up"
 RATE_HZ = 1000.0
 N = 4000
 STALL_S = 2.0
@@ -41,8 +44,8 @@ import sys, time
 from lap_common.bus import keys, messages as m
 from lap_common.bus.runtime import Service
 from lap_common.bus.zenoh_config import client_config
-ep, rate, n = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-with Service("robot-sim", config=client_config([ep])) as svc:
+ep, cell, rate, n = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+with Service("robot-sim", config=client_config([ep], cell=cell)) as svc:
     pub = svc.publisher(keys.ROBOT_STATE, m.RobotState)
     st = m.RobotState(seq=0, stamp_s=time.time(), mode=m.RobotMode.POSITION, q=(0.0,) * 7,
                       dq=(0.0,) * 7, tau=(0.0,) * 7, ee_position=(0.5, 0.0, 0.3),
@@ -76,18 +79,18 @@ def _reference() -> Trajectory:
 
 
 def test_a_held_up_learning_service_loses_no_robot_state(router: Router, tmp_path: Path) -> None:
-    """Before, under this load a run lost a burst of states (55 to 541 of 4000 in 3 of 4
+    """Before, under this load a run lost a burst of states (32 to 541 of 4000 in 6 of 7
     tries on a loaded 2-core machine), and nothing counted them: telemetry was
     express, one state per batch, and the 16-batch transmission queues (robot-sim's to
     the router, the router's to the learning service) held 16 ms of a 1 kHz stream, so a
     sender descheduled longer dropped states (the learning service's own queue, 8192
     states, never filled). Batched, a queue holds some 80 states a batch."""
-    with Service("learning", config=client_config([router.endpoint])) as svc:
-        learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False)
+    with Service("learning", config=client_config([router.endpoint], cell=CELL)) as svc:
+        learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False, cell=CELL)
         run = Run("s", 1, "x", _reference(), 0.1, logic.RunSamples.empty())
         learning.flow.run = run
         robot = subprocess.Popen(
-            [sys.executable, "-c", _ROBOT, router.endpoint, str(RATE_HZ), str(N)],
+            [sys.executable, "-c", _ROBOT, router.endpoint, CELL, str(RATE_HZ), str(N)],
             env={**clean_env(), "PYTHONPATH": str(REPO)}, cwd=REPO, text=True,
             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
         )  # fmt: skip
