@@ -103,6 +103,14 @@ class Settings:
     early_silence_s: float = 0.1
     #: Trailing silence that ends an utterance, s.
     endpoint_silence_s: float = 0.2
+    #: ... where "silence" is also speech this many dB below the utterance's loudest 10 ms
+    #: frame so far: a second speaker behind the operator, or steady noise the VAD's floor
+    #: has not caught up with, does not hold the utterance open (a command over either
+    #: waits for the end of the input: ~1 s in the bench). Opt-in: at 20 dB it brings the
+    #: bench's audio-time p50 from 0.72 s to 0.15-0.19 s but cuts sentences into pieces
+    #: that match a phrase (false commands 1 -> 4 on the tune half; docs/speech.md).
+    #: None: only the VAD's silence ends an utterance.
+    endpoint_margin_db: float | None = None
     #: ... or this much, s, when the partial result is a halt phrase then: the final result
     #: is taken earlier and checked by every rule as any other (a partial result is only
     #: the cue to end the utterance, it never fires a command). None: no such shortcut.
@@ -413,6 +421,8 @@ class _Vad:
     #: of the next frame: word levels for :func:`trim_quiet_edges`.
     levels: deque[float] = field(default_factory=lambda: deque(maxlen=_Vad.LEVELS))
     frames: int = 0
+    #: The levels (dBFS) of the frames of the last :meth:`voiced` call.
+    last_db: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     LEVELS = 1500  # 15 s: longer than Settings.max_utterance_s
 
@@ -455,6 +465,7 @@ class _Vad:
         self.levels.extend(power.tolist())
         self.frames += n
         e = 10.0 * np.log10(power + 1e-12)
+        self.last_db = e
         if self.floor_from_first and self.frames == n:  # the stream's first frames
             self.floor_db = float(e[0])
         out = np.empty(n, dtype=bool)
@@ -525,6 +536,7 @@ class CommandStream:
         self._speech = 0  # voiced samples in the current utterance
         self._speech_start = 0
         self._last_voiced = 0
+        self._peak_db = -np.inf  # the current utterance's loudest voiced frame, dBFS
         self._early: Detection | None = None
         self._stable = 0
         self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
@@ -574,11 +586,18 @@ class CommandStream:
         endpoint = bool(self.rec.AcceptWaveform(piece.tobytes()))
         self.samples += len(piece)
         if voiced.any():
-            last = int(np.flatnonzero(voiced)[-1])
             if self._speech == 0:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
+                self._peak_db = -np.inf
             self._speech += int(voiced.sum()) * self._vad.frame
-            self._last_voiced = start + (last + 1) * self._vad.frame
+            held = voiced
+            if s.endpoint_margin_db is not None:
+                db = self._vad.last_db
+                self._peak_db = max(self._peak_db, float(db[voiced].max()))
+                held = voiced & (db >= self._peak_db - s.endpoint_margin_db)
+            if held.any():
+                last = int(np.flatnonzero(held)[-1])
+                self._last_voiced = start + (last + 1) * self._vad.frame
         if self.check is not None:
             self._feed_check(piece, start)
         out: list[Detection] = []

@@ -152,3 +152,31 @@ def test_sentences_forced_onto_a_phrase_after_their_start_are_refused(engine: En
         assert s.feed(a.pcm) + s.flush() == [], text
         (u,) = s.utterances
         assert u.text == "녹화 종료" and "before '녹화'" in u.reason, (text, u)
+
+
+def test_a_foreground_endpoint_ends_a_halt_over_a_second_speaker(engine: Engine) -> None:
+    """Settings.endpoint_margin_db (opt-in): the bench's second speaker keeps talking after
+    the operator's "비상 정지", so the VAD hears no silence and the halt waits for the end of
+    the input; with the foreground endpoint it comes 0.2-0.3 s after the end of speech."""
+    from lap_common.tools.bench import speech as bench
+
+    background = bench._speech(
+        "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", bench.COMMAND_VARIANTS[1]
+    )
+    clean = bench._speech("비상 정지", "ko", bench.COMMAND_VARIANTS[0])
+    end = bench._speech_end(clean.pcm)
+    a = bench._condition(clean, "speaker", 0, background)
+
+    def first_halt(e: Engine) -> float | None:
+        """Audio after the end of speech until halt, s (None: only at the end of input)."""
+        s = e.stream(a.sample_rate_hz)
+        step = a.sample_rate_hz // 20
+        for i in range(0, len(a.pcm), step):
+            if [d.command for d in s.feed(a.pcm[i : i + step])] == [VoiceCommand.HALT]:
+                return (min(i + step, len(a.pcm)) - end) / a.sample_rate_hz
+        assert [d.command for d in s.flush()] == [VoiceCommand.HALT]
+        return None
+
+    assert first_halt(engine) is None  # the default: the background holds it open
+    got = first_halt(engine.with_settings(replace(engine.settings, endpoint_margin_db=20.0)))
+    assert got is not None and got <= 0.35, got
