@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -140,6 +141,7 @@ def open_recording(
     root: Path | None = None,
     connect: str | None = None,
     blueprint: bool = True,
+    footer: bool = False,
 ) -> rr.RecordingStream:
     """A recording stream saving to ``<root>/<session>/<service>.rrd`` (and live to ``connect``).
 
@@ -147,12 +149,21 @@ def open_recording(
     the stream goes to ``<service>.1.rrd``, ``<service>.2.rrd``, ...: nothing recorded
     earlier is overwritten, and the same recording id makes rerun open them as one.
     Call :func:`close_recording` at the end (it flushes and finalises the file).
+
+    ``footer``: write rerun's RRD footer (a manifest of every chunk, for random access) when
+    the file is closed. Off by default: rerun 0.41's file sink keeps that manifest, a row
+    per chunk, in memory until the stream closes, so a service would grow with every chunk
+    it ever logs (measured: the learning service over Zenoh, 200 corrections, grew 0.21 MB
+    per correction with the footer, 0.06 MB without, 0.03 MB with no recording at all;
+    ~0.7 KB per chunk of a series, ~2.5 KB per static chunk). The viewer and :func:`read_rrd`
+    read a file from start to end either way, as they read a killed service's file (which
+    never gets its footer); ``rerun rrd merge`` writes a copy with one.
     """
     session = check_session_id(session or session_id())
     path = _unused(recording_path(service, session, root))
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session, send_properties=False)
-    sinks: list[Any] = [rr.FileSink(str(path))]
+    sinks: list[Any] = [rr.FileSink(str(path), write_footer=footer)]
     url = connect or os.environ.get(CONNECT_VAR)
     if url:
         if viewer_listening(url):
@@ -420,7 +431,9 @@ def read_rrd(paths: Iterable[str | Path], recording_id: str | None = None) -> Re
     for path in files:
         if not path.is_file():
             raise ValueError(f"{path}: no such file")
-        reader = RrdReader(path)
+        with warnings.catch_warnings():  # the services' files have none: open_recording
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = RrdReader(path)
         readers.append(reader)
         for store in reader.recordings():
             stores[(store.application_id, store.recording_id)].append((path, (reader, store)))

@@ -70,6 +70,26 @@ def test_helpers_log_what_the_blueprint_shows(tmp_path: Path) -> None:
     assert recording.default_blueprint() is not None
 
 
+def test_a_service_file_has_no_footer_and_reads_without_a_warning(tmp_path: Path) -> None:
+    """rerun's file sink keeps the footer's manifest (a row per chunk) in memory until the
+    file closes: a service's stream writes none (it would grow with every chunk logged)."""
+    from rerun_bindings import check_for_rrd_footer
+
+    rec = recording.open_recording("svc", session="f-1", root=tmp_path, blueprint=False)
+    for n in range(3):
+        recording.log_command(rec, f"line {n}")
+    recording.close_recording(rec)
+    path = tmp_path / "f-1" / "svc.rrd"
+    assert not check_for_rrd_footer(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "RRD file has no footer" from the reader
+        assert recording.read_rrd([path]).texts() == ["line 0", "line 1", "line 2"]
+    rec = recording.open_recording("svc", session="f-2", root=tmp_path, footer=True)
+    recording.log_command(rec, "with a footer")
+    recording.close_recording(rec)
+    assert check_for_rrd_footer(tmp_path / "f-2" / "svc.rrd")
+
+
 def test_a_full_pose_is_recorded_with_its_orientation(tmp_path: Path) -> None:
     from lap_common.core.examples import EightSpec, TiltSpec, eight_demo
 

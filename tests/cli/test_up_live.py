@@ -84,7 +84,7 @@ def _session(log_file: Path) -> str:
     return match.group(1)
 
 
-def test_lap_up_streams_every_service_to_one_viewer_and_a_clean_stop_finalises(
+def test_lap_up_streams_every_service_to_one_viewer_and_a_clean_stop_closes_the_files(
     tmp_path: Path, grpc_server: tuple[int, Path]
 ) -> None:
     port, saved = grpc_server
@@ -95,7 +95,8 @@ def test_lap_up_streams_every_service_to_one_viewer_and_a_clean_stop_finalises(
         folder = up.recordings_dir / _session(up.log_file)
         files = sorted(folder.glob("*.rrd"))
         assert len(files) == 2, files
-        # while the services run, their files have no footer yet
+        # the services' files never get rerun's footer (recording.open_recording: its
+        # manifest would grow in memory with every chunk); complete streams all the same
         assert "Missing RRD footer" in _verify(*files).stderr
         up.proc.send_signal(2)  # Ctrl-C
         assert up.proc.wait(timeout=30) == 0
@@ -111,9 +112,11 @@ def test_lap_up_streams_every_service_to_one_viewer_and_a_clean_stop_finalises(
     assert live.recording_id == folder.name
     for f in files:
         assert recording.entity("displacement", "x", f.stem) in live.entities
-    # a clean stop finalised every file
-    verify = _verify(*files)
+    # a clean stop flushed and closed every file: it verifies (without a footer: none is
+    # written) and reads in full
+    verify = _verify(*files, footers=False)
     assert verify.returncode == 0, verify.stderr
+    assert "Missing RRD footer" in _verify(*files).stderr
     assert recording.read_rrd(files).recording_id == folder.name
 
 
@@ -170,7 +173,7 @@ def test_unreachable_live_url_costs_no_stall(tmp_path: Path) -> None:
     recording.log_command(rec, "file only")
     recording.close_recording(rec)
     assert time.monotonic() - t0 < 3.0  # rerun's own retry: ~5 s at open, ~6 s at close
-    assert _verify(tmp_path / "nl-1" / "nolive.rrd").returncode == 0
+    assert _verify(tmp_path / "nl-1" / "nolive.rrd", footers=False).returncode == 0
 
 
 def test_rerun_viewer_without_a_display_is_a_clear_error(tmp_path: Path) -> None:

@@ -109,9 +109,11 @@ def test_the_recordings_open_as_one_and_verify(report: tuple[dict, Path]) -> Non
                    and t.endswith(f"{words})") for t in said), command  # fmt: skip
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun is not None:
+        # without footers: the services never write one (recording.open_recording)
         verify = subprocess.run(
-            [rerun, "rrd", "verify", *map(str, rrds)], capture_output=True, text=True, check=False
-        )
+            [rerun, "rrd", "verify", "--check-footers", "false", *map(str, rrds)],
+            capture_output=True, text=True, check=False,
+        )  # fmt: skip
         assert verify.returncode == 0, verify.stderr
 
 
