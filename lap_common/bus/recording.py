@@ -148,7 +148,7 @@ def open_recording(
     When that file exists (the service restarted within the session, e.g. after a crash),
     the stream goes to ``<service>.1.rrd``, ``<service>.2.rrd``, ...: nothing recorded
     earlier is overwritten, and the same recording id makes rerun open them as one.
-    Call :func:`close_recording` at the end (it flushes and finalises the file).
+    Call :func:`close_recording` at the end (it flushes the stream and closes the file).
 
     ``footer``: write rerun's RRD footer (a manifest of every chunk, for random access) when
     the file is closed. Off by default: rerun 0.41's file sink keeps that manifest, a row
@@ -194,7 +194,7 @@ def flush(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
 
 def close_recording(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
     """Flush (at most ``timeout_s``: an unreachable live viewer must not hold up a shutdown)
-    and finalise the file."""
+    and close the file (with its footer only if it was opened with one)."""
     flush(rec, timeout_s)
     rec.disconnect()
 

@@ -388,7 +388,7 @@ class Service:
     @property
     def recording(self) -> rr.RecordingStream:
         """This service's Rerun recording (``<recordings>/<session>/<name>.rrd``), opened on
-        first use and finalised by :meth:`close`."""
+        first use and closed by :meth:`close`."""
         from lap_common.bus import recording  # rerun is a heavy import: only when used
 
         with self._lock:
