@@ -11,6 +11,11 @@ from lap_common.tools.supervisor import Up
 
 #: The issue's bound on memory growth over consecutive adaptation cycles.
 GROWTH_BOUND = 0.10
+#: The learning service's growth per correction over Zenoh, MB (over 100 cycles or more):
+#: what it must keep of each version (its edit of the forcing term, its info, the
+#: recording's entities of its figures) is ~0.06 MB measured; 0.2 MB was rerun's file
+#: sink keeping a manifest row per chunk logged (recording.open_recording).
+PER_CORRECTION_MB = 0.1
 
 
 @pytest.mark.parametrize("cycles", [pytest.param(50), pytest.param(200, marks=pytest.mark.slow)])
@@ -26,6 +31,8 @@ def test_adaptation_cycles_over_zenoh_keep_the_learning_service_flat(
 ) -> None:
     res = load.adapt_over_zenoh(client, cycles, warmup=20)
     assert res.growth <= GROWTH_BOUND, res
+    if cycles - res.warmup >= 100:  # fewer: a few MB of allocator noise would dominate
+        assert res.mb_per_cycle <= PER_CORRECTION_MB, res
 
 
 @pytest.mark.slow  # a live lap up stack: the slow pass

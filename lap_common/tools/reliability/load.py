@@ -40,6 +40,11 @@ class Cycles:
         """Relative RSS growth after the warm-up (0.05 = 5 %)."""
         return (self.rss_end_mb - self.rss_warm_mb) / self.rss_warm_mb
 
+    @property
+    def mb_per_cycle(self) -> float:
+        """RSS growth per cycle after the warm-up, MB."""
+        return (self.rss_end_mb - self.rss_warm_mb) / max(1, self.cycles - self.warmup)
+
 
 def _mb(n: int | None) -> float:
     return 0.0 if n is None else n / 2**20
