@@ -117,6 +117,14 @@ class Settings:
     #: Measured: halt's audio-time latency p95 247 -> 147 ms clean, no false halt in 479
     #: non-command utterances, halts 33 -> 34 / 36 -> 37 of 50 (docs/speech.md).
     halt_endpoint_silence_s: float | None = 0.1
+    #: ... where "silence" is also speech this many dB below the utterance's loudest frame
+    #: so far (a second speaker behind the operator, noise the VAD's floor has not caught up
+    #: with): a halt over someone who keeps talking is ended 0.1 s after the operator stops,
+    #: not when the other person pauses. Opt-in: at 20 dB halt's audio-time p50 went from
+    #: 0.72 s to 0.10 s in the bench, but a sentence whose partial result passed through a
+    #: halt phrase was cut there and its pieces matched phrases (false commands 1 -> 5 on the
+    #: tune half; docs/speech.md). None: only the VAD's silence.
+    halt_endpoint_margin_db: float | None = None
     #: ... but up to this much, s, while the partial result is the start of a phrase and
     #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
     #: in noise reads as silence to the VAD, and "멈춰 멈춰" was cut into two utterances
@@ -537,6 +545,7 @@ class CommandStream:
         self._speech_start = 0
         self._last_voiced = 0
         self._peak_db = -np.inf  # the current utterance's loudest voiced frame, dBFS
+        self._last_loud = 0  # the end of its last frame within halt_endpoint_margin_db of it
         self._early: Detection | None = None
         self._stable = 0
         self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
@@ -590,14 +599,20 @@ class CommandStream:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
                 self._peak_db = -np.inf
             self._speech += int(voiced.sum()) * self._vad.frame
+            db = self._vad.last_db
+            self._peak_db = max(self._peak_db, float(db[voiced].max()))
             held = voiced
             if s.endpoint_margin_db is not None:
-                db = self._vad.last_db
-                self._peak_db = max(self._peak_db, float(db[voiced].max()))
                 held = voiced & (db >= self._peak_db - s.endpoint_margin_db)
             if held.any():
                 last = int(np.flatnonzero(held)[-1])
                 self._last_voiced = start + (last + 1) * self._vad.frame
+            loud = held
+            if s.halt_endpoint_margin_db is not None:
+                loud = voiced & (db >= self._peak_db - s.halt_endpoint_margin_db)
+            if loud.any():
+                last = int(np.flatnonzero(loud)[-1])
+                self._last_loud = start + (last + 1) * self._vad.frame
         if self.check is not None:
             self._feed_check(piece, start)
         out: list[Detection] = []
@@ -611,7 +626,7 @@ class CommandStream:
             (quiet >= self._endpoint and not self._partial_is_prefix(quiet))
             or (
                 self._halt_endpoint is not None
-                and quiet >= self._halt_endpoint
+                and self.samples - self._last_loud >= self._halt_endpoint
                 and self._partial_is_halt()
             )
         ):

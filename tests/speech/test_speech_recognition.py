@@ -154,29 +154,45 @@ def test_sentences_forced_onto_a_phrase_after_their_start_are_refused(engine: En
         assert u.text == "녹화 종료" and "before '녹화'" in u.reason, (text, u)
 
 
-def test_a_foreground_endpoint_ends_a_halt_over_a_second_speaker(engine: Engine) -> None:
-    """Settings.endpoint_margin_db (opt-in): the bench's second speaker keeps talking after
-    the operator's "비상 정지", so the VAD hears no silence and the halt waits for the end of
-    the input; with the foreground endpoint it comes 0.2-0.3 s after the end of speech."""
+def _over_a_second_speaker(phrase: str, voice: int) -> tuple[Audio, int]:
+    """``phrase`` in the bench's voice ``voice`` over its second speaker, who keeps talking
+    after it (so the VAD hears no silence), and the sample where the phrase ends."""
     from lap_common.tools.bench import speech as bench
 
     background = bench._speech(
         "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", bench.COMMAND_VARIANTS[1]
     )
-    clean = bench._speech("비상 정지", "ko", bench.COMMAND_VARIANTS[0])
-    end = bench._speech_end(clean.pcm)
-    a = bench._condition(clean, "speaker", 0, background)
+    clean = bench._speech(phrase, "ko", bench.COMMAND_VARIANTS[voice])
+    return bench._condition(clean, "speaker", voice, background), bench._speech_end(clean.pcm)
 
-    def first_halt(e: Engine) -> float | None:
-        """Audio after the end of speech until halt, s (None: only at the end of input)."""
-        s = e.stream(a.sample_rate_hz)
-        step = a.sample_rate_hz // 20
-        for i in range(0, len(a.pcm), step):
-            if [d.command for d in s.feed(a.pcm[i : i + step])] == [VoiceCommand.HALT]:
-                return (min(i + step, len(a.pcm)) - end) / a.sample_rate_hz
-        assert [d.command for d in s.flush()] == [VoiceCommand.HALT]
-        return None
 
-    assert first_halt(engine) is None  # the default: the background holds it open
-    got = first_halt(engine.with_settings(replace(engine.settings, endpoint_margin_db=20.0)))
+def _first(e: Engine, a: Audio, end: int, command: VoiceCommand) -> float | None:
+    """Audio after the end of speech until ``command``, s (None: only at the end of input)."""
+    s = e.stream(a.sample_rate_hz)
+    step = a.sample_rate_hz // 20
+    for i in range(0, len(a.pcm), step):
+        if [d.command for d in s.feed(a.pcm[i : i + step])] == [command]:
+            return (min(i + step, len(a.pcm)) - end) / a.sample_rate_hz
+    assert [d.command for d in s.flush()] == [command]
+    return None
+
+
+def test_a_halt_over_someone_who_keeps_talking_can_come_at_once(engine: Engine) -> None:
+    """Settings.halt_endpoint_margin_db (opt-in, measured at 20 dB): the halt cue counts
+    frames 20 dB below the utterance's loudest as silence, so a halt over a second speaker
+    is ended 0.1 s after the operator stops, not when the other person pauses."""
+    fg = engine.with_settings(replace(engine.settings, halt_endpoint_margin_db=20.0))
+    for phrase, voice in (("정지 정지", 0), ("비상 정지", 1)):
+        a, end = _over_a_second_speaker(phrase, voice)
+        got = _first(fg, a, end, VoiceCommand.HALT)
+        assert got is not None and got <= 0.3, (phrase, got)
+        assert _first(engine, a, end, VoiceCommand.HALT) is None, phrase  # default: at the end
+
+
+def test_a_foreground_endpoint_ends_a_command_over_a_second_speaker(engine: Engine) -> None:
+    """Settings.endpoint_margin_db (opt-in) does the same for every command."""
+    a, end = _over_a_second_speaker("녹화 시작", 0)
+    assert _first(engine, a, end, VoiceCommand.RECORD) is None  # the default: at the end
+    opt_in = engine.with_settings(replace(engine.settings, endpoint_margin_db=20.0))
+    got = _first(opt_in, a, end, VoiceCommand.RECORD)
     assert got is not None and got <= 0.35, got
