@@ -141,6 +141,23 @@ def test_smooth_splice_is_continuous_at_the_cuts(
 def test_smooth_splice_leaves_the_outside_unchanged(
     seed: int, duration: float, rate: float, slowdown: float, start: float, length: float
 ) -> None:
+    _check_smooth_splice(seed, duration, rate, slowdown, start, length)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: a correction that starts 0.6 s into a 4 s rest-to-rest motion, where the "
+    "robot barely moves, is timed 0.43 s early (DTW slides along the near-still start, so "
+    "the clock offset measured before the cut is wrong) and L2 misses the bump by 12 of "
+    "16.5 mm inside; the outside stays exact. Found by the property test above, not fixed",
+)
+def test_a_correction_right_after_a_slow_start_is_followed() -> None:
+    _check_smooth_splice(385712, 4.0, 200.0, 0.5, 0.15625, 0.140625)
+
+
+def _check_smooth_splice(
+    seed: int, duration: float, rate: float, slowdown: float, start: float, length: float
+) -> None:
     rng = np.random.default_rng(seed)
     d1 = random_rest_to_rest(rng, duration_s=duration, rate_hz=rate)
     l1 = dmp.learn(d1)
