@@ -123,7 +123,7 @@ class Settings:
     #: not when the other person pauses. Opt-in: at 20 dB halt's audio-time p50 went from
     #: 0.72 s to 0.10 s in the bench, but a sentence whose partial result passed through a
     #: halt phrase was cut there and its pieces matched phrases (false commands 1 -> 5 on the
-    #: tune half; docs/speech.md). None: only the VAD's silence.
+    #: tune half; docs/speech.md). None: the same silence as the endpoint's.
     halt_endpoint_margin_db: float | None = None
     #: ... but up to this much, s, while the partial result is the start of a phrase and
     #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
@@ -437,29 +437,34 @@ class _Vad:
     def __post_init__(self) -> None:
         self.frame = max(1, self.rate // 100)  # 10 ms
 
+    @property
+    def frames_per_s(self) -> float:
+        return self.rate / self.frame  # 100, or nearly (22050 // 100)
+
+    def _kept(self, t0_s: float, t1_s: float, at_least_one: bool) -> tuple[list[float], int]:
+        """The mean powers of the kept frames from ``t0_s`` to ``t1_s`` (at least the one at
+        ``t0_s`` if ``at_least_one``) and the index of the first of them."""
+        first = self.frames - len(self.levels)
+        a = max(round(t0_s * self.frames_per_s), first)
+        b = round(t1_s * self.frames_per_s)
+        b = min(max(b, a + 1) if at_least_one else b, self.frames)
+        return [self.levels[i - first] for i in range(a, b)], a
+
     def level_db(self, t0_s: float, t1_s: float) -> float:
         """Mean level of the stream's audio from ``t0_s`` to ``t1_s`` (dBFS; -120 if it is
         no longer kept)."""
-        first = self.frames - len(self.levels)
-        per_s = self.rate / self.frame  # frames per second (100, or nearly: 22050 // 100)
-        a = max(round(t0_s * per_s), first)
-        b = min(max(round(t1_s * per_s), a + 1), self.frames)
-        if b <= a:
+        p, _ = self._kept(t0_s, t1_s, at_least_one=True)
+        if not p:
             return -120.0
-        p = [self.levels[i - first] for i in range(a, b)]
         return 10.0 * float(np.log10(sum(p) / len(p) + 1e-12))
 
     def frames_db(self, t0_s: float, t1_s: float) -> tuple[np.ndarray, float]:
         """The frame levels (dBFS, shape (n,)) kept from ``t0_s`` to ``t1_s`` and the time of
         the first of them, s."""
-        first = self.frames - len(self.levels)
-        per_s = self.rate / self.frame
-        a = max(round(t0_s * per_s), first)
-        b = min(round(t1_s * per_s), self.frames)
-        if b <= a:
+        p, a = self._kept(t0_s, t1_s, at_least_one=False)
+        if not p:
             return np.zeros(0), t0_s
-        p = np.array([self.levels[i - first] for i in range(a, b)])
-        return 10.0 * np.log10(p + 1e-12), a / per_s
+        return 10.0 * np.log10(np.array(p) + 1e-12), a / self.frames_per_s
 
     def voiced(self, pcm: Pcm) -> np.ndarray:
         """Per 10 ms frame of ``pcm`` (with the remainder of the previous call): speech?"""
@@ -545,7 +550,7 @@ class CommandStream:
         self._speech_start = 0
         self._last_voiced = 0
         self._peak_db = -np.inf  # the current utterance's loudest voiced frame, dBFS
-        self._last_loud = 0  # the end of its last frame within halt_endpoint_margin_db of it
+        self._last_loud = 0  # where the halt cue counts silence from (halt_endpoint_margin_db)
         self._early: Detection | None = None
         self._stable = 0
         self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
@@ -599,20 +604,14 @@ class CommandStream:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
                 self._peak_db = -np.inf
             self._speech += int(voiced.sum()) * self._vad.frame
-            db = self._vad.last_db
-            self._peak_db = max(self._peak_db, float(db[voiced].max()))
-            held = voiced
-            if s.endpoint_margin_db is not None:
-                held = voiced & (db >= self._peak_db - s.endpoint_margin_db)
-            if held.any():
-                last = int(np.flatnonzero(held)[-1])
-                self._last_voiced = start + (last + 1) * self._vad.frame
-            loud = held
-            if s.halt_endpoint_margin_db is not None:
-                loud = voiced & (db >= self._peak_db - s.halt_endpoint_margin_db)
-            if loud.any():
-                last = int(np.flatnonzero(loud)[-1])
-                self._last_loud = start + (last + 1) * self._vad.frame
+            self._peak_db = max(self._peak_db, float(self._vad.last_db[voiced].max()))
+            halt_margin = s.halt_endpoint_margin_db
+            if halt_margin is None:
+                halt_margin = s.endpoint_margin_db
+            self._last_voiced = self._end_of_speech(
+                voiced, start, s.endpoint_margin_db, self._last_voiced
+            )
+            self._last_loud = self._end_of_speech(voiced, start, halt_margin, self._last_loud)
         if self.check is not None:
             self._feed_check(piece, start)
         out: list[Detection] = []
@@ -636,6 +635,19 @@ class CommandStream:
         ):
             out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
+
+    def _end_of_speech(
+        self, voiced: np.ndarray, start: int, margin_db: float | None, kept: int
+    ) -> int:
+        """The sample after the piece's last voiced frame (the piece starting at sample
+        ``start``) at most ``margin_db`` below the utterance's loudest (None: any voiced
+        one), or ``kept`` if it has none: where an endpoint counts silence from."""
+        held = voiced
+        if margin_db is not None:
+            held = voiced & (self._vad.last_db >= self._peak_db - margin_db)
+        if not held.any():
+            return kept
+        return start + (int(np.flatnonzero(held)[-1]) + 1) * self._vad.frame
 
     def _feed_check(self, piece: Pcm, start: int) -> None:
         """The second decoder hears ``piece`` (stream samples ``start``...) if an utterance is
@@ -728,11 +740,10 @@ class CommandStream:
         self._speech = 0
         self._stable = 0
         self._check_stale = True
+        since, self._utterance_start = self._utterance_start, self.samples
         if not words:
-            self._utterance_start = self.samples
             return []
         levels = [self._vad.level_db(t0, t1) for _, _, t0, t1 in words]
-        since, self._utterance_start = self._utterance_start, self.samples
         frames, t0 = self._vad.frames_db(since / self.rate, words[0][2])
         lead = foreground_lead_s(
             frames, self._vad.frame / self.rate, t0, words[0][2],
