@@ -69,8 +69,8 @@ class Learning:
                 log.error("skill folder %s quarantined: %s", d.folder, d.problem)
         svc.queryable(keys.LEARNING_COMMAND, m.LearningCommand, self.on_command)
         svc.subscribe(keys.SPEECH_COMMAND, m.SpeechCommand, self.on_speech)
+        self._last_seq: int | None = None  # before the subscription that reads it
         svc.subscribe(keys.ROBOT_STATE, m.RobotState, self.on_state, queue_size=STATE_QUEUE)
-        self._last_seq: int | None = None
         svc.subscribe(keys.ROBOT_EXECUTION_ALL, m.ExecutionResult, self.on_result)
         # A robot that goes away (crashed, or its host cut off) never sends the result of
         # the run it had: robot-sim stops a motion whose owner it loses, and its
