@@ -159,9 +159,7 @@ def _over_a_second_speaker(phrase: str, voice: int) -> tuple[Audio, int]:
     after it (so the VAD hears no silence), and the sample where the phrase ends."""
     from lap_common.tools.bench import speech as bench
 
-    background = bench._speech(
-        "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", bench.COMMAND_VARIANTS[1]
-    )
+    background = bench._speech(bench.BACKGROUND, "ko", bench.COMMAND_VARIANTS[1])
     clean = bench._speech(phrase, "ko", bench.COMMAND_VARIANTS[voice])
     return bench._condition(clean, "speaker", voice, background), bench._speech_end(clean.pcm)
 

@@ -114,9 +114,9 @@ def test_reverb_and_second_speaker() -> None:
 def test_a_command_over_a_second_speaker(engine: Engine) -> None:
     """The foreground rule: the bench's second speaker (15 dB below, talking throughout) is
     decoded as extra command words around the phrase; they are dropped as quieter."""
-    from lap_common.tools.bench.speech import COMMAND_VARIANTS, _speech
+    from lap_common.tools.bench.speech import BACKGROUND, COMMAND_VARIANTS, _speech
 
-    other = _speech("오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", COMMAND_VARIANTS[1])
+    other = _speech(BACKGROUND, "ko", COMMAND_VARIANTS[1])
     a = synth.add_speaker(_speech("위치 모드", "ko", COMMAND_VARIANTS[3]), other, 15.0)
     s = engine.stream(a.sample_rate_hz)
     assert [d.command for d in s.feed(a.pcm) + s.flush()] == [VoiceCommand.POSITION]

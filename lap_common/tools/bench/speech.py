@@ -60,6 +60,8 @@ DISTRACTOR_VARIANTS = COMMAND_VARIANTS[:3]
 #: Conditions of the command audio: clean, 20 dB white and pink noise, a small room
 #: (RT60 0.3 s), a second speaker 15 dB below.
 CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
+#: What the second speaker says (in ``COMMAND_VARIANTS[1]``) in the "speaker" condition.
+BACKGROUND = "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요"
 
 DEFENCES: dict[str, Settings] = {
     "default (foreground, halt words, halt cue, lead)": Settings(),
@@ -114,7 +116,7 @@ def _noises(quick: bool) -> list[tuple[str, Audio]]:
 def _corpus(engine: Engine, quick: bool) -> dict[str, Any]:
     variants = COMMAND_VARIANTS[:3] if quick else COMMAND_VARIANTS
     conds = CONDITIONS[:2] if quick else CONDITIONS
-    background = _speech("오늘 점심은 뭐 먹을까요 저는 국수가 좋아요", "ko", COMMAND_VARIANTS[1])
+    background = _speech(BACKGROUND, "ko", COMMAND_VARIANTS[1])
     # (command, phrase, voice, condition, audio, the clean audio's end of speech (sample))
     commands = [
         (c.value, p, v.name, cond, _condition(a, cond, k, background), _speech_end(a.pcm))
