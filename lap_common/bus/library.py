@@ -249,10 +249,11 @@ def check_version_file(what: str, data: bytes) -> None:
     for key in TRAJECTORY_ARRAYS[:2]:
         if key not in arrays:
             raise ReleaseError(f"{what}: holds no {key} (a version's trajectory)")
-    encoded: dict[str, msgs.Float64Array] = {}
+    encoded: dict[str, msgs.SampleFloat64Array] = {}
     for key, arr in arrays.items():
+        kind = msgs.PositionArray if key == "traj/y" else msgs.SampleFloat64Array
         try:
-            encoded[key] = msgs.Float64Array.encode(arr)  # finite, at most 4 dimensions
+            encoded[key] = kind.encode(arr)  # finite, at most 4 dimensions
         except ValueError as exc:
             raise ReleaseError(f"{what}: {key}: {exc}") from None
     try:

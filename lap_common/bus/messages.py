@@ -167,12 +167,39 @@ class _EncodedArray(BaseModel):
     shape: tuple[Annotated[int, Field(ge=0)], ...] = Field(max_length=4)
     data: str = Field(description="base64 (RFC 4648, with padding) of the raw bytes")
 
+    #: Limits on the declared shape, set by a subclass and checked before the data is
+    #: decoded: at most MAX_ROWS rows (``shape[0]``), MAX_COLS columns (``shape[1]`` of a
+    #: 2-D array); the nouns name them in the error.
+    MAX_ROWS: ClassVar[int | None] = None
+    MAX_COLS: ClassVar[int | None] = None
+    ROWS: ClassVar[str] = "rows"
+    COLS: ClassVar[str] = "columns"
+
     @field_validator("dtype")
     @classmethod
     def _dtype(cls, v: str) -> str:
         if v != cls.DTYPE:
             raise ValueError(f"expected dtype {cls.DTYPE!r}, got {v!r}")
         return v
+
+    @field_validator("shape")
+    @classmethod
+    def _shape_within_limits(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        # before the model validator decodes ``data``: a 10^6-sample trajectory (43 MB of
+        # JSON) is refused without the ~80 MB its decoded arrays and checks would take
+        problem = cls.shape_problem(v)
+        if problem is not None:
+            raise ValueError(problem)
+        return v
+
+    @classmethod
+    def shape_problem(cls, shape: tuple[int, ...]) -> str | None:
+        """The limit an array of ``shape`` breaks (see MAX_ROWS, MAX_COLS), or None."""
+        if cls.MAX_ROWS is not None and len(shape) >= 1 and shape[0] > cls.MAX_ROWS:
+            return f"{shape[0]} {cls.ROWS}; at most {cls.MAX_ROWS} (the limit)"
+        if cls.MAX_COLS is not None and len(shape) == 2 and shape[1] > cls.MAX_COLS:
+            return f"{shape[1]} {cls.COLS}; at most {cls.MAX_COLS} (the limit)"
+        return None
 
     @model_validator(mode="after")
     def _check(self) -> Self:
@@ -264,6 +291,32 @@ class BoolArray(_EncodedArray):
 # ============================================================== trajectories
 
 
+class SampleFloat64Array(Float64Array):
+    """float64 array (base64 of little-endian IEEE 754 doubles; NaN and inf are rejected)
+    with one row per trajectory sample: at most 500000 rows, checked from the shape
+    before the data is decoded."""
+
+    MAX_ROWS: ClassVar[int | None] = MAX_SAMPLES
+    ROWS: ClassVar[str] = "samples"
+
+
+class PositionArray(SampleFloat64Array):
+    """float64 positions (base64 of little-endian IEEE 754 doubles; NaN and inf are
+    rejected), one row per trajectory sample: at most 500000 rows and 16 columns, checked
+    from the shape before the data is decoded."""
+
+    MAX_COLS: ClassVar[int | None] = MAX_DIMS
+    COLS: ClassVar[str] = "position columns"
+
+
+class SampleBoolArray(BoolArray):
+    """Boolean array as uint8 0/1 (base64) with one row per trajectory sample: at most
+    500000 rows, checked from the shape before the data is decoded."""
+
+    MAX_ROWS: ClassVar[int | None] = MAX_SAMPLES
+    ROWS: ClassVar[str] = "samples"
+
+
 class TrajectoryMsg(BaseModel):
     """A sampled Cartesian trajectory: ``t`` (n,) s, ``y`` (n, d) m, optional impedance flags,
     orientation (n, 4) (unit quaternions, scalar last: qx, qy, qz, qw) and ``ref_t`` (n,) s.
@@ -276,17 +329,17 @@ class TrajectoryMsg(BaseModel):
 
     model_config = _CONFIG
 
-    t: Float64Array = Field(description="sample times, s, shape (n,)")
-    y: Float64Array = Field(description="positions, m, shape (n, d)")
-    impedance: BoolArray | None = Field(
+    t: SampleFloat64Array = Field(description="sample times, s, shape (n,)")
+    y: PositionArray = Field(description="positions, m, shape (n, d)")
+    impedance: SampleBoolArray | None = Field(
         default=None, description="1 where the sample was recorded in impedance mode, shape (n,)"
     )
-    orientation: Float64Array | None = Field(
+    orientation: SampleFloat64Array | None = Field(
         default=None,
         description="tool orientation, unit quaternions (qx, qy, qz, qw), scalar last, "
         "shape (n, 4)",
     )
-    ref_t: Float64Array | None = Field(
+    ref_t: SampleFloat64Array | None = Field(
         default=None,
         description="time of the executed trajectory tracked at each sample, s, its own clock, "
         "non-decreasing, shape (n,)",
@@ -317,10 +370,10 @@ class TrajectoryMsg(BaseModel):
         quat = None if self.orientation is None else self.orientation.array
         ref = None if self.ref_t is None else self.ref_t.array
         t, y = self.t.array, self.y.array
-        if t.ndim == 1 and t.shape[0] > MAX_SAMPLES:
-            raise TrajectoryError(f"{t.shape[0]} samples; at most {MAX_SAMPLES} (the limit)")
-        if y.ndim == 2 and y.shape[1] > MAX_DIMS:
-            raise TrajectoryError(f"{y.shape[1]} position columns; at most {MAX_DIMS}")
+        for problem in (SampleFloat64Array.shape_problem(t.shape),
+                        PositionArray.shape_problem(y.shape)):  # built unvalidated  # fmt: skip
+            if problem is not None:
+                raise TrajectoryError(problem)
         if t.ndim == 1 and y.ndim == 2 and t.shape[0] and t[0] != 0.0:
             raise TrajectoryError(f"time must start at 0 s, starts at {float(t[0])!r} s")
         if quat is None:
@@ -346,11 +399,13 @@ class TrajectoryMsg(BaseModel):
             raise ValueError(f"time must start at 0 s, starts at {traj.t[0]!r} s")
         # ``traj`` is already validated; skip decoding what is being encoded.
         out = cls.model_construct(
-            t=Float64Array.encode(traj.t),
-            y=Float64Array.encode(traj.y),
-            impedance=None if traj.impedance is None else BoolArray.encode(traj.impedance),
-            orientation=None if traj.orientation is None else Float64Array.encode(traj.orientation),
-            ref_t=None if traj.ref_t is None else Float64Array.encode(traj.ref_t),
+            t=SampleFloat64Array.encode(traj.t),
+            y=PositionArray.encode(traj.y),
+            impedance=None if traj.impedance is None else SampleBoolArray.encode(traj.impedance),
+            orientation=None
+            if traj.orientation is None
+            else SampleFloat64Array.encode(traj.orientation),
+            ref_t=None if traj.ref_t is None else SampleFloat64Array.encode(traj.ref_t),
         )
         out.__dict__["trajectory"] = traj
         return out

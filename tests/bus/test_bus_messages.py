@@ -176,6 +176,31 @@ def test_bad_trajectory_is_rejected_with_the_row() -> None:
         m.TrajectoryMsg.model_validate(tm)
 
 
+def test_a_trajectory_beyond_the_limits_is_refused_from_its_shape() -> None:
+    # the data does not fit the shape: only a check of the shape before decoding the data
+    # (which would otherwise cost ~5x the message's size in memory) gives these errors
+    t = m.Float64Array.encode(np.arange(30) / 100.0).model_dump()
+    y = m.Float64Array.encode(np.zeros((30, 3))).model_dump()
+    many = {"dtype": "<f8", "shape": [m.MAX_SAMPLES + 1], "data": ""}
+    with pytest.raises(ValidationError, match=f"{m.MAX_SAMPLES + 1} samples; at most") as e:
+        m.TrajectoryMsg.model_validate_json(json.dumps({"t": many, "y": y}))
+    assert "bytes" not in str(e.value)
+    wide = {"dtype": "<f8", "shape": [30, m.MAX_DIMS + 1], "data": ""}
+    with pytest.raises(ValidationError, match=f"{m.MAX_DIMS + 1} position columns; at most"):
+        m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": wide}))
+    flags = {"dtype": "|u1", "shape": [m.MAX_SAMPLES + 1], "data": ""}
+    with pytest.raises(ValidationError, match="samples; at most"):
+        m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": y, "impedance": flags}))
+    # the schemas say the limits in words
+    for kind in (m.SampleFloat64Array, m.PositionArray, m.SampleBoolArray):
+        assert f"at most {m.MAX_SAMPLES} rows" in " ".join((kind.__doc__ or "").split())
+    assert f"{m.MAX_DIMS} columns" in (m.PositionArray.__doc__ or "")
+    # within the limits, and built in Python from a core trajectory, it still round-trips
+    ok = m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": y}))
+    again = m.TrajectoryMsg.from_trajectory(ok.trajectory).model_dump_json()
+    assert m.TrajectoryMsg.model_validate_json(again, strict=True) == ok
+
+
 def test_models_are_frozen() -> None:
     msg = examples()[m.StopRequest]
     with pytest.raises(ValidationError):
