@@ -131,6 +131,38 @@ def bound_allocator() -> None:
         pass
 
 
+#: A payload at least this large is followed by :func:`release_freed_memory` once it is
+#: handled and freed.
+TRIM_AFTER_BYTES = 4 << 20
+_LIBC: Any = None
+
+
+def release_freed_memory() -> None:
+    """glibc only (a no-op elsewhere): hand the freed pages inside the heap back to the OS.
+
+    A large payload arrives from Zenoh as many 64 KiB fragments, below the mmap threshold,
+    so they, and the Python objects decoded from them, are carved out of the heap; freed,
+    they leave holes that stay resident (glibc trims only the top of the heap). Called
+    after such a payload, ``malloc_trim`` releases them: measured with the bad-input
+    fuzzing, robot-sim's second pass grew ~35 MiB without it (a fresh high-water mark of
+    up to 52 MiB: the plateau test's limit is 50).
+    """
+    global _LIBC
+    if _LIBC is None:
+        import ctypes
+        import ctypes.util
+
+        name = ctypes.util.find_library("c")
+        try:
+            _LIBC = ctypes.CDLL(name) if name and name.startswith("libc.so") else False
+            if _LIBC is not False:
+                _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC is not False:
+        _LIBC.malloc_trim(0)
+
+
 def configure_logging(service: str, level: str | None = None) -> None:
     """Service logging on stderr; level from ``LAP_LOG_LEVEL`` (default INFO)."""
     level = (level or os.environ.get("LAP_LOG_LEVEL", "INFO")).upper()
@@ -562,13 +594,13 @@ class Service:
         allow_empty: bool,
         with_key: bool = False,
     ) -> None:
-        for query in _items(q):
+        for query in _items(q, release_after=TRIM_AFTER_BYTES):
             deferred = self._answer(key, query, request, handler, limit, allow_empty, with_key)
             if deferred is None:
                 query.drop()  # the final reply
-                continue
-            # the query stays open (the callback holds it) until its future is done
-            deferred.add_done_callback(functools.partial(self._finish, key, query, with_key))
+            else:  # the query stays open (the callback holds it) until its future is done
+                deferred.add_done_callback(functools.partial(self._finish, key, query, with_key))
+            del query, deferred  # before the next item: _items frees a large one's memory
 
     def _finish(self, key: str, query: zenoh.Query, with_key: bool, fut: Future[BaseModel]) -> None:
         """Answer a deferred query (in whichever thread completed its future)."""
@@ -686,29 +718,39 @@ class Service:
         handler: Callable[[MsgT, str], None],
         limit: int,
     ) -> None:
-        for sample in _items(q):
-            sample_key = str(sample.key_expr)
-            self.counters.inc(key, "received")
-            data = sample.payload.to_bytes()  # within the limit: on_sample refused the rest
-            try:
-                msg = message.model_validate_json(data)
-            except ValidationError as exc:
-                self.counters.inc(key, "rejected")
-                text, _ = msgs.describe_error(exc)
-                self._warn(key, "%s: rejected sample on %s: invalid %s: %s", self.name, sample_key,
-                            message.__name__, text)  # fmt: skip
-                continue
-            try:
-                handler(msg, sample_key)
-            except RequestError as exc:
-                self.counters.inc(key, "rejected")
-                self._warn(key, "%s: rejected sample on %s: %s", self.name, sample_key, exc)
-                continue
-            except Exception:  # a bug in the handler: log the traceback, keep serving
-                self.counters.inc(key, "errors")
-                log.exception("%s: handler for %s failed", self.name, sample_key)
-                continue
-            self.counters.inc(key, "handled")
+        for sample in _items(q, release_after=TRIM_AFTER_BYTES):
+            self._handle_sample(key, sample, message, handler)  # never raises
+            del sample  # before the next item: _items frees a large one's memory
+
+    def _handle_sample(
+        self,
+        key: str,
+        sample: zenoh.Sample,
+        message: type[MsgT],
+        handler: Callable[[MsgT, str], None],
+    ) -> None:
+        sample_key = str(sample.key_expr)
+        self.counters.inc(key, "received")
+        data = sample.payload.to_bytes()  # within the limit: on_sample refused the rest
+        try:
+            msg = message.model_validate_json(data)
+        except ValidationError as exc:
+            self.counters.inc(key, "rejected")
+            text, _ = msgs.describe_error(exc)
+            self._warn(key, "%s: rejected sample on %s: invalid %s: %s", self.name, sample_key,
+                       message.__name__, text)  # fmt: skip
+            return
+        try:
+            handler(msg, sample_key)
+        except RequestError as exc:
+            self.counters.inc(key, "rejected")
+            self._warn(key, "%s: rejected sample on %s: %s", self.name, sample_key, exc)
+            return
+        except Exception:  # a bug in the handler: log the traceback, keep serving
+            self.counters.inc(key, "errors")
+            log.exception("%s: handler for %s failed", self.name, sample_key)
+            return
+        self.counters.inc(key, "handled")
 
     # ---------------------------------------------------------- client side
 
@@ -842,12 +884,22 @@ def _reply_error(
         log.warning("could not send error reply on %s: %s", key, exc)
 
 
-def _items(q: _BoundedQueue) -> Iterator[Any]:
+def _items(q: _BoundedQueue, release_after: int | None = None) -> Iterator[Any]:
+    """The queue's items until it is stopped. With ``release_after``: once the consumer
+    asks for the next item after one whose payload had at least that many bytes (and holds
+    no reference to it), the heap's freed pages go back to the OS
+    (:func:`release_freed_memory`)."""
     while True:
         item = q.get()
         if item is _STOP:
             return
+        payload = item.payload if release_after is not None else None
+        big = payload is not None and len(payload) >= (release_after or 0)
+        del payload
         yield item
+        del item  # Zenoh's buffers go with the last reference
+        if big:
+            release_freed_memory()
 
 
 def _drain(q: _BoundedQueue) -> None:

@@ -159,6 +159,29 @@ def test_bad_samples_are_counted_and_dropped(service: Service, session: zenoh.Se
     assert service.counters.get("handled", STATE) == 1
 
 
+def test_a_large_payload_s_memory_is_handed_back_once_it_is_handled(
+    service: Service, session: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lap_common.bus import runtime
+
+    runtime.release_freed_memory()  # the real call (glibc's malloc_trim) works here
+    calls: list[int] = []
+    monkeypatch.setattr(runtime, "release_freed_memory", lambda: calls.append(1))
+    small = _raw_error(session, EXEC, b"[" * 1000)
+    assert small.code is m.ErrorCode.INVALID_PAYLOAD
+    time.sleep(0.2)
+    assert calls == []  # small payloads: no trim
+    big = _raw_error(session, EXEC, b" " * runtime.TRIM_AFTER_BYTES + b"[")
+    assert big.code is m.ErrorCode.OVERSIZED  # this key's limit is 1 MiB: Zenoh held it all
+    deadline = time.monotonic() + 5.0
+    while not calls and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert calls == [1]  # once, after the reply, with the worker back on the queue
+    assert _raw_error(session, EXEC, b"{}").code is m.ErrorCode.INVALID_PAYLOAD
+    time.sleep(0.2)
+    assert calls == [1]
+
+
 def test_deferred_replies_free_the_worker(cfg: zenoh.Config, session: zenoh.Session) -> None:
     """A handler returning a Future does not hold its queryable's worker: a second query
     on the same key is answered while the first one's work goes on, and the first is

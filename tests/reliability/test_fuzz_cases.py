@@ -210,6 +210,12 @@ def test_the_report_is_json() -> None:
     assert d["services"][0]["new_high_bytes"] == 20 << 20  # peak 110 -> 130 MiB
     within = fuzz.ServiceHealth("executor", 1, 1, 258 << 20, 316 << 20, 440 << 20, 440 << 20)
     assert within.rss_growth_bytes == 58 << 20 and within.new_high_bytes == 0  # within the peak
+    assert within.retained_bytes == 0
+    peak = fuzz.ServiceHealth("robot-sim", 1, 1, 523 << 20, 560 << 20, 669 << 20, 721 << 20)
+    assert peak.new_high_bytes == 52 << 20 and peak.retained_bytes == 37 << 20  # a transient
+    leak = fuzz.ServiceHealth("speech", 1, 1, 400 << 20, 480 << 20, 450 << 20, 530 << 20)
+    assert leak.retained_bytes == 80 << 20  # a leak raises both
+    assert d["services"][0]["retained_bytes"] == 20 << 20
     problems = report.problems(rss_limit_bytes=10 << 20)
     assert any("q1 at 10 rad" in p for p in problems)
     assert any("resident memory grew 20.0 MiB" in p for p in problems)

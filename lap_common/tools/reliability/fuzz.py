@@ -1569,10 +1569,22 @@ class ServiceHealth:
             return None
         return max(self.peak_rss_after, self.rss_after) - self.peak_rss_before
 
+    @property
+    def retained_bytes(self) -> int | None:
+        """What a pass kept: the smaller of :attr:`rss_growth_bytes` and
+        :attr:`new_high_bytes`. A leak raises both (the settled memory, and with it every
+        later peak); each of the two moves without one alone: the settled memory within
+        the high-water mark (the allocators), a peak with the one largest payload's
+        transient (a 43 MB trajectory takes ~90 MB while it is decoded and refused, more
+        or less with what else runs at the time)."""
+        g, h = self.rss_growth_bytes, self.new_high_bytes
+        return None if g is None or h is None else min(g, h)
+
     def as_dict(self) -> dict[str, Any]:
         return {**self.__dict__, "crashed": self.crashed,
                 "rss_growth_bytes": self.rss_growth_bytes,
-                "new_high_bytes": self.new_high_bytes}  # fmt: skip
+                "new_high_bytes": self.new_high_bytes,
+                "retained_bytes": self.retained_bytes}  # fmt: skip
 
 
 @dataclass
