@@ -147,9 +147,12 @@ def test_lap_up_stops_when_a_stranger_takes_the_router_port(tmp_path: Path) -> N
         deadline = time.monotonic() + 60
         while not listener_pids(port) and time.monotonic() < deadline:
             time.sleep(0.1)
-        (router_pid,) = listener_pids(port)
-        os.kill(router_pid, signal.SIGKILL)
+        assert len(listener_pids(port)) == 1  # the router
         while time.monotonic() < deadline:
+            # kill whichever router listens (lap up's restart wins the port when this
+            # process stalls past its 0.5 s back-off: then kill that one too)
+            for pid in listener_pids(port):
+                os.kill(pid, signal.SIGKILL)
             try:
                 stranger.bind(("127.0.0.1", port))
                 break
