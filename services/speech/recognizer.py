@@ -7,7 +7,8 @@ command words. The defence (measured in docs/speech.md, ``lap bench speech``):
 0. **foreground rule** (:func:`trim_quiet_edges`): words at either end more than
    ``foreground_margin_db`` quieter than the loudest are dropped first (a second speaker
    behind the operator); an utterance of nothing but halt words that holds a halt phrase
-   is halt ("비상 정지 정지", :func:`repeated_halt`);
+   is halt ("비상 정지 정지", :func:`repeated_halt`), and so is one as long as a halt phrase
+   that opens with its first word at full confidence ("정지 처음부터", :func:`halt_head`);
 1. the grammar holds the model's out-of-vocabulary word (``[unk]`` / ``<UNK>``) and the
    pack's filler words next to the phrases, so other speech has somewhere else to go;
 2. **whole-utterance exact match**: an utterance is a command only if everything said is
@@ -152,6 +153,11 @@ class Settings:
     #: An utterance of nothing but halt words that holds a halt phrase is halt ("정지 정지
     #: 정지", "비상 정지 정지"; :func:`repeated_halt`).
     repeated_halt: bool = True
+    #: An utterance as long as a halt phrase whose first word is that phrase's, heard with
+    #: at least this confidence, is halt, whatever its other word was heard as ("정지
+    #: 처음부터": 정지 정지 over a second speaker; :func:`halt_head`), unless speech began
+    #: more than ``max_lead_s`` before it; None: no such rule.
+    halt_head_confidence: float | None = 1.0
     #: The VAD's noise floor starts at the stream's first 10 ms frame (else at -70 dBFS,
     #: from where it rises in ~5 s: a stream that starts in steady noise had no endpoint
     #: for its first seconds, and a command waited for the end of the input).
@@ -260,6 +266,27 @@ class Engine:
         margin = self.settings.foreground_margin_db
         if levels_db is not None and margin is not None:
             words = trim_quiet_edges(words, levels_db, margin)
+        det, why = self._decide_phrase(words, lead_s)
+        floor, max_lead = self.settings.halt_head_confidence, self.settings.max_lead_s
+        # a halt inferred from its first word alone is refused after speech before it, as
+        # a command is (a sentence forced onto the words: "can we record the meeting
+        # tomorrow" → "정지 종료", its start put to silence); a whole halt phrase is not
+        led = lead_s is not None and max_lead is not None and lead_s > max_lead
+        if det is None and floor is not None:
+            head = halt_head(words, self.halt_phrases, floor)
+            if head is not None and led:
+                lead, limit = lead_s or 0.0, max_lead or 0.0
+                why = f"{why}; not halt {head!r}: speech {lead:.2f} s before it > {limit:.2f} s"
+            elif head is not None:  # a safety stop is biased toward acting
+                w0, c0, t0, _ = words[0]
+                det = Detection(VoiceCommand.HALT, head, c0, t0, words[-1][3])
+                why = f"halt {head!r} from its first word {w0!r} (else: {why})"
+        return det, why
+
+    def _decide_phrase(
+        self, words: list[tuple[str, float, float, float]], lead_s: float | None
+    ) -> tuple[Detection | None, str]:
+        """:meth:`decide` on the foreground words, but for the halt-head rule."""
         text = normalise(" ".join(w for w, *_ in words))
         if not text:
             return None, "empty"
@@ -404,6 +431,27 @@ def repeated_halt(tokens: list[str], halt_phrases: frozenset[str]) -> str | None
     for phrase in sorted(halt_phrases, key=lambda p: (-len(p.split()), p)):
         if f" {phrase} " in text:
             return phrase
+    return None
+
+
+def halt_head(words: list[Word], halt_phrases: frozenset[str], min_confidence: float) -> str | None:
+    """The halt phrase whose first word opens ``words`` and whose length they have, when
+    that first word was heard with at least ``min_confidence``; else None.
+
+    ``words``: the foreground words (word, confidence, start s, end s). Over a second
+    speaker the decoder hears the operator's halt phrase with its last word turned into the
+    background's ("정지 처음부터", "비상 처음부터"); the first word, heard with full
+    confidence, is taken as the phrase: a safety stop is biased toward acting. Measured
+    (docs/speech.md): halt 46 → 50 of 50 held out, 38 → 39 tune, no false command on either
+    half. A halt word alone, or in a longer utterance ("정지선 앞에서 서요" → "정지 녹화
+    종료"), is not taken; :meth:`Engine.decide` also refuses it after speech before it
+    (``Settings.max_lead_s``: "can we record the meeting tomorrow" → "정지 종료").
+    """
+    tokens = [normalise(w) for w, *_ in words]
+    for phrase in sorted(halt_phrases):
+        head = phrase.split()
+        if len(head) > 1 and len(tokens) == len(head) and tokens[0] == head[0]:
+            return phrase if words[0][1] >= min_confidence else None
     return None
 
 
@@ -795,6 +843,7 @@ __all__ = [
     "Utterance",
     "engine_for",
     "foreground_lead_s",
+    "halt_head",
     "phrase_prefixes",
     "repeated_halt",
     "second_opinion_agrees",

@@ -120,6 +120,33 @@ def test_a_halt_phrase_said_with_a_word_twice_is_halt(engine: Engine) -> None:
         assert got == ["halt"], (v.name, heard)
 
 
+def test_a_halt_phrase_whose_last_word_is_misheard_is_halt(engine: Engine) -> None:
+    """Engine.decide with Settings.halt_head_confidence: "정지 처음부터" (정지 정지 over a
+    second speaker, measured) is halt; not below the confidence, not a longer utterance,
+    not with the rule off; the other commands are not touched."""
+
+    def words(*tokens: str, conf: float = 1.0) -> list[tuple[str, float, float, float]]:
+        return [(t, conf, 1.0 + 0.4 * i, 1.4 + 0.4 * i) for i, t in enumerate(tokens)]
+
+    det, why = engine.decide(words("정지", "처음부터"), [-16.0, -16.6], 0.0)
+    assert det is not None and det.command is VoiceCommand.HALT and det.phrase == "정지 정지"
+    assert (det.t_start, det.t_end) == pytest.approx((1.0, 1.8)) and "halt" in why
+    # the background's quieter words are trimmed first ("정지 스킬 녹화 종료", measured)
+    det, _ = engine.decide(words("정지", "스킬", "녹화", "종료"), [-17.2, -19.6, -33.6, -32.9])
+    assert det is not None and det.command is VoiceCommand.HALT
+    assert engine.decide(words("정지", "처음부터", conf=0.9), [-16.0, -16.6])[0] is None
+    assert engine.decide(words("정지", "녹화", "종료"), [-16.0, -16.0, -16.0])[0] is None
+    off = engine.with_settings(replace(engine.settings, halt_head_confidence=None))
+    assert off.decide(words("정지", "처음부터"), [-16.0, -16.6])[0] is None
+    det, _ = engine.decide(words("녹화", "종료"), [-16.0, -16.0])
+    assert det is not None and det.command is VoiceCommand.STOP_RECORD
+    # after speech before it, as a command ("can we record the meeting tomorrow", measured)
+    det, why = engine.decide(words("정지", "종료"), [-16.0, -16.0], 0.45)
+    assert det is None and "not halt '정지 정지': speech 0.45 s before it" in why
+    det, _ = engine.decide(words("정지", "정지"), [-16.0, -16.0], 0.45)
+    assert det is not None and det.command is VoiceCommand.HALT  # a whole halt phrase is
+
+
 def test_speech_before_the_phrase_refuses_a_command_but_not_halt(engine: Engine) -> None:
     """Settings.max_lead_s in Engine.decide, with the lead the stream measures."""
     words = [("녹화", 1.0, 1.0, 1.4), ("종료", 1.0, 1.4, 1.8)]
@@ -194,3 +221,22 @@ def test_a_foreground_endpoint_ends_a_command_over_a_second_speaker(engine: Engi
     opt_in = engine.with_settings(replace(engine.settings, endpoint_margin_db=20.0))
     got = _first(opt_in, a, end, VoiceCommand.RECORD)
     assert got is not None and got <= 0.35, got
+
+
+def test_halt_over_a_second_speaker_is_heard(engine: Engine) -> None:
+    """ "정지 정지" over the bench's second speaker, in the two held-out voices whose halt
+    the decoder heard as "정지 처음부터" (measured, docs/speech.md): halt.
+
+    Last in the module: Vosk dithers from one random sequence per process, so a decode
+    added before the other real-audio tests changes what they hear (measured: "배가 고파요"
+    became "해 녹화 종료")."""
+    from lap_common.tools.bench import speech as bench
+
+    background = bench._speech(bench.BACKGROUND, "ko", bench.COMMAND_VARIANTS[1])
+    for k, v in enumerate(bench.COMMAND_VARIANTS):
+        if v.name not in ("f2-190", "f3-200"):
+            continue
+        a = bench._condition(bench._speech("정지 정지", "ko", v), "speaker", k, background)
+        s = engine.stream(a.sample_rate_hz)
+        got = [d.command.value for d in s.feed(a.pcm) + s.flush()]
+        assert got == ["halt"], (v.name, [u.text for u in s.utterances])

@@ -8,6 +8,7 @@ import pytest
 from services.speech.recognizer import (
     _Vad,
     foreground_lead_s,
+    halt_head,
     phrase_prefixes,
     repeated_halt,
     trim_quiet_edges,
@@ -72,6 +73,28 @@ def test_a_stuttered_halt_phrase_is_halt() -> None:
     en = frozenset({"emergency stop", "stop stop"})
     assert repeated_halt(["emergency", "stop", "stop"], en) == "emergency stop"
     assert repeated_halt(["stop", "stop", "stop", "stop"], en) == "stop stop"
+
+
+def test_halt_head() -> None:
+    halts = frozenset({"비상 정지", "정지 정지"})
+
+    def w(*pairs: tuple[str, float]) -> list[tuple[str, float, float, float]]:
+        return [(t, c, 0.4 * i, 0.4 * i + 0.4) for i, (t, c) in enumerate(pairs)]
+
+    # 정지 정지 / 비상 정지 with the second word heard as the background's (measured)
+    assert halt_head(w(("정지", 1.0), ("처음부터", 1.0)), halts, 1.0) == "정지 정지"
+    assert halt_head(w(("정지", 1.0), ("스킬", 0.3)), halts, 1.0) == "정지 정지"
+    assert halt_head(w(("비상", 1.0), ("처음부터", 0.52)), halts, 1.0) == "비상 정지"
+    assert halt_head(w(("정지", 0.83), ("처음부터", 1.0)), halts, 1.0) is None  # unsure
+    assert halt_head(w(("정지", 0.83), ("처음부터", 1.0)), halts, 0.8) == "정지 정지"
+    assert halt_head(w(("정지", 1.0)), halts, 1.0) is None  # a halt word alone
+    # longer than the phrase ("정지선 앞에서 서요" → "정지 녹화 종료", measured)
+    assert halt_head(w(("정지", 1.0), ("녹화", 1.0), ("종료", 1.0)), halts, 1.0) is None
+    assert halt_head(w(("처음부터", 1.0), ("정지", 1.0)), halts, 1.0) is None  # not its head
+    assert halt_head(w(("정지", 1.0)), frozenset({"정지"}), 1.0) is None  # one-word phrase
+    assert halt_head([], halts, 1.0) is None
+    assert halt_head(w(("emergency", 1.0), ("start", 1.0)), frozenset({"emergency stop"}),
+                     1.0) == "emergency stop"  # fmt: skip
 
 
 def test_phrase_prefixes() -> None:

@@ -64,14 +64,16 @@ CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 BACKGROUND = "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요"
 
 DEFENCES: dict[str, Settings] = {
-    "default (foreground, halt words, halt cue, lead)": Settings(),
+    "default (foreground, halt words, halt head, halt cue, lead)": Settings(),
     "without them (the rules before issue 15)": Settings(
         foreground_margin_db=None,
         repeated_halt=False,
+        halt_head_confidence=None,
         halt_endpoint_silence_s=None,
         max_lead_s=None,
     ),
     "default without the lead rule": Settings(max_lead_s=None),
+    "default without the halt head": Settings(halt_head_confidence=None),
     "default + second opinion (opt-in)": Settings(second_opinion=True),
     "default without the halt-cued endpoint": Settings(halt_endpoint_silence_s=None),
     "default + VAD floor from the first frame (opt-in)": Settings(vad_floor_from_first_frame=True),
