@@ -250,8 +250,9 @@ def check_version_file(what: str, data: bytes) -> None:
         if key not in arrays:
             raise ReleaseError(f"{what}: holds no {key} (a version's trajectory)")
     encoded: dict[str, msgs.SampleFloat64Array] = {}
+    kinds = {"traj/y": msgs.PositionArray, "traj/orientation": msgs.OrientationArray}
     for key, arr in arrays.items():
-        kind = msgs.PositionArray if key == "traj/y" else msgs.SampleFloat64Array
+        kind = kinds.get(key, msgs.SampleFloat64Array)
         try:
             encoded[key] = kind.encode(arr)  # finite, at most 4 dimensions
         except ValueError as exc:

@@ -174,6 +174,9 @@ class _EncodedArray(BaseModel):
     MAX_COLS: ClassVar[int | None] = None
     ROWS: ClassVar[str] = "rows"
     COLS: ClassVar[str] = "columns"
+    #: ... and the number of dimensions, and of columns, the array must have (None: any).
+    NDIM: ClassVar[int | None] = None
+    EXACT_COLS: ClassVar[int | None] = None
 
     @field_validator("dtype")
     @classmethod
@@ -199,6 +202,10 @@ class _EncodedArray(BaseModel):
             return f"{shape[0]} {cls.ROWS}; at most {cls.MAX_ROWS} (the limit)"
         if cls.MAX_COLS is not None and len(shape) == 2 and shape[1] > cls.MAX_COLS:
             return f"{shape[1]} {cls.COLS}; at most {cls.MAX_COLS} (the limit)"
+        if cls.NDIM is not None and len(shape) != cls.NDIM:
+            return f"shape {list(shape)}: must have {cls.NDIM} dimension(s)"
+        if cls.EXACT_COLS is not None and len(shape) == 2 and shape[1] != cls.EXACT_COLS:
+            return f"shape {list(shape)}: must have {cls.EXACT_COLS} {cls.COLS}"
         return None
 
     @model_validator(mode="after")
@@ -211,12 +218,20 @@ class _EncodedArray(BaseModel):
         return self
 
     def _decode(self) -> NDArray[Any]:
+        dtype = np.dtype(_DTYPES[self.dtype])
+        expected = math.prod(self.shape) * dtype.itemsize
+        n = len(self.data)
+        if n % 4 == 0:  # padded base64: its decoded length is known before decoding it
+            size = n // 4 * 3 - (self.data[-2:].count("=") if n else 0)
+            if size != expected:
+                raise ValueError(
+                    f"data has {size} bytes; shape {list(self.shape)} of {self.dtype} "
+                    f"needs {expected}"
+                )
         try:
             raw = pybase64.b64decode(self.data, validate=True)
         except binascii.Error as exc:
             raise ValueError(f"data is not valid base64 ({exc})") from None
-        dtype = np.dtype(_DTYPES[self.dtype])
-        expected = math.prod(self.shape) * dtype.itemsize
         if len(raw) != expected:
             raise ValueError(
                 f"data has {len(raw)} bytes; shape {list(self.shape)} of {self.dtype} "
@@ -293,28 +308,41 @@ class BoolArray(_EncodedArray):
 
 class SampleFloat64Array(Float64Array):
     """float64 array (base64 of little-endian IEEE 754 doubles; NaN and inf are rejected)
-    with one row per trajectory sample: at most 500000 rows, checked from the shape
-    before the data is decoded."""
+    with one value per trajectory sample, shape (n,): at most 500000 rows, checked from
+    the shape before the data is decoded."""
 
     MAX_ROWS: ClassVar[int | None] = MAX_SAMPLES
     ROWS: ClassVar[str] = "samples"
+    NDIM: ClassVar[int | None] = 1
 
 
 class PositionArray(SampleFloat64Array):
     """float64 positions (base64 of little-endian IEEE 754 doubles; NaN and inf are
-    rejected), one row per trajectory sample: at most 500000 rows and 16 columns, checked
-    from the shape before the data is decoded."""
+    rejected), one row per trajectory sample, shape (n, d): at most 500000 rows and 16
+    columns, checked from the shape before the data is decoded."""
 
     MAX_COLS: ClassVar[int | None] = MAX_DIMS
     COLS: ClassVar[str] = "position columns"
+    NDIM: ClassVar[int | None] = 2
+
+
+class OrientationArray(SampleFloat64Array):
+    """float64 unit quaternions (qx, qy, qz, qw; base64 of little-endian IEEE 754 doubles;
+    NaN and inf are rejected), one row per trajectory sample, shape (n, 4): at most
+    500000 rows, checked from the shape before the data is decoded."""
+
+    COLS: ClassVar[str] = "columns (qx, qy, qz, qw)"
+    NDIM: ClassVar[int | None] = 2
+    EXACT_COLS: ClassVar[int | None] = 4
 
 
 class SampleBoolArray(BoolArray):
-    """Boolean array as uint8 0/1 (base64) with one row per trajectory sample: at most
-    500000 rows, checked from the shape before the data is decoded."""
+    """Boolean array as uint8 0/1 (base64) with one value per trajectory sample, shape
+    (n,): at most 500000 rows, checked from the shape before the data is decoded."""
 
     MAX_ROWS: ClassVar[int | None] = MAX_SAMPLES
     ROWS: ClassVar[str] = "samples"
+    NDIM: ClassVar[int | None] = 1
 
 
 class TrajectoryMsg(BaseModel):
@@ -334,7 +362,7 @@ class TrajectoryMsg(BaseModel):
     impedance: SampleBoolArray | None = Field(
         default=None, description="1 where the sample was recorded in impedance mode, shape (n,)"
     )
-    orientation: SampleFloat64Array | None = Field(
+    orientation: OrientationArray | None = Field(
         default=None,
         description="tool orientation, unit quaternions (qx, qy, qz, qw), scalar last, "
         "shape (n, 4)",
@@ -404,7 +432,7 @@ class TrajectoryMsg(BaseModel):
             impedance=None if traj.impedance is None else SampleBoolArray.encode(traj.impedance),
             orientation=None
             if traj.orientation is None
-            else SampleFloat64Array.encode(traj.orientation),
+            else OrientationArray.encode(traj.orientation),
             ref_t=None if traj.ref_t is None else SampleFloat64Array.encode(traj.ref_t),
         )
         out.__dict__["trajectory"] = traj

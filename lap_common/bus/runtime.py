@@ -604,6 +604,9 @@ class Service:
 
     def _finish(self, key: str, query: zenoh.Query, with_key: bool, fut: Future[BaseModel]) -> None:
         """Answer a deferred query (in whichever thread completed its future)."""
+        payload = query.payload
+        big = payload is not None and len(payload) >= TRIM_AFTER_BYTES
+        del payload
         try:
             if fut.cancelled():
                 self._reject(query, key, ErrorCode.BUSY, "the request was cancelled")
@@ -614,7 +617,9 @@ class Service:
             else:
                 self._fail(key, query, exc)
         finally:
-            query.drop()  # type: ignore[no-untyped-call]
+            query.drop()  # type: ignore[no-untyped-call]  # frees Zenoh's buffer of it
+            if big:
+                release_freed_memory()
 
     def _answer(
         self,

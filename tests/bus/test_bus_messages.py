@@ -191,10 +191,23 @@ def test_a_trajectory_beyond_the_limits_is_refused_from_its_shape() -> None:
     flags = {"dtype": "|u1", "shape": [m.MAX_SAMPLES + 1], "data": ""}
     with pytest.raises(ValidationError, match="samples; at most"):
         m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": y, "impedance": flags}))
+    # the same 10^6 samples declared in another shape (review): refused from the shape too
+    for name, shape in (("t", [1, m.MAX_SAMPLES + 1]), ("y", [1, 3, m.MAX_SAMPLES + 1]),
+                        ("y", [3, 1, m.MAX_SAMPLES + 1])):  # fmt: skip
+        odd = {"t": t, "y": y, name: {"dtype": "<f8", "shape": shape, "data": ""}}
+        with pytest.raises(ValidationError, match=r"dimension\(s\)") as e:
+            m.TrajectoryMsg.model_validate_json(json.dumps(odd))
+        assert "bytes" not in str(e.value)
+    quat = {"dtype": "<f8", "shape": [30, 3], "data": ""}
+    with pytest.raises(ValidationError, match=r"must have 4 columns \(qx, qy, qz, qw\)"):
+        m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": y, "orientation": quat}))
+    # data that does not fit its shape is refused from its length, before it is decoded
+    with pytest.raises(ValidationError, match="data has 3 bytes; shape \\[30\\] of <f8 needs 240"):
+        m.TrajectoryMsg.model_validate_json(json.dumps({"t": {**t, "data": "AAAA"}, "y": y}))
     # the schemas say the limits in words
-    for kind in (m.SampleFloat64Array, m.PositionArray, m.SampleBoolArray):
+    for kind in (m.SampleFloat64Array, m.PositionArray, m.OrientationArray, m.SampleBoolArray):
         assert f"at most {m.MAX_SAMPLES} rows" in " ".join((kind.__doc__ or "").split())
-    assert f"{m.MAX_DIMS} columns" in (m.PositionArray.__doc__ or "")
+    assert f"{m.MAX_DIMS} columns" in " ".join((m.PositionArray.__doc__ or "").split())
     # within the limits, and built in Python from a core trajectory, it still round-trips
     ok = m.TrajectoryMsg.model_validate_json(json.dumps({"t": t, "y": y}))
     again = m.TrajectoryMsg.from_trajectory(ok.trajectory).model_dump_json()

@@ -182,6 +182,51 @@ def test_a_large_payload_s_memory_is_handed_back_once_it_is_handled(
     assert calls == [1]
 
 
+def test_a_large_deferred_query_s_memory_is_handed_back_when_it_is_answered(
+    cfg: zenoh.Config, session: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from concurrent.futures import Future
+
+    from lap_common.bus import runtime
+
+    calls: list[str] = []
+    monkeypatch.setattr(runtime, "release_freed_memory", lambda: calls.append("trim"))
+    key = "lap/test/rt/deferred-big"
+    release = threading.Event()
+
+    def on_mode(req: m.ModeRequest) -> Future[m.ModeReply]:
+        fut: Future[m.ModeReply] = Future()
+
+        def later() -> None:
+            release.wait(10.0)
+            calls.append("answered")
+            fut.set_result(m.ModeReply(mode=req.mode, previous=m.RobotMode.POSITION))
+
+        threading.Thread(target=later, daemon=True).start()
+        return fut
+
+    svc = Service("rt-deferred-big", config=cfg)
+    with svc:
+        svc.queryable(key, m.ModeRequest, on_mode, max_bytes=2 * runtime.TRIM_AFTER_BYTES)
+        time.sleep(0.2)
+        # valid JSON, padded with whitespace past the threshold
+        big = b" " * runtime.TRIM_AFTER_BYTES + m.encode(m.ModeRequest(mode=m.RobotMode.POSITION))
+        got: list[object] = []
+        asker = threading.Thread(
+            target=lambda: got.append(request(session, key, big, m.ModeReply, timeout=20.0))
+        )
+        asker.start()
+        time.sleep(0.5)
+        assert calls.count("trim") <= 1  # the worker's (the payload still held by the query)
+        release.set()
+        asker.join(20.0)
+        assert got and isinstance(got[0], m.ModeReply)
+        deadline = time.monotonic() + 5.0
+        while calls[-1:] != ["trim"] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert calls[-2:] == ["answered", "trim"]  # once more, after the query is dropped
+
+
 def test_deferred_replies_free_the_worker(cfg: zenoh.Config, session: zenoh.Session) -> None:
     """A handler returning a Future does not hold its queryable's worker: a second query
     on the same key is answered while the first one's work goes on, and the first is
