@@ -120,12 +120,25 @@ class Settings:
     halt_endpoint_silence_s: float | None = 0.1
     #: ... where "silence" is also speech this many dB below the utterance's loudest frame
     #: so far (a second speaker behind the operator, noise the VAD's floor has not caught up
-    #: with): a halt over someone who keeps talking is ended 0.1 s after the operator stops,
-    #: not when the other person pauses. Opt-in: at 20 dB halt's audio-time p50 went from
-    #: 0.72 s to 0.10 s in the bench, but a sentence whose partial result passed through a
-    #: halt phrase was cut there and its pieces matched phrases (false commands 1 -> 5 on the
-    #: tune half; docs/speech.md). None: the same silence as the endpoint's.
-    halt_endpoint_margin_db: float | None = None
+    #: with): a halt over someone who keeps talking is ended soon after the operator stops,
+    #: not when the other person pauses (measured, docs/speech.md, sixth round: over a
+    #: colleague talking 5 s on, halt p50 1.9 -> 0.26 s, p95 2.7 -> 0.75 s). None: the same
+    #: silence as the endpoint's.
+    halt_endpoint_margin_db: float | None = 20.0
+    #: ... with the VAD still hearing speech (a cut: the other person talks on), the
+    #: operator must have been that quiet this long, s (0.1 s, as in silence, cut sentences
+    #: whose partial result passed a halt phrase into pieces that matched phrases).
+    halt_cut_silence_s: float = 0.25
+    #: ... and then the cue is a partial result that starts with a halt phrase's first word
+    #: (the other person's words after it are taken off the final result by the foreground
+    #: rule); False: one that starts with a whole halt phrase.
+    halt_cue_head: bool = True
+    #: After a cut (the halt cue's, or one by ``endpoint_margin_db``), an utterance that
+    #: goes on without a pause is a continuation: its speech before the phrase counts from
+    #: where the cut utterance's speech began (``max_lead_s``), so it gives no command but a
+    #: whole halt phrase (without it, the pieces of cut sentences matched phrases: false
+    #: commands 3 -> 5 and 4 -> 5, docs/speech.md).
+    continuation_lead: bool = True
     #: ... but up to this much, s, while the partial result is the start of a phrase and
     #: not a whole one ("멈춰" of "멈춰 멈춰", "녹화" of "녹화 시작"): the weak end of a word
     #: in noise reads as silence to the VAD, and "멈춰 멈춰" was cut into two utterances
@@ -582,6 +595,7 @@ class CommandStream:
             if s.halt_endpoint_silence_s is None
             else round(s.halt_endpoint_silence_s * sample_rate_hz)
         )
+        self._halt_cut = round(s.halt_cut_silence_s * sample_rate_hz)
         self._prefix_endpoint = (
             None
             if s.prefix_endpoint_silence_s is None
@@ -599,6 +613,9 @@ class CommandStream:
         self._last_voiced = 0
         self._peak_db = -np.inf  # the current utterance's loudest voiced frame, dBFS
         self._last_loud = 0  # where the halt cue counts silence from (halt_endpoint_margin_db)
+        self._last_any = 0  # the sample after the last voiced frame, whatever its level
+        self._cut_from: int | None = None  # a cut in speech: where its utterance's speech began
+        self._continues_from: int | None = None  # this utterance continues one cut from there
         self._early: Detection | None = None
         self._stable = 0
         self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
@@ -651,6 +668,11 @@ class CommandStream:
             if self._speech == 0:
                 self._speech_start = start + int(np.flatnonzero(voiced)[0]) * self._vad.frame
                 self._peak_db = -np.inf
+                # a continuation: speech went on from a cut without a pause
+                cut, self._cut_from = self._cut_from, None
+                paused = self._speech_start - self._last_any >= self._endpoint
+                self._continues_from = None if cut is None or paused else cut
+            self._last_any = start + (int(np.flatnonzero(voiced)[-1]) + 1) * self._vad.frame
             self._speech += int(voiced.sum()) * self._vad.frame
             self._peak_db = max(self._peak_db, float(self._vad.last_db[voiced].max()))
             halt_margin = s.halt_endpoint_margin_db
@@ -669,14 +691,18 @@ class CommandStream:
             out += self._check_partial()
         min_speech = int(0.1 * self.rate)
         quiet = self.samples - self._last_voiced
-        if self._speech >= min_speech and (
-            (quiet >= self._endpoint and not self._partial_is_prefix(quiet))
-            or (
-                self._halt_endpoint is not None
-                and self.samples - self._last_loud >= self._halt_endpoint
-                and self._partial_is_halt()
-            )
-        ):
+        # the VAD still hears speech (below the margins that end an utterance): a cut
+        talking = self.samples - self._last_any < (self._halt_endpoint or 0)
+        ended = quiet >= self._endpoint and not self._partial_is_prefix(quiet)
+        cued = (
+            not ended
+            and self._halt_endpoint is not None
+            and self.samples - self._last_loud
+            >= (max(self._halt_cut, self._halt_endpoint) if talking else self._halt_endpoint)
+        )
+        if self._speech >= min_speech and (ended or (cued and self._partial_is_halt(talking))):
+            if (ended and self.samples - self._last_any < self._endpoint) or (cued and talking):
+                self._cut_from = self._continues_from or self._speech_start
             out += self._final_result()
         elif self.samples - self._segment_start >= self._max_segment and (
             not self._speech or self.samples - self._speech_start >= self._max_utterance
@@ -755,9 +781,23 @@ class CommandStream:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
         return partial in self.engine.phrase_prefixes
 
-    def _partial_is_halt(self) -> bool:
+    def _partial_is_halt(self, talking: bool = False) -> bool:
+        """Is the partial result a halt phrase (``talking``: does it start with one, or,
+        with ``Settings.halt_cue_head``, with a halt phrase's first word: the words after it
+        are the other person's, which the foreground rule takes off the final result)?"""
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
-        return partial in self.engine.halt_phrases
+        if partial in self.engine.halt_phrases:
+            return True
+        if not talking:
+            return False
+        tokens = partial.split()
+        for phrase in self.engine.halt_phrases:
+            head = phrase.split()
+            if tokens[: len(head)] == head:
+                return True
+            if self.engine.settings.halt_cue_head and tokens[:1] == head[:1]:
+                return True
+        return False
 
     def _check_partial(self) -> list[Detection]:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
@@ -797,6 +837,9 @@ class CommandStream:
             frames, self._vad.frame / self.rate, t0, words[0][2],
             max(levels) - self.engine.settings.lead_margin_db,
         )  # fmt: skip
+        continues, self._continues_from = self._continues_from, None
+        if continues is not None and self.engine.settings.continuation_lead:
+            lead = max(lead, words[0][2] - continues / self.rate)
         det, reason = self.engine.decide(words, levels, lead)
         text = " ".join(w for w, *_ in words)
         if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:

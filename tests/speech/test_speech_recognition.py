@@ -202,16 +202,17 @@ def _first(e: Engine, a: Audio, end: int, command: VoiceCommand) -> float | None
     return None
 
 
-def test_a_halt_over_someone_who_keeps_talking_can_come_at_once(engine: Engine) -> None:
-    """Settings.halt_endpoint_margin_db (opt-in, measured at 20 dB): the halt cue counts
-    frames 20 dB below the utterance's loudest as silence, so a halt over a second speaker
-    is ended 0.1 s after the operator stops, not when the other person pauses."""
-    fg = engine.with_settings(replace(engine.settings, halt_endpoint_margin_db=20.0))
+def test_a_halt_over_someone_who_keeps_talking_comes_at_once(engine: Engine) -> None:
+    """Settings.halt_endpoint_margin_db (20 dB, the default): the halt cue counts frames
+    20 dB below the utterance's loudest as silence, so a halt over a second speaker is
+    ended 0.25 s (``halt_cut_silence_s``) after the operator stops, not when the other
+    person pauses (without it: at the end of the input)."""
+    old = engine.with_settings(replace(engine.settings, halt_endpoint_margin_db=None))
     for phrase, voice in (("정지 정지", 0), ("비상 정지", 1)):
         a, end = _over_a_second_speaker(phrase, voice)
-        got = _first(fg, a, end, VoiceCommand.HALT)
-        assert got is not None and got <= 0.3, (phrase, got)
-        assert _first(engine, a, end, VoiceCommand.HALT) is None, phrase  # default: at the end
+        got = _first(engine, a, end, VoiceCommand.HALT)
+        assert got is not None and got <= 0.8, (phrase, got)  # measured 0.2-0.7 s
+        assert _first(old, a, end, VoiceCommand.HALT) is None, phrase
 
 
 def test_a_foreground_endpoint_ends_a_command_over_a_second_speaker(engine: Engine) -> None:
@@ -240,3 +241,24 @@ def test_halt_over_a_second_speaker_is_heard(engine: Engine) -> None:
         s = engine.stream(a.sample_rate_hz)
         got = [d.command.value for d in s.feed(a.pcm) + s.flush()]
         assert got == ["halt"], (v.name, [u.text for u in s.utterances])
+
+
+def test_a_halt_over_a_colleague_who_talks_on_for_seconds_comes_within_a_second(
+    engine: Engine,
+) -> None:
+    """ "정지 정지" in the bench's five voices, then 5 s of its second speaker talking on
+    (15 dB below): halt within 1 s of the phrase's end in at least 4 of 5 (measured with
+    the sixth round's halt cut: 0.14-0.74 s; before it 1.5-3.3 s, when the colleague paused:
+    docs/speech.md). Last in the module, for the same reason as the test above."""
+    from lap_common.tools.bench import speech as bench
+
+    background = bench._speech(bench.BACKGROUND, "ko", bench.COMMAND_VARIANTS[1])
+    late = {}
+    for v in bench.COMMAND_VARIANTS:
+        clean = bench._speech("정지 정지", "ko", v)
+        talk_on = Audio(np.concatenate([clean.pcm, np.zeros(5 * clean.sample_rate_hz, np.int16)]),
+                        clean.sample_rate_hz)  # fmt: skip
+        a = synth.add_speaker(talk_on, background, 15.0)
+        got = _first(engine, a, bench._speech_end(clean.pcm), VoiceCommand.HALT)
+        late[v.name] = got
+    assert sum(1 for t in late.values() if t is not None and t <= 1.0) >= 4, late

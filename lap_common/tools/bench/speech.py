@@ -64,14 +64,16 @@ CONDITIONS = ("clean", "white", "pink", "reverb", "speaker")
 BACKGROUND = "오늘 점심은 뭐 먹을까요 저는 국수가 좋아요"
 
 DEFENCES: dict[str, Settings] = {
-    "default (foreground, halt words, halt head, halt cue, lead)": Settings(),
+    "default (foreground, halt words, halt head, halt cue and cut, lead)": Settings(),
     "without them (the rules before issue 15)": Settings(
         foreground_margin_db=None,
         repeated_halt=False,
         halt_head_confidence=None,
         halt_endpoint_silence_s=None,
+        halt_endpoint_margin_db=None,
         max_lead_s=None,
     ),
+    "default without the halt cut": Settings(halt_endpoint_margin_db=None),
     "default without the lead rule": Settings(max_lead_s=None),
     "default without the halt head": Settings(halt_head_confidence=None),
     "default + second opinion (opt-in)": Settings(second_opinion=True),
