@@ -702,7 +702,8 @@ class CommandStream:
         )
         if self._speech >= min_speech and (ended or (cued and self._partial_is_halt(talking))):
             if (ended and self.samples - self._last_any < self._endpoint) or (cued and talking):
-                self._cut_from = self._continues_from or self._speech_start
+                cont = self._continues_from
+                self._cut_from = self._speech_start if cont is None else cont
             out += self._final_result()
         elif self.samples - self._segment_start >= self._max_segment and (
             not self._speech or self.samples - self._speech_start >= self._max_utterance

@@ -48,6 +48,10 @@ def test_bench_speech_quick_json() -> None:
     # (a noisy clip's command comes at the end of its clip: the VAD's slow floor, docs)
     assert al["all"]["p50"] > 0 and al["all"]["max"] < 2000
     assert 0 < off["decode_rtf"] < 1
+    # a halt, then the second speaker talking on for 5 s: found, and not at the talk's end
+    to = off["talk_on"]
+    assert to["of"] == 2 * 3 and to["halts"] >= to["of"] - 1, to
+    assert to["latency_ms"]["p50"] < 1000, to
     assert {"load_start", "load_end"} <= set(r["machine"])
     assert set(off["per_variant"]) == {"ko-150", "m3-130", "f2-190"}
     assert off["recognised"] >= 0.6 * off["attempts"]
