@@ -616,6 +616,9 @@ class CommandStream:
         self._last_any = 0  # the sample after the last voiced frame, whatever its level
         self._cut_from: int | None = None  # a cut in speech: where its utterance's speech began
         self._continues_from: int | None = None  # this utterance continues one cut from there
+        # a cut utterance's foreground words that began a halt phrase ("정지" of "정지, 정지"
+        # said with a pause over a colleague), and their levels: carried into its continuation
+        self._halt_start: tuple[list[Word], list[float]] | None = None
         self._early: Detection | None = None
         self._stable = 0
         self.utterances: deque[Utterance] = deque(maxlen=self.MAX_LOG)
@@ -685,7 +688,8 @@ class CommandStream:
         if self.check is not None:
             self._feed_check(piece, start)
         out: list[Detection] = []
-        if endpoint:
+        if endpoint:  # Vosk's own endpoint
+            self._mark_cut()
             return self._final(self.rec.Result())
         if self._speech and s.early_halt and self._early is None:
             out += self._check_partial()
@@ -701,15 +705,22 @@ class CommandStream:
             >= (max(self._halt_cut, self._halt_endpoint) if talking else self._halt_endpoint)
         )
         if self._speech >= min_speech and (ended or (cued and self._partial_is_halt(talking))):
-            if (ended and self.samples - self._last_any < self._endpoint) or (cued and talking):
-                cont = self._continues_from
-                self._cut_from = self._speech_start if cont is None else cont
+            self._mark_cut()
             out += self._final_result()
         elif self.samples - self._segment_start >= self._max_segment and (
             not self._speech or self.samples - self._speech_start >= self._max_utterance
         ):
+            self._mark_cut()
             out += self._final_result()  # bounded decoder memory (Settings.max_segment_s)
         return out
+
+    def _mark_cut(self) -> None:
+        """The utterance is about to end: if the VAD heard speech within the endpoint's
+        silence, it is a cut (the speech goes on), and where its speech began is kept for
+        the continuation (``Settings.continuation_lead``)."""
+        if self._speech and self.samples - self._last_any < self._endpoint:
+            cont = self._continues_from
+            self._cut_from = self._speech_start if cont is None else cont
 
     def _end_of_speech(
         self, voiced: np.ndarray, start: int, margin_db: float | None, kept: int
@@ -782,6 +793,22 @@ class CommandStream:
         partial = normalise(json.loads(self.rec.PartialResult()).get("partial", ""))
         return partial in self.engine.phrase_prefixes
 
+    def _started_halt(
+        self, words: list[Word], levels: list[float]
+    ) -> tuple[list[Word], list[float]] | None:
+        """The foreground words (and levels) when they are a halt phrase's start, else None."""
+        margin = self.engine.settings.foreground_margin_db
+        fg = words if margin is None else trim_quiet_edges(words, levels, margin)
+        if not fg or fg[0] not in words:
+            return None
+        i = words.index(fg[0])
+        tokens = [normalise(w) for w, *_ in fg]
+        for phrase in self.engine.halt_phrases:
+            head = phrase.split()
+            if 0 < len(tokens) < len(head) and tokens == head[: len(tokens)]:
+                return list(fg), list(levels[i : i + len(fg)])
+        return None
+
     def _partial_is_halt(self, talking: bool = False) -> bool:
         """Is the partial result a halt phrase (``talking``: does it start with one, or,
         with ``Settings.halt_cue_head``, with a halt phrase's first word: the words after it
@@ -796,7 +823,9 @@ class CommandStream:
             head = phrase.split()
             if tokens[: len(head)] == head:
                 return True
-            if self.engine.settings.halt_cue_head and tokens[:1] == head[:1]:
+            # the first word and another (the first word alone may be a phrase said with
+            # a pause: a cut there splits it; review, docs/speech.md)
+            if self.engine.settings.halt_cue_head and len(tokens) > 1 and tokens[0] == head[0]:
                 return True
         return False
 
@@ -830,6 +859,8 @@ class CommandStream:
         self._stable = 0
         self._check_stale = True
         since, self._utterance_start = self._utterance_start, self.samples
+        continues, self._continues_from = self._continues_from, None
+        carried, self._halt_start = self._halt_start, None
         if not words:
             return []
         levels = [self._vad.level_db(t0, t1) for _, _, t0, t1 in words]
@@ -838,10 +869,23 @@ class CommandStream:
             frames, self._vad.frame / self.rate, t0, words[0][2],
             max(levels) - self.engine.settings.lead_margin_db,
         )  # fmt: skip
-        continues, self._continues_from = self._continues_from, None
         if continues is not None and self.engine.settings.continuation_lead:
             lead = max(lead, words[0][2] - continues / self.rate)
         det, reason = self.engine.decide(words, levels, lead)
+        if continues is not None and carried is not None:
+            # the operator's words across the cut: the halt phrase's start, then this
+            # utterance's words as loud as it (the colleague's quieter ones taken out);
+            # only a halt is taken from them
+            margin = self.engine.settings.foreground_margin_db
+            floor = max(carried[1]) - (0.0 if margin is None else margin)
+            kept = [(w, lv) for w, lv in zip(words, levels, strict=True) if lv >= floor]
+            both, reason_both = self.engine.decide(
+                carried[0] + [w for w, _ in kept], carried[1] + [lv for _, lv in kept], lead
+            )
+            if both is not None and both.command is VoiceCommand.HALT:
+                det, reason = both, f"{reason_both}, across a cut"
+        if det is None and self._cut_from is not None:  # this one was cut: the speech goes on
+            self._halt_start = self._started_halt(words, levels)
         text = " ".join(w for w, *_ in words)
         if det is not None and self.check is not None and det.command is not VoiceCommand.HALT:
             heard = self._second_opinion()

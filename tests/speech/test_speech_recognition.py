@@ -262,3 +262,36 @@ def test_a_halt_over_a_colleague_who_talks_on_for_seconds_comes_within_a_second(
         got = _first(engine, a, bench._speech_end(clean.pcm), VoiceCommand.HALT)
         late[v.name] = got
     assert sum(1 for t in late.values() if t is not None and t <= 1.0) >= 4, late
+
+
+def test_a_halt_said_with_a_pause_over_a_colleague_is_heard(engine: Engine) -> None:
+    """ "정지 ... 정지" and "비상 ... 정지" with 0.35 s between the words, over the second
+    speaker 22 dB below, in the bench's five voices: halt, and no other command. A review
+    found the first version of the halt cut (cued by the first word alone) split such a
+    phrase in two, neither piece a halt: 7 of 20 halts (docs/speech.md)."""
+    from lap_common.tools.bench import speech as bench
+
+    background = bench._speech(bench.BACKGROUND, "ko", bench.COMMAND_VARIANTS[1])
+
+    def word(text: str, v: synth.Variant) -> np.ndarray:
+        a = synth.synthesize(text, "ko", v)
+        x = resample(a.pcm, a.sample_rate_hz, 16000)
+        loud = np.flatnonzero(np.abs(x) > 300)
+        return x[loud[0] : loud[-1] + 1]
+
+    def gap(s: float) -> np.ndarray:
+        return np.zeros(round(s * 16000), np.int16)
+
+    halts, other = 0, []
+    for phrase in ("정지 정지", "비상 정지"):
+        first, second = phrase.split()
+        for v in bench.COMMAND_VARIANTS:
+            pcm = np.concatenate([gap(0.3), word(first, v), gap(0.35), word(second, v), gap(3.0)])
+            a = synth.add_speaker(Audio(pcm, 16000), background, 22.0)
+            s = engine.stream(a.sample_rate_hz)
+            dets = s.feed(a.pcm) + s.flush()
+            halts += any(d.command is VoiceCommand.HALT for d in dets)
+            other += [
+                (phrase, v.name, d.phrase) for d in dets if d.command is not VoiceCommand.HALT
+            ]
+    assert halts >= 9 and other == [], (halts, other)
