@@ -106,6 +106,21 @@ def peak_rss_bytes() -> int | None:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux
 
 
+@functools.cache
+def _glibc() -> Any:
+    """The C library through ctypes when it is glibc, else None."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None or not name.startswith("libc.so"):
+        return None
+    try:
+        return ctypes.CDLL(name)
+    except OSError:
+        return None
+
+
 def bound_allocator() -> None:
     """glibc only (a no-op elsewhere): keep the resident memory near the live data.
 
@@ -116,25 +131,26 @@ def bound_allocator() -> None:
     Measured with the bad-input fuzzing (lap_common.tools.reliability.fuzz): the first pass
     over every key grows a service by ~60-110 MiB instead of ~200-470 MiB.
     """
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if name is None or not name.startswith("libc.so"):
+    libc = _glibc()
+    if libc is None:
         return
     try:
-        libc = ctypes.CDLL(name)
         m_mmap_threshold, m_arena_max = -3, -8  # <malloc.h>
         libc.mallopt(m_mmap_threshold, 1 << 20)
         libc.mallopt(m_arena_max, 2)
-    except (OSError, AttributeError):
+    except AttributeError:
         pass
 
 
 #: A payload at least this large is followed by :func:`release_freed_memory` once it is
 #: handled and freed.
 TRIM_AFTER_BYTES = 4 << 20
-_LIBC: Any = None
+
+
+def _large(item: zenoh.Query | zenoh.Sample) -> bool:
+    """Does the query or sample carry a payload of at least :data:`TRIM_AFTER_BYTES`?"""
+    payload = item.payload
+    return payload is not None and len(payload) >= TRIM_AFTER_BYTES
 
 
 def release_freed_memory() -> None:
@@ -147,20 +163,11 @@ def release_freed_memory() -> None:
     fuzzing, robot-sim's second pass grew ~35 MiB without it (a fresh high-water mark of
     up to 52 MiB: the plateau test's limit is 50).
     """
-    global _LIBC
-    if _LIBC is None:
-        import ctypes
-        import ctypes.util
+    import ctypes
 
-        name = ctypes.util.find_library("c")
-        try:
-            _LIBC = ctypes.CDLL(name) if name and name.startswith("libc.so") else False
-            if _LIBC is not False:
-                _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
-        except (OSError, AttributeError):
-            _LIBC = False
-    if _LIBC is not False:
-        _LIBC.malloc_trim(0)
+    trim = getattr(_glibc(), "malloc_trim", None)
+    if trim is not None:
+        trim(ctypes.c_size_t(0))
 
 
 def configure_logging(service: str, level: str | None = None) -> None:
@@ -594,7 +601,7 @@ class Service:
         allow_empty: bool,
         with_key: bool = False,
     ) -> None:
-        for query in _items(q, release_after=TRIM_AFTER_BYTES):
+        for query in _items(q, release=True):
             deferred = self._answer(key, query, request, handler, limit, allow_empty, with_key)
             if deferred is None:
                 query.drop()  # the final reply
@@ -604,9 +611,7 @@ class Service:
 
     def _finish(self, key: str, query: zenoh.Query, with_key: bool, fut: Future[BaseModel]) -> None:
         """Answer a deferred query (in whichever thread completed its future)."""
-        payload = query.payload
-        big = payload is not None and len(payload) >= TRIM_AFTER_BYTES
-        del payload
+        big = _large(query)
         try:
             if fut.cancelled():
                 self._reject(query, key, ErrorCode.BUSY, "the request was cancelled")
@@ -723,7 +728,7 @@ class Service:
         handler: Callable[[MsgT, str], None],
         limit: int,
     ) -> None:
-        for sample in _items(q, release_after=TRIM_AFTER_BYTES):
+        for sample in _items(q, release=True):
             self._handle_sample(key, sample, message, handler)  # never raises
             del sample  # before the next item: _items frees a large one's memory
 
@@ -889,18 +894,15 @@ def _reply_error(
         log.warning("could not send error reply on %s: %s", key, exc)
 
 
-def _items(q: _BoundedQueue, release_after: int | None = None) -> Iterator[Any]:
-    """The queue's items until it is stopped. With ``release_after``: once the consumer
-    asks for the next item after one whose payload had at least that many bytes (and holds
-    no reference to it), the heap's freed pages go back to the OS
-    (:func:`release_freed_memory`)."""
+def _items(q: _BoundedQueue, release: bool = False) -> Iterator[Any]:
+    """The queue's items until it is stopped. With ``release``: once the consumer asks for
+    the next item after a :func:`_large` one (and holds no reference to it), the heap's
+    freed pages go back to the OS (:func:`release_freed_memory`)."""
     while True:
         item = q.get()
         if item is _STOP:
             return
-        payload = item.payload if release_after is not None else None
-        big = payload is not None and len(payload) >= (release_after or 0)
-        del payload
+        big = release and _large(item)
         yield item
         del item  # Zenoh's buffers go with the last reference
         if big:
