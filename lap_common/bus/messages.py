@@ -220,23 +220,22 @@ class _EncodedArray(BaseModel):
     def _decode(self) -> NDArray[Any]:
         dtype = np.dtype(_DTYPES[self.dtype])
         expected = math.prod(self.shape) * dtype.itemsize
-        n = len(self.data)
-        if n % 4 == 0:  # padded base64: its decoded length is known before decoding it
-            size = n // 4 * 3 - (self.data[-2:].count("=") if n else 0)
+
+        def check(size: int) -> None:
             if size != expected:
                 raise ValueError(
                     f"data has {size} bytes; shape {list(self.shape)} of {self.dtype} "
                     f"needs {expected}"
                 )
+
+        n = len(self.data)
+        if n % 4 == 0:  # padded base64: its decoded length is known before decoding it
+            check(n // 4 * 3 - self.data[-2:].count("="))
         try:
             raw = pybase64.b64decode(self.data, validate=True)
         except binascii.Error as exc:
             raise ValueError(f"data is not valid base64 ({exc})") from None
-        if len(raw) != expected:
-            raise ValueError(
-                f"data has {len(raw)} bytes; shape {list(self.shape)} of {self.dtype} "
-                f"needs {expected}"
-            )
+        check(len(raw))
         return np.frombuffer(raw, dtype=dtype).reshape(self.shape)
 
     def __eq__(self, other: object) -> bool:
