@@ -245,6 +245,9 @@ class Engine:
         #: The starts of phrases that are no phrase themselves ("멈춰", "녹화"): words that
         #: the endpoint waits after (Settings.prefix_endpoint_silence_s).
         self.phrase_prefixes = phrase_prefixes(pack.phrase_to_command)
+        #: ... of the halt phrases ("정지", "비상"): a cut piece that is one is carried into
+        #: the utterance that continues it (CommandStream).
+        self.halt_prefixes = phrase_prefixes(self.halt_phrases)
         #: The second opinion's grammar (None: off, or the pack has no garbage words).
         self.check_grammar: str | None = None
         if self.settings.second_opinion and pack.garbage:
@@ -276,20 +279,17 @@ class Engine:
         words' loudness before the first word, s (:func:`foreground_lead_s`; the rule
         ``Settings.max_lead_s``); None: not known, no such rule.
         """
-        margin = self.settings.foreground_margin_db
-        if levels_db is not None and margin is not None:
-            words = trim_quiet_edges(words, levels_db, margin)
+        words = self.foreground(words, levels_db)
         det, why = self._decide_phrase(words, lead_s)
-        floor, max_lead = self.settings.halt_head_confidence, self.settings.max_lead_s
+        floor = self.settings.halt_head_confidence
         # a halt inferred from its first word alone is refused after speech before it, as
         # a command is (a sentence forced onto the words: "can we record the meeting
         # tomorrow" → "정지 종료", its start put to silence); a whole halt phrase is not
-        led = lead_s is not None and max_lead is not None and lead_s > max_lead
         if det is None and floor is not None:
             head = halt_head(words, self.halt_phrases, floor)
-            if head is not None and led:
-                lead, limit = lead_s or 0.0, max_lead or 0.0
-                why = f"{why}; not halt {head!r}: speech {lead:.2f} s before it > {limit:.2f} s"
+            late = self._speech_before(lead_s, "it")
+            if head is not None and late is not None:
+                why = f"{why}; not halt {head!r}: {late}"
             elif head is not None:  # a safety stop is biased toward acting
                 w0, c0, t0, _ = words[0]
                 det = Detection(VoiceCommand.HALT, head, c0, t0, words[-1][3])
@@ -338,16 +338,28 @@ class Engine:
                 if rate > limit:
                     return None, f"{w!r} lasts {rate:.2f} s per syllable > {limit:.2f}"
         command = table[phrase]
-        max_lead = self.settings.max_lead_s
-        if (
-            lead_s is not None
-            and max_lead is not None
-            and lead_s > max_lead
-            and command is not VoiceCommand.HALT
-        ):
-            return None, f"speech {lead_s:.2f} s before {tokens[0]!r} > {max_lead:.2f} s"
+        late = self._speech_before(lead_s, repr(tokens[0]))
+        if late is not None and command is not VoiceCommand.HALT:
+            return None, late
         det = Detection(command, phrase, conf, chosen[0][2], chosen[-1][3])
         return det, "command"
+
+    def foreground(self, words: list[Word], levels_db: list[float] | None) -> list[Word]:
+        """``words`` without the quiet ones at either end (``Settings.foreground_margin_db``;
+        ``levels_db`` None, or no margin: all of them)."""
+        margin = self.settings.foreground_margin_db
+        if levels_db is None or margin is None:
+            return words
+        return trim_quiet_edges(words, levels_db, margin)
+
+    def _speech_before(self, lead_s: float | None, before: str) -> str | None:
+        """Why the rule ``Settings.max_lead_s`` refuses a command that had ``lead_s`` of
+        speech before ``before`` (its first word, as the message names it), or None when
+        it does not."""
+        limit = self.settings.max_lead_s
+        if lead_s is None or limit is None or lead_s <= limit:
+            return None
+        return f"speech {lead_s:.2f} s before {before} > {limit:.2f} s"
 
 
 Word = tuple[str, float, float, float]  # word, confidence, start s, end s
@@ -596,6 +608,9 @@ class CommandStream:
             else round(s.halt_endpoint_silence_s * sample_rate_hz)
         )
         self._halt_cut = round(s.halt_cut_silence_s * sample_rate_hz)
+        self._halt_margin = (
+            s.endpoint_margin_db if s.halt_endpoint_margin_db is None else s.halt_endpoint_margin_db
+        )
         self._prefix_endpoint = (
             None
             if s.prefix_endpoint_silence_s is None
@@ -675,16 +690,13 @@ class CommandStream:
                 cut, self._cut_from = self._cut_from, None
                 paused = self._speech_start - self._last_any >= self._endpoint
                 self._continues_from = None if cut is None or paused else cut
-            self._last_any = start + (int(np.flatnonzero(voiced)[-1]) + 1) * self._vad.frame
+            self._last_any = self._end_of_speech(voiced, start, None, self._last_any)
             self._speech += int(voiced.sum()) * self._vad.frame
             self._peak_db = max(self._peak_db, float(self._vad.last_db[voiced].max()))
-            halt_margin = s.halt_endpoint_margin_db
-            if halt_margin is None:
-                halt_margin = s.endpoint_margin_db
             self._last_voiced = self._end_of_speech(
                 voiced, start, s.endpoint_margin_db, self._last_voiced
             )
-            self._last_loud = self._end_of_speech(voiced, start, halt_margin, self._last_loud)
+            self._last_loud = self._end_of_speech(voiced, start, self._halt_margin, self._last_loud)
         if self.check is not None:
             self._feed_check(piece, start)
         out: list[Detection] = []
@@ -797,17 +809,11 @@ class CommandStream:
         self, words: list[Word], levels: list[float]
     ) -> tuple[list[Word], list[float]] | None:
         """The foreground words (and levels) when they are a halt phrase's start, else None."""
-        margin = self.engine.settings.foreground_margin_db
-        fg = words if margin is None else trim_quiet_edges(words, levels, margin)
-        if not fg or fg[0] not in words:
+        fg = self.engine.foreground(words, levels)
+        if not fg or normalise(" ".join(w for w, *_ in fg)) not in self.engine.halt_prefixes:
             return None
         i = words.index(fg[0])
-        tokens = [normalise(w) for w, *_ in fg]
-        for phrase in self.engine.halt_phrases:
-            head = phrase.split()
-            if 0 < len(tokens) < len(head) and tokens == head[: len(tokens)]:
-                return list(fg), list(levels[i : i + len(fg)])
-        return None
+        return list(fg), list(levels[i : i + len(fg)])
 
     def _partial_is_halt(self, talking: bool = False) -> bool:
         """Is the partial result a halt phrase (``talking``: does it start with one, or,
