@@ -104,6 +104,25 @@ def _versions(host: Host) -> dict[str, list[int]]:
 
 
 @contextlib.contextmanager
+def _logs_on_failure(where: Path, lines: int = 40) -> Iterator[None]:
+    """A failed assertion also shows the last ``lines`` of each log under ``where`` and the
+    watchers' last events: what each host's services said when the wait ran out."""
+    try:
+        yield
+    except AssertionError as exc:
+        parts = [str(exc)]
+        for log in sorted(where.glob("**/*.log")):
+            tail = log.read_text(errors="replace").splitlines()[-lines:]
+            parts.append(
+                f"--- {log.relative_to(where)} (last {len(tail)} lines)\n" + "\n".join(tail)
+            )
+        for watch in sorted(where.glob("watch-*.jsonl")):
+            events = [r for r in _rows(watch) if r["kind"] in ("event", "result")][-10:]
+            parts.append(f"--- {watch.name}: last events\n" + "\n".join(map(json.dumps, events)))
+        raise AssertionError("\n".join(parts)) from None
+
+
+@contextlib.contextmanager
 def _process(host: Host, argv: list[str], log: Path, env: dict[str, str]) -> Iterator[None]:
     proc = spawn(host.command(argv), env, log_file=log)
     try:
@@ -139,7 +158,11 @@ def test_services_on_two_hosts_run_a_trial_and_survive_a_cut_link(tmp_path: Path
         pytest.skip(why)
     t_start = time.monotonic()
     figures: dict[str, float] = {}
-    with netns.two_hosts() as (a, b, link), contextlib.ExitStack() as procs:
+    with (
+        netns.two_hosts() as (a, b, link),
+        contextlib.ExitStack() as procs,
+        _logs_on_failure(tmp_path),  # innermost: read while the services still run
+    ):
         up = ["up", "--cell", CELL, "--port", str(PORT)]
         for host, only, extra, env in (
             (a, SERVICES_A, ["--router-name", "router-a"],

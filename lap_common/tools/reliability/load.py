@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 
@@ -129,6 +130,10 @@ class Burst:
     #: per consumer: how many it received (its status counter), and how many it dropped
     received: dict[str, int]
     dropped: dict[str, int]
+    #: queries only: the error replies by their message (a query's timeout is one), and
+    #: the service's own count of the queries it answered (None: its status was not read)
+    errors: dict[str, int] = field(default_factory=dict)
+    handled: int | None = None
 
     @property
     def lost(self) -> int:
@@ -194,29 +199,40 @@ def speech_command_burst(
 def status_query_burst(
     session: zenoh.Session, name: str = "learning", n: int = 10_000, timeout: float = 60.0
 ) -> Burst:
-    """``n`` status queries to one service issued without waiting; count the answers."""
+    """``n`` status queries to one service issued without waiting; count the answers, the
+    error replies (by message) and what the service says it answered, so a shortfall
+    tells a slow service (``handled`` short too) from answers lost on the way back."""
     key = keys.status(name)
     answered = 0
+    errors: Counter[str] = Counter()
     lock = threading.Lock()
     done = threading.Event()
 
     def on_reply(reply: zenoh.Reply) -> None:
         nonlocal answered
-        if reply.ok is not None:
-            with lock:
+        with lock:
+            if reply.ok is not None:
                 answered += 1
-                if answered == n:
-                    done.set()
+            else:
+                errors[reply.err.payload.to_string()[:200] if reply.err else "?"] += 1
+            if answered + errors.total() == n:
+                done.set()
 
     qos = keys.qos_for(key)
+    handled0 = _counter(session, name, key, "handled")
     t0 = time.perf_counter()
     for _ in range(n):
         session.get(key, on_reply, timeout=timeout, congestion_control=qos.congestion,
                     priority=qos.priority)  # fmt: skip
     done.wait(timeout)
     seconds = time.perf_counter() - t0
-    dropped = _counter(session, name, key, "dropped")
-    return Burst(key, n, seconds, {name: answered}, {name: dropped})
+    # one reading for both counters; it holds the first reading's query (-1), not its own
+    st = status(session, name, timeout=5.0)
+    counters = {} if st is None else st.counters
+    dropped = counters.get(f"{key}:dropped", 0)
+    handled = None if st is None else counters.get(f"{key}:handled", 0) - handled0 - 1
+    with lock:
+        return Burst(key, n, seconds, {name: answered}, {name: dropped}, dict(errors), handled)
 
 
 # ------------------------------------------------------------------ slow subscriber
