@@ -61,8 +61,11 @@ def _cycles(c: load.Cycles) -> dict[str, Any]:
 
 
 def _burst(b: load.Burst) -> dict[str, Any]:
-    return {"key": b.key, "sent": b.sent, "seconds": round(b.seconds, 2),
-            "received": b.received, "dropped": b.dropped, "lost": b.lost}  # fmt: skip
+    out = {"key": b.key, "sent": b.sent, "seconds": round(b.seconds, 2),
+           "received": b.received, "dropped": b.dropped, "lost": b.lost}  # fmt: skip
+    if b.handled is not None:  # a query burst: what the service answered, what came back
+        out.update(handled=b.handled, errors=b.errors)
+    return out
 
 
 def run(quick: bool = False) -> dict[str, Any]:
