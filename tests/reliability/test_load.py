@@ -47,6 +47,7 @@ def test_a_burst_of_10000_voice_commands_loses_none(stack: Up, client: zenoh.Ses
 def test_a_burst_of_10000_queries_is_answered_in_full(stack: Up, client: zenoh.Session) -> None:
     res = load.status_query_burst(client, "learning", 10_000)
     assert res.received == {"learning": 10_000}, res
+    assert res.handled == 10_000 and res.errors == {}, res  # the service answered each once
     assert res.key == keys.status("learning")
 
 

@@ -197,11 +197,20 @@ def speech_command_burst(
 
 
 def status_query_burst(
-    session: zenoh.Session, name: str = "learning", n: int = 10_000, timeout: float = 60.0
+    session: zenoh.Session,
+    name: str = "learning",
+    n: int = 10_000,
+    timeout: float = 600.0,
+    stall_s: float = 10.0,
 ) -> Burst:
     """``n`` status queries to one service issued without waiting; count the answers, the
     error replies (by message) and what the service says it answered, so a shortfall
-    tells a slow service (``handled`` short too) from answers lost on the way back."""
+    tells a slow service (``handled`` short too) from answers lost on the way back.
+
+    It waits until every query is answered, or no answer came for ``stall_s``, or
+    ``timeout`` (each query's own timeout, s) has passed: a loaded machine answers slower
+    (10,000 took 4-6 s alone, 45 s beside four busy processes), which is not a loss.
+    """
     key = keys.status(name)
     answered = 0
     errors: Counter[str] = Counter()
@@ -224,7 +233,14 @@ def status_query_burst(
     for _ in range(n):
         session.get(key, on_reply, timeout=timeout, congestion_control=qos.congestion,
                     priority=qos.priority)  # fmt: skip
-    done.wait(timeout)
+    deadline, last, quiet_since = time.monotonic() + timeout, -1, time.monotonic()
+    while not done.wait(0.1) and time.monotonic() < deadline:
+        with lock:
+            got = answered + errors.total()
+        if got != last:
+            last, quiet_since = got, time.monotonic()
+        elif time.monotonic() - quiet_since >= stall_s:
+            break
     seconds = time.perf_counter() - t0
     # one reading for both counters; it holds the first reading's query (-1), not its own
     st = status(session, name, timeout=5.0)
