@@ -85,10 +85,14 @@ def test_lap_health_needs_an_answer(
         monkeypatch.delenv(var, raising=False)
     assert main(["health", "router", "--connect", router.endpoint]) == 0
     t0 = time.monotonic()
-    code = main(["health", "router", "robot-sim", "--connect", router.endpoint, "--timeout", "1"])
+    # a name no suite runs: the shared test router may carry another suite's services (the
+    # contract suite's robot-sim runs for the whole session, and would answer)
+    code = main(["health", "router", "no-such-service", "--connect", router.endpoint,
+                 "--timeout", "1"])  # fmt: skip
     assert code == 1 and time.monotonic() - t0 < 5
     err = capsys.readouterr().err
-    assert "robot-sim: no reply on status/robot-sim" in err and "router:" not in err  # in its cell
+    assert "no-such-service: no reply on status/no-such-service" in err
+    assert "router:" not in err  # in its cell
     assert main(["health", "robot-sim", "--connect", f"tcp/127.0.0.1:{free_port()}"]) == 1
 
 
