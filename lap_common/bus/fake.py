@@ -167,6 +167,8 @@ class FakeBus:
         with self._lock:
             subs = [s for s in self._subscribers if _matches(s.key, key)]
         for sub in subs:
+            if len(data) <= sub.limit:
+                sub.owner._arrived[sub.key] = time.monotonic()
             if sub.inbox.qsize() >= sub.maxsize:
                 sub.owner.counters.inc(sub.key, "dropped")
                 continue
@@ -307,6 +309,7 @@ class FakeService:
         self._stop = threading.Event()
         self._threads: list[tuple[queue.Queue[Any], threading.Thread]] = []
         self._started = time.monotonic()
+        self._arrived: dict[str, float] = {}
 
     # ---------------------------------------------------------- lifecycle
 
@@ -342,6 +345,10 @@ class FakeService:
     @property
     def recording(self) -> Any:
         raise OSError("no Rerun recording on the fake bus")
+
+    def last_arrival(self, key: str) -> float | None:
+        """When a sample last arrived on the subscribed ``key`` (``time.monotonic()``)."""
+        return self._arrived.get(key)
 
     def _status_reply(self, _req: StatusRequest) -> StatusInfo:
         return StatusInfo(name=self.name, version="fake", pid=0, host="fake-bus",

@@ -317,6 +317,8 @@ class Service:
         self._recording: rr.RecordingStream | None = None
         #: per key: (start of the current second, warnings logged in it, warnings hidden)
         self._warned: dict[str, tuple[float, int, int]] = {}
+        #: per subscribed key: when a sample last arrived (time.monotonic())
+        self._arrived: dict[str, float] = {}
 
     # ---------------------------------------------------------- lifecycle
 
@@ -357,7 +359,9 @@ class Service:
         self._add(_Entity(keys.alive(self.name), token.undeclare))
 
     def close(self) -> None:
-        """Undeclare everything (newest first), stop the workers, close the session."""
+        """Undeclare everything (newest first), stop the workers, close the session; from
+        here on :attr:`stopping` is true (a service's own threads that watch it end)."""
+        self._stop.set()
         with self._lock:
             entities, self._entities = self._entities, []
         for ent in reversed(entities):
@@ -459,6 +463,13 @@ class Service:
 
     def _status_reply(self, _req: StatusRequest) -> StatusInfo:
         return self.status()
+
+    def last_arrival(self, key: str) -> float | None:
+        """When a sample last arrived on the subscribed ``key`` (``time.monotonic()``, s),
+        taken as Zenoh hands it over, before it waits for its handler: a handler held up
+        (behind a lock, a slow step) does not make the sender look silent. None: none yet.
+        One bigger than the key's limit does not count."""
+        return self._arrived.get(key)
 
     # ---------------------------------------------------------- declarations
 
@@ -576,6 +587,7 @@ class Service:
                 self._warn(key, "%s: dropped %d-byte sample on %s (limit %d)", self.name,
                            size, str(sample.key_expr), limit)  # fmt: skip
                 return
+            self._arrived[key] = time.monotonic()
             if not q.offer(sample, size):
                 self.counters.inc(key, "dropped")
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -51,10 +52,14 @@ class Learning:
         rerun: bool = True,
         library: Any | None = None,
         cell: str | None = None,
+        robot_silence_s: float | None = logic.ROBOT_SILENCE_S,
     ) -> None:
         """``library``: what queries the library's space (``lap/library``; a
         :class:`~services.learning.library.LibraryLink`, or a fake bus's service in tests);
-        ``cell``: this service's cell (default ``LAP_CELL``)."""
+        ``cell``: this service's cell (default ``LAP_CELL``); ``robot_silence_s``: a run
+        whose robot sends no state this long is dropped and the robot told to stop
+        (:func:`~services.learning.logic.robot_silence`; None: not watched, for a test's
+        robot that only sends states when told)."""
         self.svc = svc
         self.store = store
         recording: Callable[[], Any] | None = (lambda: svc.recording) if rerun else None
@@ -76,6 +81,11 @@ class Learning:
         # the run it had: robot-sim stops a motion whose owner it loses, and its
         # "stopped" cannot reach us. Without this the service would wait in `running`.
         svc.watch_alive(keys.alive(ROBOT), self._on_robot_alive)
+        # ... nor one whose states stopped while its token stayed (logic.ROBOT_SILENCE_S)
+        self._silence_s = robot_silence_s
+        self._watched: tuple[str, float] | None = None  # (execution id, first seen)
+        if robot_silence_s is not None:
+            threading.Thread(target=self._watch_robot, name="robot-watch", daemon=True).start()
 
     @property
     def state(self) -> m.LearningState:
@@ -141,6 +151,43 @@ class Learning:
         stored; what was acknowledged before, an L(n+1) included, stays)."""
         with self.flow.lock:
             self.flow.robot_lost(f"{ROBOT} went away (crashed or lost its connection)")
+
+    def _watch_robot(self) -> None:
+        assert self._silence_s is not None
+        period = min(0.25, self._silence_s / 4)
+        while not self.svc.stopping:
+            time.sleep(period)
+            try:
+                self.check_robot(time.monotonic())
+            except Exception:  # a bug here must not end the watch
+                log.exception("watching the robot's states")
+
+    def check_robot(self, now: float) -> None:
+        """A run whose robot has sent no state for ``robot_silence_s`` (arrival times, so a
+        state handler held up behind a step does not count) ends as if the robot had gone
+        (nothing of it stored, idle), then the robot is told to stop (a robot that does not
+        answer keeps this thread up to the robot's timeout, with no run left to watch)."""
+        run = self.flow.run
+        if run is None or self._silence_s is None:
+            self._watched = None
+            return
+        if self._watched is None or self._watched[0] != run.execution_id:
+            self._watched = (run.execution_id, now)
+        last = self.svc.last_arrival(keys.ROBOT_STATE)
+        silent = logic.robot_silence(self._watched[1], last, now, self._silence_s)
+        if silent is None:
+            return
+        reason = f"{ROBOT} sent no state for {silent:.1f} s"
+        log.error("%s during run %s: stopping it", reason, run.execution_id)
+        self._watched = None
+        with self.flow.lock:
+            if self.flow.run is not run:  # ended meanwhile (its result, a halt)
+                return
+            self.flow.robot_lost(reason)
+        try:  # nothing may go on moving for a run that is no more
+            self.flow.robot.stop(reason)
+        except DomainError as exc:
+            log.error("stopping the robot: %s", exc)
 
     # ================================================================ dispatch
 

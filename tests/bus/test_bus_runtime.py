@@ -435,6 +435,43 @@ def test_a_slow_subscriber_does_not_stall_the_producer(cfg: zenoh.Config) -> Non
         assert slow.counters.get("dropped", STATE) > 0
 
 
+def test_last_arrival_is_when_zenoh_hands_a_sample_over_not_when_it_is_handled(
+    cfg: zenoh.Config,
+) -> None:
+    """What the learning service's robot watch reads (a run's states stopped?): a handler
+    held up does not make the sender look silent; a sample over the key's limit does not
+    count; a closed service is stopping."""
+    gate = threading.Event()
+    with Service("arrival-test", config=cfg) as svc:
+        svc.subscribe(STATE, m.RobotState, lambda msg, key: gate.wait(10.0), max_bytes=4096)
+        assert svc.last_arrival(STATE) is None and not svc.stopping
+        with Service("sender-test", config=cfg) as sender:
+            pub = sender.publisher(STATE, m.RobotState, keys.TELEMETRY)
+            state = examples()[m.RobotState]
+            deadline = time.monotonic() + 5.0  # until the subscription is in place
+            while svc.last_arrival(STATE) is None:
+                assert time.monotonic() < deadline, "no sample arrived"
+                pub.put(state)
+                time.sleep(0.05)
+            first = svc.last_arrival(STATE)
+            time.sleep(0.1)
+            pub.put(state)  # the handler is still held up by the first sample
+            deadline = time.monotonic() + 5.0
+            while svc.last_arrival(STATE) == first:
+                assert time.monotonic() < deadline, "the second sample's arrival was not seen"
+                time.sleep(0.01)
+            assert svc.counters.get("handled", STATE) == 0  # none handled yet
+            seen = svc.last_arrival(STATE)
+            pub.put_fields({"payload": "x" * 5000})  # over the key's 4096-byte limit
+            deadline = time.monotonic() + 5.0
+            while svc.counters.get("rejected", STATE) == 0:
+                assert time.monotonic() < deadline, "the big sample was not refused"
+                time.sleep(0.01)
+            assert svc.last_arrival(STATE) == seen
+            gate.set()
+    assert svc.stopping
+
+
 def test_service_closes_cleanly_from_run(cfg: zenoh.Config) -> None:
     svc = Service("run-test", config=cfg).open()
     threading.Timer(0.2, svc.stop).start()

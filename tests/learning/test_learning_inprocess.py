@@ -11,6 +11,7 @@ import errno
 import io
 import json
 import os
+import re
 import threading
 import time
 import zipfile
@@ -86,12 +87,15 @@ class Rig:
         return {s.skill: s for s in SkillStore(self.root).infos()}
 
 
-def _rig(root: Path) -> Iterator[Rig]:
+def _rig(root: Path, robot_silence_s: float | None = None) -> Iterator[Rig]:
+    """``robot_silence_s``: None by default, as the fake robot sends states only when a test
+    advances it."""
     bus = FakeBus()
     try:
         robot = FakeRobot(bus)
         store = SkillStore(root)
-        learning = Learning(bus.service("learning"), store, rerun=False)
+        learning = Learning(bus.service("learning"), store, rerun=False,
+                            robot_silence_s=robot_silence_s)  # fmt: skip
         client = bus.service("client")
         events: list[m.LearningEvent] = []
         lock = threading.Lock()
@@ -603,6 +607,51 @@ def test_the_robot_going_away_ends_a_run_or_recording_and_keeps_what_was_stored(
         rig.robot.motion, rig.robot.recording = None, False  # the robot stopped it
     assert [v.version for v in rig.disk()["eight"].versions] == [1]
     assert rig.ask(m.ActionRequest(command="abort")).state == "idle"
+
+
+def test_a_run_whose_robot_sends_no_more_states_is_dropped_and_the_robot_stopped(
+    tmp_path: Path,
+) -> None:
+    """A robot whose states stop while its token stays (a driver hung with its session
+    alive, a token a router kept after a cut link) does not leave a run waiting for a
+    result that cannot come: after ``robot_silence_s`` without a state the run is dropped
+    (idle, nothing of it stored, the operator told why) and the robot is told to stop.
+    States that keep coming do not trip it, nor does a run that ended."""
+    gen = _rig(tmp_path / "skills", robot_silence_s=1.0)
+    rig = next(gen)
+    try:
+        rig.ask(_request("learn"))
+        for setup in ([m.RunRequest()], [m.RunRequest(), m.ActionRequest(command="impedance")]):
+            state = _enter(rig, setup)
+            assert state in ("running", "correcting")
+            t0 = time.monotonic()
+            progress = 0.2
+            while time.monotonic() - t0 < 2.5:  # states every ~0.1 s for 2.5 limits
+                progress += 0.005
+                rig.robot.advance(progress)
+                time.sleep(0.1)
+            assert rig.learning.state == state
+            stops = len([c for c in rig.robot.calls if c[0] == keys.ROBOT_STOP])
+            said = re.compile(rf"robot-sim sent no state for ([0-9.]+) s while {state}")
+            deadline = time.monotonic() + 30.0
+            while not (found := [g for e in rig.events if e.message
+                                 for g in said.findall(e.message)]):  # fmt: skip
+                assert time.monotonic() < deadline, [e.message for e in rig.events]
+                time.sleep(0.01)
+            assert float(found[-1]) >= 1.0, found
+            assert rig.learning.state == "idle"
+            deadline = time.monotonic() + 30.0
+            while len([c for c in rig.robot.calls if c[0] == keys.ROBOT_STOP]) == stops:
+                assert time.monotonic() < deadline, "the robot was not told to stop"
+                time.sleep(0.01)
+            assert rig.robot.motion is None  # the fake robot stopped it
+        # idle, no run: a robot that sends nothing is no matter
+        calls = len(rig.robot.calls)
+        time.sleep(1.5)
+        assert len(rig.robot.calls) == calls and rig.learning.state == "idle"
+        assert [v.version for v in rig.disk()["eight"].versions] == [1]
+    finally:
+        gen.close()
 
 
 def test_a_stretch_of_lost_robot_states_does_not_lock_the_run_out(rig: Rig) -> None:

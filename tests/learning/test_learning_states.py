@@ -86,7 +86,9 @@ def test_a_held_up_learning_service_loses_no_robot_state(router: Router, tmp_pat
     sender descheduled longer dropped states (the learning service's own queue, 8192
     states, never filled). Batched, a queue holds some 80 states a batch."""
     with Service("learning", config=client_config([router.endpoint], cell=CELL)) as svc:
-        learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False, cell=CELL)
+        # a made-up run with no robot behind it: not watched for silence
+        learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False, cell=CELL,
+                            robot_silence_s=None)  # fmt: skip
         run = Run("s", 1, "x", _reference(), 0.1, logic.RunSamples.empty())
         learning.flow.run = run
         robot = subprocess.Popen(

@@ -65,8 +65,10 @@ def _cell(name: str, root: Path, lib_bus: FakeBus) -> Cell:
     robot = FakeRobot(bus)
     origin = {"cell": name, "session": f"s-{name}", "software": "test"}
     store = SkillStore(root / name / "skills", origin=origin)
+    # robot_silence_s=None: the fake robot sends states only when a test advances it
     learning = Learning(bus.service("learning"), store, rerun=False,
-                        library=lib_bus.service(f"learning-{name}"), cell=name)  # fmt: skip
+                        library=lib_bus.service(f"learning-{name}"), cell=name,
+                        robot_silence_s=None)  # fmt: skip
     return Cell(name, bus, robot, learning, bus.service("client"), store)
 
 
