@@ -38,6 +38,8 @@ ROBOT = "robot-sim"
 #: robot-sim's default 250 Hz; at most 64 MiB of payloads (TELEMETRY.queue_bytes; a state
 #: is about 0.8 KB, so ~13 MB when full).
 STATE_QUEUE = 16384
+#: How long the robot watch waits for the robot to take a stop (or a mode switch), s.
+QUICK_ROBOT_TIMEOUT_S = 2.0
 
 
 class Learning:
@@ -53,13 +55,15 @@ class Learning:
         library: Any | None = None,
         cell: str | None = None,
         robot_silence_s: float | None = logic.ROBOT_SILENCE_S,
+        watch: bool = True,
     ) -> None:
         """``library``: what queries the library's space (``lap/library``; a
         :class:`~services.learning.library.LibraryLink`, or a fake bus's service in tests);
         ``cell``: this service's cell (default ``LAP_CELL``); ``robot_silence_s``: a run
         whose robot sends no state this long is dropped and the robot told to stop
         (:func:`~services.learning.logic.robot_silence`; None: not watched, for a test's
-        robot that only sends states when told)."""
+        robot that only sends states when told); ``watch``: start the thread that checks it
+        every 0.25 s (False: a test calls :meth:`check_robot` itself)."""
         self.svc = svc
         self.store = store
         recording: Callable[[], Any] | None = (lambda: svc.recording) if rerun else None
@@ -82,9 +86,14 @@ class Learning:
         # "stopped" cannot reach us. Without this the service would wait in `running`.
         svc.watch_alive(keys.alive(ROBOT), self._on_robot_alive)
         # ... nor one whose states stopped while its token stayed (logic.ROBOT_SILENCE_S)
+        if robot_silence_s is not None and not robot_silence_s > 0:
+            raise ValueError(f"robot_silence_s must be > 0 s, not {robot_silence_s}")
         self._silence_s = robot_silence_s
         self._watched: tuple[str, float] | None = None  # (execution id, first seen)
-        if robot_silence_s is not None:
+        #: the watch's own robot client: a stop that is not answered within 2 s is reported
+        #: (the workflow's waits 30 s for a mode switch or an execute)
+        self._quick_robot = Robot(svc, timeout_s=QUICK_ROBOT_TIMEOUT_S)
+        if robot_silence_s is not None and watch:
             threading.Thread(target=self._watch_robot, name="robot-watch", daemon=True).start()
 
     @property
@@ -155,18 +164,25 @@ class Learning:
     def _watch_robot(self) -> None:
         assert self._silence_s is not None
         period = min(0.25, self._silence_s / 4)
+        before = time.monotonic()
         while not self.svc.stopping:
             time.sleep(period)
+            now = time.monotonic()
+            overslept, before = now - before > max(1.0, 4 * period), now
+            if overslept:  # this process was held up: the states it missed may still be
+                continue  # on their way in; judge after Zenoh has handed them over
             try:
-                self.check_robot(time.monotonic())
+                self.check_robot(now)
             except Exception:  # a bug here must not end the watch
                 log.exception("watching the robot's states")
 
     def check_robot(self, now: float) -> None:
         """A run whose robot has sent no state for ``robot_silence_s`` (arrival times, so a
-        state handler held up behind a step does not count) ends as if the robot had gone
-        (nothing of it stored, idle), then the robot is told to stop (a robot that does not
-        answer keeps this thread up to the robot's timeout, with no run left to watch)."""
+        state handler held up behind a step does not count) ends, under the workflow's
+        lock (no command starts anything meanwhile): the robot is told to stop (and back
+        to position mode after a correction), then the run is dropped as if the robot had
+        gone (idle, nothing of it stored; the event says whether the robot answered).
+        ``now``: ``time.monotonic()``."""
         run = self.flow.run
         if run is None or self._silence_s is None:
             self._watched = None
@@ -177,17 +193,27 @@ class Learning:
         silent = logic.robot_silence(self._watched[1], last, now, self._silence_s)
         if silent is None:
             return
-        reason = f"{ROBOT} sent no state for {silent:.1f} s"
-        log.error("%s during run %s: stopping it", reason, run.execution_id)
-        self._watched = None
         with self.flow.lock:
-            if self.flow.run is not run:  # ended meanwhile (its result, a halt)
+            # not ended meanwhile (its result, a halt), and still no state since the reading
+            if self.flow.run is not run or self.svc.last_arrival(keys.ROBOT_STATE) != last:
                 return
+            self._watched = None
+            reason = f"{ROBOT} sent no state for {silent:.1f} s"
+            log.error("%s during run %s: stopping it", reason, run.execution_id)
+            unanswered = []
+            try:  # nothing may go on moving for a run that is no more
+                self._quick_robot.stop(reason)
+            except DomainError as exc:
+                unanswered.append(f"stop: {exc}")
+            if self.flow.state == "correcting":  # not left compliant
+                try:
+                    self._quick_robot.mode(m.RobotMode.POSITION)
+                except DomainError as exc:
+                    unanswered.append(f"position mode: {exc}")
+            if unanswered:
+                log.error("after %s: %s", reason, "; ".join(unanswered))
+                reason += f" (and it did not take the {' or the '.join(unanswered)})"
             self.flow.robot_lost(reason)
-        try:  # nothing may go on moving for a run that is no more
-            self.flow.robot.stop(reason)
-        except DomainError as exc:
-            log.error("stopping the robot: %s", exc)
 
     # ================================================================ dispatch
 

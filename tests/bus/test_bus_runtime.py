@@ -435,6 +435,17 @@ def test_a_slow_subscriber_does_not_stall_the_producer(cfg: zenoh.Config) -> Non
         assert slow.counters.get("dropped", STATE) > 0
 
 
+def _quiet_arrival(svc: Service, key: str, quiet_s: float = 0.3) -> float | None:
+    """``svc.last_arrival(key)`` once it has not changed for ``quiet_s``."""
+    seen, since = svc.last_arrival(key), time.monotonic()
+    while time.monotonic() - since < quiet_s:
+        time.sleep(0.02)
+        now = svc.last_arrival(key)
+        if now != seen:
+            seen, since = now, time.monotonic()
+    return seen
+
+
 def test_last_arrival_is_when_zenoh_hands_a_sample_over_not_when_it_is_handled(
     cfg: zenoh.Config,
 ) -> None:
@@ -453,15 +464,14 @@ def test_last_arrival_is_when_zenoh_hands_a_sample_over_not_when_it_is_handled(
                 assert time.monotonic() < deadline, "no sample arrived"
                 pub.put(state)
                 time.sleep(0.05)
-            first = svc.last_arrival(STATE)
-            time.sleep(0.1)
+            first = _quiet_arrival(svc, STATE)  # no earlier state still on its way
             pub.put(state)  # the handler is still held up by the first sample
             deadline = time.monotonic() + 5.0
             while svc.last_arrival(STATE) == first:
                 assert time.monotonic() < deadline, "the second sample's arrival was not seen"
                 time.sleep(0.01)
             assert svc.counters.get("handled", STATE) == 0  # none handled yet
-            seen = svc.last_arrival(STATE)
+            seen = _quiet_arrival(svc, STATE)
             pub.put_fields({"payload": "x" * 5000})  # over the key's 4096-byte limit
             deadline = time.monotonic() + 5.0
             while svc.counters.get("rejected", STATE) == 0:

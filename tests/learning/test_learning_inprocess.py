@@ -11,7 +11,6 @@ import errno
 import io
 import json
 import os
-import re
 import threading
 import time
 import zipfile
@@ -609,49 +608,88 @@ def test_the_robot_going_away_ends_a_run_or_recording_and_keeps_what_was_stored(
     assert rig.ask(m.ActionRequest(command="abort")).state == "idle"
 
 
+def _stops(rig: Rig) -> int:
+    return len([c for c in rig.robot.calls if c[0] == keys.ROBOT_STOP])
+
+
+def _dropped_for_silence(rig: Rig, state: str, timeout: float = 30.0) -> bool:
+    said = "robot-sim sent no state for "
+    deadline = time.monotonic() + timeout
+    while not any(e.message and said in e.message and f"while {state}" in e.message
+                  for e in rig.events):  # fmt: skip
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def test_a_run_whose_robot_sends_no_more_states_is_dropped_and_the_robot_stopped(
     tmp_path: Path,
 ) -> None:
     """A robot whose states stop while its token stays (a driver hung with its session
     alive, a token a router kept after a cut link) does not leave a run waiting for a
-    result that cannot come: after ``robot_silence_s`` without a state the run is dropped
-    (idle, nothing of it stored, the operator told why) and the robot is told to stop.
-    States that keep coming do not trip it, nor does a run that ended."""
-    gen = _rig(tmp_path / "skills", robot_silence_s=1.0)
+    result that cannot come: after ``robot_silence_s`` without a state the watch thread
+    stops the robot and drops the run (idle, nothing of it stored, the operator told why).
+    States that keep coming do not trip it; with no run, silence is no matter."""
+    gen = _rig(tmp_path / "skills", robot_silence_s=1.5)
     rig = next(gen)
     try:
         rig.ask(_request("learn"))
-        for setup in ([m.RunRequest()], [m.RunRequest(), m.ActionRequest(command="impedance")]):
-            state = _enter(rig, setup)
-            assert state in ("running", "correcting")
-            t0 = time.monotonic()
-            progress = 0.2
-            while time.monotonic() - t0 < 2.5:  # states every ~0.1 s for 2.5 limits
-                progress += 0.005
-                rig.robot.advance(progress)
-                time.sleep(0.1)
-            assert rig.learning.state == state
-            stops = len([c for c in rig.robot.calls if c[0] == keys.ROBOT_STOP])
-            said = re.compile(rf"robot-sim sent no state for ([0-9.]+) s while {state}")
-            deadline = time.monotonic() + 30.0
-            while not (found := [g for e in rig.events if e.message
-                                 for g in said.findall(e.message)]):  # fmt: skip
-                assert time.monotonic() < deadline, [e.message for e in rig.events]
-                time.sleep(0.01)
-            assert float(found[-1]) >= 1.0, found
-            assert rig.learning.state == "idle"
-            deadline = time.monotonic() + 30.0
-            while len([c for c in rig.robot.calls if c[0] == keys.ROBOT_STOP]) == stops:
-                assert time.monotonic() < deadline, "the robot was not told to stop"
-                time.sleep(0.01)
-            assert rig.robot.motion is None  # the fake robot stopped it
-        # idle, no run: a robot that sends nothing is no matter
+        assert _enter(rig, [m.RunRequest()]) == "running"
+        t0, progress = time.monotonic(), 0.2
+        while time.monotonic() - t0 < 3.0:  # a state every ~0.1 s for twice the limit
+            progress += 0.005
+            rig.robot.advance(progress)
+            time.sleep(0.1)
+        assert rig.learning.state == "running"
+        stops = _stops(rig)
+        assert _dropped_for_silence(rig, "running"), [e.message for e in rig.events]
+        assert rig.learning.state == "idle"
+        assert _stops(rig) == stops + 1 and rig.robot.motion is None  # stopped, then dropped
         calls = len(rig.robot.calls)
-        time.sleep(1.5)
+        time.sleep(2.0)  # idle: the robot's silence is no matter
         assert len(rig.robot.calls) == calls and rig.learning.state == "idle"
         assert [v.version for v in rig.disk()["eight"].versions] == [1]
     finally:
         gen.close()
+
+
+def test_the_robot_watch_on_made_up_times(tmp_path: Path) -> None:
+    """``check_robot`` with its clock given (no watch thread): silence counts from the
+    later of the run's first sight and the last state; a correction dropped for silence
+    leaves the robot in position mode, not compliant; a run that ended is not touched."""
+    bus = FakeBus()
+    try:
+        robot = FakeRobot(bus)
+        learning = Learning(bus.service("learning"), SkillStore(tmp_path / "skills"),
+                            rerun=False, robot_silence_s=5.0, watch=False)  # fmt: skip
+        client = bus.service("client")
+        events: list[m.LearningEvent] = []
+        client.subscribe(keys.LEARNING_EVENT, m.LearningEvent, lambda e, _k: events.append(e))
+        rig = Rig(bus, robot, learning, client, learning.store, events, tmp_path / "skills")
+        rig.ask(_request("learn"))
+        assert _enter(rig, [m.RunRequest(), m.ActionRequest(command="impedance")]) == "correcting"
+        last = learning.svc.last_arrival(keys.ROBOT_STATE)
+        assert last is not None
+        learning.check_robot(last + 1.0)  # the run first seen 1 s after its last state
+        learning.check_robot(last + 5.9)  # 4.9 s since it was seen: not yet
+        assert learning.state == "correcting" and _stops(rig) == 0
+        learning.check_robot(last + 6.1)
+        assert learning.state == "idle" and _stops(rig) == 1
+        assert robot.mode == m.RobotMode.POSITION  # not left compliant
+        assert _dropped_for_silence(rig, "correcting", timeout=10.0)
+        # a run that ends normally is not the watch's
+        assert _enter(rig, [m.RunRequest()]) == "running"
+        robot.finish()
+        bus.settle(timeout=60)
+        assert learning.state == "idle"
+        learning.check_robot(time.monotonic() + 60.0)
+        assert _stops(rig) == 1
+        with pytest.raises(ValueError, match="robot_silence_s must be > 0"):
+            Learning(bus.service("learning-2"), SkillStore(tmp_path / "s2"), rerun=False,
+                     robot_silence_s=0.0)  # fmt: skip
+    finally:
+        bus.close()
 
 
 def test_a_stretch_of_lost_robot_states_does_not_lock_the_run_out(rig: Rig) -> None:

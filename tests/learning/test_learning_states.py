@@ -137,7 +137,7 @@ def test_lost_robot_states_are_counted(tmp_path: Path) -> None:
     that restarted (its numbers begin again) loses nothing."""
     bus = FakeBus()
     svc = bus.service("learning")
-    learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False)
+    learning = Learning(svc, SkillStore(tmp_path / "skills"), rerun=False, robot_silence_s=None)
     st = m.RobotState(seq=0, stamp_s=time.time(), mode=m.RobotMode.POSITION, q=(0.0,) * 7,
                       dq=(0.0,) * 7, tau=(0.0,) * 7, ee_position=(0.5, 0.0, 0.3),
                       ee_orientation=(0.0, 0.0, 1.0, 0.0), ee_velocity=(0.0,) * 3,
