@@ -37,6 +37,7 @@ from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Serv
 from lap_common.core.rotation import geodesic_deg, nlerp_resample
 from lap_common.core.trajectory import Trajectory
 from lap_common.robot.iiwa14 import JOINT_SPEED, VELOCITY_MARGIN, implausible_state
+from lap_common.robot.silence import ROBOT_SILENCE_S, overslept, robot_silence
 from services.executor import scaling
 
 log = logging.getLogger("lap.executor")
@@ -165,7 +166,10 @@ class _CancelledError(Exception):
 class Executor:
     """Phase 3 on the bus: ``svc`` is a :class:`Service` (or anything with its API, e.g.
     the in-process fake bus's), ``ik(target (3,) m, seed (7,) rad, iterations) -> q (7,)``
-    the robot's inverse kinematics, ``seed`` (7,) rad its posture when no state came yet."""
+    the robot's inverse kinematics, ``seed`` (7,) rad its posture when no state came yet;
+    ``robot_silence_s``: a cycle whose robot sends no state this long fails and the robot
+    is told to stop (:func:`~lap_common.robot.silence.robot_silence`; None: not watched,
+    for a test's robot that sends no states)."""
 
     def __init__(
         self,
@@ -175,11 +179,15 @@ class Executor:
         *,
         result_margin_s: float = RESULT_MARGIN_S,
         robot: str = ROBOT,
+        robot_silence_s: float | None = ROBOT_SILENCE_S,
     ) -> None:
+        if robot_silence_s is not None and not robot_silence_s > 0:
+            raise ValueError(f"robot_silence_s must be > 0 s, not {robot_silence_s}")
         self.svc = svc
         self.ik = ik
         self.seed = seed
         self.result_margin_s = result_margin_s
+        self.robot_silence_s = robot_silence_s
         self._lock = threading.Lock()
         self._run: _Run | None = None
         self._runs = 0
@@ -461,7 +469,8 @@ class Executor:
                                          f"{self._robot} does not answer")  # fmt: skip
             if run.cancel.is_set():  # a halt came while the robot was accepting the cycle
                 self._stop_robot("halt during start")
-            deadline = time.monotonic() + rep.expected_duration_s * 20 + self.result_margin_s
+            since = before = time.monotonic()
+            deadline = since + rep.expected_duration_s * 20 + self.result_margin_s
             while True:
                 try:
                     res = results.get(timeout=0.05)
@@ -472,6 +481,15 @@ class Executor:
                     return self._cycle_event(
                         run, c, execution_id, "failed", f"{self._robot} went away during the cycle"
                     )
+                now = time.monotonic()
+                late, before = overslept(before, now, 0.05), now  # held up: states may be due
+                if self.robot_silence_s is not None and not late:
+                    last = self.svc.last_arrival(keys.ROBOT_STATE)
+                    silent = robot_silence(since, last, now, self.robot_silence_s)
+                    if silent is not None:  # its token stayed, its states did not
+                        why = f"{self._robot} sent no state for {silent:.1f} s during the cycle"
+                        self._stop_robot(why)
+                        return self._cycle_event(run, c, execution_id, "failed", why)
                 if time.monotonic() > deadline:
                     return self._cycle_event(
                         run,

@@ -74,26 +74,6 @@ def check_producible(what: str, traj: Trajectory) -> None:
         raise LearningError(f"{what}: the robot could not run it: {exc}") from None
 
 
-#: A run is dropped (the robot told to stop) when the robot sent no state for this long, s.
-#: Its states come every 1-4 ms, and its liveliness token going (within the 3 s lease)
-#: normally says first that it went away; this is for a robot whose states stopped while
-#: its token stayed: a driver hung with its session alive, or a token a router kept after a
-#: cut link (Zenoh routers did that on cold disconnects: eclipse-zenoh/zenoh#2602).
-ROBOT_SILENCE_S = 5.0
-
-
-def robot_silence(
-    run_since_s: float, last_state_s: float | None, now_s: float, limit_s: float
-) -> float | None:
-    """How long the robot has sent no state during a run, s, once that is over
-    ``limit_s``; else None. ``run_since_s``: when the run was first seen (silence before it
-    does not count); ``last_state_s``: the last state's arrival (None: none yet); all
-    ``time.monotonic()`` seconds."""
-    last = run_since_s if last_state_s is None else max(run_since_s, last_state_s)
-    silent = now_s - last
-    return silent if silent > limit_s else None
-
-
 def implausible_state(st: RobotState) -> str | None:
     """Why a robot state cannot be the robot's (joints beyond their ranges, the tool
     outside the workspace), or None."""

@@ -21,6 +21,7 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import RequestError, Service
 from lap_common.bus.session import current_session
+from lap_common.robot.silence import ROBOT_SILENCE_S, overslept, robot_silence
 from services.learning import logic
 from services.learning.errors import DomainError, request_error
 from services.learning.report import Reporter
@@ -54,14 +55,14 @@ class Learning:
         rerun: bool = True,
         library: Any | None = None,
         cell: str | None = None,
-        robot_silence_s: float | None = logic.ROBOT_SILENCE_S,
+        robot_silence_s: float | None = ROBOT_SILENCE_S,
         watch: bool = True,
     ) -> None:
         """``library``: what queries the library's space (``lap/library``; a
         :class:`~services.learning.library.LibraryLink`, or a fake bus's service in tests);
         ``cell``: this service's cell (default ``LAP_CELL``); ``robot_silence_s``: a run
         whose robot sends no state this long is dropped and the robot told to stop
-        (:func:`~services.learning.logic.robot_silence`; None: not watched, for a test's
+        (:func:`~lap_common.robot.silence.robot_silence`; None: not watched, for a test's
         robot that only sends states when told); ``watch``: start the thread that checks it
         every 0.25 s (False: a test calls :meth:`check_robot` itself)."""
         self.svc = svc
@@ -85,7 +86,7 @@ class Learning:
         # the run it had: robot-sim stops a motion whose owner it loses, and its
         # "stopped" cannot reach us. Without this the service would wait in `running`.
         svc.watch_alive(keys.alive(ROBOT), self._on_robot_alive)
-        # ... nor one whose states stopped while its token stayed (logic.ROBOT_SILENCE_S)
+        # ... nor one whose states stopped while its token stayed (lap_common.robot.silence)
         if robot_silence_s is not None and not robot_silence_s > 0:
             raise ValueError(f"robot_silence_s must be > 0 s, not {robot_silence_s}")
         self._silence_s = robot_silence_s
@@ -168,9 +169,9 @@ class Learning:
         while not self.svc.stopping:
             time.sleep(period)
             now = time.monotonic()
-            overslept, before = now - before > max(1.0, 4 * period), now
-            if overslept:  # this process was held up: the states it missed may still be
-                continue  # on their way in; judge after Zenoh has handed them over
+            late, before = overslept(before, now, period), now
+            if late:  # this process was held up: the states it missed may still be on
+                continue  # their way in; judge after Zenoh has handed them over
             try:
                 self.check_robot(now)
             except Exception:  # a bug here must not end the watch
@@ -190,7 +191,7 @@ class Learning:
         if self._watched is None or self._watched[0] != run.execution_id:
             self._watched = (run.execution_id, now)
         last = self.svc.last_arrival(keys.ROBOT_STATE)
-        silent = logic.robot_silence(self._watched[1], last, now, self._silence_s)
+        silent = robot_silence(self._watched[1], last, now, self._silence_s)
         if silent is None:
             return
         with self.flow.lock:

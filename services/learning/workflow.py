@@ -595,7 +595,7 @@ class Workflow:
 
     def robot_lost(self, reason: str) -> None:
         """Under the lock: the robot is gone (its token vanished, or it sent no state during
-        a run for ``logic.ROBOT_SILENCE_S``). A recording or run in
+        a run for ``lap_common.robot.silence.ROBOT_SILENCE_S``). A recording or run in
         progress cannot finish (its result will not come: the robot stopped it, or died),
         so it ends here, nothing of it stored, and the state is idle; a lost robot that
         comes back starts nothing by itself. Idle: nothing to do."""

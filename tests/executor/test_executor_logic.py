@@ -25,6 +25,7 @@ from lap_common.bus.fake import FakeBus, FakeService
 from lap_common.bus.runtime import RemoteError, RequestError
 from lap_common.core.examples import EightSpec, eight_demo
 from services.executor.service import Executor
+from tests.bus.examples import examples
 
 DEMO = eight_demo(EightSpec(duration_s=4.0, rate_hz=100.0))
 #: A linear stand-in for the IK (rad per m): the eight at 4 s allows ~3.8x time-optimal,
@@ -185,7 +186,9 @@ def cell() -> Iterator[Cell]:
         robot = FakeRobot(bus.service("robot-sim"))
         FakeLearning(bus.service("learning"))
         ik = GatedIK()
-        ex = Executor(bus.service("executor"), ik, np.zeros(7), result_margin_s=0.5)
+        # the fake robot sends no states: not watched (but in the silence test)
+        ex = Executor(bus.service("executor"), ik, np.zeros(7), result_margin_s=0.5,
+                      robot_silence_s=None)  # fmt: skip
         client = bus.service("client")
         c = Cell(bus, ex, robot, ik, client, Events(client))
         try:
@@ -372,6 +375,43 @@ def test_the_robot_going_away_or_no_result_fails_the_cycle(cell: Cell) -> None:
     assert rep.run_id is not None
     done = cell.events.finished(rep.run_id)
     assert done.state == "failed" and "no execution result" in done.message
+
+
+def test_a_cycle_whose_robot_sends_no_state_fails_and_the_robot_is_stopped(cell: Cell) -> None:
+    """A robot whose token stays but whose states stop (a hung driver; a token a router
+    kept after a cut link) does not keep a cycle waiting 20 times its length: after
+    ``robot_silence_s`` without a state the cycle fails, saying so, and the robot is told
+    to stop. States that keep coming do not trip it."""
+    cell.executor.robot_silence_s = 1.0
+    cell.robot.mode = "hold"
+    stop_feed = threading.Event()
+    state = examples()[m.RobotState]
+
+    def feed() -> None:  # the robot's state stream, until the test cuts it
+        while not stop_feed.wait(0.05):
+            cell.robot.svc.put(keys.ROBOT_STATE, state)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        rep = cell.command(skill="eight")
+        assert rep.run_id is not None
+        deadline = time.monotonic() + WAIT_S
+        while not cell.robot.executes:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        time.sleep(2.0)  # twice the limit with states coming: the cycle goes on
+        assert cell.robot.running is not None and not cell.robot.stops
+        stop_feed.set()
+        done = cell.events.finished(rep.run_id)
+        assert done.state == "failed" and "robot-sim sent no state for" in done.message, done
+        assert [s.reason for s in cell.robot.stops][-1].startswith("robot-sim sent no state")
+        assert cell.robot.running is None
+    finally:
+        stop_feed.set()
+        feeder.join(5.0)
+    with pytest.raises(ValueError, match="robot_silence_s must be > 0"):
+        Executor(cell.bus.service("executor-2"), cell.ik, np.zeros(7), robot_silence_s=-1.0)
 
 
 def test_a_full_pose_skill_is_planned_with_its_orientation() -> None:

@@ -223,7 +223,7 @@ def test_services_on_two_hosts_run_a_trial_and_survive_a_cut_link(tmp_path: Path
         figures["robot_stopped_after_cut_s"] = result["wall"] - t_cut
 
         def dropped() -> dict[str, Any] | None:
-            # its token gone (the 3 s lease), or its states (logic.ROBOT_SILENCE_S, 5 s):
+            # its token gone (the 3 s lease), or its states (robot.silence.ROBOT_SILENCE_S, 5 s):
             # either way the run is dropped, nothing stored
             return next((r for r in _rows(watch_b) if r["kind"] == "event" and r["message"]
                          and ("robot-sim went away" in r["message"]

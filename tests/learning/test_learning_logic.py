@@ -28,13 +28,3 @@ def test_assemble_d2_cuts_the_approach_and_completes_the_run() -> None:
     assert done.n == 100
     with pytest.raises(LearningError, match="not started"):
         assemble_d2(RunSamples([0.0, 0.1], [(0, 0, 0)] * 2, [False] * 2, [0.0, 0.0]), ref)
-
-
-def test_robot_silence_counts_from_the_later_of_the_run_and_its_last_state() -> None:
-    from services.learning.logic import robot_silence
-
-    assert robot_silence(10.0, None, 14.9, 5.0) is None  # no state yet, 4.9 s into the run
-    assert robot_silence(10.0, None, 15.5, 5.0) == pytest.approx(5.5)
-    assert robot_silence(10.0, 3.0, 14.0, 5.0) is None  # silence before the run: not counted
-    assert robot_silence(10.0, 12.0, 16.9, 5.0) is None
-    assert robot_silence(10.0, 12.0, 17.5, 5.0) == pytest.approx(5.5)
