@@ -358,14 +358,20 @@ def test_bad_execution_results_are_dropped_in_the_worker_and_the_cycle_completes
     assert cell.command(command="status").state == "completed"
 
 
-def test_the_robot_going_away_or_no_result_fails_the_cycle(cell: Cell) -> None:
-    cell.robot.mode = "hold"
+def _run_until_executing(cell: Cell) -> m.ProductionReply:
+    """A production run of ``eight``, once the robot has its first cycle's execute."""
     rep = cell.command(skill="eight")
     assert rep.run_id is not None
     deadline = time.monotonic() + WAIT_S
     while not cell.robot.executes:
         assert time.monotonic() < deadline
         time.sleep(0.005)
+    return rep
+
+
+def test_the_robot_going_away_or_no_result_fails_the_cycle(cell: Cell) -> None:
+    cell.robot.mode = "hold"
+    rep = _run_until_executing(cell)
     cell.bus.set_alive("robot-sim", False)
     done = cell.events.finished(rep.run_id)
     assert done.state == "failed" and "robot-sim went away" in done.message
@@ -394,12 +400,7 @@ def test_a_cycle_whose_robot_sends_no_state_fails_and_the_robot_is_stopped(cell:
     feeder = threading.Thread(target=feed, daemon=True)
     feeder.start()
     try:
-        rep = cell.command(skill="eight")
-        assert rep.run_id is not None
-        deadline = time.monotonic() + WAIT_S
-        while not cell.robot.executes:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+        rep = _run_until_executing(cell)
         time.sleep(2.0)  # twice the limit with states coming: the cycle goes on
         assert cell.robot.running is not None and not cell.robot.stops
         stop_feed.set()
