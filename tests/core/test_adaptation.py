@@ -151,8 +151,12 @@ def test_smooth_splice_leaves_the_outside_unchanged(
     "the clock offset measured before the cut is wrong) and L2 misses the bump by 12 of "
     "16.5 mm inside; the outside stays exact. Found by the property test above, not fixed",
 )
-def test_a_correction_right_after_a_slow_start_is_followed() -> None:
-    _check_smooth_splice(385712, 4.0, 200.0, 0.5, 0.15625, 0.140625)
+@pytest.mark.parametrize(
+    ("seed", "length"),
+    [(385712, 0.140625), (24875, 0.25)],  # the second found beside CI: the 20 mm bump missed by 21
+)
+def test_a_correction_right_after_a_slow_start_is_followed(seed: int, length: float) -> None:
+    _check_smooth_splice(seed, 4.0, 200.0, 0.5, 0.15625, length)
 
 
 def _check_smooth_splice(
