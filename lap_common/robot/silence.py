@@ -18,6 +18,13 @@ ROBOT_SILENCE_S = 5.0
 OVERSLEPT_S = 1.0
 
 
+def check_limit(limit_s: float | None) -> float | None:
+    """``limit_s`` (s; None: no watch) when it is a usable silence limit; ValueError if not."""
+    if limit_s is not None and not limit_s > 0:
+        raise ValueError(f"robot_silence_s must be > 0 s, not {limit_s}")
+    return limit_s
+
+
 def robot_silence(
     since_s: float, last_state_s: float | None, now_s: float, limit_s: float
 ) -> float | None:

@@ -37,7 +37,7 @@ from lap_common.bus.runtime import NoReplyError, RemoteError, RequestError, Serv
 from lap_common.core.rotation import geodesic_deg, nlerp_resample
 from lap_common.core.trajectory import Trajectory
 from lap_common.robot.iiwa14 import JOINT_SPEED, VELOCITY_MARGIN, implausible_state
-from lap_common.robot.silence import ROBOT_SILENCE_S, overslept, robot_silence
+from lap_common.robot.silence import ROBOT_SILENCE_S, check_limit, overslept, robot_silence
 from services.executor import scaling
 
 log = logging.getLogger("lap.executor")
@@ -181,13 +181,11 @@ class Executor:
         robot: str = ROBOT,
         robot_silence_s: float | None = ROBOT_SILENCE_S,
     ) -> None:
-        if robot_silence_s is not None and not robot_silence_s > 0:
-            raise ValueError(f"robot_silence_s must be > 0 s, not {robot_silence_s}")
         self.svc = svc
         self.ik = ik
         self.seed = seed
         self.result_margin_s = result_margin_s
-        self.robot_silence_s = robot_silence_s
+        self.robot_silence_s = check_limit(robot_silence_s)
         self._lock = threading.Lock()
         self._run: _Run | None = None
         self._runs = 0
@@ -490,7 +488,7 @@ class Executor:
                         why = f"{self._robot} sent no state for {silent:.1f} s during the cycle"
                         self._stop_robot(why)
                         return self._cycle_event(run, c, execution_id, "failed", why)
-                if time.monotonic() > deadline:
+                if now > deadline:
                     return self._cycle_event(
                         run,
                         c,

@@ -21,7 +21,7 @@ from lap_common.bus import keys
 from lap_common.bus import messages as m
 from lap_common.bus.runtime import RequestError, Service
 from lap_common.bus.session import current_session
-from lap_common.robot.silence import ROBOT_SILENCE_S, overslept, robot_silence
+from lap_common.robot.silence import ROBOT_SILENCE_S, check_limit, overslept, robot_silence
 from services.learning import logic
 from services.learning.errors import DomainError, request_error
 from services.learning.report import Reporter
@@ -87,9 +87,7 @@ class Learning:
         # "stopped" cannot reach us. Without this the service would wait in `running`.
         svc.watch_alive(keys.alive(ROBOT), self._on_robot_alive)
         # ... nor one whose states stopped while its token stayed (lap_common.robot.silence)
-        if robot_silence_s is not None and not robot_silence_s > 0:
-            raise ValueError(f"robot_silence_s must be > 0 s, not {robot_silence_s}")
-        self._silence_s = robot_silence_s
+        self._silence_s = check_limit(robot_silence_s)
         self._watched: tuple[str, float] | None = None  # (execution id, first seen)
         #: the watch's own robot client: a stop that is not answered within 2 s is reported
         #: (the workflow's waits 30 s for a mode switch or an execute)

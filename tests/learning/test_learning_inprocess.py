@@ -86,15 +86,16 @@ class Rig:
         return {s.skill: s for s in SkillStore(self.root).infos()}
 
 
-def _rig(root: Path, robot_silence_s: float | None = None) -> Iterator[Rig]:
+def _rig(root: Path, robot_silence_s: float | None = None, watch: bool = True) -> Iterator[Rig]:
     """``robot_silence_s``: None by default, as the fake robot sends states only when a test
-    advances it."""
+    advances it; ``watch``: the robot watch's own thread (False: the test calls
+    ``check_robot``)."""
     bus = FakeBus()
     try:
         robot = FakeRobot(bus)
         store = SkillStore(root)
         learning = Learning(bus.service("learning"), store, rerun=False,
-                            robot_silence_s=robot_silence_s)  # fmt: skip
+                            robot_silence_s=robot_silence_s, watch=watch)  # fmt: skip
         client = bus.service("client")
         events: list[m.LearningEvent] = []
         lock = threading.Lock()
@@ -658,15 +659,10 @@ def test_the_robot_watch_on_made_up_times(tmp_path: Path) -> None:
     """``check_robot`` with its clock given (no watch thread): silence counts from the
     later of the run's first sight and the last state; a correction dropped for silence
     leaves the robot in position mode, not compliant; a run that ended is not touched."""
-    bus = FakeBus()
+    gen = _rig(tmp_path / "skills", robot_silence_s=5.0, watch=False)
+    rig = next(gen)
+    robot, learning, bus = rig.robot, rig.learning, rig.bus
     try:
-        robot = FakeRobot(bus)
-        learning = Learning(bus.service("learning"), SkillStore(tmp_path / "skills"),
-                            rerun=False, robot_silence_s=5.0, watch=False)  # fmt: skip
-        client = bus.service("client")
-        events: list[m.LearningEvent] = []
-        client.subscribe(keys.LEARNING_EVENT, m.LearningEvent, lambda e, _k: events.append(e))
-        rig = Rig(bus, robot, learning, client, learning.store, events, tmp_path / "skills")
         rig.ask(_request("learn"))
         assert _enter(rig, [m.RunRequest(), m.ActionRequest(command="impedance")]) == "correcting"
         last = learning.svc.last_arrival(keys.ROBOT_STATE)
@@ -689,7 +685,7 @@ def test_the_robot_watch_on_made_up_times(tmp_path: Path) -> None:
             Learning(bus.service("learning-2"), SkillStore(tmp_path / "s2"), rerun=False,
                      robot_silence_s=0.0)  # fmt: skip
     finally:
-        bus.close()
+        gen.close()
 
 
 def test_a_stretch_of_lost_robot_states_does_not_lock_the_run_out(rig: Rig) -> None:
